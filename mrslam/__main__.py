@@ -1,0 +1,5 @@
+import sys
+
+from mrslam.cli import main
+
+sys.exit(main())

@@ -1,0 +1,207 @@
+"""The ``mrslam`` command line.
+
+Every subcommand turns user errors (:data:`mrslam.errors.USER_ERRORS`) into
+one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mrslam import __version__
+from mrslam.errors import USER_ERRORS, DatasetError
+
+
+# --------------------------------------------------------------------------- dataset
+def _add_dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kitti", metavar="ROOT", help="KITTI odometry root (holds sequences/ and poses/)")
+    p.add_argument("--sequence", metavar="SEQ", help="KITTI sequence, e.g. 00")
+    p.add_argument("--euroc", metavar="DIR", help="EuRoC ASL folder (holds mav0/)")
+
+
+def dataset_info(seq, verify: bool = False, revisit_cfg=None) -> dict:
+    from mrslam.config import RevisitConfig
+    from mrslam.io import KittiSequence
+    from mrslam.progress import progress
+    from mrslam.splits import find_revisits, revisit_segments
+
+    rc = revisit_cfg or RevisitConfig()
+    c = seq.calib
+    times = seq.times
+    info: dict = {
+        "dataset": "kitti" if isinstance(seq, KittiSequence) else "euroc",
+        "path": str(seq.seq_dir if isinstance(seq, KittiSequence) else seq.path),
+        "frames": int(len(seq)),
+        "first_frame": int(seq.frame_ids[0]),
+        "last_frame": int(seq.frame_ids[-1]),
+        "duration_s": float(times[-1] - times[0]),
+        "image_size": [c.width, c.height],
+        **{k: v for k, v in c.to_dict().items() if k not in ("width", "height")},
+    }
+    gt = seq.gt if isinstance(seq, KittiSequence) else seq.groundtruth()
+    info["poses"] = gt is not None
+    if gt is not None:
+        info["pose_count"] = len(gt)
+        info["trajectory_length_m"] = gt.length()
+        pairs = find_revisits(gt.poses, rc.max_dist_m, rc.max_angle_deg, rc.min_gap_frames) \
+            if isinstance(seq, KittiSequence) else np.zeros((0, 2), int)
+        info["revisit_params"] = {"max_dist_m": rc.max_dist_m, "max_angle_deg": rc.max_angle_deg,
+                                  "min_gap_frames": rc.min_gap_frames}
+        info["revisit_pairs"] = int(len(pairs))
+        info["revisit_segments"] = revisit_segments(pairs)
+    if verify:
+        n = 0
+        for _ in progress(seq.frames(), total=len(seq), desc="decoding"):
+            n += 1
+        info["verified"] = {"images_decoded": 2 * n, "stereo_frames": n}
+        if isinstance(seq, KittiSequence):
+            info["verified"]["timestamps"] = int(len(seq.times_all))
+            if len(seq.times_all) != len(seq):
+                info["verified"]["note"] = (f"times.txt has {len(seq.times_all)} entries for {len(seq)} frames "
+                                            "(frames are a subset, indexed by file number)")
+    return info
+
+
+def _print_info(info: dict) -> None:
+    rows = [
+        ("dataset", info["dataset"]), ("path", info["path"]),
+        ("frames", f"{info['frames']} ({info['first_frame']}..{info['last_frame']})"),
+        ("duration", f"{info['duration_s']:.2f} s"),
+        ("image size", f"{info['image_size'][0]}x{info['image_size'][1]}"),
+        ("fx fy", f"{info['fx']:.4f} {info['fy']:.4f}"), ("cx cy", f"{info['cx']:.4f} {info['cy']:.4f}"),
+        ("baseline", f"{info['baseline_m']:.4f} m"), ("poses", "yes" if info["poses"] else "no"),
+    ]
+    if info["poses"]:
+        rows += [("pose count", info["pose_count"]), ("trajectory length", f"{info['trajectory_length_m']:.1f} m"),
+                 ("revisit pairs", info["revisit_pairs"])]
+        for s in info["revisit_segments"]:
+            rows.append(("  revisit", f"frames {s['frames'][0]}-{s['frames'][1]} revisit "
+                                      f"{s['revisits'][0]}-{s['revisits'][1]} ({s['pairs']} pairs)"))
+    if "verified" in info:
+        rows.append(("verified", f"{info['verified']['images_decoded']} images decoded"))
+    w = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{w}}  {v}")
+
+
+def cmd_dataset_info(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.io import open_sequence
+
+    cfg = load_config(args.config, args.set)
+    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    info = dataset_info(seq, verify=args.verify, revisit_cfg=cfg.revisits)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        _print_info(info)
+    return 0
+
+
+def cmd_dataset_split(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.io import read_kitti
+    from mrslam.splits import find_revisits, part_links, save_split_file, split_sequence
+
+    cfg = load_config(args.config, args.set)
+    rc = cfg.revisits
+    traj = read_kitti(args.poses)
+    parts = split_sequence(len(traj), args.parts, args.overlap)
+    pairs = find_revisits(traj.poses, rc.max_dist_m, rc.max_angle_deg, rc.min_gap_frames)
+    seq = args.sequence or Path(args.poses).stem
+    save_split_file(args.out, seq, len(traj), parts, pairs,
+                    {"max_dist_m": rc.max_dist_m, "max_angle_deg": rc.max_angle_deg,
+                     "min_gap_frames": rc.min_gap_frames, "overlap": args.overlap})
+    links = part_links(pairs, parts)
+    print(f"{args.out}: {len(parts)} parts of {len(traj)} frames, "
+          f"{int((np.triu(links) > 0).sum())} part pairs linked by revisits")
+    return 0
+
+
+# --------------------------------------------------------------------------- demo
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The embedded default: a generated route with revisits, split among robots."""
+    from mrslam.config import load_config
+    from mrslam.io import write_kitti
+    from mrslam.sim.route import grid_route
+    from mrslam.splits import find_revisits, part_links, revisit_segments, sample_trial, split_sequence
+
+    cfg = load_config(args.config, args.set)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    traj = grid_route(seed=args.seed)
+    write_kitti(out / "poses" / "00.txt", traj)
+    rc = cfg.revisits
+    pairs = find_revisits(traj.poses, rc.max_dist_m, rc.max_angle_deg, rc.min_gap_frames)
+    parts = split_sequence(len(traj), args.robots)
+    links = part_links(pairs, parts)
+    chosen = sample_trial(links, args.robots, 0, args.seed)
+    print(f"route: {len(traj)} frames, {traj.length():.0f} m, {len(pairs)} ground-truth revisit pairs "
+          f"in {len(revisit_segments(pairs))} segments  ->  {out / 'poses' / '00.txt'}")
+    print(f"{'robot':>5} {'frames':>12} {'length m':>9}  inter-robot revisit pairs with robots")
+    for r in chosen:
+        p = parts[r]
+        others = ", ".join(f"{o}:{links[r, o]}" for o in chosen if links[r, o] > 0) or "-"
+        print(f"{r:>5} {p.start:>5}-{p.stop - 1:<6} {traj.slice(p.start, p.stop).length():>9.1f}  {others}")
+    print(f"done in {time.perf_counter() - t0:.2f} s (the pipeline stages that exist so far: "
+          "route generation, splits, ground-truth revisits)")
+    return 0
+
+
+# --------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mrslam", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"mrslam {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="F.toml", help="configuration file (TOML)")
+    common.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                        help="override one configuration value (repeatable)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    ds = sub.add_parser("dataset", help="inspect datasets and make splits")
+    dsub = ds.add_subparsers(dest="dataset_command", required=True)
+    info = dsub.add_parser("info", parents=[common], help="frames, calibration, ground truth, revisits")
+    _add_dataset_args(info)
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.add_argument("--verify", action="store_true", help="decode every image and check counts")
+    info.set_defaults(func=cmd_dataset_info)
+    sp = dsub.add_parser("split", parents=[common], help="write a split definition file (frame ranges)")
+    sp.add_argument("--poses", required=True, help="KITTI ground-truth pose file")
+    sp.add_argument("--sequence", help="sequence name written into the file (default: the file stem)")
+    sp.add_argument("--parts", type=int, default=20)
+    sp.add_argument("--overlap", type=int, default=0, help="frames each part extends into the next")
+    sp.add_argument("--out", required=True, help="output JSON")
+    sp.set_defaults(func=cmd_dataset_split)
+
+    demo = sub.add_parser("demo", parents=[common], help="run the embedded default on generated data")
+    demo.add_argument("--out", default="mrslam-demo", help="output folder (default: ./mrslam-demo)")
+    demo.add_argument("--robots", type=int, default=4)
+    demo.add_argument("--seed", type=int, default=0)
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except USER_ERRORS as e:
+        print(f"mrslam: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mrslam: interrupted", file=sys.stderr)
+        return 130
+    except DatasetError as e:  # pragma: no cover - covered by USER_ERRORS
+        print(f"mrslam: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Typed configuration: one dataclass tree whose defaults reproduce the paper.
+
+A TOML file overrides the defaults (``[section] key = value``), ``--set
+section.key=value`` CLI overrides override the file, and the resolved tree is
+written into every run directory (``config.toml``). Unknown sections or keys,
+wrong types and out-of-range values raise :class:`ConfigError` naming the
+file (or override) and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mrslam.errors import ConfigError
+from mrslam.io.atomic import write_text_atomic
+
+
+def _range(lo: float | None = None, hi: float | None = None, choices: tuple | None = None) -> dict:
+    return {"lo": lo, "hi": hi, "choices": choices}
+
+
+@dataclass
+class VOConfig:
+    n_features: int = field(default=2000, metadata=_range(100, 20000))
+    fast_threshold: int = field(default=20, metadata=_range(1, 200))
+    min_disparity: float = field(default=0.5, metadata=_range(0.0, 1000.0))
+    max_disparity: float = field(default=200.0, metadata=_range(1.0, 2000.0))
+    keyframe_min_tracked_ratio: float = field(default=0.6, metadata=_range(0.0, 1.0))
+    keyframe_max_translation_m: float = field(default=2.0, metadata=_range(0.0, 1000.0))
+    keyframe_max_rotation_deg: float = field(default=10.0, metadata=_range(0.0, 180.0))
+
+
+@dataclass
+class PlaceRecognitionConfig:
+    vocabulary: str = ""  # path to a vocabulary; empty = the project's default
+    vocab_k: int = field(default=10, metadata=_range(2, 64))
+    vocab_levels: int = field(default=6, metadata=_range(1, 10))
+    scheme: str = field(default="dii", metadata=_range(choices=("dii", "centralized", "query_all", "query_all_gv1")))
+    top_k: int = field(default=1, metadata=_range(1, 100))  # minimal partial responses: top-1
+    min_score: float = field(default=0.0, metadata=_range(0.0, 1.0))
+    temporal_exclusion_s: float = field(default=2.0, metadata=_range(0.0, 1e6))
+
+
+@dataclass
+class VerificationConfig:
+    ratio: float = field(default=0.8, metadata=_range(0.1, 1.0))
+    max_hamming: int = field(default=64, metadata=_range(1, 256))
+    min_matches: int = field(default=20, metadata=_range(3, 100000))
+    min_inliers: int = field(default=12, metadata=_range(3, 100000))
+    reprojection_px: float = field(default=2.0, metadata=_range(0.1, 100.0))
+    stereo_fix_scale: bool = True
+    max_scale_deviation: float = field(default=0.05, metadata=_range(0.0, 10.0))
+
+
+@dataclass
+class BackendConfig:
+    robust: str = field(default="gnc", metadata=_range(choices=("gnc", "huber", "cauchy", "none")))
+    pcm: bool = True
+    odometry_sigma_t: float = field(default=0.05, metadata=_range(1e-9, 1e6))
+    odometry_sigma_r_deg: float = field(default=0.5, metadata=_range(1e-9, 180.0))
+
+
+@dataclass
+class NetConfig:
+    fleet: str = "mrslam"
+    query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
+    max_message_bytes: int = field(default=16 * 1024 * 1024, metadata=_range(1024, 1 << 31))
+
+
+@dataclass
+class RevisitConfig:
+    max_dist_m: float = field(default=3.0, metadata=_range(0.0, 1e6))
+    max_angle_deg: float = field(default=30.0, metadata=_range(0.0, 180.0))
+    min_gap_frames: int = field(default=100, metadata=_range(0, 10**9))
+    match_window_s: float = field(default=2.0, metadata=_range(0.0, 1e6))  # Table I tolerance
+
+
+@dataclass
+class RunConfig:
+    parts: int = field(default=20, metadata=_range(1, 10000))
+    robots: int = field(default=2, metadata=_range(1, 1000))
+    trial: int = field(default=0, metadata=_range(0, 10**9))
+    seed: int = field(default=0, metadata=_range(0, 2**32 - 1))
+    overlap_frames: int = field(default=0, metadata=_range(0, 10**6))
+
+
+@dataclass
+class Config:
+    vo: VOConfig = field(default_factory=VOConfig)
+    place_recognition: PlaceRecognitionConfig = field(default_factory=PlaceRecognitionConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+    revisits: RevisitConfig = field(default_factory=RevisitConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        lines = ["# mrslam resolved configuration"]
+        for sec, vals in self.to_dict().items():
+            lines.append(f"\n[{sec}]")
+            for k, v in vals.items():
+                lines.append(f"{k} = {_toml_value(v)}")
+        return "\n".join(lines) + "\n"
+
+    def save(self, path: str | Path) -> None:
+        write_text_atomic(path, self.to_toml())
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    raise ConfigError(f"{where}: unsupported type {tp}")  # pragma: no cover
+
+
+def _set(cfg: Config, section: str, key: str, value: Any, where: str) -> None:
+    sections = {f.name: f for f in dataclasses.fields(cfg)}
+    if section not in sections:
+        raise ConfigError(f"{where}: unknown section [{section}] (known: {', '.join(sections)})")
+    sub = getattr(cfg, section)
+    hints = typing.get_type_hints(type(sub))
+    fields = {f.name: f for f in dataclasses.fields(sub)}
+    if key not in fields:
+        raise ConfigError(f"{where}: unknown key {section}.{key} (known: {', '.join(fields)})")
+    tp = hints[key]
+    if isinstance(tp, types.UnionType):  # pragma: no cover - no optional fields yet
+        tp = [a for a in typing.get_args(tp) if a is not type(None)][0]
+    v = _coerce(value, tp, f"{where}: {section}.{key}")
+    meta = fields[key].metadata
+    if meta.get("choices") and v not in meta["choices"]:
+        raise ConfigError(f"{where}: {section}.{key} = {v!r} is not one of {', '.join(meta['choices'])}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and v < lo or hi is not None and v > hi:
+        raise ConfigError(f"{where}: {section}.{key} = {v!r} is outside [{lo}, {hi}]")
+    setattr(sub, key, v)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the TOML file at ``path``, then ``section.key=value`` overrides."""
+    cfg = Config()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{p}: not valid TOML ({e})") from None
+        for section, vals in data.items():
+            if not isinstance(vals, dict):
+                raise ConfigError(f"{p}: top-level key {section!r} must be a [section]")
+            for key, value in vals.items():
+                _set(cfg, section, key, value, str(p))
+    for item in overrides or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        lhs, value = item.split("=", 1)
+        section, key = lhs.strip().split(".", 1)
+        _set(cfg, section, key, value.strip(), f"override {item!r}")
+    return cfg

@@ -1,0 +1,1 @@
+"""Synthetic KITTI-format world: routes with revisits (and, later, rendering)."""

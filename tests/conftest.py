@@ -1,0 +1,70 @@
+"""Shared fixtures: the real data folder and small KITTI-layout folders made on the fly.
+
+Real data lives in ../shared/data (override with MRSLAM_DATA). Tests that need
+it skip with a reason when it is absent, except under CI=true, where they fail.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("MRSLAM_DATA", ROOT.parent / "shared" / "data"))
+
+
+def need_data(*parts: str) -> Path:
+    p = data_root().joinpath(*parts)
+    if not p.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"real data {p} is missing under CI (set MRSLAM_DATA)")
+        pytest.skip(f"real data {p} not present (set MRSLAM_DATA or provide ../shared/data)")
+    return p
+
+
+@pytest.fixture
+def kitti_root() -> Path:
+    return need_data("kitti")
+
+
+@pytest.fixture
+def euroc_dir() -> Path:
+    return need_data("euroc", "V1_01_micro")
+
+
+KITTI_CALIB = (
+    "P0: 7.188560e+02 0 6.071928e+02 0 0 7.188560e+02 1.852157e+02 0 0 0 1 0\n"
+    "P1: 7.188560e+02 0 6.071928e+02 -3.861448e+02 0 7.188560e+02 1.852157e+02 0 0 0 1 0\n"
+)
+
+
+def make_kitti(root: Path, n: int = 4, seq: str = "00", size=(64, 48), poses: bool = True) -> Path:
+    """Write a tiny valid KITTI layout with n random stereo frames."""
+    d = root / "sequences" / seq
+    rng = np.random.default_rng(0)
+    for cam in ("image_0", "image_1"):
+        (d / cam).mkdir(parents=True, exist_ok=True)
+        for i in range(n):
+            cv2.imwrite(str(d / cam / f"{i:06d}.png"), rng.integers(0, 255, (size[1], size[0]), dtype=np.uint8))
+    (d / "calib.txt").write_text(KITTI_CALIB)
+    (d / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(n)))
+    if poses:
+        (root / "poses").mkdir(exist_ok=True)
+        (root / "poses" / f"{seq}.txt").write_text(
+            "".join(f"1 0 0 0 0 1 0 0 0 0 1 {0.8 * i}\n" for i in range(n)))
+    return root
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run the real `mrslam` entry point in a subprocess."""
+    return subprocess.run([sys.executable, "-m", "mrslam", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, timeout=300)
