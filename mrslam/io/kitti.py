@@ -120,7 +120,8 @@ class KittiSequence:
         missing = sorted(set(left) ^ set(right))
         if missing:
             cam = "image_1" if missing[0] in left else "image_0"
-            raise DatasetError(f"{seq_dir / cam}: frame {missing[0]:06d} missing (cameras differ in {len(missing)} frames)")
+            raise DatasetError(
+                f"{seq_dir / cam}: frame {missing[0]:06d} missing (cameras differ in {len(missing)} frames)")
         ids = np.asarray(sorted(left), dtype=np.int64)
         times = read_times(seq_dir / "times.txt")
         if len(times) <= ids[-1]:

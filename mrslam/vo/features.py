@@ -1,0 +1,45 @@
+"""ORB features with a good spread over the image (OpenCV FAST + ORB on a pyramid, grid bucketing)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = (8, 4),
+               fast_threshold: int = 20) -> tuple[list[cv2.KeyPoint], np.ndarray]:
+    """Detect up to ``n_features`` ORB keypoints spread over a grid of cells; returns (keypoints, descriptors).
+
+    Keypoints are over-detected, then the strongest are kept per cell (a fair
+    share each, leftovers to the strongest anywhere), so that texture-rich
+    areas do not take every feature.
+    """
+    orb = cv2.ORB_create(nfeatures=n_features * 3, scaleFactor=1.2, nlevels=8, edgeThreshold=19,
+                         fastThreshold=fast_threshold, patchSize=31)
+    kps = orb.detect(img, None)
+    if not kps:
+        orb_low = cv2.ORB_create(nfeatures=n_features, fastThreshold=max(1, fast_threshold // 3))
+        kps = orb_low.detect(img, None)
+    if len(kps) > n_features:
+        h, w = img.shape[:2]
+        gx, gy = grid
+        pts = np.array([k.pt for k in kps])
+        resp = np.array([k.response for k in kps])
+        cell = (np.minimum((pts[:, 0] * gx / w).astype(int), gx - 1)
+                + gx * np.minimum((pts[:, 1] * gy / h).astype(int), gy - 1))
+        order = np.lexsort((-resp, cell))  # by cell, strongest first
+        rank = np.empty(len(kps), int)
+        sorted_cells = cell[order]
+        first = np.searchsorted(sorted_cells, sorted_cells, side="left")
+        rank[order] = np.arange(len(kps)) - first
+        share = n_features // (gx * gy)
+        chosen = rank < share
+        rest = np.flatnonzero(~chosen)
+        extra = n_features - int(chosen.sum())
+        if extra > 0 and len(rest):
+            chosen[rest[np.argsort(-resp[rest])[:extra]]] = True
+        kps = [k for k, c in zip(kps, chosen, strict=True) if c]
+    kps, desc = orb.compute(img, kps)
+    if desc is None:
+        return [], np.zeros((0, 32), np.uint8)
+    return list(kps), desc

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from place_recognition.bow import bow_from_words
+from place_recognition.errors import PlaceRecognitionError
+from place_recognition.schemes import InProcessFleet
+
+VQ = 104_000  # the paper's verification query size
+
+
+def _world(rng, n_places=60, n_words=20000, m=400):
+    """Places with their own word distributions; a frame samples its place's words."""
+    places = [rng.choice(n_words, 600, replace=False) for _ in range(n_places)]
+    idf = np.ones(n_words)
+
+    def frame(p):
+        return bow_from_words(rng.choice(places[p], m), idf)
+
+    return frame
+
+
+def _run(scheme, n, seed=0):
+    rng = np.random.default_rng(seed)
+    frame = _world(rng)
+    place = {}
+    fleet = InProcessFleet(n, scheme, verifier=lambda r, f, c: place[(r, f)] == place[(c.robot, c.frame)])
+    # robot r visits places r*6 .. r*6+5; the last robot revisits robot 0's places
+    out = []
+    for step in range(6):
+        for r in range(n):
+            p = step if r == n - 1 else r * 6 + step
+            place[(r, step)] = p
+            res = fleet.add_keyframe(r, step, float(step), frame(p), VQ)
+            out.append(res)
+    return fleet, out
+
+
+@pytest.mark.parametrize("scheme", ["dii", "centralized", "query_all", "query_all_gv1"])
+def test_all_schemes_find_the_revisits(scheme):
+    n = 5
+    fleet, out = _run(scheme, n)
+    last = [r for r in out if r.robot == n - 1]
+    assert all(res.matches == [(0, res.frame)] for res in last)
+    # no other robot shares a place with anyone: candidates may come back, the verifier rejects them all
+    assert not any(r.matches for r in out if r.robot != n - 1)
+    assert any(r.candidates for r in out if r.robot != n - 1)
+
+
+def test_bytes_dii_vs_query_all():
+    n = 10
+    _, dii = _run("dii", n)
+    _, qa = _run("query_all", n)
+    _, gv1 = _run("query_all_gv1", n)
+    late = slice(-n, None)  # the last round, when every robot has frames
+    b_dii = np.mean([r.total_bytes for r in dii[late]])
+    b_qa = np.mean([r.total_bytes for r in qa[late]])
+    b_gv1 = np.mean([r.total_bytes for r in gv1[late]])
+    assert b_qa > 8 * b_dii  # (n-1) d_g against ~ d_c + d_g
+    assert b_dii < b_gv1 < b_qa
+    # dii sends each robot only its words: partial queries add up to about one BoW vector
+    pq = np.mean([r.bytes["partial_query"] for r in dii[late]])
+    assert pq < 9 * 400 + 40 * n
+
+
+def test_unknown_scheme():
+    with pytest.raises(PlaceRecognitionError, match="unknown scheme"):
+        InProcessFleet(3, "gossip")
