@@ -179,6 +179,66 @@ def cmd_vocab_info(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- verify
+def frame_features(seq, i: int, cfg):
+    """Stereo features of one frame as the verification library's FrameFeatures."""
+    from mrslam.vo.stereo import stereo_features
+    from place_recognition.verification import FrameFeatures
+
+    f = seq.read(i)
+    sf = stereo_features(f.left, f.right, seq.calib, cfg.vo.n_features, fast_threshold=cfg.vo.fast_threshold)
+    return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma)
+
+
+def verification_params(cfg):
+    from place_recognition.verification import VerificationParams
+
+    v = cfg.verification
+    return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
+                              min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
+                              max_scale_deviation=v.max_scale_deviation)
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.io import open_sequence
+    from place_recognition.verification import verify
+
+    cfg = load_config(args.config, args.set)
+    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    i, j = args.frames
+    for f in (i, j):
+        if f not in set(seq.frame_ids.tolist()):
+            raise DatasetError(f"frame {f} is not in the sequence ({seq.frame_ids[0]}..{seq.frame_ids[-1]})")
+    t0 = time.perf_counter()
+    fi, fj = frame_features(seq, i, cfg), frame_features(seq, j, cfg)
+    t_feat = time.perf_counter() - t0
+    res = verify(fi, fj, seq.calib.K, verification_params(cfg))
+    out = {"frames": [i, j], **res.to_dict(), "features_s": t_feat}
+    out["T_ij"] = out.pop("T_ab")
+    gt = seq.groundtruth(np.array([i, j]))
+    if gt is not None and len(gt) == 2 and res.accepted:
+        G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
+        E = np.linalg.inv(G) @ res.T_ab
+        out["groundtruth"] = {"T_ij": G.tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
+                              "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2,
+                                                                                       -1, 1))))}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"frames {i} and {j}: {'ACCEPTED' if res.accepted else 'rejected: ' + res.reason}")
+        print(f"  matches {res.matches}, inliers {res.inliers} ({res.inlier_ratio:.0%}), scale {res.scale:.4f}, "
+              f"verification {res.time_s * 1e3:.1f} ms (+ features {t_feat * 1e3:.0f} ms for both frames)")
+        if res.accepted:
+            print("  T_ij (maps points from frame j's camera into frame i's):")
+            for row in res.T_ab:
+                print("   " + " ".join(f"{v:10.5f}" for v in row))
+        if "groundtruth" in out:
+            g = out["groundtruth"]
+            print(f"  against ground truth: {g['translation_error_m']:.3f} m, {g['rotation_error_deg']:.3f} deg")
+    return 0 if res.accepted else 1
+
+
 # --------------------------------------------------------------------------- optimize
 def cmd_optimize(args: argparse.Namespace) -> int:
     from backend.g2o import graph_from_g2o, write_g2o
@@ -289,6 +349,12 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("vocabulary", help="vocabulary file: .npz, DBoW2/DBoW3 .yml[.gz], ORBvoc.txt")
     vi.add_argument("--json", action="store_true")
     vi.set_defaults(func=cmd_vocab_info)
+
+    ve = sub.add_parser("verify", parents=[common], help="verify frame J against frame I (matching + RANSAC)")
+    _add_dataset_args(ve)
+    ve.add_argument("--frames", nargs=2, type=int, required=True, metavar=("I", "J"))
+    ve.add_argument("--json", action="store_true")
+    ve.set_defaults(func=cmd_verify)
 
     op = sub.add_parser("optimize", parents=[common], help="optimise a multi-robot g2o pose graph")
     op.add_argument("graph", metavar="GRAPH.g2o", help="VERTEX_SE3:QUAT / EDGE_SE3:QUAT, gtsam.Symbol keys")

@@ -49,11 +49,10 @@ class PlaceRecognitionConfig:
 
 @dataclass
 class VerificationConfig:
-    ratio: float = field(default=0.8, metadata=_range(0.1, 1.0))
-    max_hamming: int = field(default=64, metadata=_range(1, 256))
-    min_matches: int = field(default=20, metadata=_range(3, 100000))
-    min_inliers: int = field(default=12, metadata=_range(3, 100000))
-    reprojection_px: float = field(default=2.0, metadata=_range(0.1, 100.0))
+    ratio: float = field(default=0.9, metadata=_range(0.1, 1.0))
+    max_hamming: int = field(default=80, metadata=_range(1, 256))
+    min_matches: int = field(default=12, metadata=_range(3, 100000))
+    min_inliers: int = field(default=20, metadata=_range(3, 100000))
     stereo_fix_scale: bool = True
     max_scale_deviation: float = field(default=0.05, metadata=_range(0.0, 10.0))
 

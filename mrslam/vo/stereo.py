@@ -1,0 +1,165 @@
+"""Rectified stereo: ORB matching along epipolar rows, sub-pixel refinement, triangulation.
+
+For every left ORB keypoint, right keypoints within a row band (scaled by the
+pyramid level), a disparity band and one pyramid level are compared by
+Hamming distance; the best one wins if it is under the threshold and passes
+the ratio test against the second best. Its column is refined to sub-pixel
+precision by SAD block matching along the row with a parabola fit (as in
+ORB-SLAM), and the point is triangulated in the left camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrslam.io.common import StereoCalib
+from mrslam.vo.features import detect_orb
+
+SCALE_FACTOR = 1.2
+DISPARITY_SIGMA_PX = 0.5
+
+
+@dataclass
+class StereoFeatures:
+    """Features of one rectified stereo frame (left camera)."""
+
+    keypoints: np.ndarray  # (N, 2) float32 pixel coordinates in the left image
+    octaves: np.ndarray  # (N,) int8 pyramid level
+    descriptors: np.ndarray  # (N, 32) uint8
+    right_x: np.ndarray  # (N,) float32 matched right column, NaN where unmatched
+    points: np.ndarray  # (N, 3) float32 in the left camera frame, NaN where no depth
+    depth_sigma: np.ndarray | None = None  # (N,) float32 std of the depth (m), NaN where no depth
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    @property
+    def has_depth(self) -> np.ndarray:
+        return np.isfinite(self.points[:, 2])
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        """Keypoint position uncertainty (px): the pyramid scale of its octave."""
+        return SCALE_FACTOR ** self.octaves.astype(np.float32)
+
+
+def _kp_arrays(kps: list[cv2.KeyPoint]) -> tuple[np.ndarray, np.ndarray]:
+    if not kps:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.int8)
+    pts = np.array([k.pt for k in kps], dtype=np.float32)
+    octs = np.array([k.octave for k in kps], dtype=np.int8)
+    return pts, octs
+
+
+def match_stereo(pl: np.ndarray, ol: np.ndarray, dl: np.ndarray, pr: np.ndarray, orr: np.ndarray, dr: np.ndarray,
+                 min_disp: float, max_disp: float, max_hamming: int = 75, ratio: float = 0.9,
+                 row_tol: float = 2.0) -> np.ndarray:
+    """Index of the right match of every left keypoint (-1 where none)."""
+    n = len(pl)
+    out = np.full(n, -1, np.int64)
+    if n == 0 or len(pr) == 0:
+        return out
+    order = np.argsort(pr[:, 1])
+    ry = pr[order, 1]
+    band = row_tol * SCALE_FACTOR ** ol.astype(np.float64)
+    lo = np.searchsorted(ry, pl[:, 1] - band, "left")
+    hi = np.searchsorted(ry, pl[:, 1] + band, "right")
+    cnt = hi - lo
+    tot = int(cnt.sum())
+    if tot == 0:
+        return out
+    li = np.repeat(np.arange(n), cnt)
+    ri = order[np.repeat(lo - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(tot)]
+    disp = pl[li, 0] - pr[ri, 0]
+    ok = (disp >= min_disp) & (disp <= max_disp) & (np.abs(ol[li].astype(int) - orr[ri].astype(int)) <= 1)
+    li, ri = li[ok], ri[ok]
+    if len(li) == 0:
+        return out
+    d = np.bitwise_count(dl.view(np.uint64)[li] ^ dr.view(np.uint64)[ri]).sum(1, dtype=np.int32)
+    srt = np.lexsort((d, li))
+    li, ri, d = li[srt], ri[srt], d[srt]
+    first = np.flatnonzero(np.r_[True, li[1:] != li[:-1]])
+    best_l, best_r, best_d = li[first], ri[first], d[first]
+    second = np.full(len(first), 1 << 20)
+    has2 = np.r_[first[1:], len(li)] - first > 1
+    second[has2] = d[first[has2] + 1]
+    good = (best_d <= max_hamming) & (best_d < ratio * second)
+    out[best_l[good]] = best_r[good]
+    return out
+
+
+def refine_disparity(left: np.ndarray, right: np.ndarray, pl: np.ndarray, xr: np.ndarray, half: int = 5,
+                     search: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel right column by SAD block matching along the row + parabola fit; (xr_refined, valid)."""
+    h, w = left.shape
+    m = len(pl)
+    if m == 0:
+        return xr.astype(np.float32), np.zeros(0, bool)
+    ul = np.round(pl[:, 0]).astype(int)
+    vl = np.round(pl[:, 1]).astype(int)
+    ur = np.round(xr).astype(int)
+    valid = ((ul - half >= 0) & (ul + half < w) & (vl - half >= 0) & (vl + half < h)
+             & (ur - half - search - 1 >= 0) & (ur + half + search + 1 < w))
+    out = xr.astype(np.float32).copy()
+    idx = np.flatnonzero(valid)
+    if len(idx) == 0:
+        return out, valid
+    L = left.astype(np.float32)
+    R = right.astype(np.float32)
+    offs = np.arange(-half, half + 1)
+    rows = vl[idx, None, None] + offs[None, :, None]  # (k, 11, 1)
+    pl_cols = ul[idx, None, None] + offs[None, None, :]  # (k, 1, 11)
+    patch_l = L[rows, pl_cols]
+    patch_l = patch_l - patch_l[:, half:half + 1, half:half + 1]  # ORB-SLAM: subtract the centre value
+    shifts = np.arange(-search - 1, search + 2)  # one extra on each side for the parabola at the ends
+    sad = np.empty((len(idx), len(shifts)), np.float32)
+    for j, s in enumerate(shifts):
+        cols = ur[idx, None, None] + s + offs[None, None, :]
+        patch_r = R[rows, cols]
+        patch_r = patch_r - patch_r[:, half:half + 1, half:half + 1]
+        sad[:, j] = np.abs(patch_l - patch_r).sum(axis=(1, 2))
+    inner = sad[:, 1:-1]
+    best = inner.argmin(axis=1) + 1
+    d1, d2, d3 = sad[np.arange(len(idx)), best - 1], sad[np.arange(len(idx)), best], sad[np.arange(len(idx)), best + 1]
+    den = 2.0 * (d1 + d3 - 2.0 * d2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(den > 0, (d1 - d3) / den, 0.0)
+    good = (np.abs(delta) < 1.0) & (best > 1) & (best < len(shifts) - 2)
+    out[idx[good]] = (ur[idx[good]] + shifts[best[good]] + delta[good]).astype(np.float32)
+    valid[idx[~good]] = False
+    return out, valid
+
+
+def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_features: int = 2000,
+                    min_disp: float = 0.5, max_disp: float | None = None, fast_threshold: int = 20,
+                    max_depth_baselines: float = 160.0) -> StereoFeatures:
+    """ORB features of the left image with stereo depth from the right image."""
+    kl, dl = detect_orb(left, n_features, fast_threshold=fast_threshold)
+    kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
+    pl, ol = _kp_arrays(kl)
+    pr, orr = _kp_arrays(kr)
+    if max_disp is None:
+        max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
+        max_disp = min(max_disp, calib.width / 2)
+    match = match_stereo(pl, ol, dl, pr, orr, dr, min_disp, max_disp)
+    right_x = np.full(len(pl), np.nan, np.float32)
+    has = match >= 0
+    right_x[has] = pr[match[has], 0]
+    ref, valid = refine_disparity(left, right, pl[has], right_x[has])
+    right_x[has] = np.where(valid, ref, np.nan)
+    disp = pl[:, 0] - right_x
+    Z = calib.fx * calib.baseline / disp
+    ok = np.isfinite(Z) & (disp >= min_disp) & (Z > 0) & (Z < max_depth_baselines * calib.baseline)
+    points = np.full((len(pl), 3), np.nan, np.float32)
+    points[ok, 2] = Z[ok]
+    points[ok, 0] = (pl[ok, 0] - calib.cx) * Z[ok] / calib.fx
+    points[ok, 1] = (pl[ok, 1] - calib.cy) * Z[ok] / calib.fy
+    right_x[~ok] = np.nan
+    # depth std from the disparity std (half a pixel, times the octave's scale): sigma_Z = Z^2 sigma_d / (f b)
+    sig_d = DISPARITY_SIGMA_PX * SCALE_FACTOR ** ol.astype(np.float32)
+    depth_sigma = np.where(ok, points[:, 2] ** 2 * sig_d / (calib.fx * calib.baseline), np.nan).astype(np.float32)
+    return StereoFeatures(pl, ol, dl if dl is not None else np.zeros((0, 32), np.uint8), right_x, points,
+                          depth_sigma)

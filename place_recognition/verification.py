@@ -1,0 +1,388 @@
+"""Geometric verification of a loop candidate: descriptor matching + Sim(3)/SE(3) RANSAC.
+
+Inputs are two frames' features as plain arrays: keypoints (N, 2) px,
+octaves (N,), descriptors (N, 32) uint8, 3-D points (N, 3) in the camera
+frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
+
+1. Matching: Hamming nearest neighbours (OpenCV), ratio test, mutual check,
+   optionally only between descriptors that share a vocabulary node
+   (DBoW2's direct index); only points with depth in both frames take part.
+2. RANSAC: minimal 3-point Umeyama hypotheses (batched), inliers by
+   reprojection into BOTH images with a threshold from each keypoint's octave
+   (chi-square 2 dof at 0.99 times the octave's variance), adaptive iteration
+   count.
+3. Refinement: Umeyama on all inliers, then a pose refinement minimising the
+   reprojection error (OpenCV's solvePnPRefineLM in SE(3) mode), and an
+   information matrix J^T J from the reprojection residuals.
+
+``T_ab`` maps points from frame b's camera into frame a's: x_a = T_ab x_b.
+Rejections carry a reason and never raise on degenerate data.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+CHI2_2_99 = 9.21
+SCALE_FACTOR = 1.2
+
+
+@dataclass
+class FrameFeatures:
+    keypoints: np.ndarray  # (N, 2)
+    octaves: np.ndarray  # (N,)
+    descriptors: np.ndarray  # (N, 32) uint8
+    points: np.ndarray  # (N, 3), NaN where no depth
+    nodes: np.ndarray | None = None  # (N,) vocabulary node per descriptor, optional
+    depth_sigma: np.ndarray | None = None  # (N,) std of each point's depth (m); None = exact depth
+
+
+@dataclass
+class VerificationResult:
+    accepted: bool
+    reason: str = ""
+    T_ab: np.ndarray = field(default_factory=lambda: np.eye(4))
+    scale: float = 1.0
+    matches: int = 0
+    inliers: int = 0
+    inlier_ratio: float = 0.0
+    information: np.ndarray | None = None
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # inlier (ia, ib)
+    iterations: int = 0
+    time_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"accepted": self.accepted, "reason": self.reason, "T_ab": self.T_ab.tolist(), "scale": self.scale,
+                "matches": self.matches, "inliers": self.inliers, "inlier_ratio": self.inlier_ratio,
+                "iterations": self.iterations, "time_s": self.time_s}
+
+
+@dataclass
+class VerificationParams:
+    ratio: float = 0.9
+    max_hamming: int = 80
+    mutual: bool = True
+    min_matches: int = 12
+    min_initial_inliers: int = 8  # RANSAC on descriptor matches, before guided matching
+    min_inliers: int = 20  # after guided matching and refinement
+    guided_radius_px: float = 4.0  # search radius (times the octave scale) for guided matching
+    guided_max_hamming: int = 90
+    min_inlier_ratio: float = 0.0
+    fix_scale: bool = True  # stereo: SE(3), reject when the free scale is far from 1
+    max_scale_deviation: float = 0.05
+    confidence: float = 0.999
+    max_iterations: int = 300
+    batch: int = 64
+    min_spread_m: float = 0.05  # inlier points must span more than this in 2 directions
+    max_sigma_t_m: float = 0.5  # reject estimates whose translation std exceeds this
+    max_sigma_r_deg: float = 2.0
+    seed: int = 0
+
+
+def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
+                      mutual: bool = True, nodes_a: np.ndarray | None = None,
+                      nodes_b: np.ndarray | None = None) -> np.ndarray:
+    """(M, 2) index pairs (ia, ib) of matched descriptors."""
+    if len(da) < 2 or len(db) < 2:
+        return np.zeros((0, 2), np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    mask = None
+    if nodes_a is not None and nodes_b is not None:
+        mask = (np.asarray(nodes_a)[:, None] == np.asarray(nodes_b)[None, :]).astype(np.uint8)
+    knn = bf.knnMatch(da, db, k=2, mask=mask) if mask is not None else bf.knnMatch(da, db, k=2)
+    pairs = []
+    for m in knn:
+        if not m:
+            continue
+        best = m[0]
+        if best.distance > max_hamming:
+            continue
+        if len(m) > 1 and best.distance >= ratio * m[1].distance:
+            continue
+        pairs.append((best.queryIdx, best.trainIdx))
+    p = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if mutual and len(p):
+        back = bf.match(db, da, mask=None if mask is None else np.ascontiguousarray(mask.T))
+        rev = np.full(len(db), -1, np.int64)
+        for m in back:
+            rev[m.queryIdx] = m.trainIdx
+        p = p[rev[p[:, 1]] == p[:, 0]]
+    return p
+
+
+def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarray, radius_px: float,
+                 max_hamming: int, ratio: float) -> np.ndarray:
+    """Match by projection: each of b's 3-D points, moved into a by T (x_a = T x_b), takes the best
+    descriptor among a's keypoints with depth within ``radius_px`` x octave scale; one-to-one."""
+    ia = np.flatnonzero(np.isfinite(a.points).all(1))
+    ib = np.flatnonzero(np.isfinite(b.points).all(1))
+    if len(ia) == 0 or len(ib) == 0:
+        return np.zeros((0, 2), np.int64)
+    Pb = b.points[ib].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    uv, front = _project(K, Pb)
+    ib, uv = ib[front], uv[front]
+    ka = a.keypoints[ia].astype(np.float64)
+    rad = radius_px * SCALE_FACTOR ** b.octaves[ib].astype(np.float64)
+    inside = np.isfinite(uv).all(1)
+    ib, uv, rad = ib[inside], uv[inside], rad[inside]
+    if len(ib) == 0:
+        return np.zeros((0, 2), np.int64)
+    lists = cKDTree(ka).query_ball_point(uv, rad, return_sorted=False)
+    counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+    if counts.sum() == 0:
+        return np.zeros((0, 2), np.int64)
+    near_b = np.repeat(np.arange(len(ib)), counts)
+    near_a = np.fromiter((j for x in lists for j in x), np.int64, int(counts.sum()))
+    oct_ok = np.abs(a.octaves[ia[near_a]].astype(int) - b.octaves[ib[near_b]].astype(int)) <= 2
+    near_b, near_a = near_b[oct_ok], near_a[oct_ok]
+    ham = np.bitwise_count(a.descriptors[ia[near_a]].view(np.uint64)
+                           ^ b.descriptors[ib[near_b]].view(np.uint64)).sum(1)
+    order = np.lexsort((ham, near_b))
+    near_b, near_a, ham = near_b[order], near_a[order], ham[order]
+    first = np.flatnonzero(np.r_[True, near_b[1:] != near_b[:-1]])
+    second = np.full(len(first), 1 << 20)
+    has2 = np.r_[first[1:], len(near_b)] - first > 1
+    second[has2] = ham[first[has2] + 1]
+    good = (ham[first] <= max_hamming) & (ham[first] < ratio * second)
+    pb, pa, hb = near_b[first][good], near_a[first][good], ham[first][good]
+    # one-to-one: a keypoint claimed twice keeps its best match
+    o = np.lexsort((hb, pa))
+    keep = np.r_[True, pa[o][1:] != pa[o][:-1]]
+    pa, pb = pa[o][keep], pb[o][keep]
+    return np.stack([ia[pa], ib[pb]], 1)
+
+
+def umeyama_batch(A: np.ndarray, B: np.ndarray,
+                  with_scale: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batched Umeyama: (H, k, 3) points B -> A: R (H,3,3), t (H,3), s (H,), ok (H,) non-degenerate."""
+    ma, mb = A.mean(1, keepdims=True), B.mean(1, keepdims=True)
+    xa, xb = A - ma, B - mb
+    C = np.einsum("hki,hkj->hij", xa, xb) / A.shape[1]
+    finite = np.isfinite(C).all((1, 2))
+    C = np.where(finite[:, None, None], C, 0.0)
+    U, D, Vt = np.linalg.svd(C)
+    S = np.tile(np.eye(3), (len(A), 1, 1))
+    S[np.linalg.det(U) * np.linalg.det(Vt) < 0, 2, 2] = -1
+    R = U @ S @ Vt
+    var_b = (xb**2).sum((1, 2)) / A.shape[1]
+    ok = finite & (D[:, 1] > 1e-6 * np.maximum(D[:, 0], 1e-12)) & (var_b > 1e-12)
+    s = np.einsum("hi,hii->h", D, S) / np.where(var_b > 0, var_b, 1) if with_scale else np.ones(len(A))
+    ok &= s > 0
+    t = ma[:, 0] - s[:, None] * np.einsum("hij,hj->hi", R, mb[:, 0])
+    return R, t, s, ok
+
+
+def _project(K: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    z = P[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * P[..., 0] / z + K[0, 2]
+        v = K[1, 1] * P[..., 1] / z + K[1, 2]
+    return np.stack([u, v], -1), z > 1e-6
+
+
+def _transfer_sigma2(P_in: np.ndarray, D: np.ndarray, rel_sigma: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Variance (px^2) of the projection of P_in = D + t caused by a relative depth error along D."""
+    z = P_in[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = K[0, 0] / z * (D[..., 0] - P_in[..., 0] / z * D[..., 2])
+        dv = K[1, 1] / z * (D[..., 1] - P_in[..., 1] / z * D[..., 2])
+    return (du**2 + dv**2) * rel_sigma[None] ** 2
+
+
+def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
+    """Boolean (H, M): b's points reprojected into a and a's into b both within a chi-square bound.
+
+    ``va``/``vb``: keypoint variances (px^2, from the octave); ``rel_a``/``rel_b``: relative depth
+    std of the points, whose effect on the transferred projection widens the bound.
+    """
+    Db = s[:, None, None] * np.einsum("hij,mj->hmi", R, Pb)
+    Pb_in_a = Db + t[:, None, :]
+    ua, fa = _project(K, Pb_in_a)
+    Rt = np.transpose(R, (0, 2, 1))
+    Pa_in_b = np.einsum("hij,hmj->hmi", Rt, Pa[None] - t[:, None, :]) / s[:, None, None]
+    ub, fb = _project(K, Pa_in_b)
+    ea = ((ua - ka[None]) ** 2).sum(-1)
+    eb = ((ub - kb[None]) ** 2).sum(-1)
+    bound_a = va[None] + (0 if rel_b is None else _transfer_sigma2(Pb_in_a, Db, rel_b, K))
+    if rel_a is None:
+        bound_b = vb[None]
+    else:
+        Da = np.einsum("hij,mj->hmi", Rt, Pa) / s[:, None, None]
+        bound_b = vb[None] + _transfer_sigma2(Pa_in_b, Da, rel_a, K)
+    return fa & fb & (ea < CHI2_2_99 * bound_a) & (eb < CHI2_2_99 * bound_b)
+
+
+def _reproj_residuals(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K) -> np.ndarray:
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    R, t = T[:3, :3] / s, T[:3, 3]
+    ua, _ = _project(K, s * Pb @ R.T + t)
+    ub, _ = _project(K, (Pa - t) @ R / s)
+    return np.concatenate([((ua - ka) / sa[:, None]).ravel(), ((ub - kb) / sb[:, None]).ravel()])
+
+
+def _information(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K, with_scale: bool) -> np.ndarray:
+    """J^T J of the whitened reprojection residuals w.r.t. a right perturbation T Exp(xi), xi = (w, v[, log s])."""
+    dim = 7 if with_scale else 6
+    eps = 1e-6
+    r0 = _reproj_residuals(T, Pa, Pb, ka, kb, sa, sb, K)
+    J = np.empty((len(r0), dim))
+    for j in range(dim):
+        xi = np.zeros(7)
+        xi[j] = eps
+        D = np.eye(4)
+        D[:3, :3] = cv2.Rodrigues(xi[:3])[0] * math.exp(xi[6])
+        D[:3, 3] = xi[3:6]
+        J[:, j] = (_reproj_residuals(T @ D, Pa, Pb, ka, kb, sa, sb, K) - r0) / eps
+    return J.T @ J
+
+
+def _symmetric_scale(Pa: np.ndarray, Pb: np.ndarray, a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> float:
+    """Scale between two point sets, weighted by depth precision and symmetric in a and b.
+
+    Umeyama's least-squares scale is biased low when b's points are noisy (the
+    noise inflates b's spread); the ratio of the weighted spreads is not.
+    """
+    w = np.ones(len(Pa))
+    if a.depth_sigma is not None and b.depth_sigma is not None:
+        w = 1.0 / (a.depth_sigma[pairs[:, 0]].astype(np.float64) ** 2 + b.depth_sigma[pairs[:, 1]] ** 2 + 1e-9)
+    w = w / w.sum()
+    xa = Pa - (w[:, None] * Pa).sum(0)
+    xb = Pb - (w[:, None] * Pb).sum(0)
+    vb = float((w * (xb**2).sum(1)).sum())
+    return math.sqrt(float((w * (xa**2).sum(1)).sum()) / vb) if vb > 0 else float("nan")
+
+
+def _pair_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
+    sa = SCALE_FACTOR ** a.octaves[pairs[:, 0]].astype(np.float64)
+    sb = SCALE_FACTOR ** b.octaves[pairs[:, 1]].astype(np.float64)
+    rel_a = rel_b = None
+    if a.depth_sigma is not None:
+        rel_a = a.depth_sigma[pairs[:, 0]].astype(np.float64) / a.points[pairs[:, 0], 2].astype(np.float64)
+    if b.depth_sigma is not None:
+        rel_b = b.depth_sigma[pairs[:, 1]].astype(np.float64) / b.points[pairs[:, 1], 2].astype(np.float64)
+    return sa, sb, sa**2, sb**2, rel_a, rel_b
+
+
+def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: VerificationParams | None = None,
+           pairs: np.ndarray | None = None) -> VerificationResult:
+    """Verify that frames a and b show the same place; estimate T_ab. Never raises on bad geometry."""
+    p = params or VerificationParams()
+    t0 = time.perf_counter()
+    K = np.asarray(K, dtype=np.float64)
+
+    def reject(reason: str, **kw) -> VerificationResult:
+        return VerificationResult(False, reason, time_s=time.perf_counter() - t0, **kw)
+
+    da_ok = np.flatnonzero(np.isfinite(a.points).all(1))
+    db_ok = np.flatnonzero(np.isfinite(b.points).all(1))
+    if pairs is None:
+        na = None if a.nodes is None else a.nodes[da_ok]
+        nb = None if b.nodes is None else b.nodes[db_ok]
+        m = match_descriptors(a.descriptors[da_ok], b.descriptors[db_ok], p.ratio, p.max_hamming, p.mutual, na, nb)
+        pairs = np.stack([da_ok[m[:, 0]], db_ok[m[:, 1]]], 1) if len(m) else np.zeros((0, 2), np.int64)
+    else:
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        pairs = pairs[np.isfinite(a.points[pairs[:, 0]]).all(1) & np.isfinite(b.points[pairs[:, 1]]).all(1)]
+    M = len(pairs)
+    if M < max(3, p.min_matches):
+        return reject(f"too few matches ({M} < {max(3, p.min_matches)})", matches=M)
+    Pa = a.points[pairs[:, 0]].astype(np.float64)
+    Pb = b.points[pairs[:, 1]].astype(np.float64)
+    ka = a.keypoints[pairs[:, 0]].astype(np.float64)
+    kb = b.keypoints[pairs[:, 1]].astype(np.float64)
+    sa, sb, va, vb, rel_a, rel_b = _pair_sigmas(a, b, pairs)
+    rng = np.random.default_rng(p.seed)
+    best_mask, best_n, it, needed = None, 0, 0, p.max_iterations
+    while it < needed:
+        H = min(p.batch, needed - it)
+        idx = np.argsort(rng.random((H, M)), axis=1)[:, :3]
+        R, t, s, ok = umeyama_batch(Pa[idx], Pb[idx], with_scale=not p.fix_scale)
+        it += H
+        if not ok.any():
+            continue
+        R, t, s = R[ok], t[ok], s[ok]
+        inl = _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a, rel_b)
+        cnt = inl.sum(1)
+        j = int(cnt.argmax())
+        if cnt[j] > best_n:
+            best_n, best_mask = int(cnt[j]), inl[j]
+            w = best_n / M
+            needed = min(p.max_iterations, max(it, int(math.ceil(math.log(1 - p.confidence)
+                                                                / math.log(max(1e-12, 1 - w**3))))))
+    if best_mask is None:
+        return reject("degenerate geometry (no non-degenerate sample)", matches=M, iterations=it)
+    if best_n < max(3, p.min_initial_inliers):
+        return reject(f"too few inliers ({best_n} < {p.min_initial_inliers})", matches=M, inliers=best_n,
+                      iterations=it)
+    # refine on the inliers, then guided matching by projection, then refine again on the new set
+    for rnd in range(3):
+        R, t, s, ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=not p.fix_scale)
+        if not ok[0]:
+            return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
+        if rnd == 2:
+            break
+        T = np.eye(4)
+        T[:3, :3] = s[0] * R[0]
+        T[:3, 3] = t[0]
+        g = guided_pairs(T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio)
+        if len(g) >= M:
+            pairs = g
+            M = len(pairs)
+            Pa = a.points[pairs[:, 0]].astype(np.float64)
+            Pb = b.points[pairs[:, 1]].astype(np.float64)
+            ka = a.keypoints[pairs[:, 0]].astype(np.float64)
+            kb = b.keypoints[pairs[:, 1]].astype(np.float64)
+            sa, sb, va, vb, rel_a, rel_b = _pair_sigmas(a, b, pairs)
+        mask = _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a, rel_b)[0]
+        if mask.sum() < 3:
+            break
+        best_mask = mask
+    n_in = int(best_mask.sum())
+    scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
+    if n_in < max(3, p.min_inliers):
+        return reject(f"too few inliers ({n_in} < {p.min_inliers})", matches=M, inliers=n_in, iterations=it)
+    X = Pb[best_mask] - Pb[best_mask].mean(0)
+    sv = np.linalg.svd(X, compute_uv=False)
+    if sv[1] / math.sqrt(n_in) < p.min_spread_m:
+        return reject("degenerate geometry (inlier points nearly collinear)", matches=M, inliers=n_in, iterations=it)
+    if p.fix_scale:
+        if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
+            return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
+                          iterations=it)
+        R, t, _s, _ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=False)
+        rvec = cv2.Rodrigues(R[0])[0]
+        tvec = t[0].reshape(3, 1).copy()
+        rvec, tvec = cv2.solvePnPRefineLM(Pb[best_mask].reshape(-1, 1, 3), ka[best_mask].reshape(-1, 1, 2), K,
+                                          None, rvec, tvec)
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.ravel()
+        scale = 1.0
+    else:
+        T = np.eye(4)
+        T[:3, :3] = s[0] * R[0]
+        T[:3, 3] = t[0]
+    info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
+                        sb[best_mask], K, with_scale=not p.fix_scale)
+    try:
+        cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
+    except np.linalg.LinAlgError:
+        cov = None
+    if cov is None or not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+        return reject("degenerate geometry (singular estimate)", matches=M, inliers=n_in, iterations=it)
+    sig_r = math.degrees(math.sqrt(max(np.diag(cov)[:3])))
+    sig_t = math.sqrt(max(np.diag(cov)[3:6]))
+    if sig_r > p.max_sigma_r_deg or sig_t > p.max_sigma_t_m:
+        return reject(f"degenerate geometry (poorly constrained: sigma {sig_t:.2f} m, {sig_r:.2f} deg)",
+                      matches=M, inliers=n_in, iterations=it)
+    ratio = n_in / M
+    if ratio < p.min_inlier_ratio:
+        return reject(f"inlier ratio {ratio:.2f} below {p.min_inlier_ratio}", matches=M, inliers=n_in, iterations=it)
+    return VerificationResult(True, "", T, scale, M, n_in, ratio, info, pairs[best_mask], it,
+                              time.perf_counter() - t0)
