@@ -179,6 +179,51 @@ def cmd_vocab_info(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- simulate
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from mrslam.io import read_kitti
+    from mrslam.sim.route import grid_route
+    from mrslam.sim.simulate import parse_frames, simulate
+
+    if bool(args.trajectory) == bool(args.route):
+        raise DatasetError("simulate: give exactly one of --trajectory POSES.txt or --route grid")
+    traj = read_kitti(args.trajectory) if args.trajectory else grid_route(
+        blocks=args.blocks, legs=args.legs, seed=args.seed)
+    frames = parse_frames(args.frames, len(traj))
+    bar = _Bar("rendering", len(frames))
+    try:
+        res = simulate(traj, args.out, args.sequence, frames, seed=args.seed, depth=args.depth,
+                       workers=args.workers, on_progress=bar.update)
+    finally:
+        bar.close()
+    print(f"{res['root']}/sequences/{res['sequence']}: rendered {res['frames_rendered']} stereo frames "
+          f"({res['frames_skipped']} already there) in {res['seconds']:.1f} s "
+          f"({res['stereo_fps']:.1f} stereo frames/s, {res['workers']} workers)")
+    return 0
+
+
+class _Bar:
+    """A rich progress bar fed by callbacks (silent when stderr is not a terminal)."""
+
+    def __init__(self, desc: str, total: int):
+        self.p = None
+        if sys.stderr.isatty() and total:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.p = Progress(TextColumn(desc), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                              transient=True)
+            self.p.start()
+            self.task = self.p.add_task(desc, total=total)
+
+    def update(self, done: int, total: int) -> None:
+        if self.p is not None:
+            self.p.update(self.task, completed=done, total=total)
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.stop()
+
+
 # --------------------------------------------------------------------------- verify
 def frame_features(seq, i: int, cfg):
     """Stereo features of one frame as the verification library's FrameFeatures."""
@@ -349,6 +394,19 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("vocabulary", help="vocabulary file: .npz, DBoW2/DBoW3 .yml[.gz], ORBvoc.txt")
     vi.add_argument("--json", action="store_true")
     vi.set_defaults(func=cmd_vocab_info)
+
+    si = sub.add_parser("simulate", help="render a KITTI-format stereo sequence of a synthetic city")
+    si.add_argument("--trajectory", metavar="POSES.txt", help="KITTI pose file to drive along")
+    si.add_argument("--route", choices=["grid"], help="generate a route through a street grid instead")
+    si.add_argument("--blocks", type=int, default=3, help="grid route: blocks per side (default 3)")
+    si.add_argument("--legs", type=int, default=24, help="grid route: street segments driven (default 24)")
+    si.add_argument("--out", required=True, metavar="ROOT", help="KITTI odometry root to write")
+    si.add_argument("--sequence", default="00")
+    si.add_argument("--frames", metavar="A:B,C:D", help="frames to render (default all)")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--depth", action="store_true", help="also write left depth maps (depth_0, uint16 m*256)")
+    si.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
+    si.set_defaults(func=cmd_simulate)
 
     ve = sub.add_parser("verify", parents=[common], help="verify frame J against frame I (matching + RANSAC)")
     _add_dataset_args(ve)
