@@ -179,6 +179,32 @@ def cmd_vocab_info(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- vo
+def cmd_vo(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.io import open_sequence, parse_frame_range
+    from mrslam.vo.run import run_vo
+
+    cfg = load_config(args.config, args.set)
+    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
+    bar = _Bar("vo", len(seq.ids_in(a, b)))
+    try:
+        rep = run_vo(seq, args.out, cfg, a, b, on_frame=bar.update)
+    finally:
+        bar.close()
+    cfg.save(Path(args.out) / "config.toml")
+    line = (f"{args.out}: {rep['tracked_frames']}/{rep['frames']} frames tracked, {rep['keyframes']} keyframes, "
+            f"{rep['segments']} segment(s), {rep['fps']:.1f} frames/s")
+    if "ate_rmse_m" in rep:
+        line += (f"; ATE {rep['ate_rmse_m']:.3f} m, endpoint {rep['endpoint_error_pct']:.2f}% of "
+                 f"{rep['path_length_m']:.1f} m")
+        if rep["subsequences"]:
+            line += f", t_rel {rep['t_rel_pct']:.2f}%, r_rel {rep['r_rel_deg_per_100m']:.3f} deg/100 m"
+    print(line)
+    return 0
+
+
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(args: argparse.Namespace) -> int:
     from mrslam.io import read_kitti
@@ -394,6 +420,12 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("vocabulary", help="vocabulary file: .npz, DBoW2/DBoW3 .yml[.gz], ORBvoc.txt")
     vi.add_argument("--json", action="store_true")
     vi.set_defaults(func=cmd_vocab_info)
+
+    vp = sub.add_parser("vo", parents=[common], help="stereo visual odometry: keyframe map + trajectories")
+    _add_dataset_args(vp)
+    vp.add_argument("--frames", metavar="a:b", help="frame range (default all)")
+    vp.add_argument("--out", required=True, help="output folder (map/, trajectories, vo.json)")
+    vp.set_defaults(func=cmd_vo)
 
     si = sub.add_parser("simulate", help="render a KITTI-format stereo sequence of a synthetic city")
     si.add_argument("--trajectory", metavar="POSES.txt", help="KITTI pose file to drive along")

@@ -1,0 +1,44 @@
+"""Trajectory metrics: the KITTI odometry metric (t_rel, r_rel) and ATE after alignment."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from backend.align import ate_rmse, umeyama
+
+LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
+
+
+def kitti_odometry_error(gt: np.ndarray, est: np.ndarray, step: int = 10,
+                         lengths: tuple[int, ...] = LENGTHS) -> dict:
+    """KITTI devkit metric over sub-sequences of 100..800 m starting every ``step`` frames.
+
+    Returns t_rel (%), r_rel (deg / 100 m) averaged over all sub-sequences, and
+    the number of sub-sequences; NaN when the trajectory is shorter than 100 m.
+    """
+    gt, est = np.asarray(gt), np.asarray(est)
+    d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
+    t_errs, r_errs = [], []
+    for first in range(0, len(gt), step):
+        for L in lengths:
+            last = int(np.searchsorted(d, d[first] + L))
+            if last >= len(gt):
+                continue
+            dg = np.linalg.inv(gt[first]) @ gt[last]
+            de = np.linalg.inv(est[first]) @ est[last]
+            E = np.linalg.inv(de) @ dg
+            t_errs.append(np.linalg.norm(E[:3, 3]) / L)
+            r_errs.append(math.acos(max(-1.0, min(1.0, (np.trace(E[:3, :3]) - 1) / 2))) / L)
+    if not t_errs:
+        return {"t_rel_pct": float("nan"), "r_rel_deg_per_100m": float("nan"), "subsequences": 0}
+    return {"t_rel_pct": 100 * float(np.mean(t_errs)), "r_rel_deg_per_100m": float(np.degrees(np.mean(r_errs)) * 100),
+            "subsequences": len(t_errs)}
+
+
+def ate(gt_positions: np.ndarray, est_positions: np.ndarray, with_scale: bool = False) -> float:
+    return ate_rmse(np.asarray(est_positions), np.asarray(gt_positions), with_scale)
+
+
+__all__ = ["ate", "kitti_odometry_error", "umeyama"]

@@ -1,0 +1,252 @@
+"""Stereo visual odometry: frame-to-local-map tracking with PnP, keyframes, tracking-loss handling.
+
+Per frame: ORB + stereo (``mrslam.vo.stereo``). The 3-D points of the last
+few keyframes (the local map, in the odometry frame) are projected with a
+constant-velocity prediction and matched by descriptor within a search radius
+(falling back to matching without prediction when that finds too little);
+OpenCV's PnP RANSAC and Levenberg-Marquardt refinement give the camera pose.
+A frame becomes a keyframe when the share of the reference keyframe's points
+still tracked drops below a ratio, or after a translation or rotation
+threshold. Tracking is lost when the frame has too few features (blank,
+black, corrupt), PnP finds too few inliers, or the motion jumps beyond what
+the vehicle can do; the tracker then starts a new map segment at the next
+good frame and says so. A hook turns each new keyframe into place-recognition
+data (word ids, BoW) without this module depending on place_recognition.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from mrslam.config import VOConfig
+from mrslam.io.common import StereoCalib, StereoFrame
+from mrslam.vo.keyframe import Keyframe
+from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, stereo_features
+
+KeyframeHook = Callable[[Keyframe], None]
+
+
+@dataclass
+class FrameResult:
+    frame: int
+    t: float
+    T_odom_cam: np.ndarray | None  # None when lost
+    status: str  # ok | keyframe | lost | new_segment
+    inliers: int = 0
+    segment: int = 0
+    message: str = ""
+
+
+@dataclass
+class _MapKF:
+    kf: Keyframe
+    P_odom: np.ndarray  # (M, 3) points with depth, odometry frame
+    desc: np.ndarray  # (M, 32)
+    octaves: np.ndarray  # (M,)
+
+
+def _rot_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
+
+
+@dataclass
+class VOStats:
+    frames: int = 0
+    keyframes: int = 0
+    lost: int = 0
+    segments: int = 0
+    seconds: float = 0.0
+    events: list = field(default_factory=list)
+
+
+class StereoVO:
+    def __init__(self, calib: StereoCalib, cfg: VOConfig | None = None, robot: int = 0,
+                 on_keyframe: KeyframeHook | None = None, local_map_keyframes: int = 3,
+                 max_step_m: float = 4.0, max_step_deg: float = 20.0, min_inliers: int = 25):
+        self.calib, self.cfg, self.robot = calib, cfg or VOConfig(), robot
+        self.hooks: list[KeyframeHook] = [on_keyframe] if on_keyframe else []
+        self.K = calib.K.astype(np.float64)
+        self.local_n = local_map_keyframes
+        self.max_step_m, self.max_step_deg, self.min_inliers = max_step_m, max_step_deg, min_inliers
+        self.local: list[_MapKF] = []
+        self.keyframes: list[Keyframe] = []
+        self.T_last: np.ndarray | None = None
+        self.T_prev: np.ndarray | None = None
+        self.segment = 0
+        self.lost = False
+        self.pose_at_loss = np.eye(4)
+        self.ref_tracked0: int | None = None
+        self.stats = VOStats()
+
+    # ------------------------------------------------------------------ keyframes
+    def _make_keyframe(self, frame: StereoFrame, sf: StereoFeatures, T: np.ndarray) -> Keyframe:
+        kf = Keyframe(self.robot, len(self.keyframes), frame.index, frame.t, T.copy(), sf.keypoints, sf.octaves,
+                      sf.descriptors, sf.points, sf.depth_sigma, sf.right_x, self.segment)
+        for h in self.hooks:
+            h(kf)
+        self.keyframes.append(kf)
+        ok = sf.has_depth
+        P = sf.points[ok].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        self.local.append(_MapKF(kf, P, sf.descriptors[ok], sf.octaves[ok]))
+        self.local = self.local[-self.local_n:]
+        self.stats.keyframes += 1
+        self.ref_tracked0 = None  # set by the first frame tracked against this keyframe
+        return kf
+
+    # ------------------------------------------------------------------ matching
+    def _match_projected(self, sf: StereoFeatures, T_pred: np.ndarray, radius: float):
+        """Local-map points projected with T_pred, matched by descriptor within radius x octave scale."""
+        P = np.concatenate([m.P_odom for m in self.local])
+        D = np.concatenate([m.desc for m in self.local])
+        O = np.concatenate([m.octaves for m in self.local])
+        Tcw = np.linalg.inv(T_pred)
+        Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
+        front = Pc[:, 2] > 0.3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.K[0, 0] * Pc[:, 0] / Pc[:, 2] + self.K[0, 2]
+            v = self.K[1, 1] * Pc[:, 1] / Pc[:, 2] + self.K[1, 2]
+        W, H = self.calib.width, self.calib.height
+        vis = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        if len(vis) == 0 or len(sf) == 0:
+            return np.zeros(0, int), np.zeros(0, int)
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(sf.keypoints.astype(np.float64))
+        rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
+        lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
+        cnt = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        if cnt.sum() == 0:
+            return np.zeros(0, int), np.zeros(0, int)
+        mi = np.repeat(vis, cnt)
+        fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
+        ok = np.abs(O[mi].astype(int) - sf.octaves[fi].astype(int)) <= 1
+        mi, fi = mi[ok], fi[ok]
+        ham = np.bitwise_count(D[mi].view(np.uint64) ^ sf.descriptors[fi].view(np.uint64)).sum(1)
+        order = np.lexsort((ham, mi))
+        mi, fi, ham = mi[order], fi[order], ham[order]
+        first = np.r_[True, mi[1:] != mi[:-1]]
+        mi, fi, ham = mi[first], fi[first], ham[first]
+        good = ham <= 70
+        mi, fi, ham = mi[good], fi[good], ham[good]
+        o = np.lexsort((ham, fi))  # one map point per feature
+        keep = np.r_[True, fi[o][1:] != fi[o][:-1]]
+        return mi[o][keep], fi[o][keep]
+
+    def _match_global(self, sf: StereoFeatures):
+        """Fallback: descriptor matching against the newest keyframe without a prediction."""
+        m = self.local[-1]
+        if len(m.desc) < 2 or len(sf) < 2:
+            return np.zeros(0, int), np.zeros(0, int)
+        knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(m.desc, sf.descriptors, k=2)
+        pairs = [(x[0].queryIdx, x[0].trainIdx) for x in knn
+                 if len(x) == 2 and x[0].distance < 0.8 * x[1].distance and x[0].distance < 64]
+        if not pairs:
+            return np.zeros(0, int), np.zeros(0, int)
+        p = np.asarray(pairs)
+        off = sum(len(x.desc) for x in self.local[:-1])
+        return p[:, 0] + off, p[:, 1]
+
+    def _pnp(self, sf, mi, fi, T_guess):
+        P = np.concatenate([m.P_odom for m in self.local])[mi]
+        uv = sf.keypoints[fi].astype(np.float64)
+        if len(mi) < 6:
+            return None, 0
+        Tcw = np.linalg.inv(T_guess)
+        rvec = cv2.Rodrigues(Tcw[:3, :3])[0]
+        tvec = Tcw[:3, 3].reshape(3, 1).copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, self.K, None, rvec, tvec, useExtrinsicGuess=True,
+                                                 iterationsCount=200, reprojectionError=2.0, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < 6:
+            return None, 0
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], self.K, None, rvec, tvec)
+        # re-select inliers with the refined pose, refine once more
+        Tcw = np.eye(4)
+        Tcw[:3, :3] = cv2.Rodrigues(rvec)[0]
+        Tcw[:3, 3] = tvec.ravel()
+        proj, _ = cv2.projectPoints(P, rvec, tvec, self.K, None)
+        err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
+        sig = SCALE_FACTOR ** sf.octaves[fi].astype(np.float64)
+        inl2 = np.flatnonzero(err < 2.45 * sig)
+        if len(inl2) >= 6:
+            rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], self.K, None, rvec, tvec)
+            Tcw[:3, :3] = cv2.Rodrigues(rvec)[0]
+            Tcw[:3, 3] = tvec.ravel()
+        return np.linalg.inv(Tcw), int(len(inl2))
+
+    # ------------------------------------------------------------------ main
+    def process(self, frame: StereoFrame) -> FrameResult:
+        t0 = time.perf_counter()
+        self.stats.frames += 1
+        res = self._process(frame)
+        self.stats.seconds += time.perf_counter() - t0
+        if res.status in ("lost", "new_segment"):
+            self.stats.events.append({"frame": frame.index, "status": res.status, "message": res.message})
+        return res
+
+    def _lose(self, frame: StereoFrame, msg: str) -> FrameResult:
+        if not self.lost:
+            self.lost = True
+            self.pose_at_loss = self.T_last.copy() if self.T_last is not None else np.eye(4)
+            self.stats.lost += 1
+        return FrameResult(frame.index, frame.t, None, "lost", 0, self.segment, msg)
+
+    def _process(self, frame: StereoFrame) -> FrameResult:
+        c = self.cfg
+        if frame.left is None or frame.left.std() < 2.0:
+            return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
+        sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, None,
+                             c.fast_threshold)
+        n_depth = int(sf.has_depth.sum())
+        if len(sf) < 100 or n_depth < 30:
+            return self._lose(frame, f"frame {frame.index}: {len(sf)} features, {n_depth} with depth; "
+                                     "tracking lost")
+        if not self.local or self.lost:
+            starting_new = bool(self.keyframes)
+            if starting_new:
+                self.segment += 1
+                self.stats.segments = self.segment
+            T = self.pose_at_loss if self.lost else np.eye(4)
+            self.lost = False
+            self.local = []
+            self.T_prev, self.T_last = None, T.copy()
+            self._make_keyframe(frame, sf, T)
+            msg = (f"frame {frame.index}: new map segment {self.segment} (tracking was lost; its frame is "
+                   "unknown relative to the previous segment)") if starting_new else ""
+            return FrameResult(frame.index, frame.t, T.copy(), "new_segment" if starting_new else "keyframe",
+                               n_depth, self.segment, msg)
+        vel = np.eye(4) if self.T_prev is None else np.linalg.inv(self.T_prev) @ self.T_last
+        T_pred = self.T_last @ vel
+        mi, fi = self._match_projected(sf, T_pred, 8.0)
+        T, n_in = self._pnp(sf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
+        if T is None or n_in < self.min_inliers:
+            mi, fi = self._match_global(sf)
+            T, n_in = self._pnp(sf, mi, fi, self.T_last)
+        if T is None or n_in < self.min_inliers:
+            return self._lose(frame, f"frame {frame.index}: {n_in} PnP inliers (< {self.min_inliers}); "
+                                     "tracking lost")
+        step = np.linalg.inv(self.T_last) @ T
+        if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
+            return self._lose(frame, f"frame {frame.index}: implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
+                                     f"{_rot_deg(step[:3, :3]):.1f} deg); tracking lost")
+        self.T_prev, self.T_last = self.T_last, T
+        ref = self.local[-1]
+        off = sum(len(x.desc) for x in self.local[:-1])
+        tracked = int(np.count_nonzero(mi >= off)) if len(mi) else 0
+        rel = np.linalg.inv(ref.kf.T_odom_cam) @ T
+        if self.ref_tracked0 is None:
+            self.ref_tracked0 = tracked
+        need = (tracked < c.keyframe_min_tracked_ratio * self.ref_tracked0
+                or np.linalg.norm(rel[:3, 3]) > c.keyframe_max_translation_m
+                or _rot_deg(rel[:3, :3]) > c.keyframe_max_rotation_deg)
+        if need:
+            self._make_keyframe(frame, sf, T)
+            return FrameResult(frame.index, frame.t, T.copy(), "keyframe", n_in, self.segment)
+        return FrameResult(frame.index, frame.t, T.copy(), "ok", n_in, self.segment)
