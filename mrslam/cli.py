@@ -349,31 +349,74 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: a generated route with revisits, split among robots."""
+    """The embedded default: render a city route with revisits, map it with 4 robots, align them."""
     from mrslam.config import load_config
-    from mrslam.io import write_kitti
+    from mrslam.io import KittiSequence
+    from mrslam.pipeline import align, evaluate_alignment, run_fleet_vo, run_place_recognition, write_outputs
     from mrslam.sim.route import grid_route
-    from mrslam.splits import find_revisits, part_links, revisit_segments, sample_trial, split_sequence
+    from mrslam.sim.simulate import simulate
+    from mrslam.splits import split_sequence
+    from mrslam.vo.features import detect_orb
+    from place_recognition.vocabulary import VocabularyTree
 
     cfg = load_config(args.config, args.set)
     out = Path(args.out)
-    t0 = time.perf_counter()
-    traj = grid_route(seed=args.seed)
-    write_kitti(out / "poses" / "00.txt", traj)
-    rc = cfg.revisits
-    pairs = find_revisits(traj.poses, rc.max_dist_m, rc.max_angle_deg, rc.min_gap_frames)
+    t_start = time.perf_counter()
+    traj = grid_route(blocks=2, legs=8, seed=4)
+    data = out / "data"
+    bar = _Bar("rendering", len(traj))
+    try:
+        sim = simulate(traj, data, "00", seed=args.seed, workers=2, on_progress=bar.update)
+    finally:
+        bar.close()
+    print(f"[{time.perf_counter() - t_start:5.1f} s] synthetic KITTI-format sequence: {len(traj)} frames, "
+          f"{traj.length():.0f} m ({sim['frames_rendered']} rendered, {sim['frames_skipped']} cached) in {data}")
+    seq = KittiSequence.open(data, "00")
+    voc_path = out / "vocabulary.npz"
+    if not voc_path.is_file():
+        descs = [detect_orb(seq.read(int(i)).left, 1000)[1] for i in seq.frame_ids[::10]]
+        VocabularyTree.train(descs, k=10, L=4, seed=args.seed).save(voc_path)
+        print(f"[{time.perf_counter() - t_start:5.1f} s] vocabulary trained (k=10, L=4) -> {voc_path}")
     parts = split_sequence(len(traj), args.robots)
-    links = part_links(pairs, parts)
-    chosen = sample_trial(links, args.robots, 0, args.seed)
-    print(f"route: {len(traj)} frames, {traj.length():.0f} m, {len(pairs)} ground-truth revisit pairs "
-          f"in {len(revisit_segments(pairs))} segments  ->  {out / 'poses' / '00.txt'}")
-    print(f"{'robot':>5} {'frames':>12} {'length m':>9}  inter-robot revisit pairs with robots")
-    for r in chosen:
-        p = parts[r]
-        others = ", ".join(f"{o}:{links[r, o]}" for o in chosen if links[r, o] > 0) or "-"
-        print(f"{r:>5} {p.start:>5}-{p.stop - 1:<6} {traj.slice(p.start, p.stop).length():>9.1f}  {others}")
-    print(f"done in {time.perf_counter() - t0:.2f} s (the pipeline stages that exist so far: "
-          "route generation, splits, ground-truth revisits)")
+    runs = run_fleet_vo(data, "00", parts, cfg, voc_path, workers=2)
+    n_kf = sum(len(r.keyframes) for r in runs)
+    print(f"[{time.perf_counter() - t_start:5.1f} s] stereo VO of {args.robots} robots: {n_kf} keyframes, "
+          f"{sum(len(r.frame_poses) for r in runs)}/{len(traj)} frames tracked")
+    fleet, records, timing = run_place_recognition(runs, cfg, seq.calib.K, "dii")
+    qa, _r, _t = run_place_recognition(runs, cfg, seq.calib.K, "query_all", verify_candidates=False)
+    g, res = align(runs, records, cfg)
+    ev = evaluate_alignment(seq, runs, res)
+    q_dii = [q for q in fleet.results if q.total_bytes]
+    b_dii = float(np.mean([q.total_bytes for q in fleet.results]))
+    b_qa = float(np.mean([q.total_bytes for q in qa.results]))
+    accepted = [c for c in records if c.status == "accepted"]
+    verified = [c for c in records if c.status in ("accepted", "rejected-backend")]
+    report = {"robots": args.robots, "frames": len(traj), "keyframes": n_kf, "scheme": "dii",
+              "queries": len(fleet.results), "queries_with_traffic": len(q_dii),
+              "bytes_per_query": {"dii": b_dii, "query_all": b_qa},
+              "bytes_by_type_dii": {k: float(np.mean([q.bytes.get(k, 0) for q in fleet.results]))
+                                    for k in ("partial_query", "partial_response", "verification_query",
+                                              "verification_response")},
+              "verifications": timing["verifications"], "verified": len(verified), "accepted": len(accepted),
+              "backend": res.summary(), **ev}
+    write_outputs(out, seq, runs, res, records, report)
+    cfg.save(out / "config.toml")
+    pairs = sorted({tuple(sorted((c.query_robot, c.cand_robot))) for c in accepted})
+    rows = [
+        ("inter-robot closures", f"{len(accepted)} accepted of {len(verified)} verified "
+                                 f"({timing['verifications']} candidates checked); robot pairs {pairs}"),
+        ("bytes per add-query", f"dii {b_dii / 1e3:.1f} kB vs query-all {b_qa / 1e3:.1f} kB "
+                                f"({b_qa / max(b_dii, 1):.1f}x less)"),
+    ]
+    if "ate_aligned_m" in ev:
+        rows.append(("ATE of keyframes", f"odometry only (own frames) {ev['ate_odometry_only_m']:.2f} m -> "
+                                          f"aligned {ev['ate_aligned_m']:.2f} m; robots aligned "
+                                          f"{ev['robots_aligned']}"))
+    rows.append(("outputs", f"{out}/ (merged.kitti.txt, robot_*.kitti.txt, closures.csv, report.json)"))
+    print(f"[{time.perf_counter() - t_start:5.1f} s] done")
+    w = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"  {k:<{w}}  {v}")
     return 0
 
 

@@ -141,6 +141,8 @@ def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarra
     near_a = np.fromiter((j for x in lists for j in x), np.int64, int(counts.sum()))
     oct_ok = np.abs(a.octaves[ia[near_a]].astype(int) - b.octaves[ib[near_b]].astype(int)) <= 2
     near_b, near_a = near_b[oct_ok], near_a[oct_ok]
+    if len(near_b) == 0:
+        return np.zeros((0, 2), np.int64)
     ham = np.bitwise_count(a.descriptors[ia[near_a]].view(np.uint64)
                            ^ b.descriptors[ib[near_b]].view(np.uint64)).sum(1)
     order = np.lexsort((ham, near_b))
@@ -151,6 +153,8 @@ def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarra
     second[has2] = ham[first[has2] + 1]
     good = (ham[first] <= max_hamming) & (ham[first] < ratio * second)
     pb, pa, hb = near_b[first][good], near_a[first][good], ham[first][good]
+    if len(pa) == 0:
+        return np.zeros((0, 2), np.int64)
     # one-to-one: a keypoint claimed twice keeps its best match
     o = np.lexsort((hb, pa))
     keep = np.r_[True, pa[o][1:] != pa[o][:-1]]

@@ -4,12 +4,21 @@ from mrslam.io import read_kitti
 from tests.conftest import run_cli
 
 
-def test_demo_runs_on_generated_data(tmp_path):
+def test_demo_maps_a_generated_city_with_four_robots(tmp_path):
+    """The README's first command: render, VO x4, distributed place recognition, verification, alignment."""
+    import json
+
     r = run_cli("demo", "--out", str(tmp_path / "demo"))
     assert r.returncode == 0, r.stderr
-    traj = read_kitti(tmp_path / "demo" / "poses" / "00.txt")
-    assert len(traj) > 1000
-    assert "revisit" in r.stdout
+    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert rep["accepted"] >= 10 and rep["robots_aligned"] == [0, 1, 2, 3]
+    assert rep["ate_aligned_m"] < 0.1 * rep["ate_odometry_only_m"] and rep["ate_aligned_m"] < 3.0
+    assert rep["bytes_per_query"]["dii"] < rep["bytes_per_query"]["query_all"]
+    merged = read_kitti(tmp_path / "demo" / "merged.kitti.txt")
+    assert len(merged) > 500
+    assert "bytes per add-query" in r.stdout and "inter-robot closures" in r.stdout
+    again = run_cli("demo", "--out", str(tmp_path / "demo"))  # cached: the second run renders nothing
+    assert again.returncode == 0 and "0 rendered, 570 cached" in again.stdout
 
 
 def test_dataset_split_command(tmp_path):

@@ -127,6 +127,8 @@ class StereoVO:
         fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
         ok = np.abs(O[mi].astype(int) - sf.octaves[fi].astype(int)) <= 1
         mi, fi = mi[ok], fi[ok]
+        if len(mi) == 0:
+            return np.zeros(0, int), np.zeros(0, int)
         ham = np.bitwise_count(D[mi].view(np.uint64) ^ sf.descriptors[fi].view(np.uint64)).sum(1)
         order = np.lexsort((ham, mi))
         mi, fi, ham = mi[order], fi[order], ham[order]
@@ -134,6 +136,8 @@ class StereoVO:
         mi, fi, ham = mi[first], fi[first], ham[first]
         good = ham <= 70
         mi, fi, ham = mi[good], fi[good], ham[good]
+        if len(mi) == 0:
+            return np.zeros(0, int), np.zeros(0, int)
         o = np.lexsort((ham, fi))  # one map point per feature
         keep = np.r_[True, fi[o][1:] != fi[o][:-1]]
         return mi[o][keep], fi[o][keep]

@@ -130,3 +130,15 @@ def test_real_unrelated_places_are_rejected(kitti_root, euroc_dir):
         r = verify(a, b, kit.calib.K)
         assert not r.accepted, r
     assert verify(e0, e50, eu.calib.K).accepted  # the same place (EuRoC's start is nearly static)
+
+
+def test_guided_matching_with_no_candidates_is_empty():
+    from place_recognition.verification import guided_pairs
+
+    rng = np.random.default_rng(4)
+    a, b, T, _ = _scene(rng, n=50, outlier_frac=0.0)
+    b.descriptors[:] = ~a.descriptors  # every descriptor as far as it gets: nothing within the threshold
+    assert guided_pairs(T, a, b, K, 4.0, 90, 0.9).shape == (0, 2)
+    far = np.eye(4)
+    far[2, 3] = -1000.0  # everything behind the camera
+    assert guided_pairs(far, a, b, K, 4.0, 90, 0.9).shape == (0, 2)
