@@ -366,13 +366,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     data = out / "data"
     bar = _Bar("rendering", len(traj))
     try:
-        sim = simulate(traj, data, "00", seed=args.seed, workers=2, on_progress=bar.update)
+        sim = simulate(traj, data, "00", seed=args.seed, workers=2, on_progress=bar.update, replace_stale=True)
     finally:
         bar.close()
     print(f"[{time.perf_counter() - t_start:5.1f} s] synthetic KITTI-format sequence: {len(traj)} frames, "
           f"{traj.length():.0f} m ({sim['frames_rendered']} rendered, {sim['frames_skipped']} cached) in {data}")
     seq = KittiSequence.open(data, "00")
-    voc_path = out / "vocabulary.npz"
+    from mrslam.sim.simulate import RENDER_VERSION
+
+    voc_path = out / f"vocabulary_r{RENDER_VERSION}.npz"  # retrained when the renderer changes the images
     if not voc_path.is_file():
         descs = [detect_orb(seq.read(int(i)).left, 1000)[1] for i in seq.frame_ids[::10]]
         VocabularyTree.train(descs, k=10, L=4, seed=args.seed).save(voc_path)

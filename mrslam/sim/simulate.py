@@ -31,7 +31,7 @@ from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_a
 from mrslam.io.common import StereoCalib
 from mrslam.io.trajectory import Trajectory, format_kitti
 
-RENDER_VERSION = 1
+RENDER_VERSION = 2  # bump whenever the world, textures or renderer change what is drawn
 KITTI00_K = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])
 KITTI00 = StereoCalib(K=KITTI00_K, baseline=386.1448 / 718.856, width=1241, height=376)
 
@@ -107,7 +107,8 @@ def _worker(args) -> int:
 
 def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: np.ndarray | None = None,
              seed: int = 0, calib: StereoCalib = KITTI00, depth: bool = False, workers: int = 2,
-             threads_per_worker: int = 1, on_progress: Callable[[int, int], None] | None = None) -> dict:
+             threads_per_worker: int = 1, on_progress: Callable[[int, int], None] | None = None,
+             replace_stale: bool = False) -> dict:
     """Render ``frames`` of ``traj`` into a KITTI odometry root; returns a summary."""
     import time
 
@@ -124,8 +125,12 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
         old = json.loads(meta_path.read_text())
         keys = ("render_version", "seed", "trajectory_sha", "calib")
         if any(old.get(k) != meta[k] for k in keys):
-            raise DatasetError(f"{seq_dir}: holds a different rendering (seed, trajectory or calibration); "
-                               "choose another --out or --sequence, or delete it")
+            if not replace_stale:
+                raise DatasetError(f"{seq_dir}: holds a different rendering (seed, trajectory, calibration or "
+                                   "renderer version); choose another --out or --sequence, or delete it")
+            for sub in ("image_0", "image_1", "depth_0"):
+                for f in (seq_dir / sub).glob("*.png") if (seq_dir / sub).is_dir() else []:
+                    f.unlink()
     for sub in ("image_0", "image_1") + (("depth_0",) if depth else ()):
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     write_json_atomic(meta_path, meta)

@@ -44,8 +44,8 @@ def facade(rng: np.random.Generator, size: int = TEX) -> np.ndarray:
     base = rng.uniform(90, 200)
     img = np.full((size, size), base, np.float32)
     img += 24 * fractal(rng, size)
-    img += 14 * fractal(rng, size, (64, 128, 256))  # plaster grain: corners for FAST at every distance
-    for _ in range(int(rng.integers(20, 60))):  # small details: vents, plates, pipes, stains
+    img += 20 * fractal(rng, size, (32, 64, 128, 256))  # plaster grain: corners for FAST at every distance
+    for _ in range(int(rng.integers(60, 140))):  # small details: vents, plates, pipes, stains
         x, y = rng.integers(0, size, 2)
         w, h = rng.integers(3, 24, 2)
         img[y:y + h, x:x + w] += rng.uniform(-60, 60)
@@ -127,9 +127,9 @@ def ground(rng: np.random.Generator, size: int = TEX) -> np.ndarray:
             a += rng.normal(0, 0.4)
             p = (p + 2.0 * np.array([np.cos(a), np.sin(a)])) % size
             cv2.circle(img, (int(p[0]), int(p[1])), 1, float(img.mean() - 45), -1)
-    img += 12 * fractal(rng, size, (64, 128, 256))
+    img += 20 * fractal(rng, size, (32, 64, 128, 256))
     img += rng.normal(0, 8, img.shape).astype(np.float32)
-    for _ in range(int(rng.integers(30, 80))):  # stones, stains, manhole covers
+    for _ in range(int(rng.integers(150, 300))):  # stones, stains, manhole covers
         x, y = rng.integers(0, size, 2)
         cv2.circle(img, (int(x), int(y)), int(rng.integers(2, 10)), float(rng.uniform(40, 160)), -1)
     return np.clip(img, 0, 255).astype(np.uint8)

@@ -28,9 +28,9 @@ SUN = np.array([0.5, -0.75, 0.43]) / np.linalg.norm([0.5, -0.75, 0.43])  # towar
 @dataclass
 class WorldParams:
     camera_height: float = 1.65
-    road_clearance: float = 6.0  # no building closer than this to any path point
+    road_clearance: float = 5.5  # no building closer than this to any path point
     kerb_clearance: float = 2.6  # no clutter closer than this
-    setback: tuple[float, float] = (7.0, 11.0)  # facade distance from the path
+    setback: tuple[float, float] = (6.5, 10.0)  # facade distance from the path
     width: tuple[float, float] = (8.0, 22.0)
     depth: tuple[float, float] = (8.0, 16.0)
     height: tuple[float, float] = (8.0, 30.0)
@@ -149,14 +149,21 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
             nrm = side * np.array([-t[1], t[0]])
             w, d = rng.uniform(*p.width), rng.uniform(*p.depth)
             h, sb = rng.uniform(*p.height), rng.uniform(*p.setback)
-            center = P + nrm * (sb + d / 2) + t * (w / 2)
-            if clear(center, t, w, d, p.road_clearance):
-                front = N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES))
-                sides = [N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES)) for _ in range(3)]
-                B.box(center, float(ground_y[i]), t, w, d, h, [front, *sides], rng)
-                nb += 1
-                s += w + rng.uniform(*p.gap)
-            else:
+            placed = False
+            # the street front first; where it is taken (junctions, open squares), a building set further
+            # back, so that open areas still have facades in view
+            for sb_try, w_try in ((sb, w), (rng.uniform(13.0, 22.0), w * 0.7), (rng.uniform(24.0, 40.0), w * 1.5)):
+                center = P + nrm * (sb_try + d / 2) + t * (w_try / 2)
+                if clear(center, t, w_try, d, p.road_clearance):
+                    front = N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES))
+                    sides = [N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES)) for _ in range(3)]
+                    B.box(center, float(ground_y[i]), t, w_try, d, h * (1.0 if sb_try == sb else 1.3),
+                          [front, *sides], rng)
+                    nb += 1
+                    s += w_try + rng.uniform(*p.gap)
+                    placed = True
+                    break
+            if not placed:
                 s += 2.0
     # clutter at the kerb: parked cars, poles, trees
     nc = 0

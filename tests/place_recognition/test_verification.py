@@ -142,3 +142,25 @@ def test_guided_matching_with_no_candidates_is_empty():
     far = np.eye(4)
     far[2, 3] = -1000.0  # everything behind the camera
     assert guided_pairs(far, a, b, K, 4.0, 90, 0.9).shape == (0, 2)
+
+
+def test_real_kitti_against_synthetic_city_is_rejected(kitti_root):
+    from mrslam.io import KittiSequence
+    from mrslam.sim.render import StereoRenderer
+    from mrslam.sim.route import grid_route
+    from mrslam.sim.simulate import KITTI00
+    from mrslam.sim.world import build_world
+    from mrslam.vo.stereo import stereo_features
+
+    seq = KittiSequence.open(kitti_root, "00")
+    real = [_real(seq, i) for i in (0, 10)]
+    traj = grid_route(blocks=2, legs=4, seed=1)
+    r = StereoRenderer(build_world(traj.poses, 1), KITTI00, seed=1)
+    for i in (0, 60, 120):
+        left, right, _ = r.render_stereo(traj.poses[i], frame=i)
+        sf = stereo_features(left, right, KITTI00)
+        syn = FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma)
+        for k in real:
+            assert not verify(k, syn, seq.calib.K).accepted
+            assert not verify(syn, k, seq.calib.K).accepted
+    r.release()

@@ -1,0 +1,1 @@
+"""The one place that talks to the network: zenoh sessions, key expressions, the wire format, byte accounting."""

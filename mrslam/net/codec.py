@@ -1,0 +1,209 @@
+"""mrslam's wire format: a fixed little-endian header and typed raw arrays (no pickle).
+
+::
+
+    header (24 bytes, little-endian)
+      magic "MRSL" | version u8 | type u8 | flags u16 | fleet u32 | sender u16 | receiver u16 | seq u32 | length u32
+    payload: for each field of the message type's schema, in order:
+      ndim u8 | shape u32 x ndim | raw little-endian data (dtype fixed by the schema)
+
+Every message type has a schema (field names, dtypes, number of dimensions,
+fixed trailing dimensions). Decoding checks magic, version, fleet, type,
+the declared length against the bytes received and a size limit, and every
+array's dtype, shape and bounds before touching its data, so malformed or
+hostile input raises :class:`WireError` (and never allocates more than the
+message holds).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from mrslam.errors import MrslamError
+
+MAGIC = b"MRSL"
+VERSION = 1
+HEADER = struct.Struct("<4sBBHIHHII")
+BROADCAST = 0xFFFF
+DEFAULT_MAX_BYTES = 16 * 1024 * 1024
+
+
+class WireError(MrslamError):
+    """A message that cannot be decoded (and is rejected and counted)."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"wire: {reason}{': ' + detail if detail else ''}")
+        self.reason = reason
+
+
+class MsgType(IntEnum):
+    PARTIAL_QUERY = 1
+    PARTIAL_RESPONSE = 2
+    VERIFICATION_QUERY = 3
+    VERIFICATION_RESPONSE = 4
+    ODOMETRY = 5
+    CLOSURE = 6
+    CONTROL = 7
+
+
+# (name, dtype, ndim, fixed trailing shape)
+SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
+    MsgType.PARTIAL_QUERY: (
+        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("t", "<f8", 0, ()),
+        ("ref_score", "<f8", 0, ()), ("insert", "u1", 0, ()), ("top_k", "<u2", 0, ()),
+        ("words", "<u4", 1, ()), ("weights", "<f4", 1, ())),
+    MsgType.PARTIAL_RESPONSE: (
+        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()),
+        ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("scores", "<f8", 1, ())),
+    MsgType.VERIFICATION_QUERY: (
+        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("t", "<f8", 0, ()),
+        ("ref_score", "<f8", 0, ()), ("keypoints", "<f4", 2, (2,)), ("octaves", "u1", 1, ()),
+        ("descriptors", "u1", 2, (32,)), ("points", "<f4", 2, (3,)), ("depth_sigma", "<f4", 1, ()),
+        ("bow_words", "<u4", 1, ()), ("bow_weights", "<f4", 1, ())),
+    MsgType.VERIFICATION_RESPONSE: (
+        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("cand_robot", "<u2", 0, ()),
+        ("cand_frame", "<u4", 0, ()), ("accepted", "u1", 0, ()), ("T_ab", "<f8", 2, (4,)),
+        ("inliers", "<u4", 0, ()), ("matches", "<u4", 0, ()), ("information", "<f8", 2, (6,)),
+        ("reason", "u1", 1, ())),
+    MsgType.ODOMETRY: (
+        ("frames", "<u4", 1, ()), ("segments", "<u2", 1, ()), ("times", "<f8", 1, ()), ("poses", "<f8", 3, (4, 4))),
+    MsgType.CLOSURE: (
+        ("robot_a", "<u2", 0, ()), ("frame_a", "<u4", 0, ()), ("robot_b", "<u2", 0, ()), ("frame_b", "<u4", 0, ()),
+        ("T_ab", "<f8", 2, (4,)), ("inliers", "<u4", 0, ()), ("information", "<f8", 2, (6,))),
+    MsgType.CONTROL: (("text", "u1", 1, ()),),
+}
+
+#: names used in byte accounting and reports
+TYPE_NAMES = {MsgType.PARTIAL_QUERY: "partial_query", MsgType.PARTIAL_RESPONSE: "partial_response",
+              MsgType.VERIFICATION_QUERY: "verification_query",
+              MsgType.VERIFICATION_RESPONSE: "verification_response", MsgType.ODOMETRY: "graph_odometry",
+              MsgType.CLOSURE: "graph_odometry", MsgType.CONTROL: "control"}
+
+
+def fleet_id(name: str) -> int:
+    """32-bit fleet identifier from the fleet's name (CRC-32)."""
+    return zlib.crc32(name.encode("utf-8")) & 0xFFFFFFFF
+
+
+@dataclass
+class Message:
+    type: MsgType
+    fleet: int
+    sender: int
+    receiver: int
+    seq: int
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+    nbytes: int = 0
+
+    def __getitem__(self, k: str) -> np.ndarray:
+        return self.fields[k]
+
+    def scalar(self, k: str):
+        return self.fields[k].item()
+
+    def text(self, k: str = "text") -> str:
+        return bytes(self.fields[k]).decode("utf-8", errors="replace")
+
+
+def encode(mtype: MsgType, fleet: int, sender: int, receiver: int, seq: int, **values) -> bytes:
+    """Serialise one message; ``values`` must match the type's schema (arrays are cast to its dtypes)."""
+    schema = SCHEMAS[MsgType(mtype)]
+    parts = []
+    for name, dtype, ndim, trail in schema:
+        if name not in values:
+            raise ValueError(f"{MsgType(mtype).name}: missing field {name!r}")
+        v = values[name]
+        if isinstance(v, str):
+            v = np.frombuffer(v.encode("utf-8"), np.uint8)
+        a = np.asarray(v).astype(dtype, copy=False)
+        if not a.flags.c_contiguous:  # (np.ascontiguousarray would turn a 0-d scalar into 1-d)
+            a = a.copy(order="C")
+        if a.ndim != ndim or tuple(a.shape[1:]) != trail:
+            raise ValueError(f"{MsgType(mtype).name}.{name}: shape {a.shape} does not fit ndim {ndim}, "
+                             f"trailing {trail}")
+        parts.append(struct.pack(f"<B{ndim}I", ndim, *a.shape) + a.tobytes())
+    payload = b"".join(parts)
+    return HEADER.pack(MAGIC, VERSION, int(mtype), 0, fleet & 0xFFFFFFFF, sender, receiver, seq & 0xFFFFFFFF,
+                       len(payload)) + payload
+
+
+def peek_header(data: bytes) -> tuple[int, int, int, int, int, int, int]:
+    if len(data) < HEADER.size:
+        raise WireError("truncated", f"{len(data)} bytes, header needs {HEADER.size}")
+    magic, ver, mtype, _flags, fleet, sender, receiver, seq, length = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise WireError("bad magic", repr(magic))
+    if ver != VERSION:
+        raise WireError("wrong version", f"{ver} (this build speaks {VERSION})")
+    return mtype, fleet, sender, receiver, seq, length, ver
+
+
+def decode(data: bytes, fleet: int | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
+    """Parse and validate one message."""
+    data = bytes(data)
+    if len(data) > max_bytes:
+        raise WireError("oversized", f"{len(data)} bytes > limit {max_bytes}")
+    mtype, fl, sender, receiver, seq, length, _v = peek_header(data)
+    if fleet is not None and fl != fleet:
+        raise WireError("wrong fleet", f"{fl:#010x}")
+    try:
+        mt = MsgType(mtype)
+    except ValueError:
+        raise WireError("unknown type", str(mtype)) from None
+    if HEADER.size + length != len(data):
+        raise WireError("length mismatch", f"header says {length} payload bytes, got {len(data) - HEADER.size}")
+    off = HEADER.size
+    out: dict[str, np.ndarray] = {}
+    for name, dtype, ndim, trail in SCHEMAS[mt]:
+        if off + 1 > len(data):
+            raise WireError("truncated", f"{mt.name}.{name}")
+        nd = data[off]
+        off += 1
+        if nd != ndim:
+            raise WireError("bad shape", f"{mt.name}.{name}: ndim {nd}, expected {ndim}")
+        if off + 4 * nd > len(data):
+            raise WireError("truncated", f"{mt.name}.{name} shape")
+        shape = struct.unpack_from(f"<{nd}I", data, off)
+        off += 4 * nd
+        if tuple(shape[1:]) != trail:
+            raise WireError("bad shape", f"{mt.name}.{name}: {shape}, trailing dims must be {trail}")
+        dt = np.dtype(dtype)
+        count = 1
+        for s in shape:
+            count *= s
+        size = count * dt.itemsize
+        if size > len(data) - off:  # checked before any allocation
+            raise WireError("truncated", f"{mt.name}.{name}: {size} bytes declared, {len(data) - off} left")
+        out[name] = np.frombuffer(data, dt, count, off).reshape(shape).copy()
+        off += size
+    if off != len(data):
+        raise WireError("length mismatch", f"{len(data) - off} trailing bytes")
+    for name, arr in out.items():
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise WireError("non-finite value", f"{mt.name}.{name}")
+    return Message(mt, fl, sender, receiver, seq, out, len(data))
+
+
+class ByteCounter:
+    """Bytes and messages per message type, as seen at the wire; plus rejected messages by reason."""
+
+    def __init__(self) -> None:
+        self.bytes: dict[str, int] = {}
+        self.messages: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}
+
+    def add(self, mtype: MsgType, n: int) -> None:
+        k = TYPE_NAMES[MsgType(mtype)]
+        self.bytes[k] = self.bytes.get(k, 0) + n
+        self.messages[k] = self.messages.get(k, 0) + 1
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def to_dict(self) -> dict:
+        return {"bytes": dict(self.bytes), "messages": dict(self.messages), "rejected": dict(self.rejected)}

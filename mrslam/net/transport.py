@@ -1,0 +1,149 @@
+"""zenoh sessions for mrslam: peer mode, no multicast scouting, no gossip, explicit loopback endpoints.
+
+Key expressions (other tools, e.g. ROS 2 over rmw_zenoh, can listen on them)::
+
+    mrslam/<fleet>/robot/<r>/pq        queryable: partial queries -> partial responses
+    mrslam/<fleet>/robot/<r>/vq        queryable: verification queries -> verification responses
+    mrslam/<fleet>/robot/<r>/odom      publication: odometry summaries
+    mrslam/<fleet>/robot/<r>/closure   publication: verified closures
+    mrslam/<fleet>/control             publication: start / stop / status
+
+Every payload is an :mod:`mrslam.net.codec` message; :class:`Endpoint` counts
+the bytes of every message it sends or receives by type, and rejects (and
+counts) what fails to decode or belongs to another fleet.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from collections.abc import Callable
+
+from mrslam.errors import MrslamError
+from mrslam.net.codec import BROADCAST, ByteCounter, Message, MsgType, WireError, decode, encode, fleet_id
+
+
+class NetError(MrslamError):
+    """A zenoh session cannot be opened or a peer cannot be reached."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_in_use(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
+def session_config(listen_port: int | None, connect_ports: list[int]) -> str:
+    """The zenoh JSON5 configuration: peer, loopback only, no scouting."""
+    cfg = {
+        "mode": "peer",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{listen_port}"] if listen_port else []},
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{p}" for p in connect_ports]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    return json.dumps(cfg)
+
+
+def open_session(listen_port: int | None, connect_ports: list[int] = ()):  # type: ignore[assignment]
+    import zenoh
+
+    if listen_port is not None and port_in_use(listen_port):
+        raise NetError(f"tcp/127.0.0.1:{listen_port} is already in use; choose another port")
+    try:
+        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports))))
+    except Exception as e:  # noqa: BLE001 - zenoh raises ZError and others
+        raise NetError(f"cannot open a zenoh session on tcp/127.0.0.1:{listen_port}: {e}") from None
+
+
+def key(fleet: str, *parts: object) -> str:
+    return "/".join(["mrslam", fleet, *[str(p) for p in parts]])
+
+
+class Endpoint:
+    """One robot's (or tool's) view of the fleet's network: encode, count, send; receive, decode, count."""
+
+    def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
+                 max_bytes: int = 16 * 1024 * 1024):
+        self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
+        self.session = open_session(listen_port, list(connect_ports))
+        self.sent, self.received = ByteCounter(), ByteCounter()
+        self.max_bytes = max_bytes
+        self._seq = 0
+        self._keep: list = []
+
+    def close(self) -> None:
+        for x in self._keep:
+            try:
+                x.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()
+
+    def _encode(self, mtype: MsgType, receiver: int, **fields) -> bytes:
+        self._seq += 1
+        data = encode(mtype, self.fid, self.robot, receiver, self._seq, **fields)
+        if len(data) > self.max_bytes:
+            raise NetError(f"message of {len(data)} bytes exceeds the limit of {self.max_bytes}")
+        self.sent.add(mtype, len(data))
+        return data
+
+    def _decode(self, data: bytes) -> Message | None:
+        try:
+            m = decode(data, self.fid, self.max_bytes)
+        except WireError as e:
+            self.received.reject(e.reason)
+            return None
+        self.received.add(m.type, m.nbytes)
+        return m
+
+    # --------------------------------------------------------------- pub/sub
+    def publish(self, topic: str, mtype: MsgType, **fields) -> None:
+        self.session.put(key(self.fleet, *topic.split("/")), self._encode(mtype, BROADCAST, **fields))
+
+    def subscribe(self, topic: str, handler: Callable[[Message], None]) -> None:
+        def cb(sample) -> None:
+            m = self._decode(sample.payload.to_bytes())
+            if m is not None:
+                handler(m)
+
+        self._keep.append(self.session.declare_subscriber(key(self.fleet, *topic.split("/")), cb))
+
+    # --------------------------------------------------------------- query/reply
+    def serve(self, topic: str, handler: Callable[[Message], tuple[MsgType, dict] | None]) -> None:
+        """Answer queries on ``topic`` with ``handler(message) -> (type, fields)`` (or None: no reply)."""
+        k = key(self.fleet, *topic.split("/"))
+
+        def cb(query) -> None:
+            payload = query.payload
+            m = self._decode(payload.to_bytes()) if payload is not None else None
+            if m is None:
+                return
+            out = handler(m)
+            if out is not None:
+                mtype, fields = out
+                query.reply(k, self._encode(mtype, m.sender, **fields))
+
+        self._keep.append(self.session.declare_queryable(k, cb))
+
+    def request(self, topic: str, receiver: int, mtype: MsgType, timeout_s: float, **fields) -> list[Message]:
+        """Send one query and collect the decoded replies that arrive within ``timeout_s``."""
+        out = []
+        replies = self.session.get(key(self.fleet, *topic.split("/")), payload=self._encode(mtype, receiver, **fields),
+                                   timeout=timeout_s)
+        for r in replies:
+            if r.ok is not None:
+                m = self._decode(r.ok.payload.to_bytes())
+                if m is not None:
+                    out.append(m)
+        return out

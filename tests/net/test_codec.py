@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mrslam.net.codec import HEADER, SCHEMAS, ByteCounter, MsgType, WireError, decode, encode, fleet_id
+
+FLEET = fleet_id("test-fleet")
+
+
+def _pq(n=5):
+    return encode(MsgType.PARTIAL_QUERY, FLEET, 2, 1, 7, query_robot=2, query_frame=40, t=4.0, ref_score=0.3,
+                  insert=1, top_k=1, words=np.arange(n) * 3, weights=np.full(n, 1.0 / n))
+
+
+def test_roundtrip_and_exact_size():
+    data = _pq(100)
+    scalars = (1 + 2) + (1 + 4) + (1 + 8) + (1 + 8) + (1 + 1) + (1 + 2)  # ndim byte + value per scalar field
+    assert len(data) == HEADER.size + scalars + 2 * (1 + 4 + 100 * 4)  # + ndim, shape, data per array
+    m = decode(data, FLEET)
+    assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
+    assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_frame") == 40
+    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_frame=9, t=1.0, ref_score=0.5,
+               keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
+               points=np.ones((10, 3)), depth_sigma=np.ones(10), bow_words=np.arange(4), bow_weights=np.ones(4))
+    back = decode(v, FLEET)
+    assert back["descriptors"].shape == (10, 32) and back["descriptors"].dtype == np.uint8
+    c = encode(MsgType.CONTROL, FLEET, 0, 0xFFFF, 2, text='{"cmd": "stop"}')
+    assert decode(c, FLEET).text() == '{"cmd": "stop"}'
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda b: b"XXXX" + b[4:], "bad magic"),
+    (lambda b: b[:4] + bytes([9]) + b[5:], "wrong version"),
+    (lambda b: b[:10], "truncated"),
+    (lambda b: b[:-1], "length mismatch"),
+    (lambda b: b + b"\0", "length mismatch"),
+    (lambda b: b[:5] + bytes([99]) + b[6:], "unknown type"),
+])
+def test_rejections(mutate, reason):
+    with pytest.raises(WireError) as e:
+        decode(mutate(_pq()), FLEET)
+    assert e.value.reason == reason
+
+
+def test_wrong_fleet_oversized_and_nonfinite():
+    with pytest.raises(WireError, match="wrong fleet"):
+        decode(_pq(), fleet_id("other"))
+    with pytest.raises(WireError, match="oversized"):
+        decode(_pq(1000), FLEET, max_bytes=1000)
+    bad = encode(MsgType.PARTIAL_RESPONSE, FLEET, 1, 2, 3, query_robot=2, query_frame=1, robots=[1], frames=[2],
+                 scores=[np.nan])
+    with pytest.raises(WireError, match="non-finite"):
+        decode(bad, FLEET)
+
+
+def test_huge_declared_shape_is_rejected_before_allocation():
+    data = bytearray(_pq(4))
+    # the words array's first shape entry sits after the 6 scalar fields; overwrite it with 2**31
+    off = HEADER.size
+    for _name, dtype, ndim, _t in SCHEMAS[MsgType.PARTIAL_QUERY][:6]:
+        off += 1 + 4 * ndim + np.dtype(dtype).itemsize
+    data[off + 1:off + 5] = (2**31).to_bytes(4, "little")
+    with pytest.raises(WireError, match="truncated"):
+        decode(bytes(data), FLEET)
+
+
+def test_counter():
+    c = ByteCounter()
+    c.add(MsgType.PARTIAL_QUERY, 100)
+    c.add(MsgType.PARTIAL_QUERY, 50)
+    c.reject("wrong fleet")
+    assert c.to_dict() == {"bytes": {"partial_query": 150}, "messages": {"partial_query": 2},
+                           "rejected": {"wrong fleet": 1}}
+
+
+@settings(max_examples=2000, deadline=None)
+@given(st.binary(max_size=400))
+def test_fuzz_random_bytes_never_crash(data):
+    try:
+        decode(data, FLEET, max_bytes=1 << 16)
+    except WireError:
+        pass
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.integers(0, 200), st.integers(0, 255), st.integers(0, 255))
+def test_fuzz_mutated_valid_messages(pos, byte, cut):
+    data = bytearray(_pq(20))
+    if pos < len(data):
+        data[pos] = byte
+    data = bytes(data[: max(0, len(data) - cut % 8)])
+    try:
+        m = decode(data, FLEET, max_bytes=1 << 16)
+        assert m.type in SCHEMAS
+    except WireError:
+        pass

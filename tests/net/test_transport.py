@@ -1,0 +1,90 @@
+"""Two real OS processes exchange a partial query and response over zenoh on loopback, bytes counted."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from mrslam.net.transport import NetError, free_port, open_session, session_config
+
+SERVER = textwrap.dedent("""
+    import sys, time, json
+    from mrslam.net.transport import Endpoint
+    from mrslam.net.codec import MsgType
+    ep = Endpoint("t", 1, int(sys.argv[1]), [])
+    def h(m):
+        return MsgType.PARTIAL_RESPONSE, dict(query_robot=m.scalar("query_robot"), query_frame=m.scalar("query_frame"),
+                                              robots=[1], frames=[7], scores=[float(m["weights"].sum())])
+    ep.serve("robot/1/pq", h)
+    print("ready", flush=True)
+    sys.stdin.readline()
+    print(json.dumps(ep.received.to_dict()), flush=True)
+    ep.close()
+""")
+
+
+def test_query_reply_between_processes_counts_bytes():
+    import numpy as np
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint
+
+    p1, p2 = free_port(), free_port()
+    srv = subprocess.Popen([sys.executable, "-c", SERVER, str(p1)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           text=True)
+    try:
+        assert srv.stdout.readline().strip() == "ready"
+        ep = Endpoint("t", 0, p2, [p1])
+        reps = []
+        for _ in range(50):  # the link comes up within a moment
+            reps = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_frame=3, t=0.3,
+                              ref_score=0.1, insert=1, top_k=1, words=np.arange(100), weights=np.full(100, 0.01))
+            if reps:
+                break
+        assert len(reps) == 1 and reps[0]["frames"].tolist() == [7]
+        assert abs(reps[0]["scores"][0] - 1.0) < 1e-5
+        sent = ep.sent.to_dict()["bytes"]["partial_query"]
+        got = ep.received.to_dict()["bytes"]["partial_response"]
+        # a session on the same key expressions but with another fleet id is rejected, counted, not answered
+        from mrslam.net.codec import fleet_id
+
+        other = Endpoint("t", 5, free_port(), [p1])
+        other.fid = fleet_id("intruder")
+        answers = []
+        for _ in range(10):
+            answers += other.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.3, query_robot=5, query_frame=1,
+                                     t=0.0, ref_score=0.0, insert=0, top_k=1, words=[1], weights=[1.0])
+        assert answers == []
+        other.close()
+        ep.close()
+        srv.stdin.write("\n")
+        srv.stdin.flush()
+        seen = json.loads(srv.stdout.readline())
+        assert seen["bytes"]["partial_query"] >= sent and got > 0
+        assert seen["messages"]["partial_query"] >= 1
+        assert seen["rejected"].get("wrong fleet", 0) >= 1
+    finally:
+        srv.kill()
+        srv.wait()
+
+
+def test_config_is_loopback_peer_without_scouting():
+    cfg = json.loads(session_config(7000, [7001, 7002]))
+    assert cfg["mode"] == "peer" and cfg["scouting"]["multicast"]["enabled"] is False
+    assert cfg["scouting"]["gossip"]["enabled"] is False
+    assert all(e.startswith("tcp/127.0.0.1:") for e in cfg["listen"]["endpoints"] + cfg["connect"]["endpoints"])
+
+
+def test_port_already_taken_is_a_clear_error():
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    try:
+        with pytest.raises(NetError, match="already in use"):
+            open_session(s.getsockname()[1])
+    finally:
+        s.close()
