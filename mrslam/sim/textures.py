@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 TEX = 512  # texels per side
-FACADE_M = 12.0  # metres of facade covered by one facade texture (both axes)
+FACADE_M = 8.0  # metres of facade covered by one facade texture (both axes): 64 texels per metre
 GROUND_M = 16.0  # metres of ground covered by one ground texture
 
 

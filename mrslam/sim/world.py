@@ -165,6 +165,19 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
                     break
             if not placed:
                 s += 2.0
+    # a far row: tall blocks 30-55 m from the path where nothing stands yet, so that open squares and
+    # junctions still have a skyline (and the upper image rows keypoints)
+    for side in (1, -1):
+        for i in range(0, total - 1, 12):
+            rng = np.random.default_rng([seed, 5 if side > 0 else 6, i])
+            P, t = path[i], tang[i]
+            nrm = side * np.array([-t[1], t[0]])
+            w, d, h = rng.uniform(15.0, 35.0), rng.uniform(12.0, 20.0), rng.uniform(15.0, 40.0)
+            center = P + nrm * (rng.uniform(30.0, 55.0) + d / 2) + t * (w / 2)
+            if clear(center, t, w, d, p.road_clearance):
+                layers = [N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES)) for _ in range(4)]
+                B.box(center, float(ground_y[i]), t, w, d, h, layers, rng)
+                nb += 1
     # clutter at the kerb: parked cars, poles, trees
     nc = 0
     for side in (1, -1):
