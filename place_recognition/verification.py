@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 CHI2_2_99 = 9.21
+GUIDED_K = 8  # candidates per projected point in guided matching
 SCALE_FACTOR = 1.2
 
 
@@ -108,10 +109,13 @@ def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ha
         pairs.append((best.queryIdx, best.trainIdx))
     p = np.asarray(pairs, np.int64).reshape(-1, 2)
     if mutual and len(p):
-        back = bf.match(db, da, mask=None if mask is None else np.ascontiguousarray(mask.T))
+        # the reverse nearest neighbour is only needed for the b descriptors that were matched
+        cols = np.unique(p[:, 1])
+        sub_mask = None if mask is None else np.ascontiguousarray(mask.T[cols])
+        back = bf.match(np.ascontiguousarray(db[cols]), da, mask=sub_mask)
         rev = np.full(len(db), -1, np.int64)
         for m in back:
-            rev[m.queryIdx] = m.trainIdx
+            rev[cols[m.queryIdx]] = m.trainIdx
         p = p[rev[p[:, 1]] == p[:, 0]]
     return p
 
@@ -133,12 +137,14 @@ def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarra
     ib, uv, rad = ib[inside], uv[inside], rad[inside]
     if len(ib) == 0:
         return np.zeros((0, 2), np.int64)
-    lists = cKDTree(ka).query_ball_point(uv, rad, return_sorted=False)
-    counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-    if counts.sum() == 0:
+    # the k nearest keypoints within the largest radius, then each point's own radius (vectorised)
+    dist, idx = cKDTree(ka).query(uv, k=min(GUIDED_K, len(ka)), distance_upper_bound=float(rad.max()))
+    dist, idx = dist.reshape(len(uv), -1), idx.reshape(len(uv), -1)
+    hit = (idx < len(ka)) & (dist <= rad[:, None])
+    if not hit.any():
         return np.zeros((0, 2), np.int64)
-    near_b = np.repeat(np.arange(len(ib)), counts)
-    near_a = np.fromiter((j for x in lists for j in x), np.int64, int(counts.sum()))
+    near_b, col = np.nonzero(hit)
+    near_a = idx[near_b, col]
     oct_ok = np.abs(a.octaves[ia[near_a]].astype(int) - b.octaves[ib[near_b]].astype(int)) <= 2
     near_b, near_a = near_b[oct_ok], near_a[oct_ok]
     if len(near_b) == 0:
