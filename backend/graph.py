@@ -432,8 +432,8 @@ class PoseGraph:
             thr = 0.5 * chi2.ppf(0.99, self.dim)
             if all(graph.at(i).error(result) <= thr for i in closure_factor.values()):
                 final = float(graph.error(result))
-                self._last_graph = graph
-                return result, weights, closure_factor, components, initial_error, final, int(ls.iterations())
+                return (result, weights, closure_factor, components, initial_error, final, int(ls.iterations()),
+                        graph)
             params = gtsam.GncLMParams(lm)
             params.setLossType(gtsam.GncLossType.TLS)
             params.setKnownInliers(known)
@@ -447,8 +447,7 @@ class PoseGraph:
             result = opt.optimize()
             iterations = int(opt.iterations())
         final = float(graph.error(result))
-        self._last_graph = graph
-        return result, weights, closure_factor, components, initial_error, final, iterations
+        return result, weights, closure_factor, components, initial_error, final, iterations, graph
 
     def optimize(self, robust: str = "gnc", pcm: bool = True, max_iterations: int = 100) -> GraphResult:
         """PCM, spanning-tree initialisation, then GNC / robust / plain optimisation of all chains."""
@@ -459,7 +458,7 @@ class PoseGraph:
         t0 = time.perf_counter()
         rejected = self.pcm() if pcm else {}
         trusted = [c for c in self.closures if c.id not in rejected]
-        result, weights, cf, components, e0, e1, iterations = self._solve(trusted, robust, max_iterations)
+        result, weights, cf, components, e0, e1, iterations, graph = self._solve(trusted, robust, max_iterations)
         resolved = False
         if robust == "gnc":
             for c in trusted:
@@ -469,12 +468,12 @@ class PoseGraph:
             if len(accepted) < len(trusted):
                 _, comps = self._spanning_tree(accepted)
                 if comps != components:  # an outlier held a chain in place: solve again without it
-                    result, _w, _cf, components, e0, e1, iterations = self._solve(accepted, "none", max_iterations)
+                    result, _w, _cf, components, e0, e1, iterations, graph = self._solve(accepted, "none",
+                                                                                        max_iterations)
                     resolved = True
         if robust == "gnc" and not resolved:  # the error of the solution over the factors it keeps
             out_f = {cf[c.id] for c in trusted if c.id in rejected and c.id in cf}
-            graph_err = self._last_graph
-            e1 = float(sum(graph_err.at(i).error(result) for i in range(graph_err.size()) if i not in out_f))
+            e1 = float(sum(graph.at(i).error(result) for i in range(graph.size()) if i not in out_f))
         reports = []
         for c in self.closures:
             rep = ClosureReport(c.id, c.robot_a, c.frame_a, c.robot_b, c.frame_b, "accepted")

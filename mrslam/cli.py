@@ -16,6 +16,7 @@ import numpy as np
 
 from mrslam import __version__
 from mrslam.errors import USER_ERRORS, DatasetError
+from mrslam.progress import ProgressBar
 
 
 # --------------------------------------------------------------------------- dataset
@@ -188,7 +189,7 @@ def cmd_vo(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     seq = open_sequence(args.kitti, args.sequence, args.euroc)
     a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
-    bar = _Bar("vo", len(seq.ids_in(a, b)))
+    bar = ProgressBar("vo", len(seq.ids_in(a, b)))
     try:
         rep = run_vo(seq, args.out, cfg, a, b, on_frame=bar.update)
     finally:
@@ -216,7 +217,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     traj = read_kitti(args.trajectory) if args.trajectory else grid_route(
         blocks=args.blocks, legs=args.legs, seed=args.seed)
     frames = parse_frames(args.frames, len(traj))
-    bar = _Bar("rendering", len(frames))
+    bar = ProgressBar("rendering", len(frames))
     try:
         res = simulate(traj, args.out, args.sequence, frames, seed=args.seed, depth=args.depth,
                        workers=args.workers, on_progress=bar.update)
@@ -226,28 +227,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
           f"({res['frames_skipped']} already there) in {res['seconds']:.1f} s "
           f"({res['stereo_fps']:.1f} stereo frames/s, {res['workers']} workers)")
     return 0
-
-
-class _Bar:
-    """A rich progress bar fed by callbacks (silent when stderr is not a terminal)."""
-
-    def __init__(self, desc: str, total: int):
-        self.p = None
-        if sys.stderr.isatty() and total:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.p = Progress(TextColumn(desc), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                              transient=True)
-            self.p.start()
-            self.task = self.p.add_task(desc, total=total)
-
-    def update(self, done: int, total: int) -> None:
-        if self.p is not None:
-            self.p.update(self.task, completed=done, total=total)
-
-    def close(self) -> None:
-        if self.p is not None:
-            self.p.stop()
 
 
 # --------------------------------------------------------------------------- verify
@@ -364,7 +343,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     traj = grid_route(blocks=2, legs=8, seed=4)
     data = out / "data"
-    bar = _Bar("rendering", len(traj))
+    bar = ProgressBar("rendering", len(traj))
     try:
         sim = simulate(traj, data, "00", seed=args.seed, workers=2, on_progress=bar.update, replace_stale=True)
     finally:
@@ -519,9 +498,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mrslam: interrupted", file=sys.stderr)
         return 130
-    except DatasetError as e:  # pragma: no cover - covered by USER_ERRORS
-        print(f"mrslam: error: {e}", file=sys.stderr)
-        return 2
 
 
 if __name__ == "__main__":

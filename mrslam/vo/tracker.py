@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
@@ -115,8 +116,6 @@ class StereoVO:
         vis = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
         if len(vis) == 0 or len(sf) == 0:
             return np.zeros(0, int), np.zeros(0, int)
-        from scipy.spatial import cKDTree
-
         tree = cKDTree(sf.keypoints.astype(np.float64))
         rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
         lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
