@@ -326,6 +326,71 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- run
+def cmd_run(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.fleet import RunOptions, install_sigterm, run_fleet
+
+    if not args.kitti or args.sequence is None:
+        raise DatasetError("mrslam run needs --kitti ROOT and --sequence SEQ")
+    cfg = load_config(args.config, args.set)
+    install_sigterm()
+    opts = RunOptions(root=args.kitti, sequence=args.sequence, out=args.out, robots=args.robots,
+                      parts=args.parts if args.parts is not None else cfg.run.parts, trial=args.trial,
+                      seed=args.seed, scheme=args.scheme or cfg.place_recognition.scheme, realtime=args.realtime,
+                      vocabulary=args.vocabulary or "",
+                      compare=[s for s in (args.compare or "").split(",") if s],
+                      ports=[int(p) for p in (args.ports or "").split(",") if p],
+                      startup_timeout_s=args.startup_timeout, whole_sequence=args.whole,
+                      frames=_frame_range(args.frames),
+                      robot_frames=[_frame_range(x) for x in (args.robot_frames or "").split(",") if x])
+    if opts.robot_frames:
+        opts.robots = len(opts.robot_frames)
+    report = run_fleet(opts, cfg)
+    _print_run(report, Path(args.out))
+    return 130 if report.get("interrupted") else 0
+
+
+def _frame_range(s: str | None):
+    if not s:
+        return None
+    a, _, b = s.partition(":")
+    try:
+        return int(a or 0), int(b)
+    except ValueError:
+        raise DatasetError(f"--frames {s!r}: expected A:B") from None
+
+
+def _print_run(rep: dict, out: Path) -> None:
+    b = rep["bytes_per_query"]
+    rows = [("robots / frames / keyframes", f"{rep['robots']} / {rep['frames']} / {rep['keyframes']} "
+                                           f"({rep['fleet_fps']:.1f} frames/s over the fleet, {rep['wall_s']:.1f} s)"),
+            (f"bytes per add-query ({rep['scheme']})",
+             f"{b['total'] / 1e3:.1f} kB (partial {(b['partial_query'] + b['partial_response']) / 1e3:.1f} kB, "
+             f"full {(b['verification_query'] + b['verification_response']) / 1e3:.1f} kB)")]
+    for s, v in rep["schemes"].items():
+        if s != rep["scheme"]:
+            rows.append((f"bytes per add-query ({s})", f"{v['bytes_per_query']['total'] / 1e3:.1f} kB "
+                                                       f"({v['bytes_per_query']['total'] / max(b['total'], 1):.1f}x)"))
+    if "relative_recall" in rep:
+        rows.append(("relative recall vs centralized", f"{rep['relative_recall']:.3f} "
+                                                       f"({rep['reference_matches']} reference matches)"))
+    c = rep["closures"]
+    rows.append(("closures", f"{c['accepted']} accepted of {c['verified']} verified ({c['verifications']} "
+                             f"verifications); robot pairs {[list(p) for p in c['robot_pairs']]}"))
+    a = rep.get("accuracy") or {}
+    if "ate_keyframes_aligned_m" in a:
+        rows.append(("ATE (keyframes)", f"odometry only {a['ate_keyframes_odometry_only_m']:.2f} m -> aligned "
+                                        f"{a['ate_keyframes_aligned_m']:.2f} m; robots aligned {a['robots_aligned']}"))
+    if rep.get("warnings"):
+        rows.append(("warnings", f"{len(rep['warnings'])} (see report.json)"))
+    rows.append(("outputs", f"{out}/ (merged.kitti.txt, robot_*.kitti.txt, closures.csv, report.json, plots/, "
+                            f"map.ply)"))
+    w = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"  {k:<{w}}  {v}")
+
+
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
     """The embedded default: render a city route with revisits, map it with 4 robots, align them."""
@@ -478,6 +543,26 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("--min-support", type=int, default=2,
                     help="consistent closures needed to link two chains (default 2)")
     op.set_defaults(func=cmd_optimize)
+
+    rn = sub.add_parser("run", parents=[common], help="multi-robot mapping: robot processes over zenoh")
+    _add_dataset_args(rn)
+    rn.add_argument("--robots", type=int, default=2, help="robots (processes), default 2")
+    rn.add_argument("--parts", type=int, help="parts the sequence is cut into (default run.parts = 20); "
+                                              "n of them are drawn per trial so that two share a revisit")
+    rn.add_argument("--whole", action="store_true", help="cut the sequence into exactly --robots parts")
+    rn.add_argument("--trial", type=int, default=0)
+    rn.add_argument("--seed", type=int, default=0)
+    rn.add_argument("--frames", metavar="A:B", help="use only frames A..B-1 of the sequence")
+    rn.add_argument("--robot-frames", metavar="A:B,C:D", help="explicit frame range of each robot (sets --robots)")
+    rn.add_argument("--scheme", choices=["dii", "centralized", "query_all", "query_all_gv1"],
+                    help="place-recognition scheme (default place_recognition.scheme = dii)")
+    rn.add_argument("--compare", metavar="S1,S2", help="also run these schemes on the same maps and queries")
+    rn.add_argument("--vocabulary", metavar="FILE", help="vocabulary (default: trained on the sequence, cached)")
+    rn.add_argument("--realtime", action="store_true", help="robots add-query freely (not in dataset-time order)")
+    rn.add_argument("--ports", metavar="P0,P1,...", help="robot ports (default: free ports)")
+    rn.add_argument("--startup-timeout", type=float, default=30.0, help="seconds for every robot to come up")
+    rn.add_argument("--out", required=True, metavar="RUNDIR")
+    rn.set_defaults(func=cmd_run)
 
     demo = sub.add_parser("demo", parents=[common], help="run the embedded default on generated data")
     demo.add_argument("--out", default="mrslam-demo", help="output folder (default: ./mrslam-demo)")

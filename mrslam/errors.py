@@ -37,6 +37,10 @@ class SplitError(MrslamError):
     """A split or trial request cannot be satisfied."""
 
 
+class FleetError(MrslamError):
+    """A fleet cannot be started or run (a robot failed to come up, a port is taken, ...)."""
+
+
 def _library_errors() -> tuple[type[BaseException], ...]:
     errs: list[type[BaseException]] = [MrslamError]
     try:  # the libraries are optional at import time of this module

@@ -6,7 +6,12 @@ Key expressions (other tools, e.g. ROS 2 over rmw_zenoh, can listen on them)::
     mrslam/<fleet>/robot/<r>/vq        queryable: verification queries -> verification responses
     mrslam/<fleet>/robot/<r>/odom      publication: odometry summaries
     mrslam/<fleet>/robot/<r>/closure   publication: verified closures
-    mrslam/<fleet>/control             publication: start / stop / status
+    mrslam/<fleet>/robot/<r>/lq        queryable: whole-vector queries on the robot's own frames (query_all_gv1)
+    mrslam/<fleet>/robot/<r>/graph     queryable: the robot's odometry and closures (the backend's sync)
+    mrslam/<fleet>/robot/<r>/ctl       queryable: control commands of the fleet runner (JSON text)
+    mrslam/<fleet>/robot/<r>/status    publication: keyframes, progress, query results (JSON text)
+    mrslam/<fleet>/robot/<r>/alignment publication: the backend robot's alignment of the fleet
+    mrslam/<fleet>/server/vq           queryable: the centralized scheme's server
 
 Every payload is an :mod:`mrslam.net.codec` message; :class:`Endpoint` counts
 the bytes of every message it sends or receives by type, and rejects (and
@@ -121,7 +126,8 @@ class Endpoint:
 
     # --------------------------------------------------------------- query/reply
     def serve(self, topic: str, handler: Callable[[Message], tuple[MsgType, dict] | None]) -> None:
-        """Answer queries on ``topic`` with ``handler(message) -> (type, fields)`` (or None: no reply)."""
+        """Answer queries on ``topic`` with ``handler(message) -> (type, fields)``, a list of them (several
+        replies) or None (no reply)."""
         k = key(self.fleet, *topic.split("/"))
 
         def cb(query) -> None:
@@ -130,20 +136,44 @@ class Endpoint:
             if m is None:
                 return
             out = handler(m)
-            if out is not None:
-                mtype, fields = out
+            if out is None:
+                return
+            for mtype, fields in (out if isinstance(out, list) else [out]):
                 query.reply(k, self._encode(mtype, m.sender, **fields))
 
         self._keep.append(self.session.declare_queryable(k, cb))
 
-    def request(self, topic: str, receiver: int, mtype: MsgType, timeout_s: float, **fields) -> list[Message]:
+    def request(self, topic: str, receiver: int, mtype: MsgType, timeout_s: float, counter: ByteCounter | None = None,
+                **fields) -> list[Message]:
         """Send one query and collect the decoded replies that arrive within ``timeout_s``."""
+        return self.request_many([(topic, receiver, fields)], mtype, timeout_s, counter)[0]
+
+    def request_many(self, targets: list[tuple[str, int, dict]], mtype: MsgType, timeout_s: float,
+                     counter: ByteCounter | None = None) -> list[list[Message]]:
+        """Send queries to several robots at once, then collect each one's replies (in parallel on the wire).
+
+        ``counter`` (optional) also receives the bytes of these queries and of their replies, so that a
+        caller can account the traffic of one operation while other traffic flows through the endpoint.
+        """
+        pending = []
+        for topic, receiver, fields in targets:
+            data = self._encode(mtype, receiver, **fields)
+            if counter is not None:
+                counter.add(mtype, len(data))
+            pending.append(self.session.get(key(self.fleet, *topic.split("/")), payload=data, timeout=timeout_s))
         out = []
-        replies = self.session.get(key(self.fleet, *topic.split("/")), payload=self._encode(mtype, receiver, **fields),
-                                   timeout=timeout_s)
-        for r in replies:
-            if r.ok is not None:
-                m = self._decode(r.ok.payload.to_bytes())
-                if m is not None:
-                    out.append(m)
+        for replies in pending:
+            got = []
+            for r in replies:
+                if r.ok is not None:
+                    m = self._decode(r.ok.payload.to_bytes())
+                    if m is not None:
+                        got.append(m)
+                        if counter is not None:
+                            counter.add(m.type, m.nbytes)
+            out.append(got)
         return out
+
+    def peers(self) -> int:
+        """How many zenoh peers this session is connected to now."""
+        return sum(1 for _ in self.session.info.peers_zid())

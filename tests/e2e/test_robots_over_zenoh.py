@@ -1,101 +1,84 @@
-"""Three robot processes over zenoh: distributed inverted index, verification, alignment.
+"""Three robot processes over zenoh (``mrslam run``): distributed inverted index, verification, alignment.
 
-Robot 0 drives part of a synthetic city, robot 1 drives the same street 3 frames later (a revisit
-from a shifted viewpoint), robot 2 elsewhere. Their keyframe maps (VO + BoW) are made first; then
-three real OS processes hold their shards and answer each other's partial and verification queries
-over zenoh on loopback, driven in dataset-time order by this test.
+Robot 0 drives part of a synthetic city, robot 1 drives the same streets 3 frames behind (a revisit from
+a shifted viewpoint, in its own odometry frame), robot 2 elsewhere. The runner starts three real OS
+processes; each runs VO on its frames and they find each other's places through their shards.
 """
 
+import csv
 import json
-import subprocess
-import sys
+from pathlib import Path
 
 import numpy as np
+import pytest
 
-from backend.graph import Closure, PoseGraph
 from mrslam.config import Config
-from mrslam.io import KittiSequence
-from mrslam.net.transport import free_port
-from mrslam.pipeline import run_robot_vo
+from mrslam.fleet import RunOptions, run_fleet
+from mrslam.io import KittiSequence, read_kitti
 from mrslam.sim.route import grid_route
 from mrslam.sim.simulate import simulate
 from mrslam.vo.features import detect_orb
-from mrslam.vo.keyframe import MapStore
 from place_recognition.vocabulary import VocabularyTree
 
+PARTS = [(0, 60), (3, 63), (300, 360)]
 
-def test_three_robot_processes_find_and_verify_a_closure(tmp_path):
+
+def fleet_processes(spec_path: Path) -> list[int]:
+    """PIDs of live processes started with this run's fleet.json (orphans, if any)."""
+    pids = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                cmd = (p / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if str(spec_path).encode() in cmd:
+                pids.append(int(p.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("world")
     traj = grid_route(blocks=2, legs=8, seed=4)
-    parts = [np.arange(0, 60), np.arange(3, 63), np.arange(300, 360)]
-    frames = np.unique(np.concatenate(parts))
-    simulate(traj, tmp_path / "data", "00", frames, seed=0, workers=2)
-    seq = KittiSequence.open(tmp_path / "data", "00")
+    frames = np.unique(np.concatenate([np.arange(a, b) for a, b in PARTS]))
+    simulate(traj, tmp / "data", "00", frames, seed=0, workers=2)
+    seq = KittiSequence.open(tmp / "data", "00")
     voc = VocabularyTree.train([detect_orb(seq.read(int(i)).left, 1000)[1] for i in frames[::6]], k=8, L=4)
-    runs = []
-    for r, fr in enumerate(parts):
-        run = run_robot_vo(seq, r, fr, Config(), voc)
-        store = MapStore(tmp_path / f"map{r}")
-        for k in run.keyframes:
-            store.append(k)
-        runs.append(run)
-    ports = [free_port() for _ in parts]
-    K = seq.calib.K
-    procs = []
-    try:
-        for r in range(3):
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "mrslam.robot", "--fleet", "e2e", "--robot", str(r), "--robots", "3",
-                 "--port", str(ports[r]), "--peers", ",".join(str(p) for p in ports[:r]), "--map",
-                 str(tmp_path / f"map{r}"), "--K", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--timeout", "2.0"],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
-        for p in procs:
-            assert json.loads(p.stdout.readline())["ready"] in (0, 1, 2)
-        import time
+    voc.save(tmp / "voc.npz")
+    return tmp
 
-        time.sleep(1.0)  # let the peer links come up
-        order = sorted((k.t - run.t0, run.robot, k.index) for run in runs for k in run.keyframes)
-        results = []
-        for _dt, r, ki in order:
-            procs[r].stdin.write(f"add {ki}\n")
-            procs[r].stdin.flush()
-            results.append((r, json.loads(procs[r].stdout.readline())))
-        stats = []
-        for p in procs:
-            p.stdin.write("stats\n")
-            p.stdin.flush()
-            stats.append(json.loads(p.stdout.readline()))
-            p.stdin.write("quit\n")
-            p.stdin.flush()
-        for p in procs:
-            p.wait(timeout=20)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    assert not any(res["timeouts"] for _r, res in results)
-    matches = [(r, res) for r, res in results if res["match"]]
-    inter01 = [(r, res) for r, res in matches if {r, res["match"][0]} == {0, 1}]
-    print(f"{len(results)} add-queries over zenoh, {len(matches)} verified matches, "
-          f"{len(inter01)} between robots 0 and 1")
-    assert len(inter01) >= 2, matches
-    assert not any(2 in (r, res["match"][0]) for r, res in matches)  # robot 2 shares no place
-    # bytes went over the wire, by type, and every robot received partial queries
-    assert all(s["received"]["bytes"].get("partial_query", 0) > 0 for s in stats)
-    assert sum(s["sent"]["bytes"].get("verification_query", 0) for s in stats) > 0
-    # align robot 1 to robot 0 from the verified closures and compare with ground truth
-    g = PoseGraph()
-    for run in runs[:2]:
-        g.add_chain(run.robot, np.array([k.index for k in run.keyframes]),
-                    np.array([k.T_odom_cam for k in run.keyframes]))
-    for i, (r, res) in enumerate(inter01):
-        a, fa = res["match"]
-        g.add_closure(Closure(a, fa, r, res["keyframe"], np.array(res["T_ab"]), id=i))
-    out = g.optimize()
-    assert out.aligned(1)
-    W = out.T_world_odom[(1, 0)]  # robot 1's odometry frame in robot 0's
-    gt = seq.gt.poses
-    W_true = np.linalg.inv(gt[parts[0][0]]) @ gt[parts[1][0]]
-    err = np.linalg.norm(W[:3, 3] - W_true[:3, 3])
-    print(f"robot 1 frame aligned to robot 0 within {err:.3f} m of ground truth; "
-          f"bytes sent {[s['sent']['bytes'] for s in stats]}")
-    assert err < 0.5
+
+def test_three_robot_processes_find_verify_and_align(world, tmp_path):
+    out = tmp_path / "run"
+    opts = RunOptions(root=str(world / "data"), sequence="00", out=str(out), robots=3, robot_frames=PARTS,
+                      vocabulary=str(world / "voc.npz"), quiet=True)
+    rep = run_fleet(opts, Config(), log=lambda *a: None)
+    assert not fleet_processes(out / "fleet.json"), "robot processes left behind"
+    # every keyframe was add-queried over the network, and partial queries went to the other robots
+    assert rep["queries"] == rep["keyframes"] > 20
+    assert rep["bytes_per_query"]["partial_query"] > 0 and rep["query_timeouts"] == 0
+    net = rep["network"]
+    assert all(net[str(r)]["received"]["messages"].get("partial_query", 0) > 0 for r in range(3))
+    # an inter-robot closure between robots 0 and 1 was verified through the index and accepted
+    with open(out / "closures.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    acc01 = [r for r in rows if r["status"] == "accepted" and {r["query_robot"], r["candidate_robot"]} == {"0", "1"}]
+    assert acc01, rows
+    # the backend robot's alignment equals a batch optimisation of the same closures in this process
+    assert rep["backend_batch_check"]["max_position_difference_m"] < 1e-6
+    # robot 1's frames, aligned into robot 0's world (its first camera), within 0.5 m of ground truth
+    gt = KittiSequence.open(world / "data", "00").gt.poses
+    frames = np.loadtxt(out / "merged.frames.txt", dtype=int)
+    est = read_kitti(out / "merged.kitti.txt").poses
+    assert len(frames) == len(est)
+    world0 = np.linalg.inv(gt[PARTS[0][0]])
+    assert len(frames) >= 100  # robots 0 and 1 are both in the merged trajectory (60 frames each)
+    err = [np.linalg.norm((world0 @ gt[f])[:3, 3] - P[:3, 3]) for f, P in zip(frames, est, strict=True)]
+    assert max(err) < 0.5, max(err)
+    # the run directory is complete and consistent
+    for f in ("config.toml", "report.json", "robot_a.kitti.txt", "robot_b.tum.txt", "plots/trajectories.png",
+              "plots/bytes_per_query.png", "map.ply", "groundtruth.kitti.txt"):
+        assert (out / f).is_file(), f
+    assert json.loads((out / "report.json").read_text())["scheme"] == "dii"
+    assert len(read_kitti(out / "groundtruth.kitti.txt").poses) == len(frames)

@@ -21,8 +21,8 @@ def test_roundtrip_and_exact_size():
     assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
     assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_frame") == 40
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_frame=9, t=1.0, ref_score=0.5,
-               keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
-               points=np.ones((10, 3)), depth_sigma=np.ones(10), bow_words=np.arange(4), bow_weights=np.ones(4))
+               fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
+               points=np.ones((7, 3)))
     back = decode(v, FLEET)
     assert back["descriptors"].shape == (10, 32) and back["descriptors"].dtype == np.uint8
     c = encode(MsgType.CONTROL, FLEET, 0, 0xFFFF, 2, text='{"cmd": "stop"}')

@@ -1,0 +1,456 @@
+"""The fleet runner behind ``mrslam run``: robot processes over zenoh, a replay scheduler, the run directory.
+
+:func:`run_fleet` starts one OS process per robot (``python -m mrslam.robot``, plus a server process for
+the centralized scheme). They talk only through zenoh (peer mode, loopback, explicit endpoints, free
+ports); the runner is one more zenoh peer that gives orders on ``robot/<r>/ctl`` and listens to
+``robot/<r>/status``.
+
+Replay (the default) is deterministic: each robot runs VO on its part as fast as it can and announces its
+keyframes; the runner issues the add-queries one at a time in the order of each keyframe's time since its
+robot's start (the robots of the paper's protocol drive their parts at the same time; ties by robot id),
+an add-query at time t only once every robot has processed its part up to t. ``realtime`` lets every
+robot add-query its keyframes as soon as it makes them.
+
+At the end the backend robot (the lowest id) aligns the fleet from the odometry and closures it received
+and publishes the alignment; the runner writes the run directory (see the README).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mrslam.config import Config
+from mrslam.errors import FleetError
+from mrslam.io.atomic import write_json_atomic
+from mrslam.net.codec import Message, MsgType
+from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use
+from mrslam.robot import RUNNER_ID, SERVER_ID
+
+
+@dataclass
+class RunOptions:
+    root: str
+    sequence: str
+    out: str
+    robots: int = 2
+    parts: int = 20
+    trial: int = 0
+    seed: int = 0
+    scheme: str = "dii"
+    realtime: bool = False
+    vocabulary: str = ""
+    compare: list[str] = field(default_factory=list)  # further schemes run on the same maps, same run
+    ports: list[int] = field(default_factory=list)  # explicit robot ports (default: free ones)
+    startup_timeout_s: float = 30.0
+    query_deadline_s: float = 60.0
+    whole_sequence: bool = False  # one part per robot, the sequence cut into ``robots`` parts
+    frames: tuple[int, int] | None = None  # restrict the sequence to frames [a, b) before splitting
+    robot_frames: list[tuple[int, int]] = field(default_factory=list)  # explicit [start, stop) per robot
+    robot_cmd: list | None = None  # test hook: replace robot r's command line, {r: [...]}
+    quiet: bool = False
+
+
+# ----------------------------------------------------------------------------- preparation
+def choose_parts(seq, cfg: Config, opts: RunOptions) -> list[tuple[int, int]]:
+    """Frame ranges [start, stop) of the robots: n of P parts drawn so that two share a revisit."""
+    from mrslam.splits import find_revisits, part_links, sample_trial, split_sequence
+
+    if opts.robot_frames:
+        last = int(seq.frame_ids[-1]) + 1
+        for a, b in opts.robot_frames:
+            if not 0 <= a < b <= last:
+                raise FleetError(f"robot frames {a}:{b} outside the sequence's 0:{last}")
+        return [(int(a), int(b)) for a, b in opts.robot_frames]
+    lo, hi = opts.frames or (0, len(seq.frame_ids))
+    ids = seq.frame_ids[lo:hi]
+    if len(ids) < 2 * opts.robots:
+        raise FleetError(f"{seq.root}: {len(ids)} frames are too few for {opts.robots} robots")
+    if opts.whole_sequence or opts.parts == opts.robots:
+        parts = split_sequence(len(ids), opts.robots, cfg.run.overlap_frames)
+        chosen = list(range(opts.robots))
+    else:
+        if opts.robots > opts.parts:
+            raise FleetError(f"--robots {opts.robots} exceeds --parts {opts.parts}")
+        parts = split_sequence(len(ids), opts.parts, cfg.run.overlap_frames)
+        if getattr(seq, "gt", None) is not None:
+            rv = cfg.revisits
+            pairs = find_revisits(seq.gt.poses[ids], rv.max_dist_m, rv.max_angle_deg, rv.min_gap_frames)
+            chosen = sample_trial(part_links(pairs, parts), opts.robots, opts.trial, opts.seed)
+        else:
+            rng = np.random.default_rng([opts.seed, opts.robots, opts.trial])
+            chosen = sorted(rng.choice(len(parts), opts.robots, replace=False).tolist())
+    return [(int(ids[parts[c].start]), int(ids[parts[c].stop - 1]) + 1) for c in chosen]
+
+
+def default_vocabulary(seq, cfg: Config, out: Path, log) -> Path:
+    """The configured vocabulary, else one trained on this sequence (cached beside the run directory)."""
+    from mrslam.vo.features import detect_orb
+    from place_recognition.vocabulary import VocabularyTree
+
+    if cfg.place_recognition.vocabulary:
+        p = Path(cfg.place_recognition.vocabulary)
+        if not p.is_file():
+            raise FleetError(f"{p}: vocabulary file not found")
+        return p
+    k, L = cfg.place_recognition.vocab_k, min(cfg.place_recognition.vocab_levels, 5)
+    p = out.parent / f".mrslam-vocabulary-{Path(seq.root).name}-{seq.sequence}-k{k}L{L}.npz"
+    if not p.is_file():
+        t = time.perf_counter()
+        ids = seq.frame_ids[:: max(1, len(seq.frame_ids) // 150)]
+        VocabularyTree.train([detect_orb(seq.read(int(i)).left, 1000)[1] for i in ids], k=k, L=L, seed=0).save(p)
+        log(f"vocabulary trained on {len(ids)} frames of the sequence (k={k}, L={L}) in "
+            f"{time.perf_counter() - t:.0f} s -> {p}")
+    return p
+
+
+# ----------------------------------------------------------------------------- the running fleet
+class Fleet:
+    """The robot processes of one run and the runner's zenoh endpoint."""
+
+    def __init__(self, spec: dict, run_dir: Path, opts: RunOptions):
+        self.spec, self.dir, self.opts = spec, run_dir, opts
+        self.n = spec["robots"]
+        self.procs: dict[int, subprocess.Popen] = {}
+        self.logs: dict[int, Path] = {}
+        self.events: queue.Queue = queue.Queue()
+        self.alignment: Message | None = None
+        self.ep: Endpoint | None = None
+
+    # ----------------------------------------------------------------- start / stop
+    def launch(self) -> None:
+        spec = self.spec
+        spec_path = self.dir / "fleet.json"
+        write_json_atomic(spec_path, spec)
+        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [])
+        self.ep.subscribe("robot/*/status", self._on_status)
+        self.ep.subscribe("robot/*/alignment", self._on_alignment)
+        (self.dir / "logs").mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+               "PYTHONUNBUFFERED": "1"}
+        ids = list(range(self.n)) + ([SERVER_ID] if spec.get("server_port") else [])
+        for r in ids:
+            if self.opts.robot_cmd and r in self.opts.robot_cmd:
+                cmd = self.opts.robot_cmd[r]
+            else:
+                cmd = [sys.executable, "-m", "mrslam.robot", "--spec", str(spec_path)]
+                cmd += ["--server"] if r == SERVER_ID else ["--robot", str(r)]
+            name = "server" if r == SERVER_ID else f"robot_{r}"
+            self.logs[r] = self.dir / "logs" / f"{name}.log"
+            with open(self.logs[r], "wb") as log:
+                # own session: a Ctrl-C reaches the runner only, which then shuts the fleet down in order
+                self.procs[r] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                                 start_new_session=True)
+
+    def _on_status(self, m: Message) -> None:
+        try:
+            self.events.put((int(m.sender), json.loads(m.text())))
+        except ValueError:
+            pass
+
+    def _on_alignment(self, m: Message) -> None:
+        self.alignment = m
+
+    def last_log_line(self, r: int) -> str:
+        try:
+            lines = [x for x in self.logs[r].read_text(errors="replace").splitlines() if x.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+    def name(self, r: int) -> str:
+        return "server" if r == SERVER_ID else f"robot {r}"
+
+    def control(self, r: int, timeout_s: float = 2.0, **cmd) -> dict | None:
+        topic = "server/ctl" if r == SERVER_ID else f"robot/{r}/ctl"
+        got = self.ep.request(topic, r, MsgType.CONTROL, timeout_s, text=json.dumps(cmd))
+        if not got:
+            return None
+        try:
+            return json.loads(got[0].text())
+        except ValueError:
+            return None
+
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        waiting = set(self.procs)
+        while waiting:
+            for r in sorted(waiting):
+                p = self.procs[r]
+                if p.poll() is not None:
+                    msg = self.last_log_line(r) or f"exit status {p.returncode}"
+                    raise FleetError(f"{self.name(r)} failed to start: {msg} (log: {self.logs[r]})")
+                rep = self.control(r, 0.3, cmd="ping")
+                if rep and rep.get("ready"):
+                    waiting.discard(r)
+            if waiting and time.monotonic() > deadline:
+                names = ", ".join(self.name(r) for r in sorted(waiting))
+                raise FleetError(f"{names} did not come up within {timeout_s:.0f} s "
+                                 f"(logs in {self.dir / 'logs'})")
+            if waiting:
+                time.sleep(0.1)
+
+    def alive(self, r: int) -> bool:
+        return self.procs[r].poll() is None
+
+    def shutdown(self, grace_s: float = 5.0) -> None:
+        """Ask every process to quit, then terminate and kill what is left: no orphans."""
+        if self.ep is not None:
+            for r, p in self.procs.items():
+                if p.poll() is None:
+                    try:
+                        self.control(r, 0.3, cmd="quit")
+                    except Exception:  # noqa: BLE001
+                        pass
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        if self.ep is not None:
+            self.ep.close()
+            self.ep = None
+
+
+@dataclass
+class RobotState:
+    frames_total: int
+    frames_done: int = 0
+    progress_dt: float = -1.0
+    vo_done: bool = False
+    dead: bool = False
+    keyframes: int = 0
+    adds: int = 0
+    vo: dict = field(default_factory=dict)
+
+
+@dataclass
+class SchemeRun:
+    scheme: str
+    add_results: list[dict]
+    stats: dict
+    alignment: Message | None
+    aligned_summary: dict | None
+    robots: dict[int, RobotState]
+    warnings: list[str]
+    wall_s: float
+    interrupted: bool = False
+    timeouts: int = 0
+    dead: list[int] = field(default_factory=list)
+
+
+def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRun:
+    """Start the robots, replay their add-queries, align, collect statistics."""
+    n = fleet.n
+    parts = fleet.spec["parts"]
+    st = {r: RobotState(frames_total=parts[r][1] - parts[r][0]) for r in range(n)}
+    pending: list[tuple[float, int, int]] = []
+    results: list[dict] = []
+    warnings: list[str] = []
+    in_flight: tuple[int, int, float] | None = None
+    t0 = time.perf_counter()
+    total_frames = sum(s.frames_total for s in st.values())
+    timeouts = 0
+    interrupted = False
+    for r in fleet.procs:
+        fleet.control(r, 2.0, cmd="start")
+
+    def handle(r: int, ev: dict) -> None:
+        nonlocal in_flight
+        kind = ev.get("ev")
+        s = st.get(r)
+        if kind == "kf":
+            s.keyframes += 1
+            if not realtime:
+                heapq.heappush(pending, (float(ev["dt"]), r, int(ev["kf"])))
+        elif kind == "progress":
+            s.progress_dt, s.frames_done = float(ev["dt"]), int(ev["frames"])
+        elif kind == "vo_done":
+            s.vo_done, s.frames_done, s.vo = True, s.frames_total, ev
+            s.progress_dt = float("inf")
+        elif kind == "add":
+            s.adds += 1
+            results.append(ev)
+            if in_flight and in_flight[0] == r and in_flight[1] == ev["kf"]:
+                in_flight = None
+        elif kind in ("warning", "error"):
+            warnings.append(ev.get("msg", ""))
+            if kind == "error" and in_flight and in_flight[0] == r:
+                in_flight = None
+
+    try:
+        while True:
+            try:
+                r, ev = fleet.events.get(timeout=0.05)
+                handle(r, ev)
+                while True:
+                    r, ev = fleet.events.get_nowait()
+                    handle(r, ev)
+            except queue.Empty:
+                pass
+            for r in range(n):
+                if not st[r].dead and not fleet.alive(r):
+                    st[r].dead = True
+                    st[r].progress_dt = float("inf")
+                    warnings.append(f"robot {r} exited (status {fleet.procs[r].returncode}) after "
+                                    f"{st[r].frames_done} frames: {fleet.last_log_line(r)}")
+                    log(f"warning: {warnings[-1]}")
+                    if in_flight and in_flight[0] == r:
+                        in_flight = None
+            if SERVER_ID in fleet.procs and not fleet.alive(SERVER_ID):
+                raise FleetError(f"the centralized server exited: {fleet.last_log_line(SERVER_ID)}")
+            now = time.perf_counter()
+            if in_flight and now - in_flight[2] > opts.query_deadline_s:
+                warnings.append(f"add-query of robot {in_flight[0]} keyframe {in_flight[1]} got no result "
+                                f"within {opts.query_deadline_s:.0f} s")
+                timeouts += 1
+                in_flight = None
+            if not realtime and in_flight is None and pending:
+                dt, r, k = pending[0]
+                if st[r].dead:
+                    heapq.heappop(pending)
+                    continue
+                if all(s.dead or s.progress_dt >= dt for s in st.values()):
+                    heapq.heappop(pending)
+                    fleet.control(r, 2.0, cmd="add", kf=k)
+                    in_flight = (r, k, now)
+            done_frames = sum(s.frames_done for s in st.values())
+            bar.update(done_frames + len(results), total_frames + sum(s.keyframes for s in st.values()))
+            vo_all = all(s.vo_done or s.dead for s in st.values())
+            if vo_all and in_flight is None and not pending and \
+                    all(s.dead or s.adds >= s.keyframes for s in st.values()):
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+        log("interrupted: stopping the robots, keeping what was done")
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    alive = [r for r in range(n) if fleet.alive(r)]
+    summary = None
+    if alive:
+        fleet.alignment = None
+        fleet.control(alive[0], 2.0, cmd="finish", robots=alive, sync_timeout_s=5.0)
+        deadline = time.monotonic() + 120.0
+        while fleet.alignment is None and time.monotonic() < deadline and fleet.alive(alive[0]):
+            try:
+                r, ev = fleet.events.get(timeout=0.1)
+                if ev.get("ev") == "aligned":
+                    summary = ev
+                else:
+                    handle(r, ev)
+            except queue.Empty:
+                pass
+        t_wait = time.monotonic() + 1.0
+        while summary is None and time.monotonic() < t_wait:
+            try:
+                r, ev = fleet.events.get(timeout=0.1)
+                if ev.get("ev") == "aligned":
+                    summary = ev
+            except queue.Empty:
+                pass
+        if fleet.alignment is None:
+            warnings.append(f"robot {alive[0]} published no alignment")
+    stats = {}
+    for r in fleet.procs:
+        if fleet.alive(r):
+            rep = fleet.control(r, 2.0, cmd="stats")
+            if rep:
+                stats[str(r if r != SERVER_ID else "server")] = rep
+    return SchemeRun(fleet.spec["scheme"], results, stats, fleet.alignment, summary, st, warnings, wall,
+                     interrupted, timeouts, [r for r in range(n) if st[r].dead])
+
+
+def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str) -> dict:
+    n = len(parts)
+    ports = list(opts.ports) if opts.ports else []
+    if ports and len(ports) != n:
+        raise FleetError(f"--ports lists {len(ports)} ports for {n} robots")
+    for p in ports:
+        if port_in_use(p):
+            raise FleetError(f"tcp/127.0.0.1:{p} is already in use; choose another port (or omit --ports)")
+    while len(ports) < n:
+        p = free_port()
+        if p not in ports:
+            ports.append(p)
+    runner = free_port()
+    server = free_port() if scheme == "centralized" else 0
+    return {"fleet": f"run-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports, "runner_port": runner,
+            "server_port": server, "scheme": scheme, "root": str(opts.root), "sequence": str(opts.sequence),
+            "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
+            "map_root": str(map_root), "realtime": bool(opts.realtime), "backend_robot": 0}
+
+
+def run_fleet(opts: RunOptions, cfg: Config, log=print) -> dict:
+    """``mrslam run``: the whole run; returns the report (also written to ``OUT/report.json``)."""
+    from mrslam.io import KittiSequence
+    from mrslam.progress import ProgressBar
+
+    seq = KittiSequence.open(opts.root, opts.sequence)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.place_recognition.scheme = opts.scheme
+    cfg_path = out / "config.toml"
+    cfg.save(cfg_path)
+    parts = choose_parts(seq, cfg, opts)
+    voc = Path(opts.vocabulary) if opts.vocabulary else default_vocabulary(seq, cfg, out, log)
+    if not voc.is_file():
+        raise FleetError(f"{voc}: vocabulary file not found")
+    map_root = out / "robots"
+    runs: dict[str, SchemeRun] = {}
+    t_all = time.perf_counter()
+    for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
+        spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme)
+        sdir = out if i == 0 else out / "compare" / scheme
+        sdir.mkdir(parents=True, exist_ok=True)
+        fleet = Fleet(spec, sdir, opts)
+        bar = ProgressBar(f"{scheme}: VO + add-queries", 1) if not opts.quiet else ProgressBar("", None)
+        try:
+            fleet.launch()
+            fleet.wait_ready(opts.startup_timeout_s)
+            if not opts.quiet:
+                log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {len(parts)} robot processes up "
+                    f"(ports {spec['ports']})")
+            runs[scheme] = _drive(fleet, opts, opts.realtime, log, bar)
+        except NetError as e:
+            raise FleetError(str(e)) from None
+        finally:
+            fleet.shutdown()
+        if not opts.quiet:
+            r = runs[scheme]
+            log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {len(r.add_results)} add-queries, "
+                f"{sum(len([v for v in a['verifications'] if v['accepted']]) for a in r.add_results)} verified "
+                f"matches in {r.wall_s:.1f} s")
+        if runs[scheme].interrupted:
+            break
+    from mrslam.outputs import write_run
+
+    return write_run(out, seq, cfg, opts, parts, runs, time.perf_counter() - t_all)
+
+
+def install_sigterm() -> None:
+    """SIGTERM behaves as Ctrl-C, so that a killed runner still shuts its fleet down."""
+    def h(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, h)
+
+
+__all__ = ["Fleet", "FleetError", "RunOptions", "run_fleet", "choose_parts"]
