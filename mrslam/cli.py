@@ -376,8 +376,13 @@ def _print_run(rep: dict, out: Path) -> None:
         rows.append(("relative recall vs centralized", f"{rep['relative_recall']:.3f} "
                                                        f"({rep['reference_matches']} reference matches)"))
     c = rep["closures"]
+    correct = f", {c['verified_correct']} right by ground truth, {c['accepted_wrong']} wrong accepted" \
+        if "verified_correct" in c else ""
     rows.append(("closures", f"{c['accepted']} accepted of {c['verified']} verified ({c['verifications']} "
-                             f"verifications); robot pairs {[list(p) for p in c['robot_pairs']]}"))
+                             f"verifications{correct}); robot pairs {[list(p) for p in c['robot_pairs']]}"))
+    if "relative_recall_correct" in rep:
+        rows.append(("  on right matches only", f"{rep['relative_recall_correct']:.3f} "
+                                                f"({rep['reference_matches_correct']} reference matches)"))
     a = rep.get("accuracy") or {}
     if "ate_keyframes_aligned_m" in a:
         rows.append(("ATE (keyframes)", f"odometry only {a['ate_keyframes_odometry_only_m']:.2f} m -> aligned "
@@ -393,17 +398,17 @@ def _print_run(rep: dict, out: Path) -> None:
 
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: render a city route with revisits, map it with 4 robots, align them."""
+    """The embedded default: render a city route with revisits, map it with 4 robot processes, align them."""
     from mrslam.config import load_config
+    from mrslam.fleet import RunOptions, install_sigterm, run_fleet
     from mrslam.io import KittiSequence
-    from mrslam.pipeline import align, evaluate_alignment, run_fleet_vo, run_place_recognition, write_outputs
     from mrslam.sim.route import grid_route
-    from mrslam.sim.simulate import simulate
-    from mrslam.splits import split_sequence
+    from mrslam.sim.simulate import RENDER_VERSION, simulate
     from mrslam.vo.features import detect_orb
     from place_recognition.vocabulary import VocabularyTree
 
     cfg = load_config(args.config, args.set)
+    install_sigterm()
     out = Path(args.out)
     t_start = time.perf_counter()
     traj = grid_route(blocks=2, legs=8, seed=4)
@@ -416,54 +421,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[{time.perf_counter() - t_start:5.1f} s] synthetic KITTI-format sequence: {len(traj)} frames, "
           f"{traj.length():.0f} m ({sim['frames_rendered']} rendered, {sim['frames_skipped']} cached) in {data}")
     seq = KittiSequence.open(data, "00")
-    from mrslam.sim.simulate import RENDER_VERSION
-
     voc_path = out / f"vocabulary_r{RENDER_VERSION}.npz"  # retrained when the renderer changes the images
     if not voc_path.is_file():
         descs = [detect_orb(seq.read(int(i)).left, 1000)[1] for i in seq.frame_ids[::10]]
         VocabularyTree.train(descs, k=10, L=4, seed=args.seed).save(voc_path)
         print(f"[{time.perf_counter() - t_start:5.1f} s] vocabulary trained (k=10, L=4) -> {voc_path}")
-    parts = split_sequence(len(traj), args.robots)
-    runs = run_fleet_vo(data, "00", parts, cfg, voc_path, workers=2)
-    n_kf = sum(len(r.keyframes) for r in runs)
-    print(f"[{time.perf_counter() - t_start:5.1f} s] stereo VO of {args.robots} robots: {n_kf} keyframes, "
-          f"{sum(len(r.frame_poses) for r in runs)}/{len(traj)} frames tracked")
-    fleet, records, timing = run_place_recognition(runs, cfg, seq.calib.K, "dii")
-    qa, _r, _t = run_place_recognition(runs, cfg, seq.calib.K, "query_all", verify_candidates=False)
-    g, res = align(runs, records, cfg)
-    ev = evaluate_alignment(seq, runs, res)
-    q_dii = [q for q in fleet.results if q.total_bytes]
-    b_dii = float(np.mean([q.total_bytes for q in fleet.results]))
-    b_qa = float(np.mean([q.total_bytes for q in qa.results]))
-    accepted = [c for c in records if c.status == "accepted"]
-    verified = [c for c in records if c.status in ("accepted", "rejected-backend")]
-    report = {"robots": args.robots, "frames": len(traj), "keyframes": n_kf, "scheme": "dii",
-              "queries": len(fleet.results), "queries_with_traffic": len(q_dii),
-              "bytes_per_query": {"dii": b_dii, "query_all": b_qa},
-              "bytes_by_type_dii": {k: float(np.mean([q.bytes.get(k, 0) for q in fleet.results]))
-                                    for k in ("partial_query", "partial_response", "verification_query",
-                                              "verification_response")},
-              "verifications": timing["verifications"], "verified": len(verified), "accepted": len(accepted),
-              "backend": res.summary(), **ev}
-    write_outputs(out, seq, runs, res, records, report)
-    cfg.save(out / "config.toml")
-    pairs = sorted({tuple(sorted((c.query_robot, c.cand_robot))) for c in accepted})
-    rows = [
-        ("inter-robot closures", f"{len(accepted)} accepted of {len(verified)} verified "
-                                 f"({timing['verifications']} candidates checked); robot pairs {pairs}"),
-        ("bytes per add-query", f"dii {b_dii / 1e3:.1f} kB vs query-all {b_qa / 1e3:.1f} kB "
-                                f"({b_qa / max(b_dii, 1):.1f}x less)"),
-    ]
-    if "ate_aligned_m" in ev:
-        rows.append(("ATE of keyframes", f"odometry only (own frames) {ev['ate_odometry_only_m']:.2f} m -> "
-                                          f"aligned {ev['ate_aligned_m']:.2f} m; robots aligned "
-                                          f"{ev['robots_aligned']}"))
-    rows.append(("outputs", f"{out}/ (merged.kitti.txt, robot_*.kitti.txt, closures.csv, report.json)"))
+    run_dir = out / "run"
+    if run_dir.exists():  # a fresh run every time (the data and vocabulary above are the cache)
+        import shutil
+
+        shutil.rmtree(run_dir)
+    opts = RunOptions(root=str(data), sequence="00", out=str(run_dir), robots=args.robots, whole_sequence=True,
+                      vocabulary=str(voc_path), compare=["query_all"])
+    rep = run_fleet(opts, cfg, log=lambda m: print(f"[{time.perf_counter() - t_start:5.1f} s] {m.split('] ')[-1]}"))
     print(f"[{time.perf_counter() - t_start:5.1f} s] done")
-    w = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"  {k:<{w}}  {v}")
-    return 0
+    _print_run(rep, run_dir)
+    return 130 if rep.get("interrupted") else 0
 
 
 # --------------------------------------------------------------------------- main

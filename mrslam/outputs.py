@@ -124,6 +124,79 @@ def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net
             "keyframes_compared": len(diffs)}
 
 
+#: a verified closure is correct when its transform is within this of ground truth
+GT_OK_M, GT_OK_DEG = 1.0, 5.0
+CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_frame", "candidate_robot", "candidate_keyframe",
+                   "candidate_frame", "status", "reason", "inliers", "matches", "gt_error_m", "gt_error_deg",
+                   *[f"T{i}{j}" for i in range(3) for j in range(4)]]
+
+
+def gt_error(T_ab: np.ndarray, gt, frame_a: int, frame_b: int) -> tuple[float, float]:
+    G = np.linalg.inv(gt.poses[frame_a]) @ gt.poses[frame_b]
+    E = np.linalg.inv(G) @ T_ab
+    ang = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), float(ang)
+
+
+def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> tuple[list[dict], list[Closure]]:
+    """One row per verification (accepted or not); the verified closures for the back end."""
+    rows, closures = [], []
+    for a in add_results:
+        for v in a["verifications"]:
+            key = (v["cand_robot"], v["cand_frame"], a["robot"], a["kf"])
+            T = np.asarray(v["T_ab"])
+            if v["accepted"]:
+                vd = verdict.get(key)
+                status = ("accepted" if vd["accepted"] else "rejected-backend") if vd else "verified"
+                reason = vd["reason"] if vd and not vd["accepted"] else ""
+                closures.append(Closure(*key, T, None, inliers=v["inliers"]))
+            else:
+                status, reason = "rejected-verification", v["reason"]
+            fa, fb = kf_frame.get(key[:2], -1), kf_frame.get(key[2:], -1)
+            et, er = gt_error(T, gt, fa, fb) if gt is not None and fa >= 0 and fb >= 0 else (float("nan"),) * 2
+            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_frame": fb,
+                         "candidate_robot": key[0], "candidate_keyframe": key[1], "candidate_frame": fa,
+                         "status": status, "reason": reason, "inliers": v["inliers"], "matches": v["matches"],
+                         "gt_error_m": et, "gt_error_deg": er,
+                         **{f"T{i}{j}": T[i, j] for i in range(3) for j in range(4)}})
+    return rows, closures
+
+
+def correct_matches(add_results: list[dict], kf_time: dict, kf_frame: dict, gt) -> list:
+    keep = []
+    for a in add_results:
+        vs = [v for v in a["verifications"] if v["accepted"] and all(
+            x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), gt, kf_frame[(v["cand_robot"], v["cand_frame"])],
+                                           kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
+        keep.append({**a, "verifications": vs})
+    return matches_of(keep, kf_time)
+
+
+def write_closures(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path) as fh:
+        w = csv.DictWriter(fh, CLOSURE_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def closure_counts(rows: list[dict]) -> dict:
+    ver = [r for r in rows if r["status"] != "rejected-verification"]
+    out = {"verifications": len(rows), "verified": len(ver),
+           "accepted": sum(1 for r in ver if r["status"] == "accepted"),
+           "rejected_backend": sum(1 for r in ver if r["status"] == "rejected-backend"),
+           "robot_pairs": sorted({tuple(sorted((r["query_robot"], r["candidate_robot"]))) for r in ver})}
+    if ver and np.isfinite(ver[0]["gt_error_m"]):
+        ok = [r["gt_error_m"] < GT_OK_M and r["gt_error_deg"] < GT_OK_DEG for r in ver]
+        out["verified_correct"] = int(sum(ok))
+        out["accepted_wrong"] = int(sum(1 for r, o in zip(ver, ok, strict=True) if r["status"] == "accepted"
+                                        and not o))
+        acc = [r for r, o in zip(ver, ok, strict=True) if r["status"] == "accepted" and o]
+        out["accepted_gt_error_median_m"] = float(np.median([r["gt_error_m"] for r in acc])) if acc else None
+    return out
+
+
 def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> dict:
     primary = runs[opts.scheme]
     map_root = out / "robots"
@@ -162,26 +235,11 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
             write_kitti(out / "groundtruth.kitti.txt", Trajectory(gt.poses[f[o]]))
 
     # ------------------------------------------------------------------ closures
-    rows, closures = [], []
-    for a in primary.add_results:
-        for v in a["verifications"]:
-            key = (v["cand_robot"], v["cand_frame"], a["robot"], a["kf"])
-            if v["accepted"]:
-                vd = verdict.get(key)
-                status = ("accepted" if vd["accepted"] else "rejected-backend") if vd else "verified"
-                reason = vd["reason"] if vd and not vd["accepted"] else ""
-                closures.append(Closure(*key, np.asarray(v["T_ab"]), None, inliers=v["inliers"]))
-            else:
-                status, reason = "rejected-verification", v["reason"]
-            rows.append([a["robot"], a["kf"], kf_frame.get((a["robot"], a["kf"]), -1), v["cand_robot"],
-                         v["cand_frame"], kf_frame.get((v["cand_robot"], v["cand_frame"]), -1), status, reason,
-                         v["inliers"], v["matches"], *[f"{x:.6f}" for x in np.asarray(v["T_ab"])[:3, :4].ravel()]])
-    with atomic_open(out / "closures.csv") as fh:
-        w = csv.writer(fh)
-        w.writerow(["query_robot", "query_keyframe", "query_frame", "candidate_robot", "candidate_keyframe",
-                    "candidate_frame", "status", "reason", "inliers", "matches",
-                    *[f"T{i}{j}" for i in range(3) for j in range(4)]])
-        w.writerows(rows)
+    rows, closures = closure_rows(primary.add_results, kf_frame, verdict, gt)
+    write_closures(out / "closures.csv", rows)
+    for s, run in runs.items():
+        if s != opts.scheme:
+            write_closures(out / "compare" / s / "closures.csv", closure_rows(run.add_results, kf_frame, {}, gt)[0])
 
     # ------------------------------------------------------------------ accuracy
     acc: dict = {}
@@ -210,6 +268,7 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
     per_scheme = {}
     for s, run in runs.items():
         per_scheme[s] = {**bytes_summary(run.add_results), "wall_s": run.wall_s,
+                         "closures": closure_counts(closure_rows(run.add_results, kf_frame, {}, gt)[0]),
                          "verified_matches": len(matches_of(run.add_results, kf_time)),
                          "timings": timing_summary(run.add_results, run.stats)}
     found = matches_of(primary.add_results, kf_time)
@@ -219,6 +278,9 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
         w = cfg.revisits.match_window_s
         rel = {"relative_recall": relative_recall(found, ref, w), "relative_precision": relative_precision(
             found, ref, w), "reference_matches": len(ref), "window_s": w}
+        if gt is not None:  # the same on the matches that are right (ground truth), aliasing left out
+            good = correct_matches(runs["centralized"].add_results, kf_time, kf_frame, gt)
+            rel.update(relative_recall_correct=relative_recall(found, good, w), reference_matches_correct=len(good))
     bq = per_scheme[opts.scheme]["bytes_per_query"]["total"]
     ratios = {f"{s}_over_{opts.scheme}": per_scheme[s]["bytes_per_query"]["total"] / bq
               for s in per_scheme if s != opts.scheme and bq > 0}
@@ -231,10 +293,7 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
         "vo": {str(r): s.vo for r, s in primary.robots.items()},
         **per_scheme[opts.scheme],
         "schemes": per_scheme, "bytes_ratios": ratios, **rel,
-        "closures": {"verifications": len(rows), "verified": len(closures),
-                     "accepted": sum(1 for x in rows if x[6] == "accepted"),
-                     "rejected_backend": sum(1 for x in rows if x[6] == "rejected-backend"),
-                     "robot_pairs": sorted({tuple(sorted((c.robot_a, c.robot_b))) for c in closures})},
+        "closures": closure_counts(rows),
         "backend": primary.aligned_summary.get("summary") if primary.aligned_summary else None,
         "dii_memory_bytes": {r: s.get("dii_memory_bytes") for r, s in stats.items() if r != "server"},
         "network": {r: {"sent": s.get("sent"), "received": s.get("received")} for r, s in stats.items()},

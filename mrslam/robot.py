@@ -45,7 +45,7 @@ from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX, SCALE_FACTOR
 from place_recognition.bow import BowVector, bow_from_words, sum_score
 from place_recognition.candidates import select_candidates
-from place_recognition.dii import PartialQuery, PartialResponse, Shard, aggregate, split_query
+from place_recognition.dii import PartialQuery, PartialResponse, Shard, aggregate, owner_mod, split_query
 from place_recognition.index import Exclusion, InvertedIndex
 from place_recognition.verification import FrameFeatures, VerificationParams, verify
 
@@ -116,6 +116,24 @@ def features_from_query(m: Message) -> FrameFeatures:
     return FrameFeatures(kp, octv, desc, pts, depth_sigma=sig)
 
 
+def wire_bow(kf: Keyframe, bow: BowVector, idf: np.ndarray) -> tuple[np.ndarray, float]:
+    """Occurrence counts of the BoW vector's words (aligned with ``bow.words``) and its norm, the
+    partial queries' exact encoding of the weights (weight = count * idf / norm)."""
+    words = np.asarray(kf.extra.get("words", np.zeros(0)), np.int64)
+    u, c = np.unique(words, return_counts=True)
+    counts = c[np.searchsorted(u, bow.words)] if len(bow.words) else np.zeros(0, np.int64)
+    return counts.astype(np.uint16), float((counts * idf[bow.words]).sum())
+
+
+def weights_from_wire(m: Message, idf: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(words, weights) of a partial query; None when a word id is outside the vocabulary."""
+    words = m["words"].astype(np.int64)
+    if len(words) and (words.max() >= len(idf)):
+        return None
+    norm = m.scalar("norm")
+    return words, (m["counts"].astype(np.float64) * idf[words] / norm if norm > 0 else np.zeros(len(words)))
+
+
 def _reason_bytes(s: str) -> np.ndarray:
     return np.frombuffer(s.encode("utf-8")[:200], np.uint8)
 
@@ -172,8 +190,12 @@ class RobotNode:
 
     def _on_partial_query(self, m: Message):
         self.served["pq"] += 1
-        pq = PartialQuery(m.scalar("query_robot"), m.scalar("query_frame"), m.scalar("t"), self.robot,
-                          m["words"].astype(np.int64), m["weights"], bool(m.scalar("insert")), m.scalar("ref_score"))
+        ww = weights_from_wire(m, self.voc.weights)
+        if ww is None:
+            self.ep.received.reject("word outside the vocabulary")
+            return None
+        pq = PartialQuery(m.scalar("query_robot"), m.scalar("query_frame"), m.scalar("t"), self.robot, ww[0],
+                          ww[1], bool(m.scalar("insert")), m.scalar("ref_score"))
         r = self._respond(pq)
         return MsgType.PARTIAL_RESPONSE, dict(query_robot=pq.robot, query_frame=pq.frame, robots=r.robots,
                                               frames=r.frames, scores=r.scores)
@@ -181,9 +203,12 @@ class RobotNode:
     def _on_local_query(self, m: Message):
         self.served["lq"] += 1
         qr = m.scalar("query_robot")
+        ww = weights_from_wire(m, self.voc.weights)
+        if ww is None:
+            self.ep.received.reject("word outside the vocabulary")
+            return None
         with self.lock:
-            top = self.local.query(m["words"].astype(np.int64), m["weights"].astype(np.float64), 1,
-                                   Exclusion(robot=qr, same_robot=True))
+            top = self.local.query(ww[0], ww[1], 1, Exclusion(robot=qr, same_robot=True))
         return MsgType.PARTIAL_RESPONSE, dict(query_robot=qr, query_frame=m.scalar("query_frame"),
                                               robots=[x[0] for x in top], frames=[x[1] for x in top],
                                               scores=[x[2] for x in top])
@@ -241,9 +266,11 @@ class RobotNode:
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         others = [r for r in range(self.n) if r != self.robot]
         best = None
+        counts, norm = wire_bow(kf, bow, self.voc.weights)
         if self.scheme == "dii":
             responses, targets = [], []
-            for pq in split_query(bow, self.robot, kf.index, dt, self.n, ref_score=ref):
+            for pq, own in zip(split_query(bow, self.robot, kf.index, dt, self.n, ref_score=ref),
+                               owner_mod(bow.words, self.n)[None] == np.arange(self.n)[:, None], strict=True):
                 if pq.target == self.robot:
                     t = time.perf_counter()
                     responses.append(self._respond(pq))
@@ -251,7 +278,7 @@ class RobotNode:
                     continue
                 targets.append((f"robot/{pq.target}/pq", pq.target,
                                 dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref, insert=1,
-                                     top_k=self.top_k, words=pq.words, weights=pq.weights)))
+                                     top_k=self.top_k, norm=norm, words=pq.words, counts=counts[own])))
             t = time.perf_counter()
             got = self.ep.request_many(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res.bytes)
             res.times["t_rd"] = time.perf_counter() - t
@@ -266,7 +293,7 @@ class RobotNode:
             dests = [best[0]] if best else []
         elif self.scheme == "query_all_gv1":
             targets = [(f"robot/{r}/lq", r, dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref,
-                                                  insert=0, top_k=1, words=bow.words, weights=bow.weights))
+                                                  insert=0, top_k=1, norm=norm, words=bow.words, counts=counts))
                        for r in others]
             t = time.perf_counter()
             got = self.ep.request_many(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res.bytes)
@@ -640,7 +667,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import sys
 
-    from mrslam.errors import MrslamError
+    from mrslam.errors import FleetError, MrslamError
 
     _die_with_parent()
     ap = argparse.ArgumentParser(prog="mrslam.robot")
@@ -653,7 +680,10 @@ def main(argv: list[str] | None = None) -> int:
         import cv2
 
         cv2.setNumThreads(1)
-        spec = json.loads(Path(a.spec).read_text())
+        try:
+            spec = json.loads(Path(a.spec).read_text())
+        except (OSError, ValueError) as e:
+            raise FleetError(f"{a.spec}: cannot read the fleet spec ({e})") from None
         if a.server:
             return _serve_central(spec)
         proc = RobotProcess(spec, a.robot)

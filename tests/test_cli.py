@@ -5,18 +5,23 @@ from tests.conftest import run_cli
 
 
 def test_demo_maps_a_generated_city_with_four_robots(tmp_path):
-    """The README's first command: render, VO x4, distributed place recognition, verification, alignment."""
+    """The README's first command: render, 4 robot processes (VO, distributed place recognition,
+    verification over zenoh), alignment."""
     import json
 
     r = run_cli("demo", "--out", str(tmp_path / "demo"))
     assert r.returncode == 0, r.stderr
-    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
-    assert rep["accepted"] >= 10 and rep["robots_aligned"] == [0, 1, 2, 3]
-    assert rep["ate_aligned_m"] < 0.1 * rep["ate_odometry_only_m"] and rep["ate_aligned_m"] < 3.0
-    assert rep["bytes_per_query"]["dii"] < rep["bytes_per_query"]["query_all"]
-    merged = read_kitti(tmp_path / "demo" / "merged.kitti.txt")
+    run = tmp_path / "demo" / "run"
+    rep = json.loads((run / "report.json").read_text())
+    assert rep["closures"]["accepted"] >= 10 and rep["accuracy"]["robots_aligned"] == [0, 1, 2, 3]
+    acc = rep["accuracy"]
+    assert acc["ate_keyframes_aligned_m"] < 0.1 * acc["ate_keyframes_odometry_only_m"]
+    assert acc["ate_keyframes_aligned_m"] < 3.0
+    # measured at the wire in the same run: query_all sends the full query to all 3 others
+    assert rep["bytes_ratios"]["query_all_over_dii"] > 1.5
+    merged = read_kitti(run / "merged.kitti.txt")
     assert len(merged) > 500
-    assert "bytes per add-query" in r.stdout and "inter-robot closures" in r.stdout
+    assert "bytes per add-query (dii)" in r.stdout and "closures" in r.stdout
     again = run_cli("demo", "--out", str(tmp_path / "demo"))  # cached: the second run renders nothing
     assert again.returncode == 0 and "0 rendered, 570 cached" in again.stdout
 

@@ -54,10 +54,12 @@ class MsgType(IntEnum):
 
 # (name, dtype, ndim, fixed trailing shape)
 SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
+    # BoW entries as word id + occurrence count; the receiver's weight is count * idf(word) / norm (the fleet
+    # shares the vocabulary; norm = sum of count * idf over the whole vector): exact, 6 B per word
     MsgType.PARTIAL_QUERY: (
         ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("t", "<f8", 0, ()),
-        ("ref_score", "<f8", 0, ()), ("insert", "u1", 0, ()), ("top_k", "<u2", 0, ()),
-        ("words", "<u4", 1, ()), ("weights", "<f4", 1, ())),
+        ("ref_score", "<f8", 0, ()), ("insert", "u1", 0, ()), ("top_k", "<u2", 0, ()), ("norm", "<f8", 0, ()),
+        ("words", "<u4", 1, ()), ("counts", "<u2", 1, ())),
     MsgType.PARTIAL_RESPONSE: (
         ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()),
         ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("scores", "<f8", 1, ())),

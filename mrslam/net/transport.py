@@ -84,6 +84,9 @@ class Endpoint:
         self.session = open_session(listen_port, list(connect_ports))
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
+        import zenoh
+
+        self._no_consolidation = zenoh.ConsolidationMode.NONE
         self._seq = 0
         self._keep: list = []
 
@@ -160,7 +163,9 @@ class Endpoint:
             data = self._encode(mtype, receiver, **fields)
             if counter is not None:
                 counter.add(mtype, len(data))
-            pending.append(self.session.get(key(self.fleet, *topic.split("/")), payload=data, timeout=timeout_s))
+            # no consolidation: a queryable may answer with several messages on the same key
+            pending.append(self.session.get(key(self.fleet, *topic.split("/")), payload=data, timeout=timeout_s,
+                                            consolidation=self._no_consolidation))
         out = []
         for replies in pending:
             got = []

@@ -31,7 +31,7 @@ from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_a
 from mrslam.io.common import StereoCalib
 from mrslam.io.trajectory import Trajectory, format_kitti
 
-RENDER_VERSION = 3  # bump whenever the world, textures or renderer change what is drawn
+RENDER_VERSION = 4  # bump whenever the world, textures or renderer change what is drawn
 KITTI00_K = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])
 KITTI00 = StereoCalib(K=KITTI00_K, baseline=386.1448 / 718.856, width=1241, height=376)
 

@@ -85,9 +85,14 @@ class _Builder:
             shade = 0.55 + 0.45 * max(0.0, float(normal @ SUN)) + 0.1 * rng.uniform(-1, 1)
             P = np.array([[a[0], ground_y, a[1]], [b[0], ground_y, b[1]], [b[0], ground_y - height, b[1]],
                           [a[0], ground_y - height, a[1]]])
+            # every face its own texel scale (log-uniform 0.75..1.33) and a random mirror: a texture reused on
+            # two faces is then not the same planar pattern at the same scale, which stereo verification would
+            # accept as a (wrong) closure; the bank is finite, the city is not
+            tm = tex_m * float(np.exp(rng.uniform(np.log(0.75), np.log(1.0 / 0.75))))
             u0, v0 = rng.uniform(0, 1), rng.uniform(0, 0.2)
-            uv = np.array([[u0, 1 + v0], [u0 + L / tex_m, 1 + v0], [u0 + L / tex_m, 1 + v0 - height / tex_m],
-                           [u0, 1 + v0 - height / tex_m]])
+            du = L / tm if rng.random() < 0.5 else -L / tm
+            uv = np.array([[u0, 1 + v0], [u0 + du, 1 + v0], [u0 + du, 1 + v0 - height / tm],
+                           [u0, 1 + v0 - height / tm]])
             self.quad(P, uv, layers[k % len(layers)], shade)
 
     def build(self, nb: int, nc: int) -> World:
@@ -223,6 +228,12 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
             P = np.array([[X[a, b], Yv[a, b], Z[a, b]], [X[a + 1, b], Yv[a + 1, b], Z[a + 1, b]],
                           [X[a + 1, b + 1], Yv[a + 1, b + 1], Z[a + 1, b + 1]],
                           [X[a, b + 1], Yv[a, b + 1], Z[a, b + 1]]])
-            uv = P[:, [0, 2]] / GROUND_M
-            B.quad(P, uv, 0, 1.0)  # one asphalt layer: continuous across cells
+            # each cell a random window of one of the ground textures, rotated and mirrored at random: a
+            # ground tiled with one periodic texture would look the same every GROUND_M metres everywhere
+            q = (P[:, [0, 2]] - P[0, [0, 2]]) / GROUND_M
+            rot = int(rng.integers(4))
+            q = q @ np.linalg.matrix_power(np.array([[0.0, -1.0], [1.0, 0.0]]), rot).T
+            if rng.random() < 0.5:
+                q[:, 0] = -q[:, 0]
+            B.quad(P, q + rng.uniform(0, 1, 2), int(rng.integers(N_GROUND)), 1.0)
     return B.build(nb, nc)

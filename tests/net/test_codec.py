@@ -10,13 +10,13 @@ FLEET = fleet_id("test-fleet")
 
 def _pq(n=5):
     return encode(MsgType.PARTIAL_QUERY, FLEET, 2, 1, 7, query_robot=2, query_frame=40, t=4.0, ref_score=0.3,
-                  insert=1, top_k=1, words=np.arange(n) * 3, weights=np.full(n, 1.0 / n))
+                  insert=1, top_k=1, norm=2.5, words=np.arange(n) * 3, counts=np.ones(n))
 
 
 def test_roundtrip_and_exact_size():
     data = _pq(100)
-    scalars = (1 + 2) + (1 + 4) + (1 + 8) + (1 + 8) + (1 + 1) + (1 + 2)  # ndim byte + value per scalar field
-    assert len(data) == HEADER.size + scalars + 2 * (1 + 4 + 100 * 4)  # + ndim, shape, data per array
+    scalars = (1 + 2) + (1 + 4) + (1 + 8) + (1 + 8) + (1 + 1) + (1 + 2) + (1 + 8)  # ndim byte + value each
+    assert len(data) == HEADER.size + scalars + (1 + 4 + 100 * 4) + (1 + 4 + 100 * 2)  # + ndim, shape, data
     m = decode(data, FLEET)
     assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
     assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_frame") == 40
@@ -56,9 +56,9 @@ def test_wrong_fleet_oversized_and_nonfinite():
 
 def test_huge_declared_shape_is_rejected_before_allocation():
     data = bytearray(_pq(4))
-    # the words array's first shape entry sits after the 6 scalar fields; overwrite it with 2**31
+    # the words array's first shape entry sits after the 7 scalar fields; overwrite it with 2**31
     off = HEADER.size
-    for _name, dtype, ndim, _t in SCHEMAS[MsgType.PARTIAL_QUERY][:6]:
+    for _name, dtype, ndim, _t in SCHEMAS[MsgType.PARTIAL_QUERY][:7]:
         off += 1 + 4 * ndim + np.dtype(dtype).itemsize
     data[off + 1:off + 5] = (2**31).to_bytes(4, "little")
     with pytest.raises(WireError, match="truncated"):

@@ -16,7 +16,8 @@ SERVER = textwrap.dedent("""
     ep = Endpoint("t", 1, int(sys.argv[1]), [])
     def h(m):
         return MsgType.PARTIAL_RESPONSE, dict(query_robot=m.scalar("query_robot"), query_frame=m.scalar("query_frame"),
-                                              robots=[1], frames=[7], scores=[float(m["weights"].sum())])
+                                              robots=[1], frames=[7],
+                                              scores=[float(m["counts"].sum()) / m.scalar("norm")])
     ep.serve("robot/1/pq", h)
     print("ready", flush=True)
     sys.stdin.readline()
@@ -40,7 +41,7 @@ def test_query_reply_between_processes_counts_bytes():
         reps = []
         for _ in range(50):  # the link comes up within a moment
             reps = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_frame=3, t=0.3,
-                              ref_score=0.1, insert=1, top_k=1, words=np.arange(100), weights=np.full(100, 0.01))
+                              ref_score=0.1, insert=1, top_k=1, norm=100.0, words=np.arange(100), counts=np.ones(100))
             if reps:
                 break
         assert len(reps) == 1 and reps[0]["frames"].tolist() == [7]
@@ -55,7 +56,7 @@ def test_query_reply_between_processes_counts_bytes():
         answers = []
         for _ in range(10):
             answers += other.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.3, query_robot=5, query_frame=1,
-                                     t=0.0, ref_score=0.0, insert=0, top_k=1, words=[1], weights=[1.0])
+                                     t=0.0, ref_score=0.0, insert=0, top_k=1, norm=1.0, words=[1], counts=[1])
         assert answers == []
         other.close()
         ep.close()
@@ -88,3 +89,26 @@ def test_port_already_taken_is_a_clear_error():
             open_session(s.getsockname()[1])
     finally:
         s.close()
+
+
+def test_several_replies_to_one_query_all_arrive():
+    """A queryable answering with several messages on one key (the backend's sync) loses none of them."""
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint
+
+    p1, p2 = free_port(), free_port()
+    a, b = Endpoint("t2", 1, p1, []), Endpoint("t2", 0, p2, [p1])
+    try:
+        a.serve("robot/1/graph", lambda m: [(MsgType.CONTROL, dict(text="one")), (MsgType.CONTROL, dict(text="two"))])
+        got = []
+        for _ in range(50):
+            got = b.request_many([("robot/1/graph", 1, dict(text="graph"))], MsgType.CONTROL, 1.0)[0]
+            if got:
+                break
+            time.sleep(0.1)
+        assert sorted(m.text() for m in got) == ["one", "two"]
+    finally:
+        a.close()
+        b.close()
