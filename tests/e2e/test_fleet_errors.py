@@ -11,7 +11,7 @@ from mrslam.config import Config
 from mrslam.errors import DatasetError, FleetError
 from mrslam.fleet import RunOptions, run_fleet
 from tests.conftest import make_kitti, run_cli
-from tests.e2e.test_robots_over_zenoh import fleet_processes
+from tests.e2e.conftest import fleet_processes
 
 
 @pytest.fixture

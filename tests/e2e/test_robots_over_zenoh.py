@@ -7,46 +7,13 @@ processes; each runs VO on its frames and they find each other's places through 
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from mrslam.config import Config
 from mrslam.fleet import RunOptions, run_fleet
 from mrslam.io import KittiSequence, read_kitti
-from mrslam.sim.route import grid_route
-from mrslam.sim.simulate import simulate
-from mrslam.vo.features import detect_orb
-from place_recognition.vocabulary import VocabularyTree
-
-PARTS = [(0, 60), (3, 63), (300, 360)]
-
-
-def fleet_processes(spec_path: Path) -> list[int]:
-    """PIDs of live processes started with this run's fleet.json (orphans, if any)."""
-    pids = []
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                cmd = (p / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if str(spec_path).encode() in cmd:
-                pids.append(int(p.name))
-    return pids
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("world")
-    traj = grid_route(blocks=2, legs=8, seed=4)
-    frames = np.unique(np.concatenate([np.arange(a, b) for a, b in PARTS]))
-    simulate(traj, tmp / "data", "00", frames, seed=0, workers=2)
-    seq = KittiSequence.open(tmp / "data", "00")
-    voc = VocabularyTree.train([detect_orb(seq.read(int(i)).left, 1000)[1] for i in frames[::6]], k=8, L=4)
-    voc.save(tmp / "voc.npz")
-    return tmp
+from tests.e2e.conftest import PARTS, fleet_processes
 
 
 def test_three_robot_processes_find_verify_and_align(world, tmp_path):
@@ -82,3 +49,38 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
         assert (out / f).is_file(), f
     assert json.loads((out / "report.json").read_text())["scheme"] == "dii"
     assert len(read_kitti(out / "groundtruth.kitti.txt").poses) == len(frames)
+
+
+def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "mrslam", "run", "--kitti", str(world / "data"), "--sequence", "00",
+                          "--robot-frames", ",".join(f"{a}:{b}" for a, b in PARTS), "--vocabulary",
+                          str(world / "voc.npz"), "--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        while "robot processes up" not in line:
+            line = p.stdout.readline()
+            assert line or p.poll() is None, "the run ended before its robots were up"
+        time.sleep(4.0)  # mid-run: VO and add-queries under way
+        t = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        rest = p.communicate(timeout=60)[0]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, rest
+    assert time.monotonic() - t < 30
+    assert not fleet_processes(out / "fleet.json"), "robot processes left behind"
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["interrupted"] is True and 0 < rep["queries"]
+    # what was done is on disk and loads: every robot's map up to its last keyframe, the closures file
+    from mrslam.vo.keyframe import MapStore
+
+    assert sum(len(MapStore(out / "robots" / f"robot_{r}" / "map")) for r in range(3)) >= rep["queries"]
+    assert (out / "closures.csv").read_text().startswith("query_robot,")
