@@ -10,6 +10,7 @@
     RUN/merged.kitti.txt         all aligned robots, one pose per input frame, sorted by frame number
     RUN/merged.frames.txt        the frame number of each line of merged.kitti.txt
     RUN/groundtruth.kitti.txt    the ground truth of the same frames, line by line (where it exists)
+    RUN/queries.jsonl            every add-query: bytes by message type, verifications, timings
     RUN/closures.csv             every verification: robots, keyframes, frames, transform, inliers, verdict
     RUN/report.json              queries, bytes per query by message type, timings, memory, closures, ATE
     RUN/plots/trajectories.png   top view coloured by robot, closure lines
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -220,6 +222,8 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
         t = Trajectory(P, times[fr])
         write_kitti(out / f"robot_{robot_char(r)}.kitti.txt", t)
         write_tum(out / f"robot_{robot_char(r)}.tum.txt", t)
+        with atomic_open(out / f"robot_{robot_char(r)}.frames.txt") as fh:
+            fh.write("".join(f"{int(x)}\n" for x in fr))
         traj[r] = (fr, P)
         if aligned.get(r):
             merged_f.append(fr)
@@ -233,6 +237,13 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
             fh.write("".join(f"{int(x)}\n" for x in f[o]))
         if gt is not None:
             write_kitti(out / "groundtruth.kitti.txt", Trajectory(gt.poses[f[o]]))
+
+    # ------------------------------------------------------------------ every add-query, for mrslam eval
+    for s, run in runs.items():
+        d = out if s == opts.scheme else out / "compare" / s
+        d.mkdir(parents=True, exist_ok=True)
+        with atomic_open(d / "queries.jsonl") as fh:
+            fh.write("".join(json.dumps(a) + "\n" for a in run.add_results))
 
     # ------------------------------------------------------------------ closures
     rows, closures = closure_rows(primary.add_results, kf_frame, verdict, gt)

@@ -103,17 +103,34 @@ def full_query_fields(kf: Keyframe, dt: float, ref: float, fb: float) -> dict:
                 descriptors=kf.descriptors[order], points=kf.points_cam[order[:m]])
 
 
-def features_from_query(m: Message) -> FrameFeatures:
-    kp, octv, desc, pts3 = m["keypoints"], m["octaves"].astype(np.int8), m["descriptors"], m["points"]
+def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
+                         fb: float) -> FrameFeatures:
+    """The features a receiver rebuilds from a full query: NaN points past the ones with depth, each
+    depth's std from the disparity model (sigma_Z = Z^2 sigma_d / (f b))."""
+    octv = np.asarray(octv).astype(np.int8)
     n, k = len(kp), len(pts3)
     pts = np.full((n, 3), np.nan, np.float32)
     pts[:k] = pts3
     sig = np.full(n, np.nan, np.float32)
-    fb = m.scalar("fb")
     if k and fb > 0:
         sig[:k] = pts3[:, 2] ** 2 * DISPARITY_SIGMA_PX * SCALE_FACTOR ** octv[:k].astype(np.float32) / fb
     pts[:k][~(pts3[:, 2] > 0)] = np.nan  # (the codec admits no NaN; a sender never puts z <= 0 here)
-    return FrameFeatures(kp, octv, desc, pts, depth_sigma=sig)
+    return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig)
+
+
+def features_from_query(m: Message) -> FrameFeatures:
+    return features_from_arrays(m["keypoints"], m["octaves"], m["descriptors"], m["points"], m.scalar("fb"))
+
+
+def reorder_features(fields: dict, compact: bool = False) -> FrameFeatures:
+    """What the receiver of ``full_query_fields(...)`` sees (``compact``: only the features with depth,
+    landmarks rounded to float16)."""
+    pts = np.asarray(fields["points"], np.float32)
+    kp, octv, desc = fields["keypoints"], fields["octaves"], fields["descriptors"]
+    if compact:
+        m = len(pts)
+        kp, octv, desc, pts = kp[:m], octv[:m], desc[:m], pts.astype(np.float16).astype(np.float32)
+    return features_from_arrays(kp, octv, desc, pts, fields["fb"])
 
 
 def wire_bow(kf: Keyframe, bow: BowVector, idf: np.ndarray) -> tuple[np.ndarray, float]:

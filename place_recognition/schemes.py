@@ -17,6 +17,7 @@ Only inter-robot matches are sought (a robot's own frames are excluded).
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,10 +39,30 @@ from place_recognition.dii import (
 from place_recognition.errors import PlaceRecognitionError
 from place_recognition.index import Exclusion, InvertedIndex
 
-#: verify(query_robot, query_frame, candidate) -> accepted?  (geometric verification hook)
-Verifier = Callable[[int, int, Candidate], bool]
-#: bytes of a verification query and of its response (the verification stage's payload)
+#: verify(query_robot, query_frame, candidate) -> accepted?  (geometric verification hook); it may return an
+#: object with ``accepted`` and ``reason`` instead (the reason's length is part of the response's size)
+Verifier = Callable[[int, int, Candidate], object]
+#: bytes of a verification response in the default size model
 VERIFICATION_RESPONSE_BYTES = 64
+
+
+class MessageSizes:
+    """Bytes of each message of the schemes (the default model: the payload of the dii module's own
+    encoding). A transport supplies its exact sizes by overriding these."""
+
+    def partial_query(self, pq: PartialQuery) -> int:
+        return pq.nbytes
+
+    def partial_response(self, resp: PartialResponse) -> int:
+        return resp.nbytes
+
+    def verification_response(self, reason: str) -> int:
+        return VERIFICATION_RESPONSE_BYTES
+
+    def centralized_sends_bow(self) -> bool:
+        """Whether the centralized scheme sends the BoW vector besides the full query (it does not when the
+        server derives it from the descriptors)."""
+        return True
 
 
 @dataclass
@@ -64,12 +85,15 @@ class InProcessFleet:
 
     def __init__(self, n: int, scheme: str = "dii", top_k: int = 1, owner: Owner = owner_mod,
                  verifier: Verifier | None = None, alpha: float = 0.3, min_score: float = 0.0,
-                 island_gap_s: float = 1.0, max_candidates: int = 1, rank: str = "max"):
+                 island_gap_s: float = 1.0, max_candidates: int = 1, rank: str = "max",
+                 sizes: MessageSizes | None = None):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
             raise PlaceRecognitionError("a fleet needs at least one robot")
         self.n, self.scheme, self.top_k, self.owner = n, scheme, top_k, owner
+        self.sizes = sizes or MessageSizes()
+        self.timers: dict[str, float] = defaultdict(float)  # seconds summed over queries: t_ld_ms, t_rcs_ms
         self.verifier = verifier or (lambda r, f, c: True)
         self.sel = {"alpha": alpha, "min_score": min_score, "island_gap_s": island_gap_s,
                     "max_candidates": max_candidates, "rank": rank}
@@ -82,14 +106,21 @@ class InProcessFleet:
     def _verify(self, res: QueryResult, at: InvertedIndex, bow: BowVector, ref: float, vq_bytes: int,
                 robot_at: int | None) -> None:
         excl = Exclusion(robot=res.robot, same_robot=True)
+        t = time.perf_counter()
         cands = select_candidates(at, bow, ref, excl, **self.sel)
+        self.timers["t_rcs_ms"] += time.perf_counter() - t
         if robot_at is not None:
             res.contacted.append(robot_at)
         res.bytes["verification_query"] += vq_bytes
-        res.bytes["verification_response"] += VERIFICATION_RESPONSE_BYTES
         res.candidates.extend(cands)
+        if not cands:
+            res.bytes["verification_response"] += self.sizes.verification_response("no candidate")
         for c in cands:
-            if self.verifier(res.robot, res.frame, c):
+            out = self.verifier(res.robot, res.frame, c)
+            accepted = out if isinstance(out, bool) else bool(out.accepted)
+            reason = "accepted" if isinstance(out, bool) else (out.reason or "accepted")
+            res.bytes["verification_response"] += self.sizes.verification_response(reason)
+            if accepted:
                 res.matches.append((c.robot, c.frame))
 
     def add_keyframe(self, robot: int, frame: int, t: float, bow: BowVector, vq_bytes: int) -> QueryResult:
@@ -103,23 +134,26 @@ class InProcessFleet:
         if self.scheme == "dii":
             responses: list[PartialResponse] = []
             for pq in split_query(bow, robot, frame, t, self.n, self.owner, ref):
+                t = time.perf_counter()
                 resp = self.shards[pq.target].respond(pq, self.top_k, excl)
+                self.timers["t_ld_ms"] += time.perf_counter() - t
                 if pq.target != robot:
-                    res.bytes["partial_query"] += pq.nbytes
-                    res.bytes["partial_response"] += resp.nbytes
+                    res.bytes["partial_query"] += self.sizes.partial_query(pq)
+                    res.bytes["partial_response"] += self.sizes.partial_response(resp)
                 responses.append(resp)
             best = aggregate(responses)
             if best:
                 b = best[0][0]
                 self._verify(res, self.local[b], bow, ref, vq_bytes, b)
         elif self.scheme == "centralized":
-            pq = PartialQuery(robot, frame, t, 0, bow.words, bow.weights, True, ref)
-            res.bytes["partial_query"] += pq.nbytes
+            if self.sizes.centralized_sends_bow():
+                res.bytes["partial_query"] += self.sizes.partial_query(
+                    PartialQuery(robot, frame, t, 0, bow.words, bow.weights, True, ref))
             self._verify(res, self.server, bow, ref, vq_bytes, None)
             self.server.add(robot, frame, t, bow.words, bow.weights)
         elif self.scheme == "query_all":
-            for other in range(self.n):
-                if other != robot and len(self.local[other]):
+            for other in range(self.n):  # every other robot gets the full query, whatever it holds
+                if other != robot:
                     self._verify(res, self.local[other], bow, ref, vq_bytes, other)
         else:  # query_all_gv1
             responses = []
@@ -130,8 +164,8 @@ class InProcessFleet:
                 top = self.local[other].query(pq.words, pq.weights, 1, excl)
                 resp = PartialResponse(other, robot, frame, np.array([x[0] for x in top], np.int64),
                                        np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top]))
-                res.bytes["partial_query"] += pq.nbytes
-                res.bytes["partial_response"] += resp.nbytes
+                res.bytes["partial_query"] += self.sizes.partial_query(pq)
+                res.bytes["partial_response"] += self.sizes.partial_response(resp)
                 responses.append(resp)
             best = aggregate(responses)
             if best:

@@ -22,6 +22,20 @@ def test_demo_maps_a_generated_city_with_four_robots(tmp_path):
     merged = read_kitti(run / "merged.kitti.txt")
     assert len(merged) > 500
     assert "bytes per add-query (dii)" in r.stdout and "closures" in r.stdout
+    # mrslam eval on the demo's run: our ATE agrees with evo's on the same files
+    e = run_cli("eval", str(run), "--json")
+    assert e.returncode == 0, e.stderr
+    ev = json.loads(e.stdout)
+    assert ev["relative_recall"] >= 0.8 and ev["queries"] == rep["queries"]
+    from evo.core import metrics
+    from evo.tools import file_interface
+
+    ref_t = file_interface.read_kitti_poses_file(str(run / "groundtruth.kitti.txt"))
+    est_t = file_interface.read_kitti_poses_file(str(run / "merged.kitti.txt"))
+    est_t.align(ref_t, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref_t, est_t))
+    assert abs(ape.get_statistic(metrics.StatisticsType.rmse) - ev["trajectories"]["merged"]["ate_se3_m"]) < 1e-6
     again = run_cli("demo", "--out", str(tmp_path / "demo"))  # cached: the second run renders nothing
     assert again.returncode == 0 and "0 rendered, 570 cached" in again.stdout
 

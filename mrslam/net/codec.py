@@ -143,6 +143,21 @@ def encode(mtype: MsgType, fleet: int, sender: int, receiver: int, seq: int, **v
                        len(payload)) + payload
 
 
+def message_size(mtype: MsgType, **shapes: tuple[int, ...]) -> int:
+    """Exact encoded size of a message whose array fields have these shapes (scalars need none)."""
+    n = HEADER.size
+    for name, dtype, ndim, trail in SCHEMAS[MsgType(mtype)]:
+        shape = tuple(shapes.get(name, ())) if ndim else ()
+        if len(shape) != ndim or tuple(shape[1:]) != trail:
+            raise ValueError(f"{MsgType(mtype).name}.{name}: shape {shape} does not fit ndim {ndim}, "
+                             f"trailing {trail}")
+        count = 1
+        for d in shape:
+            count *= int(d)
+        n += 1 + 4 * ndim + count * np.dtype(dtype).itemsize
+    return n
+
+
 def peek_header(data: bytes) -> tuple[int, int, int, int, int, int, int]:
     if len(data) < HEADER.size:
         raise WireError("truncated", f"{len(data)} bytes, header needs {HEADER.size}")

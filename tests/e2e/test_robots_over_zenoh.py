@@ -43,6 +43,29 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert len(frames) >= 100  # robots 0 and 1 are both in the merged trajectory (60 frames each)
     err = [np.linalg.norm((world0 @ gt[f])[:3, 3] - P[:3, 3]) for f, P in zip(frames, est, strict=True)]
     assert max(err) < 0.5, max(err)
+    # the in-process replay (the protocol's instrument) counts exactly the bytes the wire carried
+    from mrslam.replay import replay
+    from mrslam.vo.keyframe import MapStore
+
+    seq = KittiSequence.open(world / "data", "00")
+    maps = {r: list(MapStore(out / "robots" / f"robot_{r}" / "map")) for r in range(3)}
+    t0 = {r: float(seq.times_all[a]) for r, (a, _b) in enumerate(PARTS)}
+    _fleet, records, _t = replay(maps, t0, "dii", Config(), seq.calib.K, seq.calib.fx * seq.calib.baseline)
+    net = [json.loads(x) for x in (out / "queries.jsonl").read_text().splitlines()]
+    assert [(a["robot"], a["kf"]) for a in records] == [(a["robot"], a["kf"]) for a in net]
+    for t in ("partial_query", "partial_response", "verification_query"):
+        assert sum(a["bytes"].get(t, 0) for a in records) == sum(a["bytes"].get(t, 0) for a in net), t
+    vr = [sum(a["bytes"].get("verification_response", 0) for a in x) for x in (records, net)]
+    assert abs(vr[0] - vr[1]) <= 0.02 * vr[1]  # (a response's size includes its reason's text)
+    same = {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in records for v in a["verifications"]}
+    assert same == {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in net for v in a["verifications"]}
+    # mrslam eval: the centralized reference replayed from the persisted keyframes; ATE cross-checked with evo
+    from mrslam.evaluation import evaluate_run
+
+    ev = evaluate_run(out)
+    assert ev["reference_matches"] > 0 and ev["relative_recall"] >= 0.5 and ev["queries"] == rep["queries"]
+    assert ev["accepted_closures_per_pair"].get("0-1", 0) >= 1
+    assert ev["trajectories"]["merged"]["ate_se3_m"] < 0.5
     # the run directory is complete and consistent
     for f in ("config.toml", "report.json", "robot_a.kitti.txt", "robot_b.tum.txt", "plots/trajectories.png",
               "plots/bytes_per_query.png", "map.ply", "groundtruth.kitti.txt"):

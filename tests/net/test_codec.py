@@ -95,3 +95,16 @@ def test_fuzz_mutated_valid_messages(pos, byte, cut):
         assert m.type in SCHEMAS
     except WireError:
         pass
+
+
+def test_message_size_is_the_encoded_length():
+    from mrslam.net.codec import message_size
+
+    assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))
+    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_frame=9, t=1.0, ref_score=0.5,
+               fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
+               points=np.ones((7, 3)))
+    assert message_size(MsgType.VERIFICATION_QUERY, keypoints=(10, 2), octaves=(10,), descriptors=(10, 32),
+                        points=(7, 3)) == len(v)
+    with pytest.raises(ValueError):
+        message_size(MsgType.PARTIAL_QUERY, words=(3, 1), counts=(3,))

@@ -1,0 +1,347 @@
+"""``mrslam bench protocol``: the paper's evaluation protocol, resumable, with its figures.
+
+The sequence is cut into P parts; stereo VO runs once per part (cached under OUT/parts/). For every robot
+count n and trial K, n parts are drawn so that two share a ground-truth revisit (deterministic in seed, n,
+K), and the same keyframes are add-queried under every scheme with :func:`mrslam.replay.replay` (the
+runtime's query logic and the wire's exact message sizes). A finished (n, K) is a JSON file under
+OUT/trials/ and is skipped on a rerun.
+
+``query_all`` sends the full query to all n-1 robots whatever they answer, so its bytes do not depend on
+verification; it is replayed without verifying (its recall is not the subject of the paper's Fig. 7).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mrslam.config import Config
+from mrslam.errors import FleetError
+from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+
+SCHEMES = ("dii", "centralized", "query_all", "query_all_gv1")
+#: beyond the paper: top-k partial responses and a compact full query (features with depth, float16 points)
+VARIANTS = {"dii_k2": {"top_k": 2}, "dii_k4": {"top_k": 4}, "dii_compact": {"compact": True},
+            "centralized_compact": {"compact": True, "scheme": "centralized"}}
+#: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
+PAPER = {
+    "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",
+    "dii_memory": "7-10 MB per robot on KITTI 00, not growing with n",
+    "bytes": "DII close to centralized and about one order of magnitude below query_all at n = 20 (Fig. 1)",
+    "payloads": "Table II: full query = 2000 features x (32 B descriptor + 3D point + keypoint); partial "
+                "queries = the BoW words and weights split over n robots; minimal partial responses = top-1",
+}
+
+
+def _vo_part(args) -> dict:
+    root, sequence, p, start, stop, cfg_toml, voc_path, out = args
+    import cv2
+
+    from mrslam.config import load_config
+    from mrslam.io import KittiSequence
+    from mrslam.pipeline import bow_hook
+    from mrslam.vo.keyframe import MapStore
+    from mrslam.vo.tracker import StereoVO
+    from place_recognition.vocabulary import VocabularyTree
+
+    cv2.setNumThreads(1)
+    cfg = load_config(cfg_toml, [])
+    seq = KittiSequence.open(root, sequence)
+    d = Path(out)
+    store = MapStore(d / "map")
+    vo = StereoVO(seq.calib, cfg.vo, robot=p, on_keyframe=bow_hook(VocabularyTree.load(voc_path)))
+    t = time.perf_counter()
+    n = len(store)
+    for f in range(start, stop):
+        vo.process(seq.read(f))
+        for kf in vo.keyframes[n:]:
+            store.append(kf)
+        n = len(vo.keyframes)
+    info = {"done": True, "frames": stop - start, "keyframes": len(store), "vo_s": time.perf_counter() - t,
+            "segments": vo.stats.segments}
+    write_json_atomic(d / "vo.json", info)
+    return info
+
+
+def _trial(args) -> dict:
+    (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
+    import cv2
+
+    from mrslam.config import load_config
+    from mrslam.evaluation import matches_of, relative_recall
+    from mrslam.io import KittiSequence
+    from mrslam.outputs import GT_OK_DEG, GT_OK_M, bytes_summary, gt_error
+    from mrslam.replay import replay
+    from mrslam.vo.keyframe import MapStore
+
+    cv2.setNumThreads(1)
+    cfg = load_config(cfg_toml, [])
+    seq = KittiSequence.open(root, sequence)
+    c = seq.calib
+    maps = {i: list(MapStore(Path(parts_dir) / f"part_{p:02d}" / "map")) for i, p in enumerate(chosen)}
+    t0 = {i: float(seq.times_all[bounds[p][0]]) for i, p in enumerate(chosen)}
+    kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
+    kf_frame = {(r, k.index): int(k.frame) for r, ks in maps.items() for k in ks}
+    res: dict = {"n": n, "trial": trial, "parts": list(chosen), "keyframes": len(kf_time), "schemes": {}}
+    runs = [(s, {"scheme": s}) for s in schemes] + [(v, {"scheme": "dii", **VARIANTS[v]}) for v in variants]
+    matches = {}
+    for name, o in runs:
+        t = time.perf_counter()
+        fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
+                                     verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
+                                     compact=o.get("compact", False))
+        good = []
+        for a in recs:
+            vs = [v for v in a["verifications"] if v["accepted"] and seq.gt is not None and all(
+                x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), seq.gt, kf_frame[(v["cand_robot"],
+                                                                                         v["cand_frame"])],
+                                               kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
+            good.append({**a, "verifications": vs})
+        matches[name] = (matches_of(recs, kf_time), matches_of(good, kf_time))
+        mem = fleet.memory_per_robot()
+        res["schemes"][name] = {**bytes_summary(recs), "matches": len(matches[name][0]),
+                                "matches_correct": len(matches[name][1]), "memory_per_robot_bytes": mem,
+                                "memory_mean_bytes": float(np.mean(mem)), "t_rgv_mean_ms":
+                                1e3 * float(np.mean(timing["t_rgv"])) if timing["t_rgv"] else None,
+                                "verifications": timing["verifications"], "replay_s": time.perf_counter() - t,
+                                **timing_of(fleet)}
+    if "centralized" in matches:
+        ref_all, ref_ok = matches["centralized"]
+        w = cfg.revisits.match_window_s
+        for name, (m_all, _m_ok) in matches.items():
+            res["schemes"][name]["relative_recall"] = relative_recall(m_all, ref_all, w)
+            res["schemes"][name]["relative_recall_correct"] = relative_recall(m_all, ref_ok, w)
+    write_json_atomic(out_file, res)
+    return res
+
+
+def timing_of(fleet) -> dict:
+    return {k: 1e3 * v / max(1, len(fleet.results)) for k, v in getattr(fleet, "timers", {}).items()}
+
+
+def parse_counts(s: str) -> list[int]:
+    """'2..20' -> 2..20, '2,5,10' -> those."""
+    out: list[int] = []
+    for part in s.split(","):
+        if ".." in part:
+            a, b = part.split("..")
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: int = 20,
+                 robots: list[int] | None = None, trials: int = 10, seed: int = 0,
+                 schemes: tuple[str, ...] = SCHEMES, variants: tuple[str, ...] = (), workers: int = 2,
+                 vocabulary: str = "", log=print) -> dict:
+    import multiprocessing as mp
+
+    from mrslam.fleet import default_vocabulary
+    from mrslam.io import KittiSequence
+    from mrslam.progress import ProgressBar
+    from mrslam.splits import find_revisits, part_links, sample_trial, split_sequence
+
+    seq = KittiSequence.open(root, sequence)
+    if seq.gt is None:
+        raise FleetError(f"{root}: sequence {sequence} has no ground truth (poses/{sequence}.txt); the protocol "
+                         "draws parts that share a ground-truth revisit")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    robots = robots or list(range(2, parts + 1))
+    if max(robots) > parts:
+        raise FleetError(f"--robots up to {max(robots)} exceeds --parts {parts}")
+    cfg_toml = out / "config.toml"
+    cfg.save(cfg_toml)
+    voc = Path(vocabulary) if vocabulary else default_vocabulary(seq, cfg, out / "x", log)
+    ids = seq.frame_ids
+    ps = split_sequence(len(ids), parts, cfg.run.overlap_frames)
+    bounds = [(int(ids[p.start]), int(ids[p.stop - 1]) + 1) for p in ps]
+    rv = cfg.revisits
+    links = part_links(find_revisits(seq.gt.poses[ids], rv.max_dist_m, rv.max_angle_deg, rv.min_gap_frames), ps)
+    t_start = time.perf_counter()
+    ctx = mp.get_context("spawn")
+    # ------------------------------------------------------------------ VO once per part
+    parts_dir = out / "parts"
+    todo = [p for p in range(parts) if not (parts_dir / f"part_{p:02d}" / "vo.json").is_file()]
+    if todo:
+        import shutil
+
+        for p in todo:  # an unfinished part restarts from scratch
+            shutil.rmtree(parts_dir / f"part_{p:02d}", ignore_errors=True)
+        bar = ProgressBar("VO per part", len(todo))
+        jobs = [(str(root), sequence, p, *bounds[p], str(cfg_toml), str(voc), str(parts_dir / f"part_{p:02d}"))
+                for p in todo]
+        with ctx.Pool(workers) as pool:
+            for k, _info in enumerate(pool.imap_unordered(_vo_part, jobs), 1):
+                bar.update(k, len(todo))
+        bar.close()
+        log(f"[{time.perf_counter() - t_start:6.0f} s] VO of {len(todo)} parts done")
+    # ------------------------------------------------------------------ trials
+    tdir = out / "trials"
+    tdir.mkdir(exist_ok=True)
+    jobs, done = [], []
+    for n in robots:
+        for k in range(trials):
+            f = tdir / f"n{n:02d}_t{k:02d}.json"
+            if f.is_file():
+                done.append(json.loads(f.read_text()))
+                continue
+            chosen = sample_trial(links, n, k, seed)
+            jobs.append((str(root), sequence, str(cfg_toml), str(parts_dir), chosen, bounds, n, k, tuple(schemes),
+                         tuple(variants), str(f)))
+    if done:
+        log(f"{len(done)} finished trials found, {len(jobs)} to run")
+    if jobs:
+        bar = ProgressBar("trials", len(jobs))
+        jobs.sort(key=lambda j: -j[6])  # the big ones first: better packing on the workers
+        with ctx.Pool(workers) as pool:
+            for k, res in enumerate(pool.imap_unordered(_trial, jobs), 1):
+                done.append(res)
+                bar.update(k, len(jobs))
+                if not bar.p:
+                    log(f"[{time.perf_counter() - t_start:6.0f} s] n = {res['n']:2d} trial {res['trial']}: "
+                        + ", ".join(
+                        f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
+                            f" r={v['relative_recall']:.2f}" if "relative_recall" in v else "")
+                        for s, v in res["schemes"].items()))
+        bar.close()
+    summary = summarise(done, robots)
+    summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed,
+                   wall_s=time.perf_counter() - t_start, paper=PAPER)
+    write_json_atomic(out / "protocol.json", summary)
+    figures(out, summary)
+    report_md(out, summary)
+    return summary
+
+
+def summarise(results: list[dict], robots: list[int]) -> dict:
+    by: dict = {}
+    for r in results:
+        for s, v in r["schemes"].items():
+            by.setdefault(s, {}).setdefault(r["n"], []).append(v)
+    out: dict = {"robots": sorted({r["n"] for r in results}), "schemes": {}}
+    for s, per_n in by.items():
+        rows = {}
+        for n, vs in sorted(per_n.items()):
+            rec = [v["relative_recall"] for v in vs if "relative_recall" in v and np.isfinite(v["relative_recall"])]
+            rok = [v["relative_recall_correct"] for v in vs if np.isfinite(v.get("relative_recall_correct", np.nan))]
+            rows[str(n)] = {
+                "trials": len(vs),
+                "bytes_per_query": float(np.mean([v["bytes_per_query"]["total"] for v in vs])),
+                "bytes_by_type": {t: float(np.mean([v["bytes_per_query"][t] for v in vs]))
+                                  for t in vs[0]["bytes_per_query"] if t != "total"},
+                "relative_recall_mean": float(np.mean(rec)) if rec else None,
+                "relative_recall_min": float(np.min(rec)) if rec else None,
+                "relative_recall_max": float(np.max(rec)) if rec else None,
+                "relative_recall_correct_mean": float(np.mean(rok)) if rok else None,
+                "relative_recall_correct_min": float(np.min(rok)) if rok else None,
+                "memory_per_robot_mb": float(np.mean([v["memory_mean_bytes"] for v in vs])) / 1e6,
+                "t_rgv_ms": float(np.mean([v["t_rgv_mean_ms"] for v in vs if v["t_rgv_mean_ms"]]))
+                if any(v["t_rgv_mean_ms"] for v in vs) else None,
+                **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms")},
+            }
+        out["schemes"][s] = rows
+    if "dii" in out["schemes"] and "query_all" in out["schemes"]:
+        out["query_all_over_dii"] = {n: out["schemes"]["query_all"][n]["bytes_per_query"] /
+                                     out["schemes"]["dii"][n]["bytes_per_query"] for n in out["schemes"]["dii"]}
+    return out
+
+
+def _png(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def figures(out: Path, s: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sch = s["schemes"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in [x for x in SCHEMES if x in sch] + [x for x in sch if x not in SCHEMES]:
+        ns = [int(n) for n in sch[name]]
+        ax.plot(ns, [sch[name][str(n)]["bytes_per_query"] for n in ns], "o-" if name in SCHEMES else "x--",
+                label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("robots n")
+    ax.set_ylabel("bytes per add-query")
+    ax.set_title(f"Fig. 1: data per query, KITTI {s['sequence']} (synthetic)")
+    ax.legend(fontsize=7)
+    _png(fig, out / "fig1_bytes_per_query.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in sch:
+        if name == "centralized" or name == "query_all":
+            continue
+        ns = [int(n) for n in sch[name] if sch[name][n]["relative_recall_mean"] is not None]
+        if not ns:
+            continue
+        m = [sch[name][str(n)]["relative_recall_mean"] for n in ns]
+        lo = [sch[name][str(n)]["relative_recall_min"] for n in ns]
+        hi = [sch[name][str(n)]["relative_recall_max"] for n in ns]
+        ax.errorbar(ns, m, yerr=[np.subtract(m, lo), np.subtract(hi, m)], capsize=3, marker="o", label=name)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("robots n")
+    ax.set_ylabel("relative recall vs centralized")
+    ax.set_title("Fig. 7: relative recall (mean, min, max over trials)")
+    ax.legend(fontsize=7)
+    _png(fig, out / "fig7_relative_recall.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if "dii" in sch:
+        ns = [int(n) for n in sch["dii"]]
+        for k, lab in (("t_ld_ms", "t_ld: DII lookup, summed over shards"), ("t_rcs_ms", "t_rcs: candidate selection"),
+                       ("t_rgv_ms", "t_rgv: geometric verification")):
+            ax.plot(ns, [sch["dii"][str(n)][k] or 0 for n in ns], "o-", label=lab)
+    ax.set_xlabel("robots n")
+    ax.set_ylabel("ms per add-query (dii)")
+    ax.set_title("Fig. 8: subroutine times")
+    ax.legend(fontsize=7)
+    _png(fig, out / "fig8_subroutine_times.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in ("dii", "query_all"):
+        if name in sch:
+            ns = [int(n) for n in sch[name]]
+            ax.plot(ns, [sch[name][str(n)]["memory_per_robot_mb"] for n in ns], "o-", label=name)
+    ax.set_xlabel("robots n")
+    ax.set_ylabel("index memory per robot (MB)")
+    ax.set_title("DII memory per robot")
+    ax.legend(fontsize=7)
+    _png(fig, out / "fig_memory_per_robot.png")
+    plt.close(fig)
+
+
+def report_md(out: Path, s: dict) -> None:
+    sch = s["schemes"]
+    lines = [f"# Protocol on synthetic KITTI {s['sequence']}: {s['parts']} parts, {s['trials']} trials, "
+             f"n in {s['robots']}", "",
+             f"Wall time {s['wall_s'] / 60:.1f} min. Bytes are the wire's exact message sizes; relative recall is "
+             "against centralized (all its verified matches; in brackets only the ones right by ground truth).", "",
+             "| n | " + " | ".join(f"{x} kB/query" for x in sch) + " | dii recall mean (min) | dii memory MB/robot |",
+             "|---|" + "---|" * len(sch) + "---|---|"]
+    for n in [str(x) for x in s["robots"]]:
+        d = sch.get("dii", {}).get(n, {})
+        rec = (f"{d['relative_recall_mean']:.3f} ({d['relative_recall_min']:.3f}) "
+               f"[{d['relative_recall_correct_mean']:.3f}]"
+               if d.get("relative_recall_mean") is not None else "-")
+        lines.append(f"| {n} | " + " | ".join(f"{sch[x][n]['bytes_per_query'] / 1e3:.1f}" if n in sch[x] else "-"
+                                             for x in sch) + f" | {rec} | {d.get('memory_per_robot_mb', 0):.1f} |")
+    lines += ["", "## The paper's published figures beside ours", ""]
+    for k, v in PAPER.items():
+        lines.append(f"- {k}: {v}")
+    if "query_all_over_dii" in s:
+        lines.append("- measured query_all / dii bytes: " + ", ".join(
+            f"n={n}: {v:.1f}x" for n, v in s["query_all_over_dii"].items()))
+    lines += ["", "Figures: fig1_bytes_per_query.png, fig7_relative_recall.png, fig8_subroutine_times.png, "
+              "fig_memory_per_robot.png"]
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
