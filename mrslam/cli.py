@@ -346,6 +346,17 @@ def cmd_run(args: argparse.Namespace) -> int:
                       robot_frames=[_frame_range(x) for x in (args.robot_frames or "").split(",") if x])
     if opts.robot_frames:
         opts.robots = len(opts.robot_frames)
+    opts.resume = args.resume
+    for k in args.kill:
+        r, _, f = k.partition("@")
+        try:
+            opts.kill.append((int(r), float(f)))
+        except ValueError:
+            raise DatasetError(f"--kill {k!r}: expected ROBOT@FRACTION, e.g. 3@0.5") from None
+    if args.drop_rate is not None:
+        cfg.net.drop_rate = args.drop_rate
+    if args.delay is not None:
+        cfg.net.delay_ms = args.delay
     report = run_fleet(opts, cfg)
     _print_run(report, Path(args.out))
     return 130 if report.get("interrupted") else 0
@@ -572,6 +583,11 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--realtime", action="store_true", help="robots add-query freely (not in dataset-time order)")
     rn.add_argument("--ports", metavar="P0,P1,...", help="robot ports (default: free ports)")
     rn.add_argument("--startup-timeout", type=float, default=30.0, help="seconds for every robot to come up")
+    rn.add_argument("--resume", action="store_true", help="continue in an existing RUNDIR (complete maps load)")
+    rn.add_argument("--kill", action="append", default=[], metavar="ROBOT@FRACTION",
+                    help="fault injection: SIGKILL a robot when the fleet has processed this fraction of its frames")
+    rn.add_argument("--drop-rate", type=float, help="fault injection: probability that a data message is lost")
+    rn.add_argument("--delay", type=float, metavar="MS", help="fault injection: delay of every data message")
     rn.add_argument("--out", required=True, metavar="RUNDIR")
     rn.set_defaults(func=cmd_run)
 

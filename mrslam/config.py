@@ -69,6 +69,9 @@ class BackendConfig:
 class NetConfig:
     fleet: str = "mrslam"
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
+    retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
+    drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
+    delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay
     max_message_bytes: int = field(default=16 * 1024 * 1024, metadata=_range(1024, 1 << 31))
 
 

@@ -57,8 +57,10 @@ class RunOptions:
     whole_sequence: bool = False  # one part per robot, the sequence cut into ``robots`` parts
     frames: tuple[int, int] | None = None  # restrict the sequence to frames [a, b) before splitting
     robot_frames: list[tuple[int, int]] = field(default_factory=list)  # explicit [start, stop) per robot
-    robot_cmd: list | None = None  # test hook: replace robot r's command line, {r: [...]}
+    robot_cmd: dict | None = None  # test hook: replace robot r's command line, {r: [...]}
     quiet: bool = False
+    kill: list[tuple[int, float]] = field(default_factory=list)  # fault injection: SIGKILL robot r at fraction f
+    resume: bool = False  # continue in an existing RUNDIR: robots with a complete map load it
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -135,6 +137,9 @@ class Fleet:
         self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [])
         self.ep.subscribe("robot/*/status", self._on_status)
         self.ep.subscribe("robot/*/alignment", self._on_alignment)
+        self.t_launch = time.perf_counter()
+        self.gone_at: dict[str, float] = {}
+        self.ep.watch_alive(self._on_alive)
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "PYTHONUNBUFFERED": "1"}
@@ -157,6 +162,10 @@ class Fleet:
             self.events.put((int(m.sender), json.loads(m.text())))
         except ValueError:
             pass
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        if not alive:
+            self.gone_at.setdefault(name, time.perf_counter() - self.t_launch)
 
     def _on_alignment(self, m: Message) -> None:
         self.alignment = m
@@ -254,6 +263,8 @@ class SchemeRun:
     interrupted: bool = False
     timeouts: int = 0
     dead: list[int] = field(default_factory=list)
+    killed: list[dict] = field(default_factory=list)
+    gone_at: dict[str, float] = field(default_factory=dict)
 
 
 def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRun:
@@ -271,6 +282,8 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
     interrupted = False
     for r in fleet.procs:
         fleet.control(r, 2.0, cmd="start")
+    kills = sorted(opts.kill, key=lambda k: k[1])
+    killed: list[dict] = []
 
     def handle(r: int, ev: dict) -> None:
         nonlocal in_flight
@@ -314,6 +327,14 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
                     log(f"warning: {warnings[-1]}")
                     if in_flight and in_flight[0] == r:
                         in_flight = None
+            frac = sum(s.frames_done for s in st.values()) / max(1, total_frames)
+            while kills and frac >= kills[0][1]:
+                kr, kf_ = kills.pop(0)
+                if 0 <= kr < n and fleet.alive(kr):
+                    fleet.procs[kr].send_signal(signal.SIGKILL)
+                    killed.append({"robot": kr, "at_fraction": kf_, "at_s": time.perf_counter() - t0,
+                                   "frames_done": st[kr].frames_done, "keyframes": st[kr].keyframes})
+                    log(f"fault injection: robot {kr} killed (SIGKILL) at {100 * frac:.0f}% of the run")
             if SERVER_ID in fleet.procs and not fleet.alive(SERVER_ID):
                 raise FleetError(f"the centralized server exited: {fleet.last_log_line(SERVER_ID)}")
             now = time.perf_counter()
@@ -374,8 +395,10 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
             rep = fleet.control(r, 2.0, cmd="stats")
             if rep:
                 stats[str(r if r != SERVER_ID else "server")] = rep
-    return SchemeRun(fleet.spec["scheme"], results, stats, fleet.alignment, summary, st, warnings, wall,
-                     interrupted, timeouts, [r for r in range(n) if st[r].dead])
+    run = SchemeRun(fleet.spec["scheme"], results, stats, fleet.alignment, summary, st, warnings, wall,
+                    interrupted, timeouts, [r for r in range(n) if st[r].dead])
+    run.killed, run.gone_at = killed, dict(fleet.gone_at)
+    return run
 
 
 def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str) -> dict:
@@ -395,7 +418,7 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
     return {"fleet": f"run-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports, "runner_port": runner,
             "server_port": server, "scheme": scheme, "root": str(opts.root), "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
-            "map_root": str(map_root), "realtime": bool(opts.realtime), "backend_robot": 0}
+            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed)}
 
 
 def run_fleet(opts: RunOptions, cfg: Config, log=print) -> dict:
@@ -405,6 +428,9 @@ def run_fleet(opts: RunOptions, cfg: Config, log=print) -> dict:
 
     seq = KittiSequence.open(opts.root, opts.sequence)
     out = Path(opts.out)
+    if (out / "robots").is_dir() and any((out / "robots").iterdir()) and not opts.resume:
+        raise FleetError(f"{out} already holds a run; pass --resume to continue it (robots with a complete map "
+                         "load it, the others redo their VO) or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     cfg.place_recognition.scheme = opts.scheme
     cfg_path = out / "config.toml"

@@ -310,6 +310,13 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
         "network": {r: {"sent": s.get("sent"), "received": s.get("received")} for r, s in stats.items()},
         "accuracy": acc, "warnings": primary.warnings, "dead_robots": primary.dead,
         "query_timeouts": sum(len(a["timeouts"]) for a in primary.add_results) + primary.timeouts,
+        "faults": {"killed": primary.killed, "liveliness_gone_at_s": primary.gone_at,
+                   "drop_rate": cfg.net.drop_rate, "delay_ms": cfg.net.delay_ms,
+                   "retries": sum(a.get("retries", 0) for a in primary.add_results),
+                   "queries_affected": sum(1 for a in primary.add_results if a["timeouts"] or a.get("unreachable")),
+                   "affected_robots": sorted({r for a in primary.add_results
+                                              for r in a["timeouts"] + a.get("unreachable", [])}),
+                   "transport": {r: s.get("net") for r, s in stats.items()}},
     }
     if primary.alignment is not None:
         report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)

@@ -39,7 +39,7 @@ import numpy as np
 
 from backend.graph import Closure, PoseGraph
 from mrslam.net.codec import ByteCounter, Message, MsgType
-from mrslam.net.transport import Endpoint
+from mrslam.net.transport import Endpoint, Faults
 from mrslam.pipeline import features_of, keyframe_bow
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX, SCALE_FACTOR
@@ -78,7 +78,9 @@ class AddQueryResult:
     keyframe: int
     best: tuple[int, int, float] | None = None
     verifications: list[Verification] = field(default_factory=list)
-    timeouts: list[int] = field(default_factory=list)
+    timeouts: list[int] = field(default_factory=list)  # robots that did not answer (after retries)
+    unreachable: list[int] = field(default_factory=list)  # robots known gone (liveliness), not queried
+    retries: int = 0
     bytes: ByteCounter = field(default_factory=ByteCounter)
     times: dict[str, float] = field(default_factory=dict)
 
@@ -89,6 +91,7 @@ class AddQueryResult:
     def to_dict(self) -> dict:
         return {"robot": self.robot, "kf": self.keyframe, "best": list(self.best) if self.best else None,
                 "verifications": [v.to_dict() for v in self.verifications], "timeouts": self.timeouts,
+                "unreachable": self.unreachable, "retries": self.retries,
                 "bytes": dict(self.bytes.bytes), "messages": dict(self.bytes.messages), "times": self.times}
 
 
@@ -178,10 +181,11 @@ class RobotNode:
 
     def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
                  scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
-                 params: VerificationParams | None = None, verify_timeout_s: float = 5.0):
+                 params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1):
         self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
         self.voc, self.fb, self.scheme, self.top_k = voc, fb, scheme, top_k
         self.timeout_s, self.verify_timeout_s = timeout_s, max(verify_timeout_s, timeout_s)
+        self.max_retries = retries
         self.params = params or VerificationParams()
         self.shard = Shard(robot, n)
         self.local = InvertedIndex()
@@ -192,6 +196,8 @@ class RobotNode:
         self.lock = threading.Lock()
         self.served = {"pq": 0, "lq": 0, "vq": 0}
         self.t_ld: list[float] = []  # DII lookup times on this robot's shard
+        self.gone: set[int] = set()  # robots whose liveliness token vanished: not queried any more
+        self.retries = 0
         endpoint.serve(f"robot/{robot}/pq", self._on_partial_query)
         endpoint.serve(f"robot/{robot}/lq", self._on_local_query)
         endpoint.serve(f"robot/{robot}/vq", self._on_verification_query)
@@ -268,6 +274,12 @@ class RobotNode:
     def _on_graph(self, m: Message):
         return [(MsgType.ODOMETRY, self.odometry_fields()), (MsgType.CLOSURE, self.closure_fields())]
 
+    def _request(self, targets, mtype: MsgType, timeout_s: float, res: AddQueryResult):
+        before = self.ep.stats["retries"]
+        got = self.ep.request_many(targets, mtype, timeout_s, res.bytes, retries=self.max_retries)
+        res.retries += self.ep.stats["retries"] - before
+        return got
+
     # ----------------------------------------------------------------- a new keyframe of this robot
     def add_keyframe(self, kf: Keyframe, dt: float) -> None:
         """Make the keyframe known locally (index of own frames, odometry) before or without its add-query."""
@@ -288,6 +300,9 @@ class RobotNode:
             responses, targets = [], []
             for pq, own in zip(split_query(bow, self.robot, kf.index, dt, self.n, ref_score=ref),
                                owner_mod(bow.words, self.n)[None] == np.arange(self.n)[:, None], strict=True):
+                if pq.target in self.gone:
+                    res.unreachable.append(pq.target)
+                    continue
                 if pq.target == self.robot:
                     t = time.perf_counter()
                     responses.append(self._respond(pq))
@@ -297,7 +312,7 @@ class RobotNode:
                                 dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref, insert=1,
                                      top_k=self.top_k, norm=norm, words=pq.words, counts=counts[own])))
             t = time.perf_counter()
-            got = self.ep.request_many(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res.bytes)
+            got = self._request(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res)
             res.times["t_rd"] = time.perf_counter() - t
             for (_topic, target, _f), g in zip(targets, got, strict=True):
                 if not g:
@@ -309,11 +324,12 @@ class RobotNode:
             best = agg[0] if agg else None
             dests = [best[0]] if best else []
         elif self.scheme == "query_all_gv1":
+            res.unreachable += [r for r in others if r in self.gone]
             targets = [(f"robot/{r}/lq", r, dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref,
                                                   insert=0, top_k=1, norm=norm, words=bow.words, counts=counts))
-                       for r in others]
+                       for r in others if r not in self.gone]
             t = time.perf_counter()
-            got = self.ep.request_many(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res.bytes)
+            got = self._request(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res)
             res.times["t_rd"] = time.perf_counter() - t
             responses = []
             for (_topic, target, _f), g in zip(targets, got, strict=True):
@@ -326,7 +342,8 @@ class RobotNode:
             best = agg[0] if agg else None
             dests = [best[0]] if best else []
         elif self.scheme == "query_all":
-            dests = others
+            res.unreachable += [r for r in others if r in self.gone]
+            dests = [r for r in others if r not in self.gone]
         else:  # centralized
             dests = [SERVER_ID]
         res.best = best
@@ -334,7 +351,7 @@ class RobotNode:
             fq = full_query_fields(kf, dt, ref, self.fb)
             targets = [("server/vq" if d == SERVER_ID else f"robot/{d}/vq", d, fq) for d in dests]
             t = time.perf_counter()
-            got = self.ep.request_many(targets, MsgType.VERIFICATION_QUERY, self.verify_timeout_s, res.bytes)
+            got = self._request(targets, MsgType.VERIFICATION_QUERY, self.verify_timeout_s, res)
             res.times["t_full"] = time.perf_counter() - t
             for (_topic, target, _f), g in zip(targets, got, strict=True):
                 if not g:
@@ -352,7 +369,8 @@ class RobotNode:
                 res.verifications.append(v)
         new = []
         with self.lock:
-            self.local.add(self.robot, kf.index, dt, bow.words, bow.weights.astype(np.float32))
+            if self.local.slot(self.robot, kf.index) is None:
+                self.local.add(self.robot, kf.index, dt, bow.words, bow.weights.astype(np.float32))
             self.keyframes[kf.index] = kf
             self.dts[kf.index] = dt
             for v in res.matches:
@@ -511,14 +529,20 @@ class RobotProcess:
         self.fb = float(c.fx * c.baseline)
         ports = spec["ports"]
         connect = [spec["runner_port"]] + ports[:robot] + ([spec["server_port"]] if spec.get("server_port") else [])
-        self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, spec.get("max_message_bytes", 16 << 20))
+        net = self.cfg.net
+        members = set(range(self.n)) | {RUNNER_ID, SERVER_ID}
+        faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
+        self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults)
         v = self.cfg.verification
         params = VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
                                     min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
                                     max_scale_deviation=v.max_scale_deviation)
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
-                              self.cfg.place_recognition.top_k, self.cfg.net.query_timeout_s, params)
-        self.backend = Backend(self.node, self.cfg) if robot == spec.get("backend_robot", 0) else None
+                              self.cfg.place_recognition.top_k, net.query_timeout_s, params, retries=net.retries)
+        # every robot can align the fleet from what it received; the runner asks the lowest live id
+        self.backend = Backend(self.node, self.cfg)
+        self.ep.watch_alive(self._on_alive)
+        self.ep.declare_alive(f"robot_{robot}")
         self.expected_peers = len(connect) + (self.n - 1 - robot)
         self.start_evt, self.quit_evt = threading.Event(), threading.Event()
         self.jobs: queue.Queue = queue.Queue()
@@ -527,6 +551,14 @@ class RobotProcess:
         self.ep.serve(f"robot/{robot}/ctl", self._on_control)
         self.worker = threading.Thread(target=self._work, daemon=True)
         self.worker.start()
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        if name.startswith("robot_") and name[6:].isdigit():
+            r = int(name[6:])
+            if alive:
+                self.node.gone.discard(r)
+            elif r != self.robot:
+                self.node.gone.add(r)
 
     def status(self, **ev) -> None:
         self.ep.publish(f"robot/{self.robot}/status", MsgType.CONTROL, text=json.dumps(ev))
@@ -551,7 +583,8 @@ class RobotProcess:
             reply.update(sent=self.ep.sent.to_dict(), received=self.ep.received.to_dict(), served=self.node.served,
                          dii_memory_bytes=int(self.node.shard.memory_bytes()),
                          local_index_bytes=int(self.node.local.memory_bytes()),
-                         t_ld_mean=float(np.mean(self.node.t_ld)) if self.node.t_ld else 0.0, adds=self.adds)
+                         t_ld_mean=float(np.mean(self.node.t_ld)) if self.node.t_ld else 0.0, adds=self.adds,
+                         net=dict(self.ep.stats), gone=sorted(self.node.gone))
         elif c == "quit":
             self.quit_evt.set()
         else:
@@ -573,8 +606,6 @@ class RobotProcess:
                 self.status(ev="error", msg=f"robot {self.robot}: {type(e).__name__}: {e}")
 
     def _finish(self, cmd: dict) -> None:
-        if self.backend is None:
-            return
         missing = self.backend.sync(cmd.get("robots", list(range(self.n))), cmd.get("sync_timeout_s", 5.0))
         fields, res = self.backend.align()
         self.ep.publish(f"robot/{self.robot}/alignment", MsgType.ALIGNMENT, **fields)
@@ -599,11 +630,14 @@ class RobotProcess:
         return True
 
     def _run_vo(self) -> None:
+        import shutil
+
         from mrslam.io.atomic import write_bytes_atomic, write_json_atomic
         from mrslam.pipeline import bow_hook
         from mrslam.vo.keyframe import MapStore
         from mrslam.vo.tracker import StereoVO
 
+        shutil.rmtree(self.dir / "map", ignore_errors=True)  # an unfinished map is redone from its start
         store = MapStore(self.dir / "map")
         hook = bow_hook(self.voc)
         realtime = self.spec.get("realtime", False)
@@ -723,7 +757,10 @@ def _serve_central(spec: dict) -> int:
     cfg = load_config(spec["config"], [])
     seq = KittiSequence.open(spec["root"], spec["sequence"])
     voc = VocabularyTree.load(spec["vocabulary"])
-    ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]])
+    members = set(range(spec["robots"])) | {RUNNER_ID}
+    ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,
+                  members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999))
+    ep.declare_alive("server")
     v = cfg.verification
     srv = CentralServer(ep, seq.calib.K, voc, VerificationParams(
         ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches, min_inliers=v.min_inliers,

@@ -159,12 +159,13 @@ class Shard:
         return self.index.scores(pq.words, pq.weights)
 
     def respond(self, pq: PartialQuery, top_k: int = 1, exclusion: Exclusion | None = None) -> PartialResponse:
-        """Score, keep the top-k (minimal partial response), then insert if it is an add-query."""
+        """Score, keep the top-k (minimal partial response), then insert if it is an add-query (once: a
+        repeated add-query, e.g. re-sent after a lost response, is answered the same and inserts nothing)."""
         s = self.partial_scores(pq)
         if len(s):
             s[~self.index.mask(exclusion)] = -np.inf
         top = self.index.top(s, top_k) if top_k > 0 else []
-        if pq.insert:
+        if pq.insert and self.index.slot(pq.robot, pq.frame) is None:
             self.index.add(pq.robot, pq.frame, pq.t, pq.words, pq.weights)
         return PartialResponse(self.robot, pq.robot, pq.frame, np.array([x[0] for x in top], np.int64),
                                np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top]))

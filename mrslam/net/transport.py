@@ -21,8 +21,13 @@ counts) what fails to decode or belongs to another fleet.
 from __future__ import annotations
 
 import json
+import random
 import socket
+import sys
+import threading
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from mrslam.errors import MrslamError
 from mrslam.net.codec import BROADCAST, ByteCounter, Message, MsgType, WireError, decode, encode, fleet_id
@@ -75,15 +80,59 @@ def key(fleet: str, *parts: object) -> str:
     return "/".join(["mrslam", fleet, *[str(p) for p in parts]])
 
 
+@dataclass
+class Faults:
+    """Fault injection at the transport (for users to test their set-ups): each data message a robot sends
+    (queries, replies, odometry, closures; not the runner's control traffic) is lost with probability
+    ``drop_rate`` and held ``delay_ms`` before it leaves. Deterministic in ``seed``."""
+
+    drop_rate: float = 0.0
+    delay_ms: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_rate < 1.0:
+            raise NetError(f"drop rate {self.drop_rate} outside [0, 1)")
+        if self.delay_ms < 0:
+            raise NetError(f"delay {self.delay_ms} ms is negative")
+        self._rng = random.Random(self.seed)
+        self._lock = threading.Lock()
+
+    @property
+    def active(self) -> bool:
+        return self.drop_rate > 0 or self.delay_ms > 0
+
+    def drop(self) -> bool:
+        if self.drop_rate <= 0:
+            return False
+        with self._lock:
+            return self._rng.random() < self.drop_rate
+
+    def wait(self) -> None:
+        if self.delay_ms > 0:
+            time.sleep(self.delay_ms / 1e3)
+
+
+FAULTY = {MsgType.PARTIAL_QUERY, MsgType.PARTIAL_RESPONSE, MsgType.VERIFICATION_QUERY,
+          MsgType.VERIFICATION_RESPONSE, MsgType.ODOMETRY, MsgType.CLOSURE, MsgType.ALIGNMENT}
+
+
 class Endpoint:
-    """One robot's (or tool's) view of the fleet's network: encode, count, send; receive, decode, count."""
+    """One robot's (or tool's) view of the fleet's network: encode, count, send; receive, decode, count.
+
+    ``members``: the sender ids this endpoint accepts (None: any); a message from anyone else is rejected
+    and counted as "unknown sender". ``faults``: loss and delay injected on this endpoint's data messages.
+    """
 
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
-                 max_bytes: int = 16 * 1024 * 1024):
+                 max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
         self.session = open_session(listen_port, list(connect_ports))
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
+        self.members = members
+        self.faults = faults or Faults()
+        self.stats = {"retries": 0, "timeouts": 0, "dropped": 0}
         import zenoh
 
         self._no_consolidation = zenoh.ConsolidationMode.NONE
@@ -106,18 +155,35 @@ class Endpoint:
         self.sent.add(mtype, len(data))
         return data
 
+    def _lost(self, mtype: MsgType) -> bool:
+        """Apply the injected faults to one outgoing message: True when it is lost."""
+        if mtype not in FAULTY or not self.faults.active:
+            return False
+        if self.faults.drop():
+            self.stats["dropped"] += 1
+            return True
+        return False
+
     def _decode(self, data: bytes) -> Message | None:
         try:
             m = decode(data, self.fid, self.max_bytes)
         except WireError as e:
             self.received.reject(e.reason)
             return None
+        if self.members is not None and m.sender not in self.members:
+            self.received.reject("unknown sender")
+            return None
         self.received.add(m.type, m.nbytes)
         return m
 
     # --------------------------------------------------------------- pub/sub
     def publish(self, topic: str, mtype: MsgType, **fields) -> None:
-        self.session.put(key(self.fleet, *topic.split("/")), self._encode(mtype, BROADCAST, **fields))
+        data = self._encode(mtype, BROADCAST, **fields)
+        if self._lost(mtype):
+            return
+        if mtype in FAULTY:
+            self.faults.wait()
+        self.session.put(key(self.fleet, *topic.split("/")), data)
 
     def subscribe(self, topic: str, handler: Callable[[Message], None]) -> None:
         def cb(sample) -> None:
@@ -126,6 +192,23 @@ class Endpoint:
                 handler(m)
 
         self._keep.append(self.session.declare_subscriber(key(self.fleet, *topic.split("/")), cb))
+
+    # --------------------------------------------------------------- liveliness
+    def declare_alive(self, name: str) -> None:
+        """A zenoh liveliness token ``mrslam/<fleet>/alive/<name>``: it vanishes when this session dies."""
+        self._keep.append(self.session.liveliness().declare_token(key(self.fleet, "alive", name)))
+
+    def watch_alive(self, handler: Callable[[str, bool], None]) -> None:
+        """handler(name, alive) whenever a fleet member's token appears or disappears."""
+        import zenoh
+
+        prefix = key(self.fleet, "alive") + "/"
+
+        def cb(sample) -> None:
+            name = str(sample.key_expr)[len(prefix):]
+            handler(name, sample.kind == zenoh.SampleKind.PUT)
+
+        self._keep.append(self.session.liveliness().declare_subscriber(prefix + "*", cb, history=True))
 
     # --------------------------------------------------------------- query/reply
     def serve(self, topic: str, handler: Callable[[Message], tuple[MsgType, dict] | None]) -> None:
@@ -138,11 +221,21 @@ class Endpoint:
             m = self._decode(payload.to_bytes()) if payload is not None else None
             if m is None:
                 return
-            out = handler(m)
+            try:
+                out = handler(m)
+            except Exception as e:  # noqa: BLE001 - a bad request must not take the robot down
+                self.received.reject("handler error")
+                print(f"mrslam: {k}: request from {m.sender} failed: {type(e).__name__}: {e}", file=sys.stderr)
+                return
             if out is None:
                 return
             for mtype, fields in (out if isinstance(out, list) else [out]):
-                query.reply(k, self._encode(mtype, m.sender, **fields))
+                data = self._encode(mtype, m.sender, **fields)
+                if self._lost(mtype):
+                    continue
+                if mtype in FAULTY:
+                    self.faults.wait()
+                query.reply(k, data)
 
         self._keep.append(self.session.declare_queryable(k, cb))
 
@@ -152,31 +245,50 @@ class Endpoint:
         return self.request_many([(topic, receiver, fields)], mtype, timeout_s, counter)[0]
 
     def request_many(self, targets: list[tuple[str, int, dict]], mtype: MsgType, timeout_s: float,
-                     counter: ByteCounter | None = None) -> list[list[Message]]:
+                     counter: ByteCounter | None = None, retries: int = 0) -> list[list[Message]]:
         """Send queries to several robots at once, then collect each one's replies (in parallel on the wire).
 
         ``counter`` (optional) also receives the bytes of these queries and of their replies, so that a
         caller can account the traffic of one operation while other traffic flows through the endpoint.
+        A query without a reply within ``timeout_s`` is sent again up to ``retries`` times.
         """
-        pending = []
-        for topic, receiver, fields in targets:
-            data = self._encode(mtype, receiver, **fields)
-            if counter is not None:
-                counter.add(mtype, len(data))
-            # no consolidation: a queryable may answer with several messages on the same key
-            pending.append(self.session.get(key(self.fleet, *topic.split("/")), payload=data, timeout=timeout_s,
-                                            consolidation=self._no_consolidation))
-        out = []
-        for replies in pending:
-            got = []
-            for r in replies:
-                if r.ok is not None:
-                    m = self._decode(r.ok.payload.to_bytes())
-                    if m is not None:
-                        got.append(m)
-                        if counter is not None:
-                            counter.add(m.type, m.nbytes)
-            out.append(got)
+        out: list[list[Message]] = [[] for _ in targets]
+        todo = list(range(len(targets)))
+        for attempt in range(retries + 1):
+            if attempt:
+                self.stats["retries"] += len(todo)
+            pending = []
+            if mtype in FAULTY:
+                self.faults.wait()  # the links' delay (concurrent on the n links)
+            for i in todo:
+                topic, receiver, fields = targets[i]
+                data = self._encode(mtype, receiver, **fields)
+                if counter is not None:
+                    counter.add(mtype, len(data))
+                k = key(self.fleet, *topic.split("/"))
+                if self._lost(mtype):  # the query never arrives: its get would time out
+                    pending.append((i, None))
+                    continue
+                # no consolidation: a queryable may answer with several messages on the same key
+                pending.append((i, self.session.get(k, payload=data, timeout=timeout_s,
+                                                    consolidation=self._no_consolidation)))
+            t_end = time.monotonic() + timeout_s
+            for i, replies in pending:
+                if replies is None:
+                    continue
+                for r in replies:
+                    if r.ok is not None:
+                        m = self._decode(r.ok.payload.to_bytes())
+                        if m is not None:
+                            out[i].append(m)
+                            if counter is not None:
+                                counter.add(m.type, m.nbytes)
+            if any(r is None for _i, r in pending):  # a lost query costs its timeout, as on a real link
+                time.sleep(max(0.0, t_end - time.monotonic()))
+            todo = [i for i in todo if not out[i]]
+            if not todo:
+                break
+        self.stats["timeouts"] += len(todo)
         return out
 
     def peers(self) -> int:
