@@ -34,7 +34,7 @@ from mrslam.config import Config
 from mrslam.errors import FleetError
 from mrslam.io.atomic import write_json_atomic
 from mrslam.net.codec import Message, MsgType
-from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use
+from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
 from mrslam.robot import RUNNER_ID, SERVER_ID
 
 
@@ -61,6 +61,7 @@ class RunOptions:
     quiet: bool = False
     kill: list[tuple[int, float]] = field(default_factory=list)  # fault injection: SIGKILL robot r at fraction f
     resume: bool = False  # continue in an existing RUNDIR: robots with a complete map load it
+    authenticate: bool = True  # zenoh user/password links with a fresh per-run secret: outsiders cannot join
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -134,7 +135,9 @@ class Fleet:
         spec = self.spec
         spec_path = self.dir / "fleet.json"
         write_json_atomic(spec_path, spec)
-        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [])
+        if spec.get("auth_file"):
+            write_auth(spec["auth_file"])
+        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [], auth_file=spec.get("auth_file"))
         self.ep.subscribe("robot/*/status", self._on_status)
         self.ep.subscribe("robot/*/alignment", self._on_alignment)
         self.t_launch = time.perf_counter()
@@ -418,7 +421,8 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
     return {"fleet": f"run-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports, "runner_port": runner,
             "server_port": server, "scheme": scheme, "root": str(opts.root), "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
-            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed)}
+            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed),
+            "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
 
 
 def run_fleet(opts: RunOptions, cfg: Config, log=print) -> dict:

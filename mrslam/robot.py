@@ -532,7 +532,8 @@ class RobotProcess:
         net = self.cfg.net
         members = set(range(self.n)) | {RUNNER_ID, SERVER_ID}
         faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
-        self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults)
+        self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
+                           spec.get("auth_file"))
         v = self.cfg.verification
         params = VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
                                     min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
@@ -759,7 +760,8 @@ def _serve_central(spec: dict) -> int:
     voc = VocabularyTree.load(spec["vocabulary"])
     members = set(range(spec["robots"])) | {RUNNER_ID}
     ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,
-                  members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999))
+                  members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999),
+                  spec.get("auth_file"))
     ep.declare_alive("server")
     v = cfg.verification
     srv = CentralServer(ep, seq.calib.K, voc, VerificationParams(

@@ -54,24 +54,50 @@ def port_in_use(port: int) -> bool:
     return False
 
 
-def session_config(listen_port: int | None, connect_ports: list[int]) -> str:
-    """The zenoh JSON5 configuration: peer, loopback only, no scouting."""
-    cfg = {
+def session_config(listen_port: int | None, connect_ports: list[int], auth_file: str | None = None) -> str:
+    """The zenoh JSON5 configuration: peer, loopback only, no scouting; with ``auth_file`` (a zenoh
+    user:password dictionary, the fleet's secret) links are authenticated, so that only fleet members can
+    connect, publish or query."""
+    cfg: dict = {
         "mode": "peer",
         "listen": {"endpoints": [f"tcp/127.0.0.1:{listen_port}"] if listen_port else []},
         "connect": {"endpoints": [f"tcp/127.0.0.1:{p}" for p in connect_ports]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
+    if auth_file:
+        user, pw = read_auth(auth_file)
+        cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": pw, "dictionary_file": str(auth_file)}}}
     return json.dumps(cfg)
 
 
-def open_session(listen_port: int | None, connect_ports: list[int] = ()):  # type: ignore[assignment]
+def read_auth(path: str) -> tuple[str, str]:
+    try:
+        line = open(path, encoding="utf-8").readline().strip()
+    except OSError as e:
+        raise NetError(f"{path}: cannot read the fleet's credentials ({e})") from None
+    user, sep, pw = line.partition(":")
+    if not sep or not user or not pw:
+        raise NetError(f"{path}:1: expected user:password")
+    return user, pw
+
+
+def write_auth(path) -> None:
+    """A fresh random secret for one fleet (file mode 0600)."""
+    import os
+    import secrets
+
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"mrslam:{secrets.token_hex(16)}\n")
+
+
+def open_session(listen_port: int | None, connect_ports: list[int] = (), auth_file: str | None = None):
     import zenoh
 
     if listen_port is not None and port_in_use(listen_port):
         raise NetError(f"tcp/127.0.0.1:{listen_port} is already in use; choose another port")
     try:
-        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports))))
+        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file)))
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError and others
         raise NetError(f"cannot open a zenoh session on tcp/127.0.0.1:{listen_port}: {e}") from None
 
@@ -125,9 +151,10 @@ class Endpoint:
     """
 
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
-                 max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None):
+                 max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
+                 auth_file: str | None = None):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
-        self.session = open_session(listen_port, list(connect_ports))
+        self.session = open_session(listen_port, list(connect_ports), auth_file)
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
         self.members = members

@@ -108,3 +108,36 @@ def test_message_size_is_the_encoded_length():
                         points=(7, 3)) == len(v)
     with pytest.raises(ValueError):
         message_size(MsgType.PARTIAL_QUERY, words=(3, 1), counts=(3,))
+
+
+def _valid(mtype, rng, n):
+    """A valid message of any type with random array sizes (built from its schema)."""
+    vals = {}
+    for name, dtype, ndim, trail in SCHEMAS[mtype]:
+        shape = () if ndim == 0 else (int(n),) + trail
+        kind = np.dtype(dtype).kind
+        if kind == "f":
+            vals[name] = rng.standard_normal(shape)
+        else:
+            vals[name] = rng.integers(0, 200, shape)
+    return encode(mtype, FLEET, 1, 2, 3, **vals)
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.sampled_from(list(MsgType)), st.integers(0, 2**31), st.integers(0, 30), st.integers(0, 10**6),
+       st.integers(0, 255), st.integers(0, 16))
+def test_fuzz_every_decoder_with_mutated_messages(mtype, seed, n, pos, byte, cut):
+    """Every message type: a valid message decodes to its own fields; any mutation of it either decodes
+    to a well-formed message or is rejected with WireError, never a crash or a huge allocation."""
+    rng = np.random.default_rng(seed)
+    data = _valid(mtype, rng, n)
+    m = decode(data, FLEET, max_bytes=1 << 20)
+    assert m.type == mtype and m.nbytes == len(data)
+    bad = bytearray(data)
+    bad[pos % len(bad)] = byte
+    bad = bytes(bad[: max(0, len(bad) - cut)])
+    try:
+        m = decode(bad, FLEET, max_bytes=1 << 20)
+        assert m.type in SCHEMAS and m.nbytes == len(bad)
+    except WireError:
+        pass

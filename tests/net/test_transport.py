@@ -112,3 +112,47 @@ def test_several_replies_to_one_query_all_arrive():
     finally:
         a.close()
         b.close()
+
+
+def _closure_fields():
+    import numpy as np
+
+    return dict(robot_a=[0], frame_a=[3], robot_b=[1], frame_b=[9], T_ab=np.eye(4)[None], inliers=[50],
+                information=np.eye(6)[None])
+
+
+def test_outsiders_cannot_inject_a_closure(tmp_path):
+    """The fleet's links are authenticated (a per-run secret): a session without it cannot connect, so it
+    cannot publish a closure; a member with a foreign sender id or a foreign fleet id is rejected and counted."""
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, write_auth
+
+    secret = tmp_path / "fleet.auth"
+    write_auth(secret)
+    assert oct(secret.stat().st_mode & 0o777) == "0o600"
+    p0 = free_port()
+    backend = Endpoint("f", 0, p0, [], members={0, 1}, auth_file=str(secret))
+    got = []
+    backend.subscribe("robot/*/closure", got.append)
+    member = Endpoint("f", 1, free_port(), [p0], auth_file=str(secret))
+    outsider = Endpoint("f", 1, free_port(), [p0])  # right fleet name and id, no secret
+    other = tmp_path / "other.auth"
+    write_auth(other)
+    wrong_secret = Endpoint("f", 1, free_port(), [p0], auth_file=str(other))
+    rogue = Endpoint("f", 7, free_port(), [p0], auth_file=str(secret))  # a member's secret, unknown id
+    try:
+        time.sleep(1.5)
+        for ep in (outsider, wrong_secret, rogue, member):
+            ep.publish("robot/1/closure", MsgType.CLOSURE, **_closure_fields())
+        deadline = time.monotonic() + 3
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert [m.sender for m in got] == [1]  # the member's closure only
+        assert backend.received.rejected == {"unknown sender": 1}
+        assert backend.peers() == 2  # the member and the rogue member; outsiders never got a link
+    finally:
+        for ep in (backend, member, outsider, wrong_secret, rogue):
+            ep.close()
