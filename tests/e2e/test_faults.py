@@ -1,0 +1,35 @@
+"""Faults on a live fleet: a robot SIGKILLed mid-run, 10 % message loss and 50 ms delay on every link."""
+
+import time
+
+from mrslam.config import Config
+from mrslam.fleet import RunOptions, run_fleet
+from mrslam.vo.keyframe import MapStore
+from tests.e2e.conftest import PARTS, fleet_processes
+
+
+def test_killed_robot_and_lossy_links_the_fleet_goes_on(world, tmp_path):
+    out = tmp_path / "run"
+    cfg = Config()
+    cfg.net.drop_rate, cfg.net.delay_ms = 0.1, 50.0
+    opts = RunOptions(root=str(world / "data"), sequence="00", out=str(out), robot_frames=PARTS,
+                      vocabulary=str(world / "voc.npz"), quiet=True, kill=[(2, 0.5)])
+    t = time.monotonic()
+    rep = run_fleet(opts, cfg, log=lambda *a: None)
+    assert time.monotonic() - t < 240, "the fleet hung"
+    assert not fleet_processes(out / "fleet.json")
+    f = rep["faults"]
+    # the report says which robot died, when, and which queries were affected
+    assert [k["robot"] for k in f["killed"]] == [2] and rep["dead_robots"] == [2]
+    assert "robot_2" in f["liveliness_gone_at_s"]
+    assert f["liveliness_gone_at_s"]["robot_2"] >= f["killed"][0]["at_s"] - 1.0
+    assert f["queries_affected"] > 0 and 2 in f["affected_robots"]
+    # lost messages were re-sent and counted
+    assert f["retries"] > 0 and sum(v["dropped"] for v in f["transport"].values() if v) > 0
+    # the survivors still found each other and are aligned
+    assert rep["closures"]["accepted"] >= 1 and rep["accuracy"]["robots_aligned"] == [0, 1]
+    assert rep["accuracy"]["ate_keyframes_aligned_m"] < 0.5
+    # the dead robot's map on disk is intact up to its last keyframe
+    store = MapStore(out / "robots" / "robot_2" / "map")
+    kfs = list(store)
+    assert 0 < len(kfs) <= f["killed"][0]["keyframes"] + 2 and [k.index for k in kfs] == list(range(len(kfs)))
