@@ -183,18 +183,26 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     # ------------------------------------------------------------------ trials
     tdir = out / "trials"
     tdir.mkdir(exist_ok=True)
-    jobs, done = [], []
+    jobs, done, copies = [], [], []
     for n in robots:
+        first: dict[tuple, int] = {}
         for k in range(trials):
             f = tdir / f"n{n:02d}_t{k:02d}.json"
+            chosen = sample_trial(links, n, k, seed)
             if f.is_file():
                 done.append(json.loads(f.read_text()))
                 continue
-            chosen = sample_trial(links, n, k, seed)
+            if tuple(chosen) in first:  # the same parts drawn again (always when n = P): the same result
+                copies.append((first[tuple(chosen)], n, k, f))
+                continue
+            first[tuple(chosen)] = k
             jobs.append((str(root), sequence, str(cfg_toml), str(parts_dir), chosen, bounds, n, k, tuple(schemes),
                          tuple(variants), str(f)))
     if done:
         log(f"{len(done)} finished trials found, {len(jobs)} to run")
+    if copies:
+        log(f"{len(copies)} trials draw the same parts as an earlier one (n = {sorted({c[1] for c in copies})}); "
+            "their results are copied")
     if jobs:
         bar = ProgressBar("trials", len(jobs))
         jobs.sort(key=lambda j: -j[6])  # the big ones first: better packing on the workers
@@ -209,6 +217,11 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
                             f" r={v['relative_recall']:.2f}" if "relative_recall" in v else "")
                         for s, v in res["schemes"].items()))
         bar.close()
+    for k0, n, k, f in copies:
+        src = json.loads((tdir / f"n{n:02d}_t{k0:02d}.json").read_text())
+        res = {**src, "trial": k, "same_parts_as_trial": k0}
+        write_json_atomic(f, res)
+        done.append(res)
     summary = summarise(done, robots)
     summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed,
                    wall_s=time.perf_counter() - t_start, paper=PAPER)

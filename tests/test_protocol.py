@@ -1,0 +1,45 @@
+"""`mrslam bench protocol` on a small synthetic sequence: trials, all schemes, resumable, figures."""
+
+import json
+
+import numpy as np
+
+from mrslam.config import Config
+from mrslam.protocol import parse_counts, run_protocol
+from mrslam.sim.route import grid_route
+from mrslam.sim.simulate import simulate
+
+
+def test_parse_counts():
+    assert parse_counts("2..5") == [2, 3, 4, 5] and parse_counts("2,5,10") == [2, 5, 10]
+
+
+def test_protocol_small(tmp_path):
+    traj = grid_route(blocks=2, legs=8, seed=4)
+    simulate(traj, tmp_path / "data", "00", np.arange(0, 120), seed=0, workers=2)
+    cfg = Config()
+    cfg.revisits.min_gap_frames = 0  # on 120 frames: neighbouring parts share their boundary
+    logs = []
+    s = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
+                     variants=("dii_k2", "dii_compact"), log=logs.append)
+    assert sorted(p.name for p in (tmp_path / "p" / "trials").iterdir()) == ["n02_t00.json", "n02_t01.json"]
+    sch = s["schemes"]
+    assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_compact"}
+    t = json.loads((tmp_path / "p" / "trials" / "n02_t00.json").read_text())
+    full = t["schemes"]["query_all"]["bytes_per_query"]["verification_query"]
+    # n = 2: query_all sends the full query to the one other robot; dii adds its partial queries
+    assert full > 20_000 and t["schemes"]["dii"]["bytes_per_query"]["partial_query"] > 0
+    # a compact full query (features with depth, float16 landmarks) is smaller than the full one
+    assert t["schemes"]["dii_compact"]["bytes_per_query"]["verification_query"] < \
+        t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
+    assert 0.0 <= sch["dii"]["2"]["relative_recall_mean"] <= 1.0
+    for f in ("protocol.json", "report.md", "fig1_bytes_per_query.png", "fig7_relative_recall.png",
+              "fig8_subroutine_times.png", "fig_memory_per_robot.png"):
+        assert (tmp_path / "p" / f).is_file(), f
+    assert "paper" in (tmp_path / "p" / "report.md").read_text()
+    # resumable: a rerun finds the finished trials and runs nothing
+    logs.clear()
+    s2 = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
+                      variants=("dii_k2", "dii_compact"), log=logs.append)
+    assert any("2 finished trials found, 0 to run" in m for m in logs)
+    assert s2["schemes"]["dii"] == s["schemes"]["dii"]
