@@ -400,7 +400,8 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
                 stats[str(r if r != SERVER_ID else "server")] = rep
     run = SchemeRun(fleet.spec["scheme"], results, stats, fleet.alignment, summary, st, warnings, wall,
                     interrupted, timeouts, [r for r in range(n) if st[r].dead])
-    run.killed, run.gone_at = killed, dict(fleet.gone_at)
+    # both on the clock of the replay (seconds since the robots were told to start)
+    run.killed, run.gone_at = killed, {k: v - (t0 - fleet.t_launch) for k, v in fleet.gone_at.items()}
     return run
 
 

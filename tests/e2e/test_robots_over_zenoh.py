@@ -75,6 +75,7 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
 
 
 def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):
+    """--realtime (robots query as they map) and a Ctrl-C in the middle."""
     import signal
     import subprocess
     import sys
@@ -83,7 +84,7 @@ def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "mrslam", "run", "--kitti", str(world / "data"), "--sequence", "00",
                           "--robot-frames", ",".join(f"{a}:{b}" for a, b in PARTS), "--vocabulary",
-                          str(world / "voc.npz"), "--out", str(out)], stdout=subprocess.PIPE,
+                          str(world / "voc.npz"), "--realtime", "--out", str(out)], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     try:
         line = ""
