@@ -320,7 +320,8 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
     }
     if primary.alignment is not None:
         report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)
-    _plots(out, robots, traj, closures, poses_net, per_scheme, opts.scheme)
+    accepted = [c for c in closures if verdict.get((c.robot_a, c.frame_a, c.robot_b, c.frame_b), {}).get("accepted")]
+    _plots(out, robots, traj, accepted, poses_net, per_scheme, aligned)
     _ply(out, robots, poses_net, aligned)
     write_json_atomic(out / "report.json", report)
     return report
@@ -332,7 +333,7 @@ def _savefig(fig, path: Path) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
-def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, primary) -> None:
+def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, aligned) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -342,7 +343,9 @@ def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, primary) ->
     fig, ax = plt.subplots(figsize=(7, 7))
     cmap = plt.get_cmap("tab20")
     for r, (_fr, P) in traj.items():
-        ax.plot(P[:, 0, 3], P[:, 2, 3], "-", color=cmap(r % 20), lw=1.2, label=f"robot {r}")
+        ok = aligned.get(r, False)
+        ax.plot(P[:, 0, 3], P[:, 2, 3], "-" if ok else ":", color=cmap(r % 20), lw=1.2 if ok else 0.8,
+                label=f"robot {r}" if ok else f"robot {r} (not aligned: own frame)")
     for c in closures:
         pa, pb = poses_net.get(c.robot_a, {}).get(c.frame_a), poses_net.get(c.robot_b, {}).get(c.frame_b)
         if pa is not None and pb is not None:
@@ -350,7 +353,7 @@ def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, primary) ->
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")
-    ax.set_title(f"aligned trajectories ({len(closures)} verified closures)")
+    ax.set_title(f"aligned trajectories ({len(closures)} accepted closures)")
     if traj:
         ax.legend(fontsize=7, loc="best")
     _savefig(fig, out / "plots" / "trajectories.png")
