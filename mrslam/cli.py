@@ -482,7 +482,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         shutil.rmtree(run_dir)
     opts = RunOptions(root=str(data), sequence="00", out=str(run_dir), robots=args.robots, whole_sequence=True,
                       vocabulary=str(voc_path), compare=["query_all"])
-    rep = run_fleet(opts, cfg, log=lambda m: print(f"[{time.perf_counter() - t_start:5.1f} s] {m.split('] ')[-1]}"))
+    rep = run_fleet(opts, cfg, log=lambda m: print(f"[{time.perf_counter() - t_start:5.1f} s] {m.split('] ')[-1]}",
+                                                     flush=True))
     print(f"[{time.perf_counter() - t_start:5.1f} s] done")
     _print_run(rep, run_dir)
     return 130 if rep.get("interrupted") else 0

@@ -426,7 +426,11 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
             "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
 
 
-def run_fleet(opts: RunOptions, cfg: Config, log=print) -> dict:
+def _print_flush(msg: str) -> None:
+    print(msg, flush=True)  # progress lines reach a pipe (a log, a test) as they happen
+
+
+def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     """``mrslam run``: the whole run; returns the report (also written to ``OUT/report.json``)."""
     from mrslam.io import KittiSequence
     from mrslam.progress import ProgressBar

@@ -106,9 +106,9 @@ class InProcessFleet:
     def _verify(self, res: QueryResult, at: InvertedIndex, bow: BowVector, ref: float, vq_bytes: int,
                 robot_at: int | None) -> None:
         excl = Exclusion(robot=res.robot, same_robot=True)
-        t = time.perf_counter()
+        t_cs = time.perf_counter()
         cands = select_candidates(at, bow, ref, excl, **self.sel)
-        self.timers["t_rcs_ms"] += time.perf_counter() - t
+        self.timers["t_rcs_ms"] += time.perf_counter() - t_cs
         if robot_at is not None:
             res.contacted.append(robot_at)
         res.bytes["verification_query"] += vq_bytes
@@ -134,9 +134,9 @@ class InProcessFleet:
         if self.scheme == "dii":
             responses: list[PartialResponse] = []
             for pq in split_query(bow, robot, frame, t, self.n, self.owner, ref):
-                t = time.perf_counter()
+                t_ld = time.perf_counter()
                 resp = self.shards[pq.target].respond(pq, self.top_k, excl)
-                self.timers["t_ld_ms"] += time.perf_counter() - t
+                self.timers["t_ld_ms"] += time.perf_counter() - t_ld
                 if pq.target != robot:
                     res.bytes["partial_query"] += self.sizes.partial_query(pq)
                     res.bytes["partial_response"] += self.sizes.partial_response(resp)

@@ -91,7 +91,7 @@ def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):
         while "robot processes up" not in line:
             line = p.stdout.readline()
             assert line or p.poll() is None, "the run ended before its robots were up"
-        time.sleep(4.0)  # mid-run: VO and add-queries under way
+        time.sleep(2.0)  # mid-run: VO and add-queries under way
         t = time.monotonic()
         p.send_signal(signal.SIGINT)
         rest = p.communicate(timeout=60)[0]
