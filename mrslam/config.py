@@ -69,6 +69,7 @@ class BackendConfig:
 class NetConfig:
     fleet: str = "mrslam"
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
+    verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
     retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay

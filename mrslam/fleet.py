@@ -481,11 +481,14 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
 
 
 def install_sigterm() -> None:
-    """SIGTERM behaves as Ctrl-C, so that a killed runner still shuts its fleet down."""
+    """Ctrl-C (SIGINT) and SIGTERM stop the run cleanly, even when the runner was started with SIGINT
+    ignored (a background job of a non-interactive shell inherits that), so that a killed runner still
+    shuts its fleet down and writes what was done."""
     def h(signum, frame):
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, h)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 __all__ = ["Fleet", "FleetError", "RunOptions", "run_fleet", "choose_parts"]

@@ -272,6 +272,11 @@ class RobotNode:
                     information=np.array([c.information for c in cl]).reshape(-1, 6, 6))
 
     def _on_graph(self, m: Message):
+        what = m.text() if m.type == MsgType.CONTROL else ""
+        if what == "odometry":
+            return MsgType.ODOMETRY, self.odometry_fields()
+        if what == "closures":
+            return MsgType.CLOSURE, self.closure_fields()
         return [(MsgType.ODOMETRY, self.odometry_fields()), (MsgType.CLOSURE, self.closure_fields())]
 
     def _request(self, targets, mtype: MsgType, timeout_s: float, res: AddQueryResult):
@@ -444,16 +449,17 @@ class Backend:
 
     def sync(self, robots: list[int], timeout_s: float) -> list[int]:
         """Fetch every robot's complete odometry and closures (publications may have been lost)."""
-        targets = [(f"robot/{r}/graph", r, dict(text="graph")) for r in robots if r != self.node.robot]
-        got = self.node.ep.request_many(targets, MsgType.CONTROL, timeout_s)
-        missing = []
-        for (_t, r, _f), msgs in zip(targets, got, strict=True):
-            if not msgs:
-                missing.append(r)
-            for m in msgs:
-                (self._on_odometry if m.type == MsgType.ODOMETRY else self._on_closures)(m)
+        missing = set()
+        for what in ("odometry", "closures"):  # one message each, so that a lost one is asked for again
+            targets = [(f"robot/{r}/graph", r, dict(text=what)) for r in robots if r != self.node.robot]
+            got = self.node.ep.request_many(targets, MsgType.CONTROL, timeout_s, retries=max(2, self.node.max_retries))
+            for (_t, r, _f), msgs in zip(targets, got, strict=True):
+                if not msgs:
+                    missing.add(r)
+                for m in msgs:
+                    (self._on_odometry if m.type == MsgType.ODOMETRY else self._on_closures)(m)
         self._on_odometry_local()
-        return missing
+        return sorted(missing)
 
     def _on_odometry_local(self) -> None:
         f = self.node.odometry_fields()
@@ -539,7 +545,8 @@ class RobotProcess:
                                     min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
                                     max_scale_deviation=v.max_scale_deviation)
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
-                              self.cfg.place_recognition.top_k, net.query_timeout_s, params, retries=net.retries)
+                              self.cfg.place_recognition.top_k, net.query_timeout_s, params,
+                              verify_timeout_s=net.verify_timeout_s, retries=net.retries)
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.backend = Backend(self.node, self.cfg)
         self.ep.watch_alive(self._on_alive)

@@ -139,8 +139,10 @@ class Faults:
             time.sleep(self.delay_ms / 1e3)
 
 
+#: the robots' data traffic, where faults are injected; CONTROL and the ALIGNMENT the backend robot hands to
+#: the runner are the experiment harness's own channel and stay clean
 FAULTY = {MsgType.PARTIAL_QUERY, MsgType.PARTIAL_RESPONSE, MsgType.VERIFICATION_QUERY,
-          MsgType.VERIFICATION_RESPONSE, MsgType.ODOMETRY, MsgType.CLOSURE, MsgType.ALIGNMENT}
+          MsgType.VERIFICATION_RESPONSE, MsgType.ODOMETRY, MsgType.CLOSURE}
 
 
 class Endpoint:

@@ -12,6 +12,7 @@ def test_killed_robot_and_lossy_links_the_fleet_goes_on(world, tmp_path):
     out = tmp_path / "run"
     cfg = Config()
     cfg.net.drop_rate, cfg.net.delay_ms = 0.1, 50.0
+    cfg.net.query_timeout_s, cfg.net.verify_timeout_s = 0.3, 1.0  # a lost message costs its timeout
     opts = RunOptions(root=str(world / "data"), sequence="00", out=str(out), robot_frames=PARTS,
                       vocabulary=str(world / "voc.npz"), quiet=True, kill=[(2, 0.5)])
     t = time.monotonic()
