@@ -34,3 +34,33 @@ def test_killed_robot_and_lossy_links_the_fleet_goes_on(world, tmp_path):
     store = MapStore(out / "robots" / "robot_2" / "map")
     kfs = list(store)
     assert 0 < len(kfs) <= f["killed"][0]["keyframes"] + 2 and [k.index for k in kfs] == list(range(len(kfs)))
+
+
+def test_broken_images_stay_with_their_robot(world, tmp_path):
+    """Robot 1 meets a corrupt and a missing image mid-part; robot 2's camera is black throughout (its VO
+    never starts a map). Both say so; the fleet maps on and robots 0 and 1 still align."""
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    data = tmp_path / "data"
+    shutil.copytree(world / "data", data)
+    seq = data / "sequences" / "00"
+    (seq / "image_0" / "000030.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    (seq / "image_1" / "000031.png").unlink()
+    (seq / "image_0" / "000031.png").unlink()  # (both cameras, so that the sequence still opens)
+    for f in range(300, 360):
+        for cam in ("image_0", "image_1"):
+            p = seq / cam / f"{f:06d}.png"
+            cv2.imwrite(str(p), np.zeros_like(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)))
+    out = tmp_path / "run"
+    opts = RunOptions(root=str(data), sequence="00", out=str(out), robot_frames=PARTS,
+                      vocabulary=str(world / "voc.npz"), quiet=True)
+    rep = run_fleet(opts, Config(), log=lambda *a: None)
+    warnings = "\n".join(rep["warnings"])
+    assert "robot 1: frame 30" in warnings and "000030.png" in warnings and "cannot decode" in warnings
+    assert "robot 1: frame 31" in warnings and "frame 31 not in the sequence" in warnings
+    assert rep["vo"]["2"]["keyframes"] == 0 and rep["vo"]["2"]["tracked"] == 0
+    assert rep["accuracy"]["robots_aligned"] == [0, 1] and rep["closures"]["accepted"] >= 1
+    assert not fleet_processes(out / "fleet.json")
