@@ -44,30 +44,39 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def port_in_use(port: int) -> bool:
+def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("127.0.0.1", port))
+            s.bind((host, port))
         except OSError:
             return True
     return False
 
 
-def session_config(listen_port: int | None, connect_ports: list[int], auth_file: str | None = None) -> str:
+def session_config(listen_port: int | None, connect_ports: list, auth_file: str | None = None,
+                   host: str = "127.0.0.1") -> str:
     """The zenoh JSON5 configuration: peer, loopback only, no scouting; with ``auth_file`` (a zenoh
     user:password dictionary, the fleet's secret) links are authenticated, so that only fleet members can
     connect, publish or query."""
     cfg: dict = {
         "mode": "peer",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{listen_port}"] if listen_port else []},
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{p}" for p in connect_ports]},
+        "listen": {"endpoints": [f"tcp/{host}:{listen_port}"] if listen_port else []},
+        "connect": {"endpoints": [_endpoint(p) for p in connect_ports]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
     if auth_file:
         user, pw = read_auth(auth_file)
         cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": pw, "dictionary_file": str(auth_file)}}}
     return json.dumps(cfg)
+
+
+def _endpoint(p) -> str:
+    """A connect endpoint: a port on loopback, or "HOST:PORT" (only for addresses of network namespaces
+    you created yourself, e.g. veth pairs in failure tests)."""
+    if isinstance(p, str) and ":" in p:
+        return f"tcp/{p}"
+    return f"tcp/127.0.0.1:{int(p)}"
 
 
 def read_auth(path: str) -> tuple[str, str]:
@@ -91,15 +100,16 @@ def write_auth(path) -> None:
         fh.write(f"mrslam:{secrets.token_hex(16)}\n")
 
 
-def open_session(listen_port: int | None, connect_ports: list[int] = (), auth_file: str | None = None):
+def open_session(listen_port: int | None, connect_ports: list = (), auth_file: str | None = None,
+                 host: str = "127.0.0.1"):
     import zenoh
 
-    if listen_port is not None and port_in_use(listen_port):
-        raise NetError(f"tcp/127.0.0.1:{listen_port} is already in use; choose another port")
+    if listen_port is not None and port_in_use(listen_port, host):
+        raise NetError(f"tcp/{host}:{listen_port} is already in use; choose another port")
     try:
-        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file)))
+        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file, host)))
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError and others
-        raise NetError(f"cannot open a zenoh session on tcp/127.0.0.1:{listen_port}: {e}") from None
+        raise NetError(f"cannot open a zenoh session on tcp/{host}:{listen_port}: {e}") from None
 
 
 def key(fleet: str, *parts: object) -> str:
@@ -154,9 +164,9 @@ class Endpoint:
 
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
-                 auth_file: str | None = None):
+                 auth_file: str | None = None, host: str = "127.0.0.1"):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
-        self.session = open_session(listen_port, list(connect_ports), auth_file)
+        self.session = open_session(listen_port, list(connect_ports), auth_file, host)
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
         self.members = members
