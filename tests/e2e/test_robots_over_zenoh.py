@@ -108,3 +108,17 @@ def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):
 
     assert sum(len(MapStore(out / "robots" / f"robot_{r}" / "map")) for r in range(3)) >= rep["queries"]
     assert (out / "closures.csv").read_text().startswith("query_robot,")
+    # the same RUNDIR again: refused without --resume; with it, the run completes from what is on disk
+    again = [sys.executable, "-m", "mrslam", "run", "--kitti", str(world / "data"), "--sequence", "00",
+             "--robot-frames", ",".join(f"{a}:{b}" for a, b in PARTS), "--vocabulary", str(world / "voc.npz"),
+             "--out", str(out)]
+    r = subprocess.run(again, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--resume" in r.stderr and r.stderr.count("\n") == 1
+    done_before = [json.loads((out / "robots" / f"robot_{i}" / "vo.json").read_text())["done"]
+                   if (out / "robots" / f"robot_{i}" / "vo.json").is_file() else False for i in range(3)]
+    r = subprocess.run(again + ["--resume"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["interrupted"] is False and rep["queries"] == rep["keyframes"] > 20
+    assert [bool(rep["vo"][str(i)].get("loaded")) for i in range(3)] == done_before  # complete maps loaded
+    assert not fleet_processes(out / "fleet.json")
