@@ -211,11 +211,12 @@ def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
     ``va``/``vb``: keypoint variances (px^2, from the octave); ``rel_a``/``rel_b``: relative depth
     std of the points, whose effect on the transferred projection widens the bound.
     """
-    Db = s[:, None, None] * np.einsum("hij,mj->hmi", R, Pb)
+    Rt = np.transpose(R, (0, 2, 1))
+    # (batched matrix products: the same as einsum "hij,mj->hmi", several times faster)
+    Db = s[:, None, None] * np.matmul(Pb[None], Rt)
     Pb_in_a = Db + t[:, None, :]
     ua, fa = _project(K, Pb_in_a)
-    Rt = np.transpose(R, (0, 2, 1))
-    Pa_in_b = np.einsum("hij,hmj->hmi", Rt, Pa[None] - t[:, None, :]) / s[:, None, None]
+    Pa_in_b = np.matmul(Pa[None] - t[:, None, :], R) / s[:, None, None]
     ub, fb = _project(K, Pa_in_b)
     ea = ((ua - ka[None]) ** 2).sum(-1)
     eb = ((ub - kb[None]) ** 2).sum(-1)
@@ -223,7 +224,7 @@ def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
     if rel_a is None:
         bound_b = vb[None]
     else:
-        Da = np.einsum("hij,mj->hmi", Rt, Pa) / s[:, None, None]
+        Da = np.matmul(Pa[None], R) / s[:, None, None]
         bound_b = vb[None] + _transfer_sigma2(Pa_in_b, Da, rel_a, K)
     return fa & fb & (ea < CHI2_2_99 * bound_a) & (eb < CHI2_2_99 * bound_b)
 
