@@ -240,18 +240,10 @@ def frame_features(seq, i: int, cfg):
     return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma)
 
 
-def verification_params(cfg):
-    from place_recognition.verification import VerificationParams
-
-    v = cfg.verification
-    return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
-                              min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
-                              max_scale_deviation=v.max_scale_deviation)
-
-
 def cmd_verify(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.io import open_sequence
+    from mrslam.pipeline import verification_params
     from place_recognition.verification import verify
 
     cfg = load_config(args.config, args.set)

@@ -372,24 +372,20 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
     if alive:
         fleet.alignment = None
         fleet.control(alive[0], 2.0, cmd="finish", robots=alive, sync_timeout_s=5.0)
+        # the backend robot publishes the alignment, then says "aligned" with its summary
         deadline = time.monotonic() + 120.0
-        while fleet.alignment is None and time.monotonic() < deadline and fleet.alive(alive[0]):
+        while summary is None and time.monotonic() < deadline and fleet.alive(alive[0]):
             try:
                 r, ev = fleet.events.get(timeout=0.1)
-                if ev.get("ev") == "aligned":
-                    summary = ev
-                else:
-                    handle(r, ev)
             except queue.Empty:
-                pass
-        t_wait = time.monotonic() + 1.0
-        while summary is None and time.monotonic() < t_wait:
-            try:
-                r, ev = fleet.events.get(timeout=0.1)
-                if ev.get("ev") == "aligned":
-                    summary = ev
-            except queue.Empty:
-                pass
+                continue
+            if ev.get("ev") == "aligned":
+                summary = ev
+            else:
+                handle(r, ev)
+        t_end = min(deadline, time.monotonic() + 2.0)
+        while fleet.alignment is None and summary is not None and time.monotonic() < t_end:
+            time.sleep(0.05)  # (the two come on different keys: the alignment may land just after)
         if fleet.alignment is None:
             warnings.append(f"robot {alive[0]} published no alignment")
     stats = {}

@@ -248,9 +248,11 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
     # ------------------------------------------------------------------ closures
     rows, closures = closure_rows(primary.add_results, kf_frame, verdict, gt)
     write_closures(out / "closures.csv", rows)
+    scheme_rows = {opts.scheme: rows}
     for s, run in runs.items():
         if s != opts.scheme:
-            write_closures(out / "compare" / s / "closures.csv", closure_rows(run.add_results, kf_frame, {}, gt)[0])
+            scheme_rows[s] = closure_rows(run.add_results, kf_frame, {}, gt)[0]
+            write_closures(out / "compare" / s / "closures.csv", scheme_rows[s])
 
     # ------------------------------------------------------------------ accuracy
     acc: dict = {}
@@ -279,7 +281,7 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
     per_scheme = {}
     for s, run in runs.items():
         per_scheme[s] = {**bytes_summary(run.add_results), "wall_s": run.wall_s,
-                         "closures": closure_counts(closure_rows(run.add_results, kf_frame, {}, gt)[0]),
+                         "closures": closure_counts(scheme_rows[s]),
                          "verified_matches": len(matches_of(run.add_results, kf_time)),
                          "timings": timing_summary(run.add_results, run.stats)}
     found = matches_of(primary.add_results, kf_time)

@@ -7,7 +7,7 @@ import numpy as np
 
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
-from place_recognition.verification import FrameFeatures
+from place_recognition.verification import FrameFeatures, VerificationParams
 from place_recognition.vocabulary import VocabularyTree
 
 
@@ -30,3 +30,11 @@ def bow_hook(voc: VocabularyTree):
 
 def features_of(kf: Keyframe) -> FrameFeatures:
     return FrameFeatures(kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, depth_sigma=kf.depth_sigma)
+
+
+def verification_params(cfg) -> VerificationParams:
+    """The configuration's [verification] section as the library's parameters."""
+    v = cfg.verification
+    return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
+                              min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
+                              max_scale_deviation=v.max_scale_deviation)

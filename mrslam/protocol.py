@@ -73,7 +73,7 @@ def _trial(args) -> dict:
     from mrslam.config import load_config
     from mrslam.evaluation import matches_of, relative_recall
     from mrslam.io import KittiSequence
-    from mrslam.outputs import GT_OK_DEG, GT_OK_M, bytes_summary, gt_error
+    from mrslam.outputs import bytes_summary, correct_matches
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
 
@@ -93,14 +93,7 @@ def _trial(args) -> dict:
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
                                      compact=o.get("compact", False))
-        good = []
-        for a in recs:
-            vs = [v for v in a["verifications"] if v["accepted"] and seq.gt is not None and all(
-                x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), seq.gt, kf_frame[(v["cand_robot"],
-                                                                                         v["cand_frame"])],
-                                               kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
-            good.append({**a, "verifications": vs})
-        matches[name] = (matches_of(recs, kf_time), matches_of(good, kf_time))
+        matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt))
         mem = fleet.memory_per_robot()
         res["schemes"][name] = {**bytes_summary(recs), "matches": len(matches[name][0]),
                                 "matches_correct": len(matches[name][1]), "memory_per_robot_bytes": mem,

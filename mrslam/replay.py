@@ -15,12 +15,12 @@ import numpy as np
 
 from mrslam.config import Config
 from mrslam.net.codec import MsgType, message_size
-from mrslam.pipeline import features_of, keyframe_bow
+from mrslam.pipeline import features_of, keyframe_bow, verification_params
 from mrslam.robot import full_query_fields, reorder_features
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.candidates import Candidate
 from place_recognition.schemes import InProcessFleet, MessageSizes
-from place_recognition.verification import VerificationParams, VerificationResult, verify
+from place_recognition.verification import VerificationResult, verify
 
 
 class WireSizes(MessageSizes):
@@ -50,13 +50,6 @@ def full_query_bytes(kf: Keyframe, compact: bool = False) -> int:
                             points=(m, 3)) - 6 * m
     return message_size(MsgType.VERIFICATION_QUERY, keypoints=(n, 2), octaves=(n,), descriptors=(n, 32),
                         points=(m, 3))
-
-
-def verification_params(cfg: Config) -> VerificationParams:
-    v = cfg.verification
-    return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
-                              min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
-                              max_scale_deviation=v.max_scale_deviation)
 
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,

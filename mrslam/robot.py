@@ -40,7 +40,7 @@ import numpy as np
 from backend.graph import Closure, PoseGraph
 from mrslam.net.codec import ByteCounter, Message, MsgType
 from mrslam.net.transport import Endpoint, Faults
-from mrslam.pipeline import features_of, keyframe_bow
+from mrslam.pipeline import features_of, keyframe_bow, verification_params
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX, SCALE_FACTOR
 from place_recognition.bow import BowVector, bow_from_words, sum_score
@@ -279,6 +279,21 @@ class RobotNode:
             return MsgType.CLOSURE, self.closure_fields()
         return [(MsgType.ODOMETRY, self.odometry_fields()), (MsgType.CLOSURE, self.closure_fields())]
 
+    def _partial_round(self, targets, responses: list[PartialResponse], kf: Keyframe, res: AddQueryResult):
+        """Send the partial (or whole-BoW) queries in parallel, gather the responses, eq. 7: the best
+        (robot, frame, score) or None."""
+        t = time.perf_counter()
+        got = self._request(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res)
+        res.times["t_rd"] = time.perf_counter() - t
+        for (_topic, target, _f), g in zip(targets, got, strict=True):
+            if not g:
+                res.timeouts.append(target)
+                continue
+            responses.append(PartialResponse(target, self.robot, kf.index, g[0]["robots"].astype(np.int64),
+                                             g[0]["frames"].astype(np.int64), g[0]["scores"]))
+        agg = aggregate(responses)
+        return agg[0] if agg else None
+
     def _request(self, targets, mtype: MsgType, timeout_s: float, res: AddQueryResult):
         before = self.ep.stats["retries"]
         got = self.ep.request_many(targets, mtype, timeout_s, res.bytes, retries=self.max_retries)
@@ -316,35 +331,14 @@ class RobotNode:
                 targets.append((f"robot/{pq.target}/pq", pq.target,
                                 dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref, insert=1,
                                      top_k=self.top_k, norm=norm, words=pq.words, counts=counts[own])))
-            t = time.perf_counter()
-            got = self._request(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res)
-            res.times["t_rd"] = time.perf_counter() - t
-            for (_topic, target, _f), g in zip(targets, got, strict=True):
-                if not g:
-                    res.timeouts.append(target)
-                    continue
-                responses.append(PartialResponse(target, self.robot, kf.index, g[0]["robots"].astype(np.int64),
-                                                 g[0]["frames"].astype(np.int64), g[0]["scores"]))
-            agg = aggregate(responses)
-            best = agg[0] if agg else None
+            best = self._partial_round(targets, responses, kf, res)
             dests = [best[0]] if best else []
         elif self.scheme == "query_all_gv1":
             res.unreachable += [r for r in others if r in self.gone]
             targets = [(f"robot/{r}/lq", r, dict(query_robot=self.robot, query_frame=kf.index, t=dt, ref_score=ref,
                                                   insert=0, top_k=1, norm=norm, words=bow.words, counts=counts))
                        for r in others if r not in self.gone]
-            t = time.perf_counter()
-            got = self._request(targets, MsgType.PARTIAL_QUERY, self.timeout_s, res)
-            res.times["t_rd"] = time.perf_counter() - t
-            responses = []
-            for (_topic, target, _f), g in zip(targets, got, strict=True):
-                if not g:
-                    res.timeouts.append(target)
-                    continue
-                responses.append(PartialResponse(target, self.robot, kf.index, g[0]["robots"].astype(np.int64),
-                                                 g[0]["frames"].astype(np.int64), g[0]["scores"]))
-            agg = aggregate(responses)
-            best = agg[0] if agg else None
+            best = self._partial_round(targets, [], kf, res)
             dests = [best[0]] if best else []
         elif self.scheme == "query_all":
             res.unreachable += [r for r in others if r in self.gone]
@@ -540,10 +534,7 @@ class RobotProcess:
         faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
         self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
                            spec.get("auth_file"))
-        v = self.cfg.verification
-        params = VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
-                                    min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
-                                    max_scale_deviation=v.max_scale_deviation)
+        params = verification_params(self.cfg)
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, params,
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries)
@@ -770,10 +761,7 @@ def _serve_central(spec: dict) -> int:
                   members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999),
                   spec.get("auth_file"))
     ep.declare_alive("server")
-    v = cfg.verification
-    srv = CentralServer(ep, seq.calib.K, voc, VerificationParams(
-        ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches, min_inliers=v.min_inliers,
-        fix_scale=v.stereo_fix_scale, max_scale_deviation=v.max_scale_deviation))
+    srv = CentralServer(ep, seq.calib.K, voc, verification_params(cfg))
     quit_evt = threading.Event()
 
     def ctl(m: Message):
