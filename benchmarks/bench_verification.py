@@ -23,7 +23,8 @@ def main() -> None:
     F = {}
     for i, f in frames.items():
         sf = stereo_features(f.left, f.right, seq.calib)
-        F[i] = FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma)
+        F[i] = FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma,
+                              fb=seq.calib.fx * seq.calib.baseline)
     rows = {}
     for i, j in ((0, 5), (0, 10)):
         r = verify(F[i], F[j], seq.calib.K)

@@ -237,7 +237,8 @@ def frame_features(seq, i: int, cfg):
 
     f = seq.read(i)
     sf = stereo_features(f.left, f.right, seq.calib, cfg.vo.n_features, fast_threshold=cfg.vo.fast_threshold)
-    return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma)
+    return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma,
+                         fb=seq.calib.fx * seq.calib.baseline)
 
 
 def cmd_verify(args: argparse.Namespace) -> int:

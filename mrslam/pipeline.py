@@ -28,8 +28,9 @@ def bow_hook(voc: VocabularyTree):
     return hook
 
 
-def features_of(kf: Keyframe) -> FrameFeatures:
-    return FrameFeatures(kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, depth_sigma=kf.depth_sigma)
+def features_of(kf: Keyframe, fb: float | None = None) -> FrameFeatures:
+    """A keyframe's features for verification; ``fb`` = fx * baseline of its stereo camera."""
+    return FrameFeatures(kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, depth_sigma=kf.depth_sigma, fb=fb)
 
 
 def verification_params(cfg) -> VerificationParams:

@@ -77,7 +77,7 @@ def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, c
             res = VerificationResult(False, "not verified")
         else:
             t = time.perf_counter()
-            cand = received(cr, c.frame) if scheme == "centralized" else features_of(kfs[(cr, c.frame)])
+            cand = received(cr, c.frame) if scheme == "centralized" else features_of(kfs[(cr, c.frame)], fb)
             res = verify(cand, received(qr, qk), K, params)
             timing["t_rgv"].append(time.perf_counter() - t)
             timing["verifications"] += 1

@@ -118,7 +118,8 @@ def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts
     if k and fb > 0:
         sig[:k] = pts3[:, 2] ** 2 * DISPARITY_SIGMA_PX * SCALE_FACTOR ** octv[:k].astype(np.float32) / fb
     pts[:k][~(pts3[:, 2] > 0)] = np.nan  # (the codec admits no NaN; a sender never puts z <= 0 here)
-    return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig)
+    return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig,
+                         fb=float(fb) if fb > 0 else None)
 
 
 def features_from_query(m: Message) -> FrameFeatures:
@@ -252,7 +253,7 @@ class RobotNode:
         return MsgType.VERIFICATION_RESPONSE, self._verify_candidate(m, feats, cands, t0)
 
     def _verify_candidate(self, m: Message, feats: FrameFeatures, cands, t0: float) -> dict:
-        return verify_candidate(m, feats, cands, t0, lambda c: features_of(self.keyframes[c.frame]), self.K,
+        return verify_candidate(m, feats, cands, t0, lambda c: features_of(self.keyframes[c.frame], self.fb), self.K,
                                 self.params, self.robot)
 
     def odometry_fields(self, indices=None) -> dict:

@@ -12,8 +12,12 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    (chi-square 2 dof at 0.99 times the octave's variance), adaptive iteration
    count.
 3. Refinement: Umeyama on all inliers, then a pose refinement minimising the
-   reprojection error (OpenCV's solvePnPRefineLM in SE(3) mode), and an
-   information matrix J^T J from the reprojection residuals.
+   reprojection error: when both frames are stereo (``fb`` known), a two-view
+   stereo bundle adjustment (the pose and every inlier's 3-D point, observed
+   as (u_left, u_right, v) in both frames, Huber-robust; depth errors of the
+   single-frame triangulations would otherwise bias the pose), else OpenCV's
+   solvePnPRefineLM; and an information matrix J^T J from the reprojection
+   residuals.
 
 ``T_ab`` maps points from frame b's camera into frame a's: x_a = T_ab x_b.
 Rejections carry a reason and never raise on degenerate data.
@@ -42,6 +46,7 @@ class FrameFeatures:
     points: np.ndarray  # (N, 3), NaN where no depth
     nodes: np.ndarray | None = None  # (N,) vocabulary node per descriptor, optional
     depth_sigma: np.ndarray | None = None  # (N,) std of each point's depth (m); None = exact depth
+    fb: float | None = None  # stereo constant fx * baseline (px m): disparity = fb / z; None = not stereo
 
 
 @dataclass
@@ -121,9 +126,10 @@ def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ha
 
 
 def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarray, radius_px: float,
-                 max_hamming: int, ratio: float) -> np.ndarray:
+                 max_hamming: int, ratio: float, tree_a: cKDTree | None = None) -> np.ndarray:
     """Match by projection: each of b's 3-D points, moved into a by T (x_a = T x_b), takes the best
-    descriptor among a's keypoints with depth within ``radius_px`` x octave scale; one-to-one."""
+    descriptor among a's keypoints with depth within ``radius_px`` x octave scale; one-to-one.
+    ``tree_a``: a KD-tree of a's keypoints with depth, when the caller has one."""
     ia = np.flatnonzero(np.isfinite(a.points).all(1))
     ib = np.flatnonzero(np.isfinite(b.points).all(1))
     if len(ia) == 0 or len(ib) == 0:
@@ -138,7 +144,8 @@ def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarra
     if len(ib) == 0:
         return np.zeros((0, 2), np.int64)
     # the k nearest keypoints within the largest radius, then each point's own radius (vectorised)
-    dist, idx = cKDTree(ka).query(uv, k=min(GUIDED_K, len(ka)), distance_upper_bound=float(rad.max()))
+    tree = tree_a if tree_a is not None and tree_a.n == len(ka) else cKDTree(ka)
+    dist, idx = tree.query(uv, k=min(GUIDED_K, len(ka)), distance_upper_bound=float(rad.max()))
     dist, idx = dist.reshape(len(uv), -1), idx.reshape(len(uv), -1)
     hit = (idx < len(ka)) & (dist <= rad[:, None])
     if not hit.any():
@@ -168,12 +175,25 @@ def guided_pairs(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarra
     return np.stack([ia[pa], ib[pb]], 1)
 
 
-def umeyama_batch(A: np.ndarray, B: np.ndarray,
-                  with_scale: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Batched Umeyama: (H, k, 3) points B -> A: R (H,3,3), t (H,3), s (H,), ok (H,) non-degenerate."""
-    ma, mb = A.mean(1, keepdims=True), B.mean(1, keepdims=True)
+def umeyama_batch(A: np.ndarray, B: np.ndarray, with_scale: bool, w: np.ndarray | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batched Umeyama: (H, k, 3) points B -> A: R (H,3,3), t (H,3), s (H,), ok (H,) non-degenerate.
+
+    ``w`` (H, k): optional point weights (e.g. inverse depth variances), normalised per batch.
+    """
+    k = A.shape[1]
+    if w is None:
+        ma, mb = A.mean(1, keepdims=True), B.mean(1, keepdims=True)
+        wk = None
+    else:
+        wk = np.asarray(w, np.float64) / np.maximum(np.asarray(w, np.float64).sum(1, keepdims=True), 1e-300)
+        ma = (wk[..., None] * A).sum(1, keepdims=True)
+        mb = (wk[..., None] * B).sum(1, keepdims=True)
     xa, xb = A - ma, B - mb
-    C = np.einsum("hki,hkj->hij", xa, xb) / A.shape[1]
+    if wk is not None:  # weighted second moments: the same formulas with sqrt(w k) folded into the points
+        sw = np.sqrt(wk * k)[..., None]
+        xa, xb = xa * sw, xb * sw
+    C = np.einsum("hki,hkj->hij", xa, xb) / k
     finite = np.isfinite(C).all((1, 2))
     C = np.where(finite[:, None, None], C, 0.0)
     U, D, Vt = np.linalg.svd(C)
@@ -253,6 +273,132 @@ def _information(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K, with_scale: bool) -> 
     return J.T @ J
 
 
+def _stereo_project(P: np.ndarray, K: np.ndarray, fb: float) -> tuple[np.ndarray, np.ndarray]:
+    """(u_left, u_right, v) of points P (N, 3) and the Jacobian d(u_l, u_r, v)/dP (N, 3, 3)."""
+    fx, fy = K[0, 0], K[1, 1]
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    iz = 1.0 / z
+    ul = fx * x * iz + K[0, 2]
+    v = fy * y * iz + K[1, 2]
+    J = np.zeros((len(P), 3, 3))
+    J[:, 0, 0] = J[:, 1, 0] = fx * iz
+    J[:, 0, 2] = -fx * x * iz**2
+    J[:, 1, 2] = -(fx * x - fb) * iz**2
+    J[:, 2, 1] = fy * iz
+    J[:, 2, 2] = -fy * y * iz**2
+    return np.stack([ul, ul - fb * iz, v], 1), J
+
+
+def _skew(p: np.ndarray) -> np.ndarray:
+    S = np.zeros((len(p), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    return S
+
+
+def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.ndarray, fb_a: float,
+                       Pb: np.ndarray, kb: np.ndarray, sb: np.ndarray, fb_b: float, K: np.ndarray,
+                       iterations: int = 8, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
+    """Two-view stereo bundle adjustment: the pose T_ab and one 3-D point per correspondence.
+
+    Each correspondence n is a point X_n (in a's frame) seen by a's rectified stereo pair at
+    (u_l, u_r, v) = (ka_n, ka_n.x - fb_a / za_n) and by b's at b's; residuals are whitened by
+    the keypoint's octave scale (sa, sb px) and Huber-weighted. Levenberg-Marquardt on the pose
+    with the points eliminated by the Schur complement (3x3 blocks), vectorised over points.
+    Frame a is fixed. Returns the refined T_ab (SE(3)); the input if nothing improves.
+    """
+    X = Pa.astype(np.float64).copy()
+    za = np.stack([ka[:, 0], ka[:, 0] - fb_a / Pa[:, 2], ka[:, 1]], 1)
+    zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
+    Rba = T_ab[:3, :3].T.copy()
+    tba = -Rba @ T_ab[:3, 3]
+    wa, wb = 1.0 / sa**2, 1.0 / sb**2
+
+    def cost(X, Rba, tba):
+        Pbx = X @ Rba.T + tba
+        if np.any(X[:, 2] <= 1e-6) or np.any(Pbx[:, 2] <= 1e-6):
+            return np.inf
+        ea = np.linalg.norm(_stereo_project(X, K, fb_a)[0] - za, axis=1) / sa
+        eb = np.linalg.norm(_stereo_project(Pbx, K, fb_b)[0] - zb, axis=1) / sb
+        e = np.concatenate([ea, eb])
+        return float(np.where(e <= huber, 0.5 * e**2, huber * (e - 0.5 * huber)).sum())
+
+    lam = 1e-3
+    c0 = cost(X, Rba, tba)
+    if not math.isfinite(c0):
+        return T_ab
+    for _ in range(iterations):
+        Pbx = X @ Rba.T + tba
+        ua, Ja = _stereo_project(X, K, fb_a)
+        ub, Jb = _stereo_project(Pbx, K, fb_b)
+        ra, rb = ua - za, ub - zb
+        # Huber weights per observation (on the whitened 3-vector's norm)
+        ha = np.minimum(1.0, huber / np.maximum(np.linalg.norm(ra, axis=1) / sa, 1e-12)) * wa
+        hb = np.minimum(1.0, huber / np.maximum(np.linalg.norm(rb, axis=1) / sb, 1e-12)) * wb
+        JbX = Jb @ Rba  # d ub / d X
+        Jbx = np.concatenate([-Jb @ _skew(Pbx), Jb], 2)  # d ub / d (dtheta, dt), left perturbation of T_ba
+        JbxT = np.transpose(Jbx, (0, 2, 1)) * hb[:, None, None]  # (N, 6, 3), weighted
+        JaT = np.transpose(Ja, (0, 2, 1)) * ha[:, None, None]
+        JbXT = np.transpose(JbX, (0, 2, 1)) * hb[:, None, None]
+        Hxx = (JbxT @ Jbx).sum(0)
+        Hxl = JbxT @ JbX  # (N, 6, 3)
+        Hll = JaT @ Ja + JbXT @ JbX
+        gx = (JbxT @ rb[:, :, None]).sum(0)[:, 0]
+        gl = (JaT @ ra[:, :, None] + JbXT @ rb[:, :, None])[:, :, 0]
+        improved = False
+        for _try in range(5):
+            Hll_d = Hll + lam * (Hll * np.eye(3)) + 1e-9 * np.eye(3)
+            try:
+                Hll_inv = np.linalg.inv(Hll_d)
+            except np.linalg.LinAlgError:
+                return T_ab
+            W = Hxl @ Hll_inv  # (N, 6, 3)
+            S = Hxx + lam * np.diag(np.diag(Hxx)) - (W @ np.transpose(Hxl, (0, 2, 1))).sum(0)
+            rhs = -gx + (W @ gl[:, :, None]).sum(0)[:, 0]
+            try:
+                dx = np.linalg.solve(S, rhs)
+            except np.linalg.LinAlgError:
+                return T_ab
+            dl = -(Hll_inv @ (gl + np.transpose(Hxl, (0, 2, 1)) @ dx)[:, :, None])[:, :, 0]
+            dR = cv2.Rodrigues(dx[:3].reshape(3, 1))[0]
+            R_new, t_new, X_new = dR @ Rba, dR @ tba + dx[3:], X + dl
+            c1 = cost(X_new, R_new, t_new)
+            if c1 < c0:
+                converged = c0 - c1 < rel_tol * c0
+                Rba, tba, X, c0 = R_new, t_new, X_new, c1
+                lam = max(lam / 10.0, 1e-7)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or converged:
+            break
+    T = np.eye(4)
+    T[:3, :3] = Rba.T
+    T[:3, 3] = -Rba.T @ tba
+    return T
+
+
+def _refit(Pa, Pb, ka, mask, pairs, a, b, K, fix_scale: bool):
+    """One hypothesis from a set of inliers (batched shapes, H = 1): (R, t, s, ok)."""
+    R, t, s, ok = umeyama_batch(Pa[mask][None], Pb[mask][None], with_scale=not fix_scale,
+                                w=_depth_weights(a, b, pairs[mask])[None])
+    if not (fix_scale and ok[0] and mask.sum() >= 6):
+        return R, t, s, bool(ok[0])
+    rvec, tvec = cv2.solvePnPRefineLM(Pb[mask].reshape(-1, 1, 3), ka[mask].reshape(-1, 1, 2), K, None,
+                                      cv2.Rodrigues(R[0])[0], t[0].reshape(3, 1).copy())
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return R, t, s, True
+    return cv2.Rodrigues(rvec)[0][None], tvec.reshape(1, 3), s, True
+
+
+def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
+    """Inverse variance of each correspondence's 3-D difference along depth (ones without depth stds)."""
+    if a.depth_sigma is None or b.depth_sigma is None:
+        return np.ones(len(pairs))
+    v = a.depth_sigma[pairs[:, 0]].astype(np.float64) ** 2 + b.depth_sigma[pairs[:, 1]].astype(np.float64) ** 2
+    return 1.0 / (v + 1e-6)
+
+
 def _symmetric_scale(Pa: np.ndarray, Pb: np.ndarray, a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> float:
     """Scale between two point sets, weighted by depth precision and symmetric in a and b.
 
@@ -323,6 +469,18 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         j = int(cnt.argmax())
         if cnt[j] > best_n:
             best_n, best_mask = int(cnt[j]), inl[j]
+            # local optimisation (LO-RANSAC): refit on the inliers while that gains inliers. A minimal
+            # sample with a far point's noisy depth is only roughly right, and its inliers are mostly far
+            # points, which fix the rotation but not the translation: the refit minimises their
+            # reprojection error in a (stereo) or their depth-weighted 3-D distances (Sim(3)).
+            for _lo in range(4):
+                R1, t1, s1, ok1 = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+                if not ok1:
+                    break
+                inl1 = _inliers(R1, t1, s1, Pa, Pb, ka, kb, va, vb, K, rel_a, rel_b)[0]
+                if inl1.sum() <= best_n:
+                    break
+                best_n, best_mask = int(inl1.sum()), inl1
             w = best_n / M
             needed = min(p.max_iterations, max(it, int(math.ceil(math.log(1 - p.confidence)
                                                                 / math.log(max(1e-12, 1 - w**3))))))
@@ -332,16 +490,18 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         return reject(f"too few inliers ({best_n} < {p.min_initial_inliers})", matches=M, inliers=best_n,
                       iterations=it)
     # refine on the inliers, then guided matching by projection, then refine again on the new set
+    tree_a = cKDTree(a.keypoints[da_ok].astype(np.float64)) if len(da_ok) else None
     for rnd in range(3):
-        R, t, s, ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=not p.fix_scale)
-        if not ok[0]:
+        # (weighted by depth precision: far points' depth errors, metres, would otherwise dominate)
+        R, t, s, ok1 = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+        if not ok1:
             return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
         if rnd == 2:
             break
         T = np.eye(4)
         T[:3, :3] = s[0] * R[0]
         T[:3, 3] = t[0]
-        g = guided_pairs(T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio)
+        g = guided_pairs(T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio, tree_a)
         if len(g) >= M:
             pairs = g
             M = len(pairs)
@@ -366,14 +526,18 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
             return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
                           iterations=it)
-        R, t, _s, _ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=False)
-        rvec = cv2.Rodrigues(R[0])[0]
-        tvec = t[0].reshape(3, 1).copy()
-        rvec, tvec = cv2.solvePnPRefineLM(Pb[best_mask].reshape(-1, 1, 3), ka[best_mask].reshape(-1, 1, 2), K,
-                                          None, rvec, tvec)
+        R, t, _s, _ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=False,
+                                      w=_depth_weights(a, b, pairs[best_mask])[None])
         T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T[:3, 3] = tvec.ravel()
+        T[:3, :3], T[:3, 3] = R[0], t[0]
+        if a.fb and b.fb:
+            T = stereo_two_view_ba(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb,
+                                   Pb[best_mask], kb[best_mask], sb[best_mask], b.fb, K)
+        else:
+            rvec, tvec = cv2.solvePnPRefineLM(Pb[best_mask].reshape(-1, 1, 3), ka[best_mask].reshape(-1, 1, 2), K,
+                                              None, cv2.Rodrigues(R[0])[0], t[0].reshape(3, 1).copy())
+            T[:3, :3] = cv2.Rodrigues(rvec)[0]
+            T[:3, 3] = tvec.ravel()
         scale = 1.0
     else:
         T = np.eye(4)
