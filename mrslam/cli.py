@@ -16,6 +16,7 @@ import numpy as np
 
 from mrslam import __version__
 from mrslam.errors import USER_ERRORS, DatasetError
+from mrslam.metrics import rotation_angle_deg
 from mrslam.progress import ProgressBar
 
 
@@ -264,8 +265,19 @@ def cmd_verify(args: argparse.Namespace) -> int:
         G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
         E = np.linalg.inv(G) @ res.T_ab
         out["groundtruth"] = {"T_ij": G.tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
-                              "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2,
-                                                                                       -1, 1))))}
+                              "rotation_error_deg": rotation_angle_deg(E)}
+    if args.reference:  # another trajectory of the same frames, e.g. a published estimate
+        from mrslam.io import read_kitti
+
+        ref = read_kitti(args.reference)
+        if max(i, j) >= len(ref):
+            raise DatasetError(f"{args.reference}: {len(ref)} poses, frame {max(i, j)} is not among them")
+        G = np.linalg.inv(ref.poses[i]) @ ref.poses[j]
+        if res.accepted:
+            E = np.linalg.inv(G) @ res.T_ab
+            out["reference"] = {"file": str(args.reference), "T_ij": G.tolist(),
+                                "translation_error_m": float(np.linalg.norm(E[:3, 3])),
+                                "rotation_error_deg": rotation_angle_deg(E)}
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -279,6 +291,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if "groundtruth" in out:
             g = out["groundtruth"]
             print(f"  against ground truth: {g['translation_error_m']:.3f} m, {g['rotation_error_deg']:.3f} deg")
+        if "reference" in out:
+            g = out["reference"]
+            print(f"  against {g['file']}: {g['translation_error_m']:.3f} m, {g['rotation_error_deg']:.3f} deg")
     return 0 if res.accepted else 1
 
 
@@ -549,6 +564,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_args(ve)
     ve.add_argument("--frames", nargs=2, type=int, required=True, metavar=("I", "J"))
     ve.add_argument("--json", action="store_true")
+    ve.add_argument("--reference", metavar="POSES.txt",
+                    help="also compare with this KITTI-format trajectory of the sequence (e.g. a published estimate)")
     ve.set_defaults(func=cmd_verify)
 
     op = sub.add_parser("optimize", parents=[common], help="optimise a multi-robot g2o pose graph")

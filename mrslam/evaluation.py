@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mrslam.metrics import rotation_angle_deg
+
 
 @dataclass(frozen=True)
 class Match:
@@ -73,7 +75,7 @@ def rpe(frames: np.ndarray, est: np.ndarray, gt: np.ndarray, delta: int = 1) -> 
             continue
         E = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[j]) @ (np.linalg.inv(est[i]) @ est[j])
         et.append(np.linalg.norm(E[:3, 3]))
-        er.append(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        er.append(rotation_angle_deg(E))
     if not et:
         return {"pairs": 0}
     return {"pairs": len(et), "t_rmse_m": float(np.sqrt(np.mean(np.square(et)))),

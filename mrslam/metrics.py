@@ -42,3 +42,8 @@ def ate(gt_positions: np.ndarray, est_positions: np.ndarray, with_scale: bool = 
 
 
 __all__ = ["ate", "kitti_odometry_error", "umeyama"]
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle (degrees) of a rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))

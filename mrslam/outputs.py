@@ -34,7 +34,7 @@ from backend.keys import robot_char
 from mrslam.evaluation import matches_of, relative_precision, relative_recall
 from mrslam.io import Trajectory, write_kitti, write_tum
 from mrslam.io.atomic import atomic_open, write_bytes_atomic, write_json_atomic
-from mrslam.metrics import ate
+from mrslam.metrics import ate, rotation_angle_deg
 from mrslam.vo.keyframe import MapStore
 
 MESSAGE_TYPES = ("partial_query", "partial_response", "verification_query", "verification_response")
@@ -136,8 +136,7 @@ CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_frame", "candidate_ro
 def gt_error(T_ab: np.ndarray, gt, frame_a: int, frame_b: int) -> tuple[float, float]:
     G = np.linalg.inv(gt.poses[frame_a]) @ gt.poses[frame_b]
     E = np.linalg.inv(G) @ T_ab
-    ang = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), float(ang)
+    return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), rotation_angle_deg(E)
 
 
 def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> tuple[list[dict], list[Closure]]:

@@ -9,7 +9,7 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    (DBoW2's direct index); only points with depth in both frames take part.
 2. RANSAC: minimal 3-point Umeyama hypotheses (batched), inliers by
    reprojection into BOTH images with a threshold from each keypoint's octave
-   (chi-square 2 dof at 0.99 times the octave's variance), adaptive iteration
+   (chi-square 2 dof at 0.95 times the octave's variance), adaptive iteration
    count.
 3. Refinement: Umeyama on all inliers, then a pose refinement minimising the
    reprojection error: when both frames are stereo (``fb`` known), a two-view
@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-CHI2_2_99 = 9.21
+CHI2_2_95 = 5.991  # chi-square, 2 dof, 95 % (ORB-SLAM's gate); 99 % (9.21) let aliased poses through
 GUIDED_K = 8  # candidates per projected point in guided matching
 SCALE_FACTOR = 1.2
 
@@ -89,6 +89,7 @@ class VerificationParams:
     max_sigma_t_m: float = 0.5  # reject estimates whose translation std exceeds this
     max_sigma_r_deg: float = 2.0
     seed: int = 0
+    ba_max_points: int = 120  # the final stereo bundle adjustment uses at most this many inliers
 
 
 def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
@@ -246,7 +247,7 @@ def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
     else:
         Da = np.matmul(Pa[None], R) / s[:, None, None]
         bound_b = vb[None] + _transfer_sigma2(Pa_in_b, Da, rel_a, K)
-    return fa & fb & (ea < CHI2_2_99 * bound_a) & (eb < CHI2_2_99 * bound_b)
+    return fa & fb & (ea < CHI2_2_95 * bound_a) & (eb < CHI2_2_95 * bound_b)
 
 
 def _reproj_residuals(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K) -> np.ndarray:
@@ -298,7 +299,7 @@ def _skew(p: np.ndarray) -> np.ndarray:
 
 def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.ndarray, fb_a: float,
                        Pb: np.ndarray, kb: np.ndarray, sb: np.ndarray, fb_b: float, K: np.ndarray,
-                       iterations: int = 8, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
+                       iterations: int = 5, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
     """Two-view stereo bundle adjustment: the pose T_ab and one 3-D point per correspondence.
 
     Each correspondence n is a point X_n (in a's frame) seen by a's rectified stereo pair at
@@ -389,6 +390,14 @@ def _refit(Pa, Pb, ka, mask, pairs, a, b, K, fix_scale: bool):
     if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         return R, t, s, True
     return cv2.Rodrigues(rvec)[0][None], tvec.reshape(1, 3), s, True
+
+
+def _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, fb_a, fb_b, K, max_points: int) -> np.ndarray:
+    """The two-view stereo bundle adjustment on (at most ``max_points`` of) the inliers in ``mask``."""
+    sel = np.flatnonzero(mask)
+    if len(sel) > max_points:  # evenly over depth: near points fix the translation, far ones the rotation
+        sel = sel[np.argsort(Pa[sel, 2], kind="stable")][np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
+    return stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], fb_a, Pb[sel], kb[sel], sb[sel], fb_b, K)
 
 
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
@@ -491,12 +500,12 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
                       iterations=it)
     # refine on the inliers, then guided matching by projection, then refine again on the new set
     tree_a = cKDTree(a.keypoints[da_ok].astype(np.float64)) if len(da_ok) else None
-    for rnd in range(3):
+    for rnd in range(2):
         # (weighted by depth precision: far points' depth errors, metres, would otherwise dominate)
         R, t, s, ok1 = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
         if not ok1:
             return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
-        if rnd == 2:
+        if rnd == 1:
             break
         T = np.eye(4)
         T[:3, :3] = s[0] * R[0]
@@ -526,18 +535,11 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
             return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
                           iterations=it)
-        R, t, _s, _ok = umeyama_batch(Pa[best_mask][None], Pb[best_mask][None], with_scale=False,
-                                      w=_depth_weights(a, b, pairs[best_mask])[None])
+        # the last refit is already PnP-refined (depth-weighted Umeyama, then solvePnPRefineLM)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R[0], t[0]
         if a.fb and b.fb:
-            T = stereo_two_view_ba(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb,
-                                   Pb[best_mask], kb[best_mask], sb[best_mask], b.fb, K)
-        else:
-            rvec, tvec = cv2.solvePnPRefineLM(Pb[best_mask].reshape(-1, 1, 3), ka[best_mask].reshape(-1, 1, 2), K,
-                                              None, cv2.Rodrigues(R[0])[0], t[0].reshape(3, 1).copy())
-            T[:3, :3] = cv2.Rodrigues(rvec)[0]
-            T[:3, 3] = tvec.ravel()
+            T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, a.fb, b.fb, K, p.ba_max_points)
         scale = 1.0
     else:
         T = np.eye(4)

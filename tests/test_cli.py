@@ -60,3 +60,19 @@ def test_bad_config_is_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.count("\n") == 1 and "c.toml" in r.stderr
     assert not np.any([p.exists() for p in (tmp_path / "d",)])
+
+
+def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root):
+    import json
+
+    est = kitti_root / "estimates" / "00_orbslam.txt"
+    r = run_cli("verify", "--kitti", str(kitti_root), "--sequence", "00", "--frames", "0", "5", "--json",
+                "--reference", str(est))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["accepted"] and out["scale"] == 1.0
+    assert out["reference"]["translation_error_m"] < 0.05 and out["reference"]["rotation_error_deg"] < 0.2
+    assert out["groundtruth"]["translation_error_m"] > 0.3  # the ground truth of these frames (see test_vo)
+    bad = run_cli("verify", "--kitti", str(kitti_root), "--sequence", "00", "--frames", "0", "5",
+                  "--reference", str(kitti_root / "sequences" / "00" / "times.txt"))
+    assert bad.returncode == 2 and "times.txt:1" in bad.stderr and "Traceback" not in bad.stderr

@@ -164,3 +164,145 @@ def test_real_kitti_against_synthetic_city_is_rejected(kitti_root):
             assert not verify(k, syn, seq.calib.K).accepted
             assert not verify(syn, k, seq.calib.K).accepted
     r.release()
+
+
+# ----------------------------------------------------------------------------- two-view stereo bundle adjustment
+FB = K[0, 0] * 0.5372
+
+
+def _stereo_views(rng, n=150, disp_noise=0.0):
+    """True points in a, T_ab, and each frame's keypoints + stereo-triangulated points (noisy disparity)."""
+    R = cv2.Rodrigues(np.array([0.01, 0.25, 0.02]))[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.8, -0.1, 3.0]
+    Xa = np.c_[rng.uniform(-12, 12, n), rng.uniform(-3, 2, n), rng.uniform(6, 45, n)]
+    Xb = (Xa - T[:3, 3]) @ R  # x_a = R x_b + t
+    front = Xb[:, 2] > 2.0  # seen by both cameras
+    Xa, Xb = Xa[front], Xb[front]
+
+    def observe(X):
+        k = _proj(X)
+        d = FB / X[:, 2] + rng.normal(0, disp_noise, len(X))
+        z = FB / d
+        P = np.c_[(k - K[:2, 2]) / K[0, 0] * z[:, None], z]
+        return k, P
+
+    ka, Pa = observe(Xa)
+    kb, Pb = observe(Xb)
+    return T, ka, Pa, kb, Pb
+
+
+def test_stereo_ba_recovers_the_pose_from_a_perturbed_start():
+    from place_recognition.verification import stereo_two_view_ba
+
+    rng = np.random.default_rng(3)
+    T, ka, Pa, kb, Pb = _stereo_views(rng)
+    D = np.eye(4)
+    D[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0]
+    D[:3, 3] = [0.3, -0.2, 0.4]
+    ones = np.ones(len(ka))
+    T_est = stereo_two_view_ba(T @ D, Pa, ka, ones, FB, Pb, kb, ones, FB, K, rel_tol=1e-12, iterations=30)
+    assert np.linalg.norm(T_est[:3, 3] - T[:3, 3]) < 1e-4
+    assert np.abs(T_est[:3, :3] - T[:3, :3]).max() < 1e-5
+
+
+def test_stereo_ba_beats_the_3d_fit_under_disparity_noise():
+    """Depth noise (0.3 px of disparity) biases a 3-D point fit; the bundle adjustment, which
+    re-estimates every point from both stereo views, is several times closer to the truth."""
+    from place_recognition.verification import stereo_two_view_ba, umeyama_batch
+
+    rng = np.random.default_rng(5)
+    e_fit, e_ba = [], []
+    for _ in range(10):
+        T, ka, Pa, kb, Pb = _stereo_views(rng, disp_noise=0.3)
+        w = 1.0 / (Pa[:, 2] ** 4 + Pb[:, 2] ** 4)  # inverse depth variances (sigma_z ~ z^2)
+        R, t, _s, _ok = umeyama_batch(Pa[None], Pb[None], with_scale=False, w=w[None])
+        T0 = np.eye(4)
+        T0[:3, :3], T0[:3, 3] = R[0], t[0]
+        ones = np.ones(len(ka))
+        T1 = stereo_two_view_ba(T0, Pa, ka, ones, FB, Pb, kb, ones, FB, K)
+        e_fit.append(np.linalg.norm(T0[:3, 3] - T[:3, 3]))
+        e_ba.append(np.linalg.norm(T1[:3, 3] - T[:3, 3]))
+    assert np.mean(e_ba) < 0.5 * np.mean(e_fit), (np.mean(e_ba), np.mean(e_fit))
+
+
+# ----------------------------------------------------------------------------- real data against references
+def _kitti_poses(path, n=11):
+    P = np.loadtxt(path)[:n].reshape(-1, 3, 4)
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3] = P
+    return T
+
+
+def _rot_deg(R):
+    return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
+    """Frames 0/1 .. 0/6 of real KITTI 00 (0.9-5 m apart) against the published ORB-SLAM trajectory
+    of the same frames (../shared/data/kitti/estimates; the ground truth of these first frames is
+    contradicted by both published estimates, see the VO tests). 0/2 was rejected before the
+    LO-RANSAC refit (scale 0.906 from a far-point-only inlier set)."""
+    from mrslam.cli import frame_features
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+
+    seq = KittiSequence.open(kitti_root, "00")
+    orb = _kitti_poses(kitti_root / "estimates" / "00_orbslam.txt")
+    cfg = Config()
+    f0 = frame_features(seq, 0, cfg)
+    et, er = [], []
+    for j in range(1, 7):
+        r = verify(f0, frame_features(seq, j, cfg), seq.calib.K)
+        assert r.accepted, (j, r.reason)
+        E = np.linalg.inv(np.linalg.inv(orb[0]) @ orb[j]) @ r.T_ab
+        et.append(np.linalg.norm(E[:3, 3]))
+        er.append(_rot_deg(E))
+    assert max(et) < 0.05 and np.median(et) < 0.03, et
+    assert max(er) < 0.2, er
+
+
+def test_real_euroc_widest_pairs_match_the_ground_truth(euroc_dir):
+    """The widest-rotation and widest-translation pairs among the 95 real EuRoC frames, through the
+    rectification, against the body ground truth moved to the rectified camera by T_BS."""
+    from mrslam.cli import frame_features
+    from mrslam.config import Config
+    from mrslam.io import EurocSequence
+
+    seq = EurocSequence.open(euroc_dir)
+    P = seq.groundtruth().poses
+    rel = [(_rot_deg(np.linalg.inv(P[i]) @ P[j]), float(np.linalg.norm(P[j][:3, 3] - P[i][:3, 3])), i, j)
+           for i in range(len(P)) for j in range(i + 1, len(P))]
+    cfg = Config()
+    for _a, _d, i, j in (max(rel), max(rel, key=lambda x: x[1])):
+        r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K)
+        assert r.accepted, r.reason
+        E = np.linalg.inv(np.linalg.inv(P[i]) @ P[j]) @ r.T_ab
+        assert np.linalg.norm(E[:3, 3]) < 0.05 and _rot_deg(E) < 1.5, (i, j, E)
+
+
+def test_viewpoint_pairs_through_the_real_euroc_cameras(euroc_dir, tmp_path):
+    """Rendered loop pairs 0-10 deg apart, through EuRoC V1_01's real cameras (distortion, T_BS,
+    11 cm baseline) as a raw ASL folder, verified after our rectification: all accepted within
+    5 cm and 1.5 deg of ground truth (benchmarks/bench_viewpoint.py measures 0-40 deg)."""
+    from mrslam.cli import frame_features
+    from mrslam.config import Config
+    from mrslam.io import EurocSequence
+    from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
+
+    out = tmp_path / "vp"
+    render_viewpoint_pairs(out, euroc_dir, [0.0, 10.0], seed=3, pairs_per_angle=2)
+    seq = EurocSequence.open(out)
+    assert seq.raw[0].dist[0] < -0.2  # the real radial distortion, not an ideal camera
+    cfg = Config()
+    pairs = load_pairs(out)
+    assert len(pairs) == 4
+    for p in pairs:
+        i, j = p["frames"]
+        gt = seq.groundtruth(np.array([i, j])).poses
+        G = np.linalg.inv(gt[0]) @ gt[1]
+        assert _rot_deg(G) > p["angle_deg"] - 4.0  # the views really are that far apart
+        r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K)
+        assert r.accepted, (p, r.reason)
+        E = np.linalg.inv(G) @ r.T_ab
+        assert np.linalg.norm(E[:3, 3]) < 0.05 and _rot_deg(E) < 1.5, (p, E)

@@ -1,0 +1,95 @@
+"""Verification accuracy against the viewpoint change (issue 6's 40-degree figure).
+
+The 95 real EuRoC frames barely move (0.3 deg, 3 mm), so this renders stereo loop pairs
+seen from two directions 0-40 degrees apart through the REAL EuRoC V1_01 cameras (their
+intrinsics, radial-tangential distortion and T_BS; 11 cm baseline), writes them as a raw
+ASL folder and verifies them through the same rectification as real EuRoC data. It
+prints, per angle, how many pairs were accepted, how many of those are within 5 cm and
+1.5 deg of the ground truth, and the error percentiles; then the real EuRoC micro pairs
+with the widest baseline.
+
+    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 6] [--seeds 1,2] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, save
+
+from mrslam.cli import frame_features
+from mrslam.config import Config
+from mrslam.io import EurocSequence
+from mrslam.metrics import rotation_angle_deg
+from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
+from place_recognition.verification import verify
+
+ANGLES = [0.0, 10.0, 20.0, 30.0, 40.0]
+
+
+def pair_error(seq, cfg, i: int, j: int):
+    gt = seq.groundtruth(np.array([i, j]))
+    G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
+    r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K)
+    E = np.linalg.inv(G) @ r.T_ab
+    return r, float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3]), rotation_angle_deg(G[:3, :3]), \
+        float(np.linalg.norm(G[:3, 3]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pairs", type=int, default=6, help="pairs per angle and seed")
+    ap.add_argument("--seeds", default="1,2")
+    ap.add_argument("--out", help="keep the rendered ASL folders here")
+    args = ap.parse_args()
+    data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
+    cam_dir = Path(data) / "euroc" / "V1_01_micro"
+    cfg = Config()
+    tmp = tempfile.TemporaryDirectory()
+    base = Path(args.out or tmp.name)
+    rows: dict[float, list] = {a: [] for a in ANGLES}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        out = base / f"viewpoint_seed{seed}"
+        if not (out / "pairs.json").is_file():
+            render_viewpoint_pairs(out, cam_dir, ANGLES, seed=seed, pairs_per_angle=args.pairs)
+        seq = EurocSequence.open(out)
+        for p in load_pairs(out):
+            r, et, er, ga, gd = pair_error(seq, cfg, *p["frames"])
+            rows[p["angle_deg"]].append({"accepted": r.accepted, "reason": r.reason, "inliers": r.inliers,
+                                         "err_t_m": et, "err_r_deg": er, "gt_angle_deg": ga, "gt_dist_m": gd})
+    print("viewpoint  pairs  accepted  within 5cm+1.5deg  median err (accepted)   max err (accepted)   gt distance")
+    summary = {}
+    for a, rs in rows.items():
+        acc = [r for r in rs if r["accepted"]]
+        good = [r for r in acc if r["err_t_m"] < 0.05 and r["err_r_deg"] < 1.5]
+        et = [r["err_t_m"] for r in acc]
+        er = [r["err_r_deg"] for r in acc]
+        med = f"{np.median(et) * 100:5.1f} cm {np.median(er):4.2f} deg" if acc else "-"
+        mx = f"{np.max(et) * 100:5.1f} cm {np.max(er):4.2f} deg" if acc else "-"
+        dist = np.median([r["gt_dist_m"] for r in rs])
+        print(f"{a:6.0f} deg  {len(rs):5d}  {len(acc):8d}  {len(good):17d}  {med:>22}  {mx:>20}  {dist:8.2f} m")
+        summary[f"{a:.0f}"] = {"pairs": len(rs), "accepted": len(acc), "within_5cm_1.5deg": len(good),
+                               "rows": rs}
+    # the real frames: the widest-baseline pairs the 95 EuRoC micro frames offer
+    seq = EurocSequence.open(cam_dir)
+    gt = seq.groundtruth()
+    P = gt.poses
+    rel = [(rotation_angle_deg((np.linalg.inv(P[i]) @ P[j])[:3, :3]), float(np.linalg.norm(P[j][:3, 3] - P[i][:3, 3])),
+            i, j) for i in range(len(P)) for j in range(i + 1, len(P))]
+    real = {}
+    for name, (ga, gd, i, j) in (("widest rotation", max(rel)), ("widest translation", max(rel, key=lambda x: x[1]))):
+        r, et, er, _, _ = pair_error(seq, cfg, i, j)
+        print(f"real EuRoC micro, {name}: frames {i}/{j} ({ga:.2f} deg, {gd * 100:.2f} cm apart): "
+              f"{'accepted' if r.accepted else r.reason}, {r.inliers} inliers, error {et * 100:.2f} cm {er:.3f} deg")
+        real[name] = {"frames": [i, j], "gt_angle_deg": ga, "gt_dist_m": gd, "accepted": r.accepted,
+                      "err_t_m": et, "err_r_deg": er}
+    save("viewpoint", {"angles": summary, "real_euroc_micro": real})
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
