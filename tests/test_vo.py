@@ -128,10 +128,9 @@ def test_real_euroc_ate(euroc_dir, tmp_path):
 
 
 def _kitti_poses(path, n=11):
-    P = np.loadtxt(path)[:n].reshape(-1, 3, 4)
-    T = np.tile(np.eye(4), (len(P), 1, 1))
-    T[:, :3] = P
-    return T
+    from mrslam.io import read_kitti
+
+    return read_kitti(path).poses[:n]
 
 
 def test_real_kitti_agrees_with_the_published_estimates(kitti_root, tmp_path):
@@ -153,8 +152,7 @@ def test_real_kitti_agrees_with_the_published_estimates(kitti_root, tmp_path):
     # the data fact that makes the estimates the reference here
     assert path_len(orb) < 0.9 * path_len(gt) and path_len(sptam) < 0.9 * path_len(gt)
 
-    def rot_deg(R):
-        return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1) / 2, -1, 1))))
+    from mrslam.metrics import rotation_angle_deg as rot_deg
 
     end = np.linalg.norm(ours[10][:3, 3] - orb[10][:3, 3])
     assert end < 0.02 * path_len(orb), end  # 1.25 % measured (ORB-SLAM and S-PTAM differ by 2.8 %)

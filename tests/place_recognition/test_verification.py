@@ -228,14 +228,15 @@ def test_stereo_ba_beats_the_3d_fit_under_disparity_noise():
 
 # ----------------------------------------------------------------------------- real data against references
 def _kitti_poses(path, n=11):
-    P = np.loadtxt(path)[:n].reshape(-1, 3, 4)
-    T = np.tile(np.eye(4), (len(P), 1, 1))
-    T[:, :3] = P
-    return T
+    from mrslam.io import read_kitti
+
+    return read_kitti(path).poses[:n]
 
 
 def _rot_deg(R):
-    return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1) / 2, -1, 1))))
+    from mrslam.metrics import rotation_angle_deg
+
+    return rotation_angle_deg(R)
 
 
 def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
