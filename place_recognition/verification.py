@@ -103,25 +103,21 @@ def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ha
     if nodes_a is not None and nodes_b is not None:
         mask = (np.asarray(nodes_a)[:, None] == np.asarray(nodes_b)[None, :]).astype(np.uint8)
     knn = bf.knnMatch(da, db, k=2, mask=mask) if mask is not None else bf.knnMatch(da, db, k=2)
-    pairs = []
-    for m in knn:
-        if not m:
-            continue
-        best = m[0]
-        if best.distance > max_hamming:
-            continue
-        if len(m) > 1 and best.distance >= ratio * m[1].distance:
-            continue
-        pairs.append((best.queryIdx, best.trainIdx))
-    p = np.asarray(pairs, np.int64).reshape(-1, 2)
+    # (one pass over OpenCV's DMatch objects into arrays, then the tests vectorised)
+    inf = float("inf")
+    rows = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance if len(m) > 1 else inf)
+                     for m in knn if m], np.float64).reshape(-1, 4)
+    keep = (rows[:, 2] <= max_hamming) & (rows[:, 2] < ratio * rows[:, 3])
+    p = rows[keep, :2].astype(np.int64)
     if mutual and len(p):
         # the reverse nearest neighbour is only needed for the b descriptors that were matched
         cols = np.unique(p[:, 1])
         sub_mask = None if mask is None else np.ascontiguousarray(mask.T[cols])
         back = bf.match(np.ascontiguousarray(db[cols]), da, mask=sub_mask)
         rev = np.full(len(db), -1, np.int64)
-        for m in back:
-            rev[cols[m.queryIdx]] = m.trainIdx
+        if back:
+            qt = np.array([(m.queryIdx, m.trainIdx) for m in back], np.int64)
+            rev[cols[qt[:, 0]]] = qt[:, 1]
         p = p[rev[p[:, 1]] == p[:, 0]]
     return p
 
@@ -299,7 +295,7 @@ def _skew(p: np.ndarray) -> np.ndarray:
 
 def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.ndarray, fb_a: float,
                        Pb: np.ndarray, kb: np.ndarray, sb: np.ndarray, fb_b: float, K: np.ndarray,
-                       iterations: int = 5, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
+                       iterations: int = 3, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
     """Two-view stereo bundle adjustment: the pose T_ab and one 3-D point per correspondence.
 
     Each correspondence n is a point X_n (in a's frame) seen by a's rectified stereo pair at
@@ -365,7 +361,8 @@ def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.
             R_new, t_new, X_new = dR @ Rba, dR @ tba + dx[3:], X + dl
             c1 = cost(X_new, R_new, t_new)
             if c1 < c0:
-                converged = c0 - c1 < rel_tol * c0
+                # converged: the cost barely moves, or the pose step is below 1e-5 rad / 1e-4 m
+                converged = c0 - c1 < rel_tol * c0 or (np.abs(dx[:3]).max() < 1e-5 and np.abs(dx[3:]).max() < 1e-4)
                 Rba, tba, X, c0 = R_new, t_new, X_new, c1
                 lam = max(lam / 10.0, 1e-7)
                 improved = True
@@ -464,7 +461,7 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     kb = b.keypoints[pairs[:, 1]].astype(np.float64)
     sa, sb, va, vb, rel_a, rel_b = _pair_sigmas(a, b, pairs)
     rng = np.random.default_rng(p.seed)
-    best_mask, best_n, it, needed = None, 0, 0, p.max_iterations
+    best_mask, best_n, it, needed, best_fit = None, 0, 0, p.max_iterations, None
     while it < needed:
         H = min(p.batch, needed - it)
         idx = np.argsort(rng.random((H, M)), axis=1)[:, :3]
@@ -484,12 +481,13 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
             # reprojection error in a (stereo) or their depth-weighted 3-D distances (Sim(3)).
             for _lo in range(4):
                 R1, t1, s1, ok1 = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+                best_fit = (R1, t1, s1, ok1)  # the refit of the current best_mask, reused below
                 if not ok1:
                     break
                 inl1 = _inliers(R1, t1, s1, Pa, Pb, ka, kb, va, vb, K, rel_a, rel_b)[0]
                 if inl1.sum() <= best_n:
                     break
-                best_n, best_mask = int(inl1.sum()), inl1
+                best_n, best_mask, best_fit = int(inl1.sum()), inl1, None
             w = best_n / M
             needed = min(p.max_iterations, max(it, int(math.ceil(math.log(1 - p.confidence)
                                                                 / math.log(max(1e-12, 1 - w**3))))))
@@ -502,7 +500,9 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     tree_a = cKDTree(a.keypoints[da_ok].astype(np.float64)) if len(da_ok) else None
     for rnd in range(2):
         # (weighted by depth precision: far points' depth errors, metres, would otherwise dominate)
-        R, t, s, ok1 = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+        R, t, s, ok1 = best_fit if best_fit is not None else _refit(Pa, Pb, ka, best_mask, pairs, a, b, K,
+                                                                     p.fix_scale)
+        best_fit = None
         if not ok1:
             return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
         if rnd == 1:
