@@ -213,8 +213,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from mrslam.sim.route import grid_route
     from mrslam.sim.simulate import parse_frames, simulate
 
+    if args.viewpoint_pairs is not None:
+        return _simulate_viewpoint_pairs(args)
     if bool(args.trajectory) == bool(args.route):
-        raise DatasetError("simulate: give exactly one of --trajectory POSES.txt or --route grid")
+        raise DatasetError("simulate: give exactly one of --trajectory POSES.txt, --route grid or --viewpoint-pairs")
     traj = read_kitti(args.trajectory) if args.trajectory else grid_route(
         blocks=args.blocks, legs=args.legs, seed=args.seed)
     frames = parse_frames(args.frames, len(traj))
@@ -227,6 +229,28 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"{res['root']}/sequences/{res['sequence']}: rendered {res['frames_rendered']} stereo frames "
           f"({res['frames_skipped']} already there) in {res['seconds']:.1f} s "
           f"({res['stereo_fps']:.1f} stereo frames/s, {res['workers']} workers)")
+    return 0
+
+
+def _simulate_viewpoint_pairs(args: argparse.Namespace) -> int:
+    from mrslam.sim.viewpoint import render_viewpoint_pairs
+
+    if args.trajectory or args.route:
+        raise DatasetError("simulate: --viewpoint-pairs renders its own scene; drop --trajectory/--route")
+    if not args.cameras:
+        raise DatasetError("simulate --viewpoint-pairs: give --cameras EUROC_DIR "
+                           "(a folder with mav0/cam0|cam1/sensor.yaml)")
+    try:
+        angles = [float(a) for a in args.viewpoint_pairs.split(",") if a.strip()]
+    except ValueError:
+        raise DatasetError(f"--viewpoint-pairs {args.viewpoint_pairs!r}: not a comma-separated list of degrees"
+                           ) from None
+    t = time.perf_counter()
+    info = render_viewpoint_pairs(args.out, args.cameras, angles, seed=args.seed,
+                                  pairs_per_angle=args.pairs_per_angle)
+    print(f"{args.out}: {len(info['pairs'])} stereo pairs (frames 2k, 2k+1) at {angles} deg through the cameras of "
+          f"{args.cameras} in {time.perf_counter() - t:.1f} s; verify one with: mrslam verify --euroc {args.out} "
+          f"--frames 0 1")
     return 0
 
 
@@ -558,6 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--seed", type=int, default=0)
     si.add_argument("--depth", action="store_true", help="also write left depth maps (depth_0, uint16 m*256)")
     si.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
+    si.add_argument("--viewpoint-pairs", metavar="DEG,DEG,...",
+                    help="instead: stereo loop pairs seen this many degrees apart, as a raw EuRoC ASL folder")
+    si.add_argument("--cameras", metavar="EUROC_DIR", help="--viewpoint-pairs: the real cameras to render through")
+    si.add_argument("--pairs-per-angle", type=int, default=1)
     si.set_defaults(func=cmd_simulate)
 
     ve = sub.add_parser("verify", parents=[common], help="verify frame J against frame I (matching + RANSAC)")

@@ -76,3 +76,20 @@ def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root
     bad = run_cli("verify", "--kitti", str(kitti_root), "--sequence", "00", "--frames", "0", "5",
                   "--reference", str(kitti_root / "sequences" / "00" / "times.txt"))
     assert bad.returncode == 2 and "times.txt:1" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_simulate_viewpoint_pairs_then_verify_them(euroc_dir, tmp_path):
+    """The CLI route to the wide-viewpoint figure: render a 0-deg and a 10-deg pair through the real EuRoC
+    cameras, verify the 10-deg one with `mrslam verify --euroc` against its ground truth."""
+    import json
+
+    out = tmp_path / "vp"
+    r = run_cli("simulate", "--viewpoint-pairs", "0,10", "--cameras", str(euroc_dir), "--out", str(out), "--seed", "4")
+    assert r.returncode == 0, r.stderr
+    v = run_cli("verify", "--euroc", str(out), "--frames", "2", "3", "--json")
+    assert v.returncode == 0, v.stderr
+    g = json.loads(v.stdout)["groundtruth"]
+    # (the 5 cm figure holds for ~90 % of 10-deg pairs, benchmarks/bench_viewpoint.py; this draw is 7.3 cm)
+    assert g["translation_error_m"] < 0.10 and g["rotation_error_deg"] < 1.5
+    bad = run_cli("simulate", "--viewpoint-pairs", "10,abc", "--cameras", str(euroc_dir), "--out", str(out))
+    assert bad.returncode == 2 and "--viewpoint-pairs" in bad.stderr and "Traceback" not in bad.stderr

@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mrslam.errors import DatasetError
 from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
 from mrslam.io.common import StereoCalib
 from mrslam.io.euroc import CameraYaml, read_sensor_yaml
@@ -111,6 +112,10 @@ def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: 
     from mrslam.sim.render import StereoRenderer
 
     camera_dir = Path(camera_dir)
+    bad = [a for a in angles_deg if not 0.0 <= float(a) <= 120.0]
+    if bad or not angles_deg or pairs_per_angle < 1:
+        raise DatasetError(f"viewpoint pairs: angles must be 0-120 deg (got {list(angles_deg)}) and "
+                           f"pairs_per_angle >= 1 (got {pairs_per_angle})")
     mav_in = camera_dir / "mav0" if (camera_dir / "mav0").is_dir() else camera_dir
     cams = [read_sensor_yaml(mav_in / f"cam{i}" / "sensor.yaml") for i in (0, 1)]
     rng = np.random.default_rng(seed)

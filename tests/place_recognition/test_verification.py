@@ -307,3 +307,14 @@ def test_viewpoint_pairs_through_the_real_euroc_cameras(euroc_dir, tmp_path):
         assert r.accepted, (p, r.reason)
         E = np.linalg.inv(G) @ r.T_ab
         assert np.linalg.norm(E[:3, 3]) < 0.05 and _rot_deg(E) < 1.5, (p, E)
+
+
+def test_viewpoint_pairs_bad_arguments_are_clear_errors(tmp_path):
+    from mrslam.errors import CalibrationError, DatasetError
+    from mrslam.sim.viewpoint import render_viewpoint_pairs
+
+    with pytest.raises(DatasetError, match="0-120 deg"):
+        render_viewpoint_pairs(tmp_path / "vp", tmp_path, [10.0, 200.0])
+    with pytest.raises(CalibrationError, match="sensor.yaml not found"):
+        render_viewpoint_pairs(tmp_path / "vp", tmp_path / "nowhere", [10.0])
+    assert not (tmp_path / "vp").exists()  # nothing written
