@@ -318,3 +318,17 @@ def test_viewpoint_pairs_bad_arguments_are_clear_errors(tmp_path):
     with pytest.raises(CalibrationError, match="sensor.yaml not found"):
         render_viewpoint_pairs(tmp_path / "vp", tmp_path / "nowhere", [10.0])
     assert not (tmp_path / "vp").exists()  # nothing written
+
+
+def test_stereo_ba_on_degenerate_input_returns_the_start_not_an_exception():
+    from place_recognition.verification import stereo_two_view_ba
+
+    rng = np.random.default_rng(8)
+    T, ka, Pa, kb, Pb = _stereo_views(rng, n=40)
+    ones = np.ones(len(ka))
+    behind = T.copy()
+    behind[2, 3] = 60.0  # b far ahead: every point behind its camera
+    assert np.array_equal(stereo_two_view_ba(behind, Pa, ka, ones, FB, Pb, kb, ones, FB, K), behind)
+    one = slice(0, 1)  # a single correspondence: 6 pose unknowns, 3 constraints left after its point
+    out = stereo_two_view_ba(T, Pa[one], ka[one], ones[one], FB, Pb[one], kb[one], ones[one], FB, K)
+    assert out.shape == (4, 4) and np.all(np.isfinite(out))
