@@ -9,9 +9,11 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    (DBoW2's direct index); only points with depth in both frames take part.
 2. RANSAC: minimal 3-point Umeyama hypotheses (batched), inliers by
    reprojection into BOTH images with a threshold from each keypoint's octave
-   (chi-square 2 dof at 0.95 times the octave's variance), adaptive iteration
-   count.
-3. Refinement: Umeyama on all inliers, then a pose refinement minimising the
+   (chi-square 2 dof at 0.95 times the octave's variance, widened by each
+   point's stereo depth uncertainty), adaptive iteration count; each new best
+   hypothesis is refit on its inliers while that gains inliers (LO-RANSAC).
+3. Refinement: depth-weighted Umeyama on the inliers (then PnP in stereo mode),
+   one round of guided matching by projection, then a pose refinement minimising the
    reprojection error: when both frames are stereo (``fb`` known), a two-view
    stereo bundle adjustment (the pose and every inlier's 3-D point, observed
    as (u_left, u_right, v) in both frames, Huber-robust; depth errors of the
