@@ -295,6 +295,49 @@ def _skew(p: np.ndarray) -> np.ndarray:
     return S
 
 
+def _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber):
+    """Huber-weighted normal equations of the two-view stereo BA: pose block (6x6), pose-point blocks
+    (N, 6, 3), point blocks (N, 3, 3) and the gradients; pose = left perturbation (dtheta, dt) of T_ba."""
+    Pbx = X @ Rba.T + tba
+    ua, Ja = _stereo_project(X, K, fb_a)
+    ub, Jb = _stereo_project(Pbx, K, fb_b)
+    ra, rb = ua - za, ub - zb
+    # Huber weights per observation (on the whitened 3-vector's norm)
+    ha = np.minimum(1.0, huber / np.maximum(np.linalg.norm(ra, axis=1) / sa, 1e-12)) / sa**2
+    hb = np.minimum(1.0, huber / np.maximum(np.linalg.norm(rb, axis=1) / sb, 1e-12)) / sb**2
+    JbX = Jb @ Rba  # d ub / d X
+    Jbx = np.concatenate([-Jb @ _skew(Pbx), Jb], 2)  # d ub / d (dtheta, dt)
+    JbxT = np.transpose(Jbx, (0, 2, 1)) * hb[:, None, None]  # (N, 6, 3), weighted
+    JaT = np.transpose(Ja, (0, 2, 1)) * ha[:, None, None]
+    JbXT = np.transpose(JbX, (0, 2, 1)) * hb[:, None, None]
+    Hxx = (JbxT @ Jbx).sum(0)
+    Hxl = JbxT @ JbX
+    Hll = JaT @ Ja + JbXT @ JbX
+    gx = (JbxT @ rb[:, :, None]).sum(0)[:, 0]
+    gl = (JaT @ ra[:, :, None] + JbXT @ rb[:, :, None])[:, :, 0]
+    return Hxx, Hxl, Hll, gx, gl
+
+
+def stereo_pose_information(T_ab, Pa, ka, sa, fb_a, Pb, kb, sb, fb_b, K, huber: float = math.inf) -> np.ndarray:
+    """Information (6x6, (rotation, translation)) of T_ab from both frames' stereo observations, the
+    3-D points marginalised out (Schur complement): unlike J^T J with the points held fixed, it counts
+    each point's depth uncertainty. A right perturbation T_ab Exp(xi) is the left perturbation -xi of T_ba,
+    so the pose block needs no change of coordinates. Unweighted by default (the inputs are inliers):
+    Huber weights evaluated at the single-frame points, not at the BA's, would understate it ~2x."""
+    za = np.stack([ka[:, 0], ka[:, 0] - fb_a / Pa[:, 2], ka[:, 1]], 1)
+    zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
+    Rba = T_ab[:3, :3].T.copy()
+    tba = -Rba @ T_ab[:3, 3]
+    Hxx, Hxl, Hll, _gx, _gl = _ba_normal_equations(Pa.astype(np.float64), Rba, tba, za, zb, sa, sb, fb_a, fb_b,
+                                                   K, huber)
+    try:
+        W = Hxl @ np.linalg.inv(Hll + 1e-9 * np.eye(3))
+    except np.linalg.LinAlgError:
+        return np.full((6, 6), np.nan)
+    S = Hxx - (W @ np.transpose(Hxl, (0, 2, 1))).sum(0)
+    return 0.5 * (S + S.T)
+
+
 def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.ndarray, fb_a: float,
                        Pb: np.ndarray, kb: np.ndarray, sb: np.ndarray, fb_b: float, K: np.ndarray,
                        iterations: int = 3, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
@@ -311,8 +354,6 @@ def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.
     zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
     Rba = T_ab[:3, :3].T.copy()
     tba = -Rba @ T_ab[:3, 3]
-    wa, wb = 1.0 / sa**2, 1.0 / sb**2
-
     def cost(X, Rba, tba):
         Pbx = X @ Rba.T + tba
         if np.any(X[:, 2] <= 1e-6) or np.any(Pbx[:, 2] <= 1e-6):
@@ -327,23 +368,7 @@ def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.
     if not math.isfinite(c0):
         return T_ab
     for _ in range(iterations):
-        Pbx = X @ Rba.T + tba
-        ua, Ja = _stereo_project(X, K, fb_a)
-        ub, Jb = _stereo_project(Pbx, K, fb_b)
-        ra, rb = ua - za, ub - zb
-        # Huber weights per observation (on the whitened 3-vector's norm)
-        ha = np.minimum(1.0, huber / np.maximum(np.linalg.norm(ra, axis=1) / sa, 1e-12)) * wa
-        hb = np.minimum(1.0, huber / np.maximum(np.linalg.norm(rb, axis=1) / sb, 1e-12)) * wb
-        JbX = Jb @ Rba  # d ub / d X
-        Jbx = np.concatenate([-Jb @ _skew(Pbx), Jb], 2)  # d ub / d (dtheta, dt), left perturbation of T_ba
-        JbxT = np.transpose(Jbx, (0, 2, 1)) * hb[:, None, None]  # (N, 6, 3), weighted
-        JaT = np.transpose(Ja, (0, 2, 1)) * ha[:, None, None]
-        JbXT = np.transpose(JbX, (0, 2, 1)) * hb[:, None, None]
-        Hxx = (JbxT @ Jbx).sum(0)
-        Hxl = JbxT @ JbX  # (N, 6, 3)
-        Hll = JaT @ Ja + JbXT @ JbX
-        gx = (JbxT @ rb[:, :, None]).sum(0)[:, 0]
-        gl = (JaT @ ra[:, :, None] + JbXT @ rb[:, :, None])[:, :, 0]
+        Hxx, Hxl, Hll, gx, gl = _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber)
         improved = False
         for _try in range(5):
             Hll_d = Hll + lam * (Hll * np.eye(3)) + 1e-9 * np.eye(3)
@@ -547,8 +572,12 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         T = np.eye(4)
         T[:3, :3] = s[0] * R[0]
         T[:3, 3] = t[0]
-    info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
-                        sb[best_mask], K, with_scale=not p.fix_scale)
+    if p.fix_scale and a.fb and b.fb:
+        info = stereo_pose_information(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb, Pb[best_mask],
+                                       kb[best_mask], sb[best_mask], b.fb, K)
+    else:
+        info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
+                            sb[best_mask], K, with_scale=not p.fix_scale)
     try:
         cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
     except np.linalg.LinAlgError:

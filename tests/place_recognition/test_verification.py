@@ -332,3 +332,46 @@ def test_stereo_ba_on_degenerate_input_returns_the_start_not_an_exception():
     one = slice(0, 1)  # a single correspondence: 6 pose unknowns, 3 constraints left after its point
     out = stereo_two_view_ba(T, Pa[one], ka[one], ones[one], FB, Pb[one], kb[one], ones[one], FB, K)
     assert out.shape == (4, 4) and np.all(np.isfinite(out))
+
+
+def test_stereo_pose_information_predicts_the_actual_error():
+    """With sigma = 0.5 px noise on every stereo coordinate (u_l, u_r, v) in both frames, the Schur-complement
+    information of the BA's pose predicts its translation error (mean squared, 40 draws) within a factor 2;
+    J^T J with the points held fixed claims several times more precision than there is."""
+    from place_recognition.verification import _information, stereo_pose_information, stereo_two_view_ba
+
+    rng = np.random.default_rng(11)
+    sig = 0.5
+    R = cv2.Rodrigues(np.array([0.01, 0.2, 0.02]))[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.6, -0.1, 2.5]
+    Xa = np.c_[rng.uniform(-8, 8, 120), rng.uniform(-3, 2, 120), rng.uniform(5, 30, 120)]
+    Xb = (Xa - T[:3, 3]) @ R
+    keep = Xb[:, 2] > 2.0
+    Xa, Xb = Xa[keep], Xb[keep]
+
+    def observe(X):
+        ul0 = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
+        ul = ul0 + rng.normal(0, sig, len(X))
+        ur = ul0 - FB / X[:, 2] + rng.normal(0, sig, len(X))  # independent noise, as the BA's model says
+        v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2] + rng.normal(0, sig, len(X))
+        z = FB / (ul - ur)
+        P = np.c_[(ul - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+        return np.c_[ul, v], P
+
+    s = np.full(len(Xa), sig)
+    err2, pred_schur, pred_fixed = [], [], []
+    for _ in range(40):
+        ka, Pa = observe(Xa)
+        kb, Pb = observe(Xb)
+        T1 = stereo_two_view_ba(T, Pa, ka, s, FB, Pb, kb, s, FB, K, iterations=10, rel_tol=1e-9)
+        E = np.linalg.inv(T) @ T1  # right perturbation: T1 = T Exp(xi)
+        err2.append(float(E[:3, 3] @ E[:3, 3]))
+        C = np.linalg.inv(stereo_pose_information(T1, Pa, ka, s, FB, Pb, kb, s, FB, K))
+        pred_schur.append(float(np.trace(C[3:, 3:])))
+        Cf = np.linalg.inv(_information(T1, Pa, Pb, ka, kb, s, s, K, with_scale=False))
+        pred_fixed.append(float(np.trace(Cf[3:, 3:])))
+    ratio = np.mean(err2) / np.mean(pred_schur)
+    print(f"MSE / predicted: Schur {ratio:.2f}, fixed points {np.mean(err2) / np.mean(pred_fixed):.2f}")
+    assert 0.5 < ratio < 2.0, ratio
+    assert np.mean(err2) / np.mean(pred_fixed) > 2.0, np.mean(err2) / np.mean(pred_fixed)
