@@ -266,6 +266,13 @@ def frame_features(seq, i: int, cfg):
                          fb=seq.calib.fx * seq.calib.baseline)
 
 
+def _pose_error(G: np.ndarray, T: np.ndarray) -> dict:
+    """A verified T_ij against a reference relative pose G_ij."""
+    E = np.linalg.inv(G) @ T
+    return {"T_ij": G.tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
+            "rotation_error_deg": rotation_angle_deg(E)}
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.io import open_sequence
@@ -286,22 +293,16 @@ def cmd_verify(args: argparse.Namespace) -> int:
     out["T_ij"] = out.pop("T_ab")
     gt = seq.groundtruth(np.array([i, j]))
     if gt is not None and len(gt) == 2 and res.accepted:
-        G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
-        E = np.linalg.inv(G) @ res.T_ab
-        out["groundtruth"] = {"T_ij": G.tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
-                              "rotation_error_deg": rotation_angle_deg(E)}
+        out["groundtruth"] = _pose_error(np.linalg.inv(gt.poses[0]) @ gt.poses[1], res.T_ab)
     if args.reference:  # another trajectory of the same frames, e.g. a published estimate
         from mrslam.io import read_kitti
 
         ref = read_kitti(args.reference)
         if max(i, j) >= len(ref):
             raise DatasetError(f"{args.reference}: {len(ref)} poses, frame {max(i, j)} is not among them")
-        G = np.linalg.inv(ref.poses[i]) @ ref.poses[j]
         if res.accepted:
-            E = np.linalg.inv(G) @ res.T_ab
-            out["reference"] = {"file": str(args.reference), "T_ij": G.tolist(),
-                                "translation_error_m": float(np.linalg.norm(E[:3, 3])),
-                                "rotation_error_deg": rotation_angle_deg(E)}
+            out["reference"] = {"file": str(args.reference),
+                                **_pose_error(np.linalg.inv(ref.poses[i]) @ ref.poses[j], res.T_ab)}
     if args.json:
         print(json.dumps(out, indent=2))
     else:

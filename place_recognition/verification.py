@@ -295,6 +295,14 @@ def _skew(p: np.ndarray) -> np.ndarray:
     return S
 
 
+def _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b):
+    """Both frames' stereo observations (u_l, u_r, v), recovered from keypoint and depth, and T_ba as (R, t)."""
+    za = np.stack([ka[:, 0], ka[:, 0] - fb_a / Pa[:, 2], ka[:, 1]], 1)
+    zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
+    Rba = T_ab[:3, :3].T.copy()
+    return za, zb, Rba, -Rba @ T_ab[:3, 3]
+
+
 def _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber):
     """Huber-weighted normal equations of the two-view stereo BA: pose block (6x6), pose-point blocks
     (N, 6, 3), point blocks (N, 3, 3) and the gradients; pose = left perturbation (dtheta, dt) of T_ba."""
@@ -324,10 +332,7 @@ def stereo_pose_information(T_ab, Pa, ka, sa, fb_a, Pb, kb, sb, fb_b, K, huber: 
     each point's depth uncertainty. A right perturbation T_ab Exp(xi) is the left perturbation -xi of T_ba,
     so the pose block needs no change of coordinates. Unweighted by default (the inputs are inliers):
     Huber weights evaluated at the single-frame points, not at the BA's, would understate it ~2x."""
-    za = np.stack([ka[:, 0], ka[:, 0] - fb_a / Pa[:, 2], ka[:, 1]], 1)
-    zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
-    Rba = T_ab[:3, :3].T.copy()
-    tba = -Rba @ T_ab[:3, 3]
+    za, zb, Rba, tba = _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b)
     Hxx, Hxl, Hll, _gx, _gl = _ba_normal_equations(Pa.astype(np.float64), Rba, tba, za, zb, sa, sb, fb_a, fb_b,
                                                    K, huber)
     try:
@@ -350,10 +355,8 @@ def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.
     Frame a is fixed. Returns the refined T_ab (SE(3)); the input if nothing improves.
     """
     X = Pa.astype(np.float64).copy()
-    za = np.stack([ka[:, 0], ka[:, 0] - fb_a / Pa[:, 2], ka[:, 1]], 1)
-    zb = np.stack([kb[:, 0], kb[:, 0] - fb_b / Pb[:, 2], kb[:, 1]], 1)
-    Rba = T_ab[:3, :3].T.copy()
-    tba = -Rba @ T_ab[:3, 3]
+    za, zb, Rba, tba = _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b)
+
     def cost(X, Rba, tba):
         Pbx = X @ Rba.T + tba
         if np.any(X[:, 2] <= 1e-6) or np.any(Pbx[:, 2] <= 1e-6):
@@ -438,14 +441,21 @@ def _symmetric_scale(Pa: np.ndarray, Pb: np.ndarray, a: FrameFeatures, b: FrameF
     Umeyama's least-squares scale is biased low when b's points are noisy (the
     noise inflates b's spread); the ratio of the weighted spreads is not.
     """
-    w = np.ones(len(Pa))
-    if a.depth_sigma is not None and b.depth_sigma is not None:
-        w = 1.0 / (a.depth_sigma[pairs[:, 0]].astype(np.float64) ** 2 + b.depth_sigma[pairs[:, 1]] ** 2 + 1e-9)
+    w = _depth_weights(a, b, pairs)
     w = w / w.sum()
     xa = Pa - (w[:, None] * Pa).sum(0)
     xb = Pb - (w[:, None] * Pb).sum(0)
     vb = float((w * (xb**2).sum(1)).sum())
     return math.sqrt(float((w * (xa**2).sum(1)).sum()) / vb) if vb > 0 else float("nan")
+
+
+def _pair_arrays(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
+    """Points, keypoints (float64) and sigmas of the correspondences ``pairs``."""
+    Pa = a.points[pairs[:, 0]].astype(np.float64)
+    Pb = b.points[pairs[:, 1]].astype(np.float64)
+    ka = a.keypoints[pairs[:, 0]].astype(np.float64)
+    kb = b.keypoints[pairs[:, 1]].astype(np.float64)
+    return (Pa, Pb, ka, kb, *_pair_sigmas(a, b, pairs))
 
 
 def _pair_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
@@ -482,11 +492,7 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     M = len(pairs)
     if M < max(3, p.min_matches):
         return reject(f"too few matches ({M} < {max(3, p.min_matches)})", matches=M)
-    Pa = a.points[pairs[:, 0]].astype(np.float64)
-    Pb = b.points[pairs[:, 1]].astype(np.float64)
-    ka = a.keypoints[pairs[:, 0]].astype(np.float64)
-    kb = b.keypoints[pairs[:, 1]].astype(np.float64)
-    sa, sb, va, vb, rel_a, rel_b = _pair_sigmas(a, b, pairs)
+    Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b = _pair_arrays(a, b, pairs)
     rng = np.random.default_rng(p.seed)
     best_mask, best_n, it, needed, best_fit = None, 0, 0, p.max_iterations, None
     while it < needed:
@@ -523,33 +529,26 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     if best_n < max(3, p.min_initial_inliers):
         return reject(f"too few inliers ({best_n} < {p.min_initial_inliers})", matches=M, inliers=best_n,
                       iterations=it)
-    # refine on the inliers, then guided matching by projection, then refine again on the new set
+    # refine on the inliers (depth-weighted: far points' depth errors, metres, would otherwise dominate),
+    # one round of guided matching by projection, then refine again on the new inlier set
+    R, t, s, ok = best_fit if best_fit is not None else _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+    if not ok:
+        return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
+    T = np.eye(4)
+    T[:3, :3] = s[0] * R[0]
+    T[:3, 3] = t[0]
     tree_a = cKDTree(a.keypoints[da_ok].astype(np.float64)) if len(da_ok) else None
-    for rnd in range(2):
-        # (weighted by depth precision: far points' depth errors, metres, would otherwise dominate)
-        R, t, s, ok1 = best_fit if best_fit is not None else _refit(Pa, Pb, ka, best_mask, pairs, a, b, K,
-                                                                     p.fix_scale)
-        best_fit = None
-        if not ok1:
-            return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
-        if rnd == 1:
-            break
-        T = np.eye(4)
-        T[:3, :3] = s[0] * R[0]
-        T[:3, 3] = t[0]
-        g = guided_pairs(T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio, tree_a)
-        if len(g) >= M:
-            pairs = g
-            M = len(pairs)
-            Pa = a.points[pairs[:, 0]].astype(np.float64)
-            Pb = b.points[pairs[:, 1]].astype(np.float64)
-            ka = a.keypoints[pairs[:, 0]].astype(np.float64)
-            kb = b.keypoints[pairs[:, 1]].astype(np.float64)
-            sa, sb, va, vb, rel_a, rel_b = _pair_sigmas(a, b, pairs)
-        mask = _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a, rel_b)[0]
-        if mask.sum() < 3:
-            break
-        best_mask = mask
+    g = guided_pairs(T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio, tree_a)
+    cand = (g, _pair_arrays(a, b, g)) if len(g) >= M else (pairs, (Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b))
+    gPa, gPb, gka, gkb, _gsa, _gsb, gva, gvb, grel_a, grel_b = cand[1]
+    mask = _inliers(R, t, s, gPa, gPb, gka, gkb, gva, gvb, K, grel_a, grel_b)[0]
+    if mask.sum() >= 3:  # (else keep the RANSAC inliers and their pairs)
+        pairs, best_mask = cand[0], mask
+        M = len(pairs)
+        Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b = cand[1]
+    R, t, s, ok = _refit(Pa, Pb, ka, best_mask, pairs, a, b, K, p.fix_scale)
+    if not ok:
+        return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
     n_in = int(best_mask.sum())
     scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
     if n_in < max(3, p.min_inliers):

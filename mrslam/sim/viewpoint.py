@@ -65,16 +65,20 @@ def pair_poses(angle_deg: float, rng: np.random.Generator, target_z: float, targ
     return out[0], out[1]
 
 
-def _render_camera(renderer, Kr: np.ndarray, cam: CameraYaml, T_world_cam: np.ndarray, key) -> np.ndarray:
-    """One raw (distorted) image of ``cam`` at T_world_cam: a pinhole render resampled through the distortion."""
-    img, _ = renderer.render(T_world_cam, noise_key=key)
+def _distortion_map(Kr: np.ndarray, cam: CameraYaml) -> tuple[np.ndarray, np.ndarray]:
+    """For every raw pixel of ``cam``, where it lies in the pinhole render with matrix Kr (remap maps)."""
     w, h = cam.size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pts = np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2)
     xy = cv2.undistortPoints(pts, cam.K, cam.dist).reshape(h, w, 2)  # ideal normalised coordinates
-    mx = (Kr[0, 0] * xy[..., 0] + Kr[0, 2]).astype(np.float32)
-    my = (Kr[1, 1] * xy[..., 1] + Kr[1, 2]).astype(np.float32)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return ((Kr[0, 0] * xy[..., 0] + Kr[0, 2]).astype(np.float32),
+            (Kr[1, 1] * xy[..., 1] + Kr[1, 2]).astype(np.float32))
+
+
+def _render_camera(renderer, dmap: tuple[np.ndarray, np.ndarray], T_world_cam: np.ndarray, key) -> np.ndarray:
+    """One raw (distorted) image at T_world_cam: a pinhole render resampled through the distortion map."""
+    img, _ = renderer.render(T_world_cam, noise_key=key)
+    return cv2.remap(img, dmap[0], dmap[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _render_calib(cams: list[CameraYaml]) -> StereoCalib:
@@ -125,6 +129,7 @@ def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: 
     path[:, 2, 3] = np.arange(int(length) + 1, dtype=np.float64)  # a straight street along z
     world = build_world(path, seed, CLOSE_WORLD)
     rcal = _render_calib(cams)
+    dmaps = [_distortion_map(rcal.K, c) for c in cams]  # once per camera, not per image
     renderer = StereoRenderer(world, rcal, seed=seed, near=0.1, far=200.0)
     out = Path(out)
     mav = out / "mav0"
@@ -145,7 +150,7 @@ def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: 
                 stamp = t0_ns + frame * 50_000_000
                 for ci, cam in enumerate(cams):
                     T_world_cam = T_world_body @ cam.T_BS
-                    img = _render_camera(renderer, rcal.K, cam, T_world_cam, (frame, ci))
+                    img = _render_camera(renderer, dmaps[ci], T_world_cam, (frame, ci))
                     ok, png = cv2.imencode(".png", img)
                     write_bytes_atomic(mav / f"cam{ci}" / "data" / f"{stamp}.png", png.tobytes())
                 stamps.append(stamp)
