@@ -190,13 +190,20 @@ def cmd_vo(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     seq = open_sequence(args.kitti, args.sequence, args.euroc)
     a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
-    bar = ProgressBar("vo", len(seq.ids_in(a, b)))
+    ids = seq.ids_in(a, b)
+    bar = ProgressBar("vo", len(ids))
+
+    def on_frame(i: int, _f: int, msg: str | None) -> None:
+        if msg:
+            print(f"vo: {msg}")
+        bar.update(i + 1, len(ids))
+
     try:
-        rep = run_vo(seq, args.out, cfg, a, b, on_frame=bar.update)
+        rep = run_vo(seq, args.out, cfg, ids, on_frame=on_frame)
     finally:
         bar.close()
     cfg.save(Path(args.out) / "config.toml")
-    line = (f"{args.out}: {rep['tracked_frames']}/{rep['frames']} frames tracked, {rep['keyframes']} keyframes, "
+    line = (f"{args.out}: {rep['tracked']}/{rep['frames']} frames tracked, {rep['keyframes']} keyframes, "
             f"{rep['segments']} segment(s), {rep['fps']:.1f} frames/s")
     if "ate_rmse_m" in rep:
         line += (f"; ATE {rep['ate_rmse_m']:.3f} m, endpoint {rep['endpoint_error_pct']:.2f}% of "
@@ -276,7 +283,7 @@ def _pose_error(G: np.ndarray, T: np.ndarray) -> dict:
 def cmd_verify(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.io import open_sequence
-    from mrslam.pipeline import verification_params
+    from mrslam.keyframes import verification_params
     from place_recognition.verification import verify
 
     cfg = load_config(args.config, args.set)

@@ -30,7 +30,8 @@ class VOConfig:
     n_features: int = field(default=2000, metadata=_range(100, 20000))
     fast_threshold: int = field(default=20, metadata=_range(1, 200))
     min_disparity: float = field(default=0.5, metadata=_range(0.0, 1000.0))
-    max_disparity: float = field(default=200.0, metadata=_range(1.0, 2000.0))
+    # 0 = automatic: the disparity of a point 0.3 m away, at most half the image width
+    max_disparity: float = field(default=0.0, metadata=_range(0.0, 4000.0))
     keyframe_min_tracked_ratio: float = field(default=0.6, metadata=_range(0.0, 1.0))
     keyframe_max_translation_m: float = field(default=2.0, metadata=_range(0.0, 1000.0))
     keyframe_max_rotation_deg: float = field(default=10.0, metadata=_range(0.0, 180.0))
@@ -44,7 +45,6 @@ class PlaceRecognitionConfig:
     scheme: str = field(default="dii", metadata=_range(choices=("dii", "centralized", "query_all", "query_all_gv1")))
     top_k: int = field(default=1, metadata=_range(1, 100))  # minimal partial responses: top-1
     min_score: float = field(default=0.0, metadata=_range(0.0, 1.0))
-    temporal_exclusion_s: float = field(default=2.0, metadata=_range(0.0, 1e6))
 
 
 @dataclass
@@ -63,6 +63,8 @@ class BackendConfig:
     pcm: bool = True
     odometry_sigma_t: float = field(default=0.05, metadata=_range(1e-9, 1e6))
     odometry_sigma_r_deg: float = field(default=0.5, metadata=_range(1e-9, 180.0))
+    # how closures are weighted in PCM and the factors: their verification's information matrix, or sigmas
+    closure_information: str = field(default="verification", metadata=_range(choices=("verification", "sigmas")))
 
 
 @dataclass

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.graph import Closure, PoseGraph
+from backend.graph import Closure
 from backend.keys import robot_char
 from mrslam.evaluation import matches_of, relative_precision, relative_recall
 from mrslam.io import Trajectory, write_kitti, write_tum
@@ -106,16 +106,11 @@ def timing_summary(add_results: list[dict], stats: dict) -> dict:
 
 def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net) -> dict:
     """Re-optimise the same odometry and closures in this process: the backend robot's alignment must match."""
-    b = cfg.backend
-    g = PoseGraph(odom_sigma_t=b.odometry_sigma_t, odom_sigma_r_deg=b.odometry_sigma_r_deg)
-    for r, rob in sorted(robots.items()):
-        kfs = rob["keyframes"]
-        if kfs:
-            g.add_chain(r, np.array([k.index for k in kfs]), np.array([k.T_odom_cam for k in kfs]),
-                        np.array([k.segment for k in kfs]))
-    for i, c in enumerate(sorted(closures, key=lambda c: (c.robot_b, c.frame_b, c.robot_a, c.frame_a))):
-        g.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab, None, id=i, inliers=c.inliers))
-    res = g.optimize(robust=b.robust, pcm=b.pcm)
+    from mrslam.alignment import align_graph
+
+    odom = {r: {k.index: (k.frame, k.segment, k.t, k.T_odom_cam) for k in rob["keyframes"]}
+            for r, rob in robots.items()}
+    _used, res = align_graph(odom, closures, cfg.backend)
     diffs = []
     for r, (fr, P) in res.poses.items():
         for k, T in zip(fr, P, strict=True):
@@ -150,7 +145,8 @@ def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> 
                 vd = verdict.get(key)
                 status = ("accepted" if vd["accepted"] else "rejected-backend") if vd else "verified"
                 reason = vd["reason"] if vd and not vd["accepted"] else ""
-                closures.append(Closure(*key, T, None, inliers=v["inliers"]))
+                info = v.get("information")
+                closures.append(Closure(*key, T, None if info is None else np.asarray(info), inliers=v["inliers"]))
             else:
                 status, reason = "rejected-verification", v["reason"]
             fa, fb = kf_frame.get(key[:2], -1), kf_frame.get(key[2:], -1)

@@ -42,28 +42,13 @@ def _vo_part(args) -> dict:
 
     from mrslam.config import load_config
     from mrslam.io import KittiSequence
-    from mrslam.pipeline import bow_hook
-    from mrslam.vo.keyframe import MapStore
-    from mrslam.vo.tracker import StereoVO
+    from mrslam.vo.run import run_vo
     from place_recognition.vocabulary import VocabularyTree
 
     cv2.setNumThreads(1)
-    cfg = load_config(cfg_toml, [])
     seq = KittiSequence.open(root, sequence)
-    d = Path(out)
-    store = MapStore(d / "map")
-    vo = StereoVO(seq.calib, cfg.vo, robot=p, on_keyframe=bow_hook(VocabularyTree.load(voc_path)))
-    t = time.perf_counter()
-    n = len(store)
-    for f in range(start, stop):
-        vo.process(seq.read(f))
-        for kf in vo.keyframes[n:]:
-            store.append(kf)
-        n = len(vo.keyframes)
-    info = {"done": True, "frames": stop - start, "keyframes": len(store), "vo_s": time.perf_counter() - t,
-            "segments": vo.stats.segments}
-    write_json_atomic(d / "vo.json", info)
-    return info
+    return run_vo(seq, out, load_config(cfg_toml, []), range(start, stop), robot=p, voc=VocabularyTree.load(voc_path),
+                  fresh=False)
 
 
 def _trial(args) -> dict:
@@ -104,11 +89,20 @@ def _trial(args) -> dict:
     if "centralized" in matches:
         ref_all, ref_ok = matches["centralized"]
         w = cfg.revisits.match_window_s
+        verified = {name for name, o in runs if o["scheme"] != "query_all"}  # query_all's queries are not verified
         for name, (m_all, _m_ok) in matches.items():
-            res["schemes"][name]["relative_recall"] = relative_recall(m_all, ref_all, w)
-            res["schemes"][name]["relative_recall_correct"] = relative_recall(m_all, ref_ok, w)
+            ok = name in verified
+            res["schemes"][name]["relative_recall"] = relative_recall(m_all, ref_all, w) if ok else None
+            res["schemes"][name]["relative_recall_correct"] = relative_recall(m_all, ref_ok, w) if ok else None
     write_json_atomic(out_file, res)
     return res
+
+
+def _vo_done(d: Path) -> bool:
+    try:
+        return bool(json.loads((d / "vo.json").read_text()).get("done"))
+    except (OSError, ValueError):
+        return False
 
 
 def timing_of(fleet) -> dict:
@@ -159,7 +153,7 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     ctx = mp.get_context("spawn")
     # ------------------------------------------------------------------ VO once per part
     parts_dir = out / "parts"
-    todo = [p for p in range(parts) if not (parts_dir / f"part_{p:02d}" / "vo.json").is_file()]
+    todo = [p for p in range(parts) if not _vo_done(parts_dir / f"part_{p:02d}")]
     if todo:
         import shutil
 
@@ -207,7 +201,7 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
                     log(f"[{time.perf_counter() - t_start:6.0f} s] n = {res['n']:2d} trial {res['trial']}: "
                         + ", ".join(
                         f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
-                            f" r={v['relative_recall']:.2f}" if "relative_recall" in v else "")
+                            f" r={v['relative_recall']:.2f}" if v.get("relative_recall") is not None else "")
                         for s, v in res["schemes"].items()))
         bar.close()
     for k0, n, k, f in copies:
@@ -233,8 +227,10 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
     for s, per_n in by.items():
         rows = {}
         for n, vs in sorted(per_n.items()):
-            rec = [v["relative_recall"] for v in vs if "relative_recall" in v and np.isfinite(v["relative_recall"])]
-            rok = [v["relative_recall_correct"] for v in vs if np.isfinite(v.get("relative_recall_correct", np.nan))]
+            rec = [v["relative_recall"] for v in vs if v.get("relative_recall") is not None
+                   and np.isfinite(v["relative_recall"])]
+            rok = [v["relative_recall_correct"] for v in vs if v.get("relative_recall_correct") is not None
+                   and np.isfinite(v["relative_recall_correct"])]
             rows[str(n)] = {
                 "trials": len(vs),
                 "bytes_per_query": float(np.mean([v["bytes_per_query"]["total"] for v in vs])),

@@ -2,9 +2,10 @@
 
 The networked runtime (:mod:`mrslam.fleet`) is the system; this replay is its measuring instrument for
 sweeps (the paper's protocol over many n and trials) and for ``mrslam eval``'s centralized reference.
-It runs the same query logic (:class:`place_recognition.schemes.InProcessFleet`), the same candidate
-selection and the same verification on the features exactly as a receiving robot sees them, and counts
-every message at the size :mod:`mrslam.net.codec` encodes it (a test checks it against a networked run).
+It runs the same engine (:class:`place_recognition.schemes.SchemeEngine`) and the same services as the
+robot processes, on :class:`place_recognition.schemes.LoopbackTransport` instead of zenoh, with the full
+queries' features exactly as a receiving robot rebuilds them, and counts every message at the size
+:mod:`mrslam.net.codec` encodes it (an e2e test checks it against networked runs of every scheme).
 """
 
 from __future__ import annotations
@@ -14,88 +15,91 @@ import time
 import numpy as np
 
 from mrslam.config import Config
-from mrslam.net.codec import MsgType, message_size
-from mrslam.pipeline import features_of, keyframe_bow, verification_params
-from mrslam.robot import full_query_fields, reorder_features
+from mrslam.keyframes import features_of, keyframe_bow, selection_params, verification_params
+from mrslam.net.messages import SERVER_ID, WireSizes, full_query_of
 from mrslam.vo.keyframe import Keyframe
-from place_recognition.candidates import Candidate
-from place_recognition.schemes import InProcessFleet, MessageSizes
+from place_recognition.schemes import (
+    CentralServices,
+    LoopbackTransport,
+    QueryResult,
+    RobotServices,
+    SchemeEngine,
+)
 from place_recognition.verification import VerificationResult, verify
 
 
-class WireSizes(MessageSizes):
-    """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`)."""
+class _Replay:
+    """Robots' services and engines over the loopback; ``timing`` collects each verification's time."""
 
-    def partial_query(self, pq) -> int:
-        w = len(pq.words)
-        return message_size(MsgType.PARTIAL_QUERY, words=(w,), counts=(w,))
+    def __init__(self, maps: dict[int, list[Keyframe]], scheme: str, cfg: Config, K: np.ndarray, fb: float,
+                 verify_candidates: bool, top_k: int | None, compact: bool):
+        self.robots = sorted(maps)
+        self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
+        self.fb, self.compact = fb, compact
+        self.results: list[QueryResult] = []
+        self.timing = {"t_rgv": [], "verifications": 0}
+        params = verification_params(cfg)
+        top_k = top_k or cfg.place_recognition.top_k
 
-    def partial_response(self, resp) -> int:
-        k = len(resp.robots)
-        return message_size(MsgType.PARTIAL_RESPONSE, robots=(k,), frames=(k,), scores=(k,))
+        def check(cand, query) -> VerificationResult:
+            if not verify_candidates:
+                return VerificationResult(False, "not verified")
+            t = time.perf_counter()
+            res = verify(cand, query, K, params)
+            self.timing["t_rgv"].append(time.perf_counter() - t)
+            self.timing["verifications"] += 1
+            return res
 
-    def verification_response(self, reason: str) -> int:
-        return message_size(MsgType.VERIFICATION_RESPONSE, T_ab=(4, 4), information=(6, 6),
-                            reason=(len(reason.encode("utf-8")[:200]),))
+        n, sel = len(self.robots), selection_params(cfg)
+        self.services: dict[int, RobotServices] = {
+            i: RobotServices(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], fb)), check, top_k=top_k,
+                             selection=sel) for i, r in enumerate(self.robots)}
+        if scheme == "centralized":
+            self.services[SERVER_ID] = CentralServices(check, selection=sel)
+        self.transport = LoopbackTransport(self.services, WireSizes(compact))
+        self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k)
+                        for i, r in enumerate(self.robots)}
 
-    def centralized_sends_bow(self) -> bool:
-        return False  # the server derives the BoW vector from the full query's descriptors
+    def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
+        kf, i = self.kfs[(r, ki)], self.robots.index(r)
+        bow = keyframe_bow(kf)
+        return self.engines[r].add_query(ki, dt, bow, lambda ref: full_query_of(
+            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, self.fb, bow, self.compact))
+
+    def memory_per_robot(self) -> list[int]:
+        if SERVER_ID in self.services:
+            return [self.services[SERVER_ID].memory_bytes()]
+        if self.engines[self.robots[0]].scheme == "dii":
+            return [self.services[i].shard.memory_bytes() for i in range(len(self.robots))]
+        return [self.services[i].local.memory_bytes() for i in range(len(self.robots))]
+
+    @property
+    def timers(self) -> dict[str, float]:
+        """Seconds summed over the replay: DII lookups (t_ld_ms) and candidate selection (t_rcs_ms)."""
+        return {"t_ld_ms": sum(sum(s.t_ld) for s in self.services.values()),
+                "t_rcs_ms": sum(r.times.get("t_rcs", 0.0) for r in self.results)}
 
 
-def full_query_bytes(kf: Keyframe, compact: bool = False) -> int:
-    n = len(kf.keypoints)
-    m = int(np.isfinite(kf.points_cam[:, 2]).sum()) if n else 0
-    if compact:  # only features with depth, landmarks as float16
-        return message_size(MsgType.VERIFICATION_QUERY, keypoints=(m, 2), octaves=(m,), descriptors=(m, 32),
-                            points=(m, 3)) - 6 * m
-    return message_size(MsgType.VERIFICATION_QUERY, keypoints=(n, 2), octaves=(n,), descriptors=(n, 32),
-                        points=(m, 3))
+def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
+    """An add-query's record in the runtime's format (robot ids, not replay indices)."""
+    d = q.to_dict()
+    d["robot"] = r
+    for v in d["verifications"]:
+        v["cand_robot"] = robots[v["cand_robot"]]
+    return d
 
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, compact: bool = False):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
-    ``maps``: robot -> its keyframes. Returns (fleet, add-query records in the runtime's format, timings).
+    ``maps``: robot -> its keyframes. Returns (the replay: its services, memory and timers; add-query
+    records in the runtime's format; verification timings).
     """
-    robots = sorted(maps)
-    idx = {r: i for i, r in enumerate(robots)}
-    kfs = {(r, k.index): k for r in robots for k in maps[r]}
-    params = verification_params(cfg)
-    wire = {}
-    timing = {"t_rgv": [], "verifications": 0}
-    current: list[dict] = []
-
-    def received(r: int, k: int):
-        if (r, k) not in wire:
-            wire[(r, k)] = reorder_features(full_query_fields(kfs[(r, k)], 0.0, 0.0, fb), compact=compact)
-        return wire[(r, k)]
-
-    def verifier(qi: int, qk: int, c: Candidate):
-        qr, cr = robots[qi], robots[c.robot]
-        if not verify_candidates:
-            res = VerificationResult(False, "not verified")
-        else:
-            t = time.perf_counter()
-            cand = received(cr, c.frame) if scheme == "centralized" else features_of(kfs[(cr, c.frame)], fb)
-            res = verify(cand, received(qr, qk), K, params)
-            timing["t_rgv"].append(time.perf_counter() - t)
-            timing["verifications"] += 1
-        current.append({"cand_robot": cr, "cand_frame": c.frame, "accepted": bool(res.accepted),
-                        "T_ab": np.asarray(res.T_ab).tolist(), "inliers": res.inliers, "matches": res.matches,
-                        "reason": res.reason or "accepted"})
-        return res
-
-    pr = cfg.place_recognition
-    fleet = InProcessFleet(len(robots), scheme, top_k=top_k or pr.top_k, verifier=verifier, min_score=pr.min_score,
-                           sizes=WireSizes())
-    order = sorted((k.t - t0[r], r, k.index) for r in robots for k in maps[r])
+    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, compact)
     records = []
-    for dt, r, ki in order:
-        kf = kfs[(r, ki)]
-        current.clear()
-        q = fleet.add_keyframe(idx[r], ki, dt, keyframe_bow(kf), full_query_bytes(kf, compact))
-        msgs = {"verification_query": len(q.contacted) + (1 if scheme == "centralized" else 0)}
-        records.append({"robot": r, "kf": ki, "verifications": list(current), "timeouts": [],
-                        "bytes": dict(q.bytes), "messages": msgs, "times": {}})
-    return fleet, records, timing
+    for dt, r, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
+        q = rp.add_query(r, ki, dt)
+        rp.results.append(q)
+        records.append(record_of(rp.robots, r, q))
+    return rp, records, rp.timing

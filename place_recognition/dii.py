@@ -59,10 +59,16 @@ class PartialQuery:
     weights: np.ndarray  # (m,) float32
     insert: bool = True  # add-query: insert after scoring
     ref_score: float = 0.0  # querier's score against its own previous keyframe
+    counts: np.ndarray | None = None  # occurrences of each word in the image (a wire's exact encoding), optional
+    norm: float = 0.0  # with counts: the whole vector's sum of count * idf (weight = count * idf / norm)
 
     def __post_init__(self) -> None:
         self.words = np.asarray(self.words, dtype=np.int64)
         self.weights = np.asarray(self.weights, dtype=np.float32)
+        if self.counts is not None:
+            self.counts = np.asarray(self.counts, dtype=np.int64)
+            if self.counts.shape != self.words.shape:
+                raise PlaceRecognitionError("partial query: counts and words differ in length")
 
     @property
     def nbytes(self) -> int:
@@ -130,13 +136,15 @@ class PartialResponse:
 
 
 def split_query(bow: BowVector, robot: int, frame: int, t: float, n: int, owner: Owner = owner_mod,
-                ref_score: float = 0.0) -> list[PartialQuery]:
-    """One partial query per robot 0..n-1 (eq. 4); robots owning none of the words get an empty one."""
+                ref_score: float = 0.0, counts: np.ndarray | None = None, norm: float = 0.0) -> list[PartialQuery]:
+    """One partial query per robot 0..n-1 (eq. 4); robots owning none of the words get an empty one.
+    ``counts`` (optional, aligned with ``bow.words``) travel with their words."""
     own = owner(bow.words, n)
     out = []
     for r in range(n):
         m = own == r
-        out.append(PartialQuery(robot, frame, t, r, bow.words[m], bow.weights[m], True, ref_score))
+        out.append(PartialQuery(robot, frame, t, r, bow.words[m], bow.weights[m], True, ref_score,
+                                None if counts is None else np.asarray(counts)[m], norm))
     return out
 
 

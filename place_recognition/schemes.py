@@ -1,26 +1,30 @@
-"""The four query schemes run in one process, on the same code, with exact message sizes.
+"""The four query schemes, written once: a querier's engine over a small transport interface.
 
-This is the reference the networked runtime must reproduce, the engine behind
-offline evaluation (the centralized reference is recomputed from persisted
-keyframes), and a way to compare the schemes' costs without processes.
+A :class:`SchemeEngine` runs robot r's add-queries; a :class:`RobotServices` (or :class:`CentralServices`)
+answers them at the receiving robot (or the centralized server). The engine never touches a network: it
+hands each request to a :class:`Transport`, which the zenoh node implements over the wire and
+:class:`LoopbackTransport` implements in one process (the replay behind the protocol and ``mrslam eval``).
+Both count every message at its wire size, so the same engine gives the same closures and the same bytes.
 
-* ``dii``: partial queries by word owner -> minimal partial responses ->
-  eq. 7 -> full query to one robot -> candidate selection + verification there.
-* ``centralized``: the whole v_q and the full query go to one server that
-  holds every frame.
+* ``dii``: partial queries by word owner -> minimal partial responses -> eq. 7 -> full query to one
+  robot -> candidate selection + verification there.
+* ``centralized``: the full query goes to one server that holds every frame (it derives v_q from the
+  descriptors: the fleet shares the vocabulary).
 * ``query_all``: the full query to all n-1 other robots; each selects and verifies.
-* ``query_all_gv1``: the whole v_q to all n-1 robots (each scores its own
-  frames and answers top-1), then the full query to the best robot.
+* ``query_all_gv1``: the whole v_q to all n-1 robots (each scores its own frames and answers top-1),
+  then the full query to the best robot.
 
 Only inter-robot matches are sought (a robot's own frames are excluded).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -38,17 +42,307 @@ from place_recognition.dii import (
 )
 from place_recognition.errors import PlaceRecognitionError
 from place_recognition.index import Exclusion, InvertedIndex
+from place_recognition.verification import FrameFeatures, VerificationResult
 
-#: verify(query_robot, query_frame, candidate) -> accepted?  (geometric verification hook); it may return an
-#: object with ``accepted`` and ``reason`` instead (the reason's length is part of the response's size)
-Verifier = Callable[[int, int, Candidate], object]
-#: bytes of a verification response in the default size model
-VERIFICATION_RESPONSE_BYTES = 64
+#: the centralized scheme's server as a destination (and a wire sender id)
+SERVER = 0xFFF0
+#: request kinds of the transport
+PQ, LQ, VQ = "pq", "lq", "vq"
+NO_CANDIDATE = "no candidate"
 
 
+@dataclass
+class Selection:
+    """Candidate selection at the receiver of a full query (see :mod:`place_recognition.candidates`)."""
+
+    alpha: float = 0.3
+    min_score: float = 0.0
+    island_gap_s: float = 1.0
+    max_candidates: int = 1
+    rank: str = "max"
+
+
+@dataclass
+class FullQuery:
+    """The verification query: the querying keyframe's features as the receiver sees them."""
+
+    robot: int
+    frame: int
+    t: float
+    ref_score: float
+    features: FrameFeatures
+    bow: BowVector | None = None  # known in process; a receiver over the wire derives it from the descriptors
+
+
+@dataclass
+class VerificationReply:
+    """A receiver's answer to a full query: its best candidate's verification, or no candidate."""
+
+    cand_robot: int
+    cand_frame: int
+    accepted: bool
+    T_ab: np.ndarray  # maps the query keyframe's camera into the candidate's
+    inliers: int = 0
+    matches: int = 0
+    information: np.ndarray | None = None
+    reason: str = NO_CANDIDATE
+    t_cs: float = 0.0
+    t_gv: float = 0.0
+
+    @property
+    def candidate(self) -> bool:
+        return self.reason != NO_CANDIDATE
+
+    def to_dict(self) -> dict:
+        return {"cand_robot": self.cand_robot, "cand_frame": self.cand_frame, "accepted": self.accepted,
+                "T_ab": np.asarray(self.T_ab).tolist(), "inliers": self.inliers, "matches": self.matches,
+                "reason": self.reason, "t_rcs": self.t_cs, "t_rgv": self.t_gv,
+                "information": None if self.information is None else np.asarray(self.information).tolist()}
+
+
+@dataclass
+class QueryResult:
+    """One add-query: what was sent (bytes and messages by type), who answered, what was verified."""
+
+    robot: int
+    frame: int
+    t: float
+    best: tuple[int, int, float] | None = None
+    bytes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    messages: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    contacted: list[int] = field(default_factory=list)  # destinations of the full query
+    verifications: list[VerificationReply] = field(default_factory=list)  # replies that had a candidate
+    timeouts: list[int] = field(default_factory=list)  # robots that did not answer (after retries)
+    errors: list[str] = field(default_factory=list)  # requests a receiver failed on (its reason)
+    unreachable: list[int] = field(default_factory=list)  # robots known gone, not queried
+    retries: int = 0
+    times: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def total_bytes(self) -> int:
+        return int(sum(self.bytes.values()))
+
+    @property
+    def matches(self) -> list[tuple[int, int]]:
+        """Verified (robot, frame) matches."""
+        return [(v.cand_robot, v.cand_frame) for v in self.verifications if v.accepted]
+
+    def count(self, kind: str, nbytes: int) -> None:
+        self.bytes[kind] += int(nbytes)
+        self.messages[kind] += 1
+
+    def to_dict(self) -> dict:
+        return {"robot": self.robot, "kf": self.frame, "best": list(self.best) if self.best else None,
+                "verifications": [v.to_dict() for v in self.verifications], "timeouts": self.timeouts,
+                "errors": self.errors, "unreachable": self.unreachable, "retries": self.retries,
+                "bytes": dict(self.bytes), "messages": dict(self.messages), "times": self.times}
+
+
+class Transport(Protocol):
+    """How an engine reaches the other robots. ``request_many(kind, [(dest, payload)], res)`` sends every
+    request at once and returns, per destination, its reply or None (no answer, or an error the transport
+    recorded in ``res.errors``); it adds the bytes of both directions to ``res``.
+
+    kinds: ``pq`` (:class:`PartialQuery` -> :class:`PartialResponse`, an add-query of the receiver's shard),
+    ``lq`` (whole-vector :class:`PartialQuery` on the receiver's own frames -> its top-1
+    :class:`PartialResponse`), ``vq`` (:class:`FullQuery` -> :class:`VerificationReply`; dest may be
+    :data:`SERVER`)."""
+
+    def request_many(self, kind: str, targets: list[tuple[int, object]], res: QueryResult) -> list[object | None]:
+        ...
+
+
+# ----------------------------------------------------------------------------- the receiving side
+Verify = Callable[[FrameFeatures, FrameFeatures], VerificationResult]  # (candidate's, query's) -> result
+
+
+def _reply(c: Candidate | None, res: VerificationResult | None, t_cs: float, t_gv: float) -> VerificationReply:
+    if c is None or res is None:
+        return VerificationReply(0, 0, False, np.eye(4), t_cs=t_cs)
+    info = res.information if res.information is not None and np.shape(res.information) == (6, 6) else None
+    return VerificationReply(c.robot, c.frame, bool(res.accepted), np.asarray(res.T_ab, np.float64), int(res.inliers),
+                             int(res.matches), info, res.reason or "accepted", t_cs, t_gv)
+
+
+class RobotServices:
+    """What robot r answers: partial queries on its shard, whole-vector queries and full queries on its own
+    frames (candidate selection, then geometric verification of the best candidate).
+
+    ``lookup(frame)``: the features of one of its own keyframes; ``verify(cand, query)``: the geometric
+    verification; ``bow_of(descriptors)``: v_q of a full query that arrives without it."""
+
+    def __init__(self, robot: int, n: int, lookup: Callable[[int], FrameFeatures], verify: Verify,
+                 bow_of: Callable[[np.ndarray], BowVector] | None = None, owner: Owner = owner_mod, top_k: int = 1,
+                 selection: Selection | None = None):
+        self.robot, self.n, self.top_k = robot, n, top_k
+        self.lookup, self.verify, self.bow_of = lookup, verify, bow_of
+        self.selection = selection or Selection()
+        self.shard = Shard(robot, n, owner)
+        self.local = InvertedIndex()  # this robot's own keyframes, whole vectors
+        self.lock = threading.Lock()
+        self.served = {PQ: 0, LQ: 0, VQ: 0}
+        self.t_ld: list[float] = []  # DII lookup times on this shard
+
+    def add_own(self, frame: int, t: float, bow: BowVector) -> None:
+        with self.lock:
+            if self.local.slot(self.robot, frame) is None:
+                self.local.add(self.robot, frame, t, bow.words, bow.weights.astype(np.float32))
+
+    def on_partial(self, pq: PartialQuery) -> PartialResponse:
+        self.served[PQ] += 1
+        t = time.perf_counter()
+        with self.lock:
+            r = self.shard.respond(pq, self.top_k, Exclusion(robot=pq.robot, same_robot=True))
+        self.t_ld.append(time.perf_counter() - t)
+        return r
+
+    def on_local(self, pq: PartialQuery) -> PartialResponse:
+        self.served[LQ] += 1
+        with self.lock:
+            top = self.local.query(pq.words, pq.weights, 1, Exclusion(robot=pq.robot, same_robot=True))
+        return PartialResponse(self.robot, pq.robot, pq.frame, np.array([x[0] for x in top], np.int64),
+                               np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top], np.float64))
+
+    def _bow(self, fq: FullQuery) -> BowVector:
+        if fq.bow is not None:
+            return fq.bow
+        if self.bow_of is None:
+            raise PlaceRecognitionError("a full query without its BoW vector, and no vocabulary to derive it")
+        return self.bow_of(fq.features.descriptors)
+
+    def _select_and_verify(self, index: InvertedIndex, fq: FullQuery, lookup) -> VerificationReply:
+        t0 = time.perf_counter()
+        s = self.selection
+        cands = select_candidates(index, self._bow(fq), fq.ref_score, Exclusion(robot=fq.robot, same_robot=True),
+                                  alpha=s.alpha, min_score=s.min_score, island_gap_s=s.island_gap_s,
+                                  max_candidates=s.max_candidates, rank=s.rank)
+        t_cs = time.perf_counter() - t0
+        if not cands:
+            return _reply(None, None, t_cs, 0.0)
+        t1 = time.perf_counter()
+        res = self.verify(lookup(cands[0]), fq.features)
+        return _reply(cands[0], res, t_cs, time.perf_counter() - t1)
+
+    def on_full(self, fq: FullQuery) -> VerificationReply:
+        self.served[VQ] += 1
+        with self.lock:
+            return self._select_and_verify(self.local, fq, lambda c: self.lookup(c.frame))
+
+    def memory_bytes(self) -> int:
+        return int(self.shard.memory_bytes())
+
+
+class CentralServices(RobotServices):
+    """The centralized scheme's server: every robot's full queries, one index over all frames, the features
+    as it received them."""
+
+    def __init__(self, verify: Verify, bow_of: Callable[[np.ndarray], BowVector] | None = None,
+                 selection: Selection | None = None):
+        super().__init__(SERVER, 1, lambda f: None, verify, bow_of, selection=selection)
+        self.index = InvertedIndex()
+        self.store: dict[tuple[int, int], FrameFeatures] = {}
+
+    def on_full(self, fq: FullQuery) -> VerificationReply:
+        self.served[VQ] += 1
+        bow = self._bow(fq)
+        fq = FullQuery(fq.robot, fq.frame, fq.t, fq.ref_score, fq.features, bow)
+        with self.lock:
+            out = self._select_and_verify(self.index, fq, lambda c: self.store[(c.robot, c.frame)])
+            if self.index.slot(fq.robot, fq.frame) is None:
+                self.index.add(fq.robot, fq.frame, fq.t, bow.words, bow.weights.astype(np.float32))
+            self.store[(fq.robot, fq.frame)] = fq.features
+        return out
+
+    def memory_bytes(self) -> int:
+        return int(self.index.memory_bytes())
+
+
+# ----------------------------------------------------------------------------- the querying side
+class SchemeEngine:
+    """Robot ``robot``'s add-queries under one scheme, through ``transport``; ``own`` is its own services
+    (its shard answers its own partial query locally, its index of own frames gets each new keyframe)."""
+
+    def __init__(self, robot: int, n: int, scheme: str, transport: Transport, own: RobotServices,
+                 owner: Owner = owner_mod, top_k: int = 1):
+        if scheme not in SCHEMES:
+            raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
+        if n < 1:
+            raise PlaceRecognitionError("a fleet needs at least one robot")
+        self.robot, self.n, self.scheme, self.transport, self.own = robot, n, scheme, transport, own
+        self.owner, self.top_k = owner, top_k
+        self.prev_bow: BowVector | None = None
+        self.gone: set[int] = set()  # robots whose liveliness vanished: not queried any more
+
+    def _partial_round(self, kind: str, targets: list[tuple[int, PartialQuery]], responses: list, res: QueryResult):
+        t = time.perf_counter()
+        got = self.transport.request_many(kind, targets, res)
+        res.times["t_rd"] = time.perf_counter() - t
+        for (dest, _pq), g in zip(targets, got, strict=True):
+            if g is None:
+                res.timeouts.append(dest)
+            else:
+                responses.append(g)
+        agg = aggregate(responses)
+        return agg[0] if agg else None
+
+    def _destinations(self, frame: int, t: float, bow: BowVector, ref: float, counts, norm: float,
+                      res: QueryResult) -> list[int]:
+        others = [r for r in range(self.n) if r != self.robot]
+        if self.scheme == "centralized":
+            return [SERVER]
+        res.unreachable += [r for r in others if r in self.gone]
+        live = [r for r in others if r not in self.gone]
+        if self.scheme == "query_all":
+            return live
+        if self.scheme == "query_all_gv1":
+            targets = [(r, PartialQuery(self.robot, frame, t, r, bow.words, bow.weights, False, ref, counts, norm))
+                       for r in live]
+            res.best = self._partial_round(LQ, targets, [], res)
+            return [res.best[0]] if res.best else []
+        responses, targets = [], []
+        for pq in split_query(bow, self.robot, frame, t, self.n, self.owner, ref, counts, norm):
+            if pq.target == self.robot:
+                t_ld = time.perf_counter()
+                responses.append(self.own.on_partial(pq))
+                res.times["t_ld"] = time.perf_counter() - t_ld
+            elif pq.target not in self.gone:
+                targets.append((pq.target, pq))
+        res.best = self._partial_round(PQ, targets, responses, res)
+        return [res.best[0]] if res.best else []
+
+    def add_query(self, frame: int, t: float, bow: BowVector, full_query: Callable[[float], FullQuery],
+                  counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:
+        """Add-query keyframe ``frame`` (time ``t``, vector ``bow``; word occurrence ``counts`` aligned with
+        ``bow.words`` and the vector's ``norm`` for the wire's exact encoding); ``full_query(ref_score)`` builds
+        the verification query when one is sent. The keyframe joins this robot's own index afterwards."""
+        t_start = time.perf_counter()
+        ref = sum_score(bow, self.prev_bow) if self.prev_bow is not None else 0.0
+        res = QueryResult(self.robot, frame, t)
+        dests = self._destinations(frame, t, bow, ref, counts, norm, res)
+        if dests:
+            fq = full_query(ref)
+            res.contacted = list(dests)
+            t_full = time.perf_counter()
+            got = self.transport.request_many(VQ, [(d, fq) for d in dests], res)
+            res.times["t_full"] = time.perf_counter() - t_full
+            for d, v in zip(dests, got, strict=True):
+                if v is None:
+                    res.timeouts.append(int(d))
+                    continue
+                res.times["t_rcs"] = res.times.get("t_rcs", 0.0) + v.t_cs
+                if v.candidate:
+                    res.times["t_rgv"] = res.times.get("t_rgv", 0.0) + v.t_gv
+                    res.verifications.append(v)
+        self.own.add_own(frame, t, bow)
+        self.prev_bow = bow
+        res.times["t_total"] = time.perf_counter() - t_start
+        return res
+
+
+# ----------------------------------------------------------------------------- in one process
 class MessageSizes:
-    """Bytes of each message of the schemes (the default model: the payload of the dii module's own
-    encoding). A transport supplies its exact sizes by overriding these."""
+    """Bytes of each request and reply in :class:`LoopbackTransport` (default: the dii module's own encoding
+    for partial messages, the paper's 104 kB full query of 2000 features). mrslam's wire sizes override it."""
 
     def partial_query(self, pq: PartialQuery) -> int:
         return pq.nbytes
@@ -56,129 +350,85 @@ class MessageSizes:
     def partial_response(self, resp: PartialResponse) -> int:
         return resp.nbytes
 
-    def verification_response(self, reason: str) -> int:
-        return VERIFICATION_RESPONSE_BYTES
+    def full_query(self, fq: FullQuery) -> int:
+        return 52 * len(fq.features.keypoints)
 
-    def centralized_sends_bow(self) -> bool:
-        """Whether the centralized scheme sends the BoW vector besides the full query (it does not when the
-        server derives it from the descriptors)."""
-        return True
+    def verification_response(self, reply: VerificationReply) -> int:
+        return 64
 
 
-@dataclass
-class QueryResult:
-    robot: int
-    frame: int
-    t: float
-    bytes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    contacted: list[int] = field(default_factory=list)  # robots that received the full query
-    candidates: list[Candidate] = field(default_factory=list)
-    matches: list[tuple[int, int]] = field(default_factory=list)  # verified (robot, frame)
+class LoopbackTransport:
+    """Every robot's services in one process: a request is a call, its size the wire's (``sizes``)."""
 
-    @property
-    def total_bytes(self) -> int:
-        return int(sum(self.bytes.values()))
+    def __init__(self, services: dict[int, RobotServices], sizes: MessageSizes | None = None):
+        self.services, self.sizes = services, sizes or MessageSizes()
+
+    def request_many(self, kind: str, targets: list[tuple[int, object]], res: QueryResult) -> list[object | None]:
+        out = []
+        for dest, payload in targets:
+            srv = self.services.get(dest)
+            if srv is None:  # an unknown destination: no answer
+                out.append(None)
+                continue
+            if kind == VQ:
+                res.count("verification_query", self.sizes.full_query(payload))
+                reply = srv.on_full(payload)
+                res.count("verification_response", self.sizes.verification_response(reply))
+            else:
+                res.count("partial_query", self.sizes.partial_query(payload))
+                reply = srv.on_partial(payload) if kind == PQ else srv.on_local(payload)
+                res.count("partial_response", self.sizes.partial_response(reply))
+            out.append(reply)
+        return out
 
 
 class InProcessFleet:
-    """n robots' index state and the query logic of one scheme, without networking."""
+    """n robots (and, for ``centralized``, the server) in one process, one engine each, on the loopback.
+
+    ``add_keyframe(robot, frame, t, bow, features)``: ``features`` are the keyframe's features as its full
+    query carries them; ``verify(cand, query)`` the geometric verification (default: accept every
+    candidate, for tests of the schemes' logic)."""
 
     def __init__(self, n: int, scheme: str = "dii", top_k: int = 1, owner: Owner = owner_mod,
-                 verifier: Verifier | None = None, alpha: float = 0.3, min_score: float = 0.0,
-                 island_gap_s: float = 1.0, max_candidates: int = 1, rank: str = "max",
-                 sizes: MessageSizes | None = None):
+                 verify: Verify | None = None, selection: Selection | None = None, sizes: MessageSizes | None = None,
+                 lookup: Callable[[int, int], FrameFeatures] | None = None):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
             raise PlaceRecognitionError("a fleet needs at least one robot")
-        self.n, self.scheme, self.top_k, self.owner = n, scheme, top_k, owner
-        self.sizes = sizes or MessageSizes()
-        self.timers: dict[str, float] = defaultdict(float)  # seconds summed over queries: t_ld_ms, t_rcs_ms
-        self.verifier = verifier or (lambda r, f, c: True)
-        self.sel = {"alpha": alpha, "min_score": min_score, "island_gap_s": island_gap_s,
-                    "max_candidates": max_candidates, "rank": rank}
-        self.local = [InvertedIndex() for _ in range(n)]  # each robot's own frames, whole vectors
-        self.server = InvertedIndex()  # centralized only
-        self.shards = [Shard(r, n, owner) for r in range(n)] if scheme == "dii" else []
-        self.prev: dict[int, BowVector] = {}
+        self.n, self.scheme = n, scheme
+        self.features: dict[tuple[int, int], FrameFeatures] = {}
+        verify = verify or (lambda a, b: VerificationResult(True, "accepted"))
+        look = lookup or (lambda r, f: self.features[(r, f)])
+        self.services: dict[int, RobotServices] = {
+            r: RobotServices(r, n, (lambda f, r=r: look(r, f)), verify, owner=owner, top_k=top_k, selection=selection)
+            for r in range(n)}
+        if scheme == "centralized":
+            self.services[SERVER] = CentralServices(verify, selection=selection)
+        self.transport = LoopbackTransport(self.services, sizes)
+        self.engines = [SchemeEngine(r, n, scheme, self.transport, self.services[r], owner, top_k) for r in range(n)]
         self.results: list[QueryResult] = []
 
-    def _verify(self, res: QueryResult, at: InvertedIndex, bow: BowVector, ref: float, vq_bytes: int,
-                robot_at: int | None) -> None:
-        excl = Exclusion(robot=res.robot, same_robot=True)
-        t_cs = time.perf_counter()
-        cands = select_candidates(at, bow, ref, excl, **self.sel)
-        self.timers["t_rcs_ms"] += time.perf_counter() - t_cs
-        if robot_at is not None:
-            res.contacted.append(robot_at)
-        res.bytes["verification_query"] += vq_bytes
-        res.candidates.extend(cands)
-        if not cands:
-            res.bytes["verification_response"] += self.sizes.verification_response("no candidate")
-        for c in cands:
-            out = self.verifier(res.robot, res.frame, c)
-            accepted = out if isinstance(out, bool) else bool(out.accepted)
-            reason = "accepted" if isinstance(out, bool) else (out.reason or "accepted")
-            res.bytes["verification_response"] += self.sizes.verification_response(reason)
-            if accepted:
-                res.matches.append((c.robot, c.frame))
-
-    def add_keyframe(self, robot: int, frame: int, t: float, bow: BowVector, vq_bytes: int) -> QueryResult:
-        """Add-query one keyframe of ``robot``; ``vq_bytes`` is its full (verification) query size."""
+    def add_keyframe(self, robot: int, frame: int, t: float, bow: BowVector, features: FrameFeatures,
+                     counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:
         if not 0 <= robot < self.n:
             raise PlaceRecognitionError(f"robot {robot} outside 0..{self.n - 1}")
-        res = QueryResult(robot, frame, t)
-        prev = self.prev.get(robot)
-        ref = sum_score(bow, prev) if prev is not None else 0.0
-        excl = Exclusion(robot=robot, same_robot=True)
-        if self.scheme == "dii":
-            responses: list[PartialResponse] = []
-            for pq in split_query(bow, robot, frame, t, self.n, self.owner, ref):
-                t_ld = time.perf_counter()
-                resp = self.shards[pq.target].respond(pq, self.top_k, excl)
-                self.timers["t_ld_ms"] += time.perf_counter() - t_ld
-                if pq.target != robot:
-                    res.bytes["partial_query"] += self.sizes.partial_query(pq)
-                    res.bytes["partial_response"] += self.sizes.partial_response(resp)
-                responses.append(resp)
-            best = aggregate(responses)
-            if best:
-                b = best[0][0]
-                self._verify(res, self.local[b], bow, ref, vq_bytes, b)
-        elif self.scheme == "centralized":
-            if self.sizes.centralized_sends_bow():
-                res.bytes["partial_query"] += self.sizes.partial_query(
-                    PartialQuery(robot, frame, t, 0, bow.words, bow.weights, True, ref))
-            self._verify(res, self.server, bow, ref, vq_bytes, None)
-            self.server.add(robot, frame, t, bow.words, bow.weights)
-        elif self.scheme == "query_all":
-            for other in range(self.n):  # every other robot gets the full query, whatever it holds
-                if other != robot:
-                    self._verify(res, self.local[other], bow, ref, vq_bytes, other)
-        else:  # query_all_gv1
-            responses = []
-            for other in range(self.n):
-                if other == robot:
-                    continue
-                pq = PartialQuery(robot, frame, t, other, bow.words, bow.weights, False, ref)
-                top = self.local[other].query(pq.words, pq.weights, 1, excl)
-                resp = PartialResponse(other, robot, frame, np.array([x[0] for x in top], np.int64),
-                                       np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top]))
-                res.bytes["partial_query"] += self.sizes.partial_query(pq)
-                res.bytes["partial_response"] += self.sizes.partial_response(resp)
-                responses.append(resp)
-            best = aggregate(responses)
-            if best:
-                self._verify(res, self.local[best[0][0]], bow, ref, vq_bytes, best[0][0])
-        self.local[robot].add(robot, frame, t, bow.words, bow.weights.astype(np.float32))
-        self.prev[robot] = bow
+        self.features[(robot, frame)] = features
+        res = self.engines[robot].add_query(frame, t, bow, lambda ref: FullQuery(robot, frame, t, ref, features, bow),
+                                            counts, norm)
         self.results.append(res)
         return res
 
     def memory_per_robot(self) -> list[int]:
         """Bytes of index state per robot (DII shard, or local index for the other schemes)."""
         if self.scheme == "dii":
-            return [s.memory_bytes() for s in self.shards]
+            return [self.services[r].shard.memory_bytes() for r in range(self.n)]
         if self.scheme == "centralized":
-            return [self.server.memory_bytes()]
-        return [ix.memory_bytes() for ix in self.local]
+            return [self.services[SERVER].memory_bytes()]
+        return [self.services[r].local.memory_bytes() for r in range(self.n)]
+
+    @property
+    def timers(self) -> dict[str, float]:
+        """Seconds summed over queries: DII lookups (t_ld_ms) and candidate selection (t_rcs_ms)."""
+        return {"t_ld_ms": sum(sum(s.t_ld) for s in self.services.values()),
+                "t_rcs_ms": sum(r.times.get("t_rcs", 0.0) for r in self.results)}

@@ -114,7 +114,7 @@ def test_real_kitti_short_run(kitti_root, tmp_path):
     says 8.6 m (see the VO issue's note)."""
     seq = KittiSequence.open(kitti_root, "00")
     rep = run_vo(seq, tmp_path / "vo", Config())
-    assert rep["tracked_frames"] == 11 and rep["segments"] == 1
+    assert rep["tracked"] == 11 and rep["segments"] == 1
     assert rep["per_frame_rotation_error_deg_max"] < 0.5
     assert 6.5 < rep["path_length_m"] + 0 < 9.0
     assert (tmp_path / "vo" / "frames.kitti.txt").read_text().count("\n") == 11
@@ -124,7 +124,7 @@ def test_real_kitti_short_run(kitti_root, tmp_path):
 def test_real_euroc_ate(euroc_dir, tmp_path):
     seq = EurocSequence.open(euroc_dir)
     rep = run_vo(seq, tmp_path / "vo", Config())
-    assert rep["tracked_frames"] == 95 and rep["ate_rmse_m"] < 0.05
+    assert rep["tracked"] == 95 and rep["ate_rmse_m"] < 0.05
 
 
 def _kitti_poses(path, n=11):

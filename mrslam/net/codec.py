@@ -50,6 +50,7 @@ class MsgType(IntEnum):
     CLOSURE = 6
     CONTROL = 7
     ALIGNMENT = 8
+    ERROR = 9  # a handler failed on a request: the reason, instead of silence that looks like a timeout
 
 
 # (name, dtype, ndim, fixed trailing shape)
@@ -86,6 +87,7 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
         ("poses", "<f8", 3, (4, 4)), ("cl_robot_a", "<u2", 1, ()), ("cl_frame_a", "<u4", 1, ()),
         ("cl_robot_b", "<u2", 1, ()), ("cl_frame_b", "<u4", 1, ()), ("cl_accepted", "u1", 1, ()),
         ("cl_reasons", "u1", 1, ())),
+    MsgType.ERROR: (("reason", "u1", 1, ()),),
 }
 
 #: names used in byte accounting and reports
@@ -93,7 +95,7 @@ TYPE_NAMES = {MsgType.PARTIAL_QUERY: "partial_query", MsgType.PARTIAL_RESPONSE: 
               MsgType.VERIFICATION_QUERY: "verification_query",
               MsgType.VERIFICATION_RESPONSE: "verification_response", MsgType.ODOMETRY: "graph_odometry",
               MsgType.CLOSURE: "graph_odometry", MsgType.CONTROL: "control",
-              MsgType.ALIGNMENT: "graph_odometry"}
+              MsgType.ALIGNMENT: "graph_odometry", MsgType.ERROR: "handler_error"}
 
 
 def fleet_id(name: str) -> int:

@@ -29,6 +29,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from mrslam.errors import MrslamError
 from mrslam.net.codec import BROADCAST, ByteCounter, Message, MsgType, WireError, decode, encode, fleet_id
 
@@ -171,7 +173,8 @@ class Endpoint:
         self.max_bytes = max_bytes
         self.members = members
         self.faults = faults or Faults()
-        self.stats = {"retries": 0, "timeouts": 0, "dropped": 0}
+        self.stats = {"retries": 0, "timeouts": 0, "dropped": 0, "handler_errors": 0}
+        self.handler_errors: list[str] = []  # the reasons of this endpoint's handlers' failures (last 100 kept)
         import zenoh
 
         self._no_consolidation = zenoh.ConsolidationMode.NONE
@@ -263,9 +266,11 @@ class Endpoint:
             try:
                 out = handler(m)
             except Exception as e:  # noqa: BLE001 - a bad request must not take the robot down
-                self.received.reject("handler error")
+                reason = f"{topic}: {type(e).__name__}: {e}"
+                self.stats["handler_errors"] += 1
+                self.handler_errors = [*self.handler_errors[-99:], reason]
                 print(f"mrslam: {k}: request from {m.sender} failed: {type(e).__name__}: {e}", file=sys.stderr)
-                return
+                out = (MsgType.ERROR, dict(reason=np.frombuffer(reason.encode("utf-8")[:500], np.uint8)))
             if out is None:
                 return
             for mtype, fields in (out if isinstance(out, list) else [out]):

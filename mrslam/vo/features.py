@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from place_recognition.verification import SCALE_FACTOR
+
 
 def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = (8, 4),
                fast_threshold: int = 20) -> tuple[list[cv2.KeyPoint], np.ndarray]:
@@ -14,7 +16,7 @@ def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = 
     share each, leftovers to the strongest anywhere), so that texture-rich
     areas do not take every feature.
     """
-    orb = cv2.ORB_create(nfeatures=n_features * 3, scaleFactor=1.2, nlevels=8, edgeThreshold=19,
+    orb = cv2.ORB_create(nfeatures=n_features * 3, scaleFactor=SCALE_FACTOR, nlevels=8, edgeThreshold=19,
                          fastThreshold=fast_threshold, patchSize=31)
     kps = orb.detect(img, None)
     if not kps:

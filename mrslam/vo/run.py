@@ -1,71 +1,148 @@
-"""Run stereo VO over a sequence and write the map, trajectories and vo.json (``mrslam vo``)."""
+"""The one VO driver: stereo VO over a range of frames, writing the map and ``vo.json`` (used by
+``mrslam vo``, by every robot process and by the protocol's cached parts).
+
+A VO folder holds::
+
+    map/                 the keyframes (one file each, written atomically as they are made)
+    frames.npz           every tracked frame: frames, poses (T_odom_cam), keyframe (its reference), segments
+    frames.kitti.txt, frames.tum.txt, keyframes.kitti.txt, keyframes.tum.txt, frames.ids.txt
+    vo.json              {"done", "frames", "tracked", "keyframes", "segments" (a count), "tracking_losses",
+                          "events", "vo_s", "fps"} and, with ground truth, the trajectory's errors
+
+``done`` is false when the run was stopped before its last frame: such a map is redone from its start.
+"""
 
 from __future__ import annotations
 
+import io
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from mrslam.config import Config
+from mrslam.errors import DatasetError
 from mrslam.io import Trajectory, write_kitti, write_tum
-from mrslam.io.atomic import write_json_atomic
-from mrslam.metrics import ate, kitti_odometry_error
-from mrslam.vo.keyframe import MapStore
+from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+from mrslam.metrics import ate, kitti_odometry_error, rotation_angle_deg
+from mrslam.vo.keyframe import Keyframe, MapStore
 from mrslam.vo.tracker import StereoVO
 
 
-def run_vo(seq, out: str | Path, cfg: Config, start: int | None = None, stop: int | None = None,
-           robot: int = 0, on_frame=None) -> dict:
-    out = Path(out)
-    store = MapStore(out / "map")
-    if len(store):
-        from mrslam.errors import DatasetError
+def _save_frames(out: Path, frames, poses, ref, segs) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, frames=np.array(frames, np.int64), poses=np.array(poses).reshape(-1, 4, 4),
+             keyframe=np.array(ref, np.int64), segments=np.array(segs, np.int64))
+    write_bytes_atomic(out / "frames.npz", buf.getvalue())
 
-        raise DatasetError(f"{out / 'map'}: already holds a map of {len(store)} keyframes; choose another --out")
-    vo = StereoVO(seq.calib, cfg.vo, robot=robot, on_keyframe=store.append)
-    frames, poses, segs, times = [], [], [], []
-    ids = seq.ids_in(start, stop)
-    for k, i in enumerate(ids):
-        f = seq.read(int(i))
-        r = vo.process(f)
-        if r.message:
-            print(f"vo: {r.message}")
-        if r.T_odom_cam is not None:
-            frames.append(int(i))
-            poses.append(r.T_odom_cam)
-            segs.append(r.segment)
-            times.append(f.t)
-        if on_frame:
-            on_frame(k + 1, len(ids))
-    P = np.asarray(poses) if poses else np.zeros((0, 4, 4))
-    tr = Trajectory(P, np.asarray(times))
+
+def _write_trajectories(out: Path, frames, poses, segs, times, keyframes: list[Keyframe]) -> None:
+    tr = Trajectory(np.asarray(poses).reshape(-1, 4, 4), np.asarray(times))
     write_kitti(out / "frames.kitti.txt", tr)
     write_tum(out / "frames.tum.txt", tr)
-    kf = vo.keyframes
-    ktr = Trajectory(np.asarray([k.T_odom_cam for k in kf]), np.asarray([k.t for k in kf]))
+    ktr = Trajectory(np.asarray([k.T_odom_cam for k in keyframes]).reshape(-1, 4, 4),
+                     np.asarray([k.t for k in keyframes]))
     write_kitti(out / "keyframes.kitti.txt", ktr)
     write_tum(out / "keyframes.tum.txt", ktr)
-    np.savetxt(out / "frames.ids.txt", np.c_[frames, segs], fmt="%d", header="frame segment")
+    lines = ["# frame segment"] + [f"{f} {s}" for f, s in zip(frames, segs, strict=True)]
+    write_text_atomic(out / "frames.ids.txt", "\n".join(lines) + "\n")
+
+
+def trajectory_report(seq, frames, poses, segs) -> dict:
+    """Errors of the first segment against the sequence's ground truth (empty without one)."""
+    gt = seq.groundtruth(np.asarray(frames)) if len(frames) else None
+    if gt is None or len(gt) != len(frames) or len(frames) <= 2:
+        return {}
+    P, segs_a = np.asarray(poses), np.asarray(segs)
+    main = segs_a == segs_a[0]
+    G = np.linalg.inv(gt.poses[0]) @ gt.poses
+    rep = {"ate_rmse_m": ate(G[main, :3, 3], P[main, :3, 3]), **kitti_odometry_error(G[main], P[main])}
+    e = np.linalg.inv(G[main][-1]) @ P[main][-1]
+    path = float(np.linalg.norm(np.diff(G[main, :3, 3], axis=0), axis=1).sum())
+    rep["endpoint_error_m"] = float(np.linalg.norm(e[:3, 3]))
+    rep["endpoint_error_pct"] = 100 * rep["endpoint_error_m"] / path if path > 0 else float("nan")
+    Gm, Pm = G[main], P[main]
+    rot = [rotation_angle_deg(np.linalg.inv(np.linalg.inv(Gm[k - 1]) @ Gm[k]) @ (np.linalg.inv(Pm[k - 1]) @ Pm[k]))
+           for k in range(1, len(Gm))]
+    rep["per_frame_rotation_error_deg_max"] = float(max(rot)) if rot else 0.0
+    rep["path_length_m"] = path
+    return rep
+
+
+def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=None,
+           on_keyframe: Callable[[Keyframe], None] | None = None,
+           on_frame: Callable[[int, int, str | None], None] | None = None,
+           should_stop: Callable[[], bool] | None = None, fresh: bool = True) -> dict:
+    """VO over ``frames`` (frame ids; default every frame of ``seq``) into ``out``; returns vo.json's dict.
+
+    ``voc``: a vocabulary: each keyframe gets its words and BoW vector (``extra``: words, bow_words,
+    bow_weights, t_bow). ``on_keyframe(kf)`` after the keyframe is on disk; ``on_frame(i, frame, message)``
+    after each frame; ``should_stop()`` ends the run early (vo.json then says done: false). A frame that
+    cannot be read or processed is reported in ``events`` and skipped. ``fresh``: refuse a folder that
+    already holds a map (else an unfinished map is redone from its start)."""
+    from mrslam.keyframes import bow_hook
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = MapStore(out / "map")
+    if len(store):
+        if fresh:
+            raise DatasetError(f"{out / 'map'}: already holds a map of {len(store)} keyframes; choose another --out")
+        import shutil
+
+        shutil.rmtree(out / "map", ignore_errors=True)
+        store = MapStore(out / "map")
+    hook = bow_hook(voc) if voc is not None else None
+    new: list[Keyframe] = []
+
+    def on_kf(kf: Keyframe) -> None:
+        if hook is not None:
+            t = time.perf_counter()
+            hook(kf)
+            kf.extra["t_bow"] = np.float64(time.perf_counter() - t)
+        new.append(kf)
+
+    vo = StereoVO(seq.calib, cfg.vo, robot=robot, on_keyframe=on_kf)
+    ids = seq.ids_in(None, None) if frames is None else [int(f) for f in frames]
+    tracked, poses, ref, segs, times, events = [], [], [], [], [], []
+    t0 = time.perf_counter()
+    stopped = False
+    for i, f in enumerate(ids):
+        if should_stop is not None and should_stop():
+            stopped = True
+            break
+        msg, t = None, float("nan")
+        try:
+            frame = seq.read(int(f))
+            t = float(frame.t)
+            r = vo.process(frame)
+            msg = r.message
+        except Exception as e:  # noqa: BLE001 - a corrupt image: report, count it lost, go on
+            r, msg = None, f"frame {int(f)}: {e}"
+        if msg:
+            events.append(msg)
+        for kf in new:
+            store.append(kf)
+            if on_keyframe is not None:
+                on_keyframe(kf)
+        new.clear()
+        if r is not None and r.T_odom_cam is not None:
+            tracked.append(int(f))
+            poses.append(r.T_odom_cam)
+            ref.append(len(vo.keyframes) - 1)
+            segs.append(r.segment)
+            times.append(t)
+        if on_frame is not None:
+            on_frame(i, int(f), msg)
+        if i % 100 == 99:
+            _save_frames(out, tracked, poses, ref, segs)
+    vo_s = time.perf_counter() - t0
+    _save_frames(out, tracked, poses, ref, segs)
+    _write_trajectories(out, tracked, poses, segs, times, vo.keyframes)
     st = vo.stats
-    report = {"frames": len(ids), "tracked_frames": len(frames), "keyframes": st.keyframes,
-              "segments": st.segments + 1, "tracking_losses": st.lost, "events": st.events,
-              "fps": len(ids) / st.seconds if st.seconds else 0.0, "seconds": st.seconds}
-    gt = seq.groundtruth(np.asarray(frames)) if frames else None
-    if gt is not None and len(gt) == len(frames) and len(frames) > 2:
-        segs_a = np.asarray(segs)
-        main = segs_a == segs_a[0]
-        G = np.linalg.inv(gt.poses[0]) @ gt.poses
-        report["ate_rmse_m"] = ate(G[main, :3, 3], P[main, :3, 3])
-        report.update(kitti_odometry_error(G[main], P[main]))
-        e = np.linalg.inv(G[main][-1]) @ P[main][-1]
-        path = float(np.linalg.norm(np.diff(G[main, :3, 3], axis=0), axis=1).sum())
-        report["endpoint_error_m"] = float(np.linalg.norm(e[:3, 3]))
-        report["endpoint_error_pct"] = 100 * report["endpoint_error_m"] / path if path > 0 else float("nan")
-        steps = [np.linalg.inv(P[k - 1]) @ P[k] for k in range(1, int(main.sum()))]
-        gsteps = [np.linalg.inv(G[k - 1]) @ G[k] for k in range(1, int(main.sum()))]
-        rot = [np.degrees(np.arccos(np.clip((np.trace((np.linalg.inv(a) @ b)[:3, :3]) - 1) / 2, -1, 1)))
-               for a, b in zip(gsteps, steps)]
-        report["per_frame_rotation_error_deg_max"] = float(max(rot)) if rot else 0.0
-        report["path_length_m"] = path
+    report = {"done": not stopped, "frames": len(ids), "tracked": len(tracked), "keyframes": len(store),
+              "segments": st.segments + 1 if len(store) else 0, "tracking_losses": st.lost, "events": events,
+              "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0, **trajectory_report(seq, tracked, poses, segs)}
     write_json_atomic(out / "vo.json", report)
     return report

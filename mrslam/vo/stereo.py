@@ -17,9 +17,10 @@ import numpy as np
 
 from mrslam.io.common import StereoCalib
 from mrslam.vo.features import detect_orb
+from place_recognition.verification import SCALE_FACTOR
 
-SCALE_FACTOR = 1.2
-DISPARITY_SIGMA_PX = 0.5
+DISPARITY_SIGMA_PX = 0.5  # std of a matched disparity at octave 0 (px)
+
 
 
 @dataclass
@@ -141,7 +142,7 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
     kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
     pl, ol = _kp_arrays(kl)
     pr, orr = _kp_arrays(kr)
-    if max_disp is None:
+    if not max_disp:
         max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
         max_disp = min(max_disp, calib.width / 2)
     match = match_stereo(pl, ol, dl, pr, orr, dr, min_disp, max_disp)
@@ -151,7 +152,8 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
     ref, valid = refine_disparity(left, right, pl[has], right_x[has])
     right_x[has] = np.where(valid, ref, np.nan)
     disp = pl[:, 0] - right_x
-    Z = calib.fx * calib.baseline / disp
+    pos = disp > 0  # (NaN where unmatched; a zero disparity is a point at infinity: no depth)
+    Z = np.where(pos, calib.fx * calib.baseline / np.where(pos, disp, 1.0), np.nan)
     ok = np.isfinite(Z) & (disp >= min_disp) & (Z > 0) & (Z < max_depth_baselines * calib.baseline)
     points = np.full((len(pl), 3), np.nan, np.float32)
     points[ok, 2] = Z[ok]

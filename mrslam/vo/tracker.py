@@ -205,7 +205,7 @@ class StereoVO:
         c = self.cfg
         if frame.left is None or frame.left.std() < 2.0:
             return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
-        sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, None,
+        sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, c.max_disparity,
                              c.fast_threshold)
         n_depth = int(sf.has_depth.sum())
         if len(sf) < 100 or n_depth < 30:

@@ -70,7 +70,7 @@ def test_robot_pointed_at_a_missing_sequence(tiny, tmp_path):
         spec = json.load(open(sys.argv[1]))
         spec["root"] = sys.argv[2]
         json.dump(spec, open(sys.argv[3], "w"))
-        from mrslam.robot import main
+        from mrslam.fleet.process import main
         sys.exit(main(["--spec", sys.argv[3], "--robot", "1"]))
     """)
     cmd = [sys.executable, "-c", wrapper, str(out / "fleet.json"), str(tmp_path / "nowhere"),

@@ -8,7 +8,8 @@ import pytest
 
 from mrslam.vo.features import detect_orb
 from place_recognition.bow import bow_from_words
-from place_recognition.schemes import InProcessFleet
+from place_recognition.schemes import InProcessFleet, Selection
+from place_recognition.verification import FrameFeatures
 from place_recognition.vocabulary import VocabularyTree
 from tests.conftest import need_data
 
@@ -31,22 +32,39 @@ def corridor():
     return voc, bows, gt
 
 
-@pytest.mark.parametrize("scheme,rank,lo,hi", [
-    ("dii", "max", 0.8, 1.0), ("centralized", "max", 0.8, 1.0), ("query_all_gv1", "max", 0.8, 1.0),
-    ("dii", "sum", 0.0, 0.8),  # DBoW2's island sum: documented to be worse on dense keyframes
-])
-def test_corridor_second_pass_finds_first(corridor, scheme, rank, lo, hi):
-    voc, bows, gt = corridor
-    fleet = InProcessFleet(2, scheme, max_candidates=1, rank=rank)
-    for i in range(40):  # robot A walks first
-        fleet.add_keyframe(0, i, float(i), bows[i], 104_000)
+NO_FEATURES = FrameFeatures(np.zeros((0, 2)), np.zeros(0, np.int8), np.zeros((0, 32), np.uint8), np.zeros((0, 3)))
+
+
+def _second_pass(bows, gt, scheme, rank) -> tuple[int, int]:
+    """Robot A walks the corridor, robot B walks it again: how many of B's queries (with a ground-truth match
+    in A's pass) get a ground-truth match as their candidate."""
+    fleet = InProcessFleet(2, scheme, selection=Selection(max_candidates=1, rank=rank))
+    for i in range(40):
+        fleet.add_keyframe(0, i, float(i), bows[i], NO_FEATURES)
     hits = total = 0
-    for j in range(40, 84):  # robot B walks the corridor again
-        res = fleet.add_keyframe(1, j, 100.0 + j, bows[j], 104_000)
+    for j in range(40, 84):
+        res = fleet.add_keyframe(1, j, 100.0 + j, bows[j], NO_FEATURES)
         if not gt[j, :40].any():
             continue
         total += 1
-        hits += bool(res.candidates) and gt[j, res.candidates[0].frame]
-    frac = hits / total
-    print(f"corridor {scheme} rank={rank}: {hits}/{total} = {frac:.3f} of B's queries return a ground-truth match")
-    assert total >= 40 and lo <= frac <= hi
+        hits += bool(res.verifications) and gt[j, res.verifications[0].cand_frame]
+    return hits, total
+
+
+@pytest.mark.parametrize("scheme", ["dii", "centralized", "query_all_gv1"])
+def test_corridor_second_pass_finds_first(corridor, scheme):
+    voc, bows, gt = corridor
+    hits, total = _second_pass(bows, gt, scheme, "max")
+    print(f"corridor {scheme} rank=max: {hits}/{total} = {hits / total:.3f} of B's queries return a ground-truth match")
+    assert total >= 40 and hits / total >= 0.8
+
+
+def test_corridor_island_sum_ranks_worse_than_max(corridor):
+    """DBoW2's island sum favours long stretches of weak similarity on dense keyframes: measurably worse than
+    the maximum, yet far better than chance."""
+    voc, bows, gt = corridor
+    h_sum, total = _second_pass(bows, gt, "dii", "sum")
+    h_max, _ = _second_pass(bows, gt, "dii", "max")
+    print(f"corridor dii: rank=sum {h_sum}/{total}, rank=max {h_max}/{total}")
+    assert h_sum < h_max - 0.1 * total
+    assert h_sum >= 0.2 * total

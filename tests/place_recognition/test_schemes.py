@@ -4,8 +4,9 @@ import pytest
 from place_recognition.bow import bow_from_words
 from place_recognition.errors import PlaceRecognitionError
 from place_recognition.schemes import InProcessFleet
+from place_recognition.verification import FrameFeatures, VerificationResult
 
-VQ = 104_000  # the paper's verification query size
+VQ = 104_000  # the paper's verification query size (the loopback's default size model)
 
 
 def _world(rng, n_places=60, n_words=20000, m=400):
@@ -19,18 +20,27 @@ def _world(rng, n_places=60, n_words=20000, m=400):
     return frame
 
 
+def _tagged(place: int) -> FrameFeatures:
+    """Features that carry their place (2000 of them, the paper's full query) for the verifier below."""
+    kp = np.zeros((2000, 2), np.float32)
+    kp[:, 0] = place
+    return FrameFeatures(kp, np.zeros(2000, np.int8), np.zeros((2000, 32), np.uint8), np.zeros((2000, 3)))
+
+
+def _same_place(cand: FrameFeatures, query: FrameFeatures) -> VerificationResult:
+    return VerificationResult(bool(cand.keypoints[0, 0] == query.keypoints[0, 0]), "place")
+
+
 def _run(scheme, n, seed=0):
     rng = np.random.default_rng(seed)
     frame = _world(rng)
-    place = {}
-    fleet = InProcessFleet(n, scheme, verifier=lambda r, f, c: place[(r, f)] == place[(c.robot, c.frame)])
+    fleet = InProcessFleet(n, scheme, verify=_same_place)
     # robot r visits places r*6 .. r*6+5; the last robot revisits robot 0's places
     out = []
     for step in range(6):
         for r in range(n):
             p = step if r == n - 1 else r * 6 + step
-            place[(r, step)] = p
-            res = fleet.add_keyframe(r, step, float(step), frame(p), VQ)
+            res = fleet.add_keyframe(r, step, float(step), frame(p), _tagged(p))
             out.append(res)
     return fleet, out
 
@@ -43,7 +53,7 @@ def test_all_schemes_find_the_revisits(scheme):
     assert all(res.matches == [(0, res.frame)] for res in last)
     # no other robot shares a place with anyone: candidates may come back, the verifier rejects them all
     assert not any(r.matches for r in out if r.robot != n - 1)
-    assert any(r.candidates for r in out if r.robot != n - 1)
+    assert any(r.verifications for r in out if r.robot != n - 1)
 
 
 def test_bytes_dii_vs_query_all():
@@ -57,6 +67,8 @@ def test_bytes_dii_vs_query_all():
     b_gv1 = np.mean([r.total_bytes for r in gv1[late]])
     assert b_qa > 8 * b_dii  # (n-1) d_g against ~ d_c + d_g
     assert b_dii < b_gv1 < b_qa
+    # query_all: exactly n-1 full queries of the paper's size per add-query
+    assert all(r.bytes["verification_query"] == (n - 1) * VQ for r in qa[late])
     # dii sends each robot only its words: partial queries add up to about one BoW vector
     pq = np.mean([r.bytes["partial_query"] for r in dii[late]])
     assert pq < 9 * 400 + 40 * n

@@ -7,6 +7,7 @@ import numpy as np
 
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
+from place_recognition.schemes import Selection
 from place_recognition.verification import FrameFeatures, VerificationParams
 from place_recognition.vocabulary import VocabularyTree
 
@@ -39,3 +40,8 @@ def verification_params(cfg) -> VerificationParams:
     return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
                               min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
                               max_scale_deviation=v.max_scale_deviation)
+
+
+def selection_params(cfg) -> Selection:
+    """The configuration's candidate selection (at the receiver of a full query)."""
+    return Selection(min_score=cfg.place_recognition.min_score)

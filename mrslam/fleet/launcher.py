@@ -1,6 +1,6 @@
 """The fleet runner behind ``mrslam run``: robot processes over zenoh, a replay scheduler, the run directory.
 
-:func:`run_fleet` starts one OS process per robot (``python -m mrslam.robot``, plus a server process for
+:func:`run_fleet` starts one OS process per robot (``python -m mrslam.fleet.process``, plus a server process for
 the centralized scheme). They talk only through zenoh (peer mode, loopback, explicit endpoints, free
 ports); the runner is one more zenoh peer that gives orders on ``robot/<r>/ctl`` and listens to
 ``robot/<r>/status``.
@@ -35,7 +35,7 @@ from mrslam.errors import FleetError
 from mrslam.io.atomic import write_json_atomic
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
-from mrslam.robot import RUNNER_ID, SERVER_ID
+from mrslam.net.messages import ALL_ALIGNMENTS, ALL_STATUS, RUNNER_ID, SERVER_ID, robot_key
 
 
 @dataclass
@@ -138,8 +138,8 @@ class Fleet:
         if spec.get("auth_file"):
             write_auth(spec["auth_file"])
         self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [], auth_file=spec.get("auth_file"))
-        self.ep.subscribe("robot/*/status", self._on_status)
-        self.ep.subscribe("robot/*/alignment", self._on_alignment)
+        self.ep.subscribe(ALL_STATUS, self._on_status)
+        self.ep.subscribe(ALL_ALIGNMENTS, self._on_alignment)
         self.t_launch = time.perf_counter()
         self.gone_at: dict[str, float] = {}
         self.ep.watch_alive(self._on_alive)
@@ -151,7 +151,7 @@ class Fleet:
             if self.opts.robot_cmd and r in self.opts.robot_cmd:
                 cmd = self.opts.robot_cmd[r]
             else:
-                cmd = [sys.executable, "-m", "mrslam.robot", "--spec", str(spec_path)]
+                cmd = [sys.executable, "-m", "mrslam.fleet.process", "--spec", str(spec_path)]
                 cmd += ["--server"] if r == SERVER_ID else ["--robot", str(r)]
             name = "server" if r == SERVER_ID else f"robot_{r}"
             self.logs[r] = self.dir / "logs" / f"{name}.log"
@@ -184,8 +184,7 @@ class Fleet:
         return "server" if r == SERVER_ID else f"robot {r}"
 
     def control(self, r: int, timeout_s: float = 2.0, **cmd) -> dict | None:
-        topic = "server/ctl" if r == SERVER_ID else f"robot/{r}/ctl"
-        got = self.ep.request(topic, r, MsgType.CONTROL, timeout_s, text=json.dumps(cmd))
+        got = self.ep.request(robot_key(r, "ctl"), r, MsgType.CONTROL, timeout_s, text=json.dumps(cmd))
         if not got:
             return None
         try:

@@ -1,0 +1,217 @@
+"""One robot of the fleet as a network service: its keyframes, its services, its engine, its graph.
+
+A :class:`RobotNode` holds, for robot r of n:
+
+* :class:`place_recognition.schemes.RobotServices` behind ``robot/<r>/pq``, ``lq`` and ``vq`` (its shard of
+  the distributed inverted index, its own keyframes' index, candidate selection and verification);
+* a :class:`place_recognition.schemes.SchemeEngine` over :class:`mrslam.net.rpc.WireTransport` for the
+  add-queries of its own keyframes (the same engine the in-process replay runs);
+* its odometry and the closures it verified, published on ``.../odom`` and ``.../closure`` and served on
+  ``.../graph``; a :class:`GraphCollector` on every robot gathers the fleet's and aligns it on demand.
+
+:class:`CentralNode` is the centralized scheme's server on ``server/vq``.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from backend.graph import Closure, PoseGraph
+from mrslam.keyframes import features_of, keyframe_bow
+from mrslam.net.codec import Message, MsgType
+from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, bow_counts, full_query_of, robot_key
+from mrslam.net.rpc import WireTransport, serve
+from mrslam.net.transport import Endpoint
+from mrslam.vo.keyframe import Keyframe
+from place_recognition.bow import BowVector, bow_from_words
+from place_recognition.schemes import VQ, CentralServices, QueryResult, RobotServices, SchemeEngine, Selection
+from place_recognition.verification import VerificationParams, verify
+
+
+def closure_of(r: int, kf: int, v) -> Closure:
+    """The closure of an accepted verification of robot r's keyframe kf (the candidate is ``a``)."""
+    return Closure(v.cand_robot, v.cand_frame, r, kf, np.asarray(v.T_ab), v.information, inliers=v.inliers)
+
+
+class RobotNode:
+    """One robot's place-recognition state and handlers (see the module docstring)."""
+
+    def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
+                 scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
+                 params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1,
+                 selection: Selection | None = None):
+        self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
+        self.voc, self.fb, self.max_retries = voc, fb, retries
+        self.params = params or VerificationParams()
+        self.keyframes: dict[int, Keyframe] = {}
+        self.dts: dict[int, float] = {}
+        self.closures: dict[tuple, Closure] = {}  # verified closures this robot found as the querier
+        self.lock = threading.Lock()
+        self.services = RobotServices(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
+                                      lambda a, b: verify(a, b, self.K, self.params), self.bow_of, top_k=top_k,
+                                      selection=selection)
+        self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
+                                                                   verify_timeout_s, retries), self.services,
+                                   top_k=top_k)
+        serve(endpoint, self.services, voc.weights)
+        endpoint.serve(robot_key(robot, "graph"), self._on_graph)
+
+    @property
+    def gone(self) -> set[int]:
+        return self.engine.gone
+
+    def bow_of(self, descriptors: np.ndarray) -> BowVector:
+        words = self.voc.quantize(descriptors) if len(descriptors) else np.zeros(0, np.int64)
+        return bow_from_words(words, self.voc.weights)
+
+    # ----------------------------------------------------------------- graph
+    def odometry_fields(self, indices=None) -> dict:
+        with self.lock:
+            ks = sorted(self.keyframes) if indices is None else list(indices)
+            kfs = [self.keyframes[k] for k in ks]
+        return dict(keyframes=[k.index for k in kfs], frames=[k.frame for k in kfs],
+                    segments=[k.segment for k in kfs], times=[k.t for k in kfs],
+                    poses=np.array([k.T_odom_cam for k in kfs]).reshape(-1, 4, 4))
+
+    def closure_fields(self, closures=None) -> dict:
+        with self.lock:
+            cl = list(self.closures.values()) if closures is None else closures
+        return dict(robot_a=[c.robot_a for c in cl], frame_a=[c.frame_a for c in cl],
+                    robot_b=[c.robot_b for c in cl], frame_b=[c.frame_b for c in cl],
+                    T_ab=np.array([c.T_ab for c in cl]).reshape(-1, 4, 4), inliers=[c.inliers for c in cl],
+                    information=np.array([c.information if c.information is not None else np.zeros((6, 6))
+                                          for c in cl]).reshape(-1, 6, 6))
+
+    def _on_graph(self, m: Message):
+        what = m.text() if m.type == MsgType.CONTROL else ""
+        if what == "odometry":
+            return MsgType.ODOMETRY, self.odometry_fields()
+        if what == "closures":
+            return MsgType.CLOSURE, self.closure_fields()
+        return [(MsgType.ODOMETRY, self.odometry_fields()), (MsgType.CLOSURE, self.closure_fields())]
+
+    # ----------------------------------------------------------------- a new keyframe of this robot
+    def add_keyframe(self, kf: Keyframe, dt: float) -> None:
+        """Make the keyframe known locally (its features, odometry) before or without its add-query."""
+        with self.lock:
+            self.keyframes[kf.index] = kf
+            self.dts[kf.index] = dt
+
+    def add_query(self, kf: Keyframe, dt: float) -> QueryResult:
+        self.add_keyframe(kf, dt)
+        bow = keyframe_bow(kf)
+        counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
+        res = self.engine.add_query(
+            kf.index, dt, bow, lambda ref: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints, kf.octaves,
+                                                         kf.descriptors, kf.points_cam, self.fb), counts, norm)
+        res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
+        new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
+        with self.lock:
+            for c in new:
+                self.closures[(c.robot_a, c.frame_a, c.robot_b, c.frame_b)] = c
+        if new:
+            self.ep.publish(robot_key(self.robot, "closure"), MsgType.CLOSURE, **self.closure_fields(new))
+        return res
+
+
+class CentralNode:
+    """The centralized scheme's server: every robot's full queries, one index over all frames."""
+
+    def __init__(self, endpoint: Endpoint, K: np.ndarray, voc, params: VerificationParams | None = None,
+                 selection: Selection | None = None):
+        self.ep, self.K, self.voc = endpoint, np.asarray(K, np.float64), voc
+        self.params = params or VerificationParams()
+        self.services = CentralServices(lambda a, b: verify(a, b, self.K, self.params), self.bow_of, selection)
+        serve(endpoint, self.services, voc.weights, kinds=(VQ,))
+
+    def bow_of(self, descriptors: np.ndarray) -> BowVector:
+        words = self.voc.quantize(descriptors) if len(descriptors) else np.zeros(0, np.int64)
+        return bow_from_words(words, self.voc.weights)
+
+    @property
+    def served(self) -> dict:
+        return {"vq": self.services.served[VQ]}
+
+    def memory_bytes(self) -> int:
+        return self.services.memory_bytes()
+
+
+# ----------------------------------------------------------------------------- the fleet's graph
+class GraphCollector:
+    """Collects the fleet's odometry and closures; aligns the fleet on demand (batch, PCM + robust).
+
+    ``use_information``: closures carry the verification's information matrix into PCM and the factors
+    (else the configured sigmas)."""
+
+    def __init__(self, node: RobotNode, cfg):
+        self.node, self.cfg = node, cfg
+        self.odom: dict[int, dict[int, tuple[int, int, float, np.ndarray]]] = {}
+        self.closures: dict[tuple, Closure] = {}
+        self.lock = threading.Lock()
+        node.ep.subscribe(ALL_ODOMETRY, self._on_odometry)
+        node.ep.subscribe(ALL_CLOSURES, self._on_closures)
+
+    def _on_odometry(self, m: Message) -> None:
+        with self.lock:
+            d = self.odom.setdefault(int(m.sender), {})
+            for k, f, s, t, T in zip(m["keyframes"], m["frames"], m["segments"], m["times"], m["poses"], strict=True):
+                d[int(k)] = (int(f), int(s), float(t), T.copy())
+
+    def _on_closures(self, m: Message) -> None:
+        with self.lock:
+            for i in range(len(m["robot_a"])):
+                c = Closure(int(m["robot_a"][i]), int(m["frame_a"][i]), int(m["robot_b"][i]), int(m["frame_b"][i]),
+                            m["T_ab"][i].copy(), m["information"][i].copy() if np.any(m["information"][i]) else None,
+                            inliers=int(m["inliers"][i]))
+                self.closures[(c.robot_a, c.frame_a, c.robot_b, c.frame_b)] = c
+
+    def sync(self, robots: list[int], timeout_s: float) -> list[int]:
+        """Fetch every robot's complete odometry and closures (publications may have been lost)."""
+        missing = set()
+        for what in ("odometry", "closures"):  # one message each, so that a lost one is asked for again
+            targets = [(robot_key(r, "graph"), r, dict(text=what)) for r in robots if r != self.node.robot]
+            got = self.node.ep.request_many(targets, MsgType.CONTROL, timeout_s, retries=max(2, self.node.max_retries))
+            for (_t, r, _f), msgs in zip(targets, got, strict=True):
+                if not msgs:
+                    missing.add(r)
+                for m in msgs:
+                    (self._on_odometry if m.type == MsgType.ODOMETRY else self._on_closures)(m)
+        self._on_odometry_local()
+        return sorted(missing)
+
+    def _on_odometry_local(self) -> None:
+        f = self.node.odometry_fields()
+        with self.lock:
+            d = self.odom.setdefault(self.node.robot, {})
+            for k, fr, s, t, T in zip(f["keyframes"], f["frames"], f["segments"], f["times"], f["poses"], strict=True):
+                d[int(k)] = (int(fr), int(s), float(t), T)
+            self.closures.update(self.node.closures)
+
+    def align(self) -> tuple[dict, object]:
+        from mrslam.alignment import align_graph
+
+        with self.lock:
+            odom = {r: dict(d) for r, d in self.odom.items()}
+            closures = sorted(self.closures.values(), key=lambda c: (c.robot_b, c.frame_b, c.robot_a, c.frame_a))
+        usable, res = align_graph(odom, closures, self.cfg.backend)
+        robots = sorted(odom)
+        kr, ki, P = [], [], []
+        for r in robots:
+            if r in res.poses:
+                fr, poses = res.poses[r]
+                kr += [r] * len(fr)
+                ki += list(fr)
+                P.append(poses)
+        reasons = "\n".join(rep.reason or rep.status for rep in res.closures)
+        fields = dict(robots=robots, aligned=[int(res.aligned(r)) for r in robots], kf_robot=kr, kf_index=ki,
+                      poses=np.concatenate(P) if P else np.zeros((0, 4, 4)),
+                      cl_robot_a=[c.robot_a for c in usable], cl_frame_a=[c.frame_a for c in usable],
+                      cl_robot_b=[c.robot_b for c in usable], cl_frame_b=[c.frame_b for c in usable],
+                      cl_accepted=[int(rep.status == "accepted") for rep in res.closures],
+                      cl_reasons=np.frombuffer(reasons.encode("utf-8"), np.uint8))
+        return fields, res
+
+
+__all__ = ["RobotNode", "CentralNode", "GraphCollector", "PoseGraph"]
