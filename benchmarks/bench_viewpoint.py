@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, save
 
-from mrslam.cli import frame_features
 from mrslam.config import Config
 from mrslam.io import EurocSequence
+from mrslam.keyframes import frame_features
 from mrslam.metrics import rotation_angle_deg
 from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
 from place_recognition.verification import verify

@@ -45,3 +45,14 @@ def verification_params(cfg) -> VerificationParams:
 def selection_params(cfg) -> Selection:
     """The configuration's candidate selection (at the receiver of a full query)."""
     return Selection(min_score=cfg.place_recognition.min_score)
+
+
+def frame_features(seq, i: int, cfg):
+    """Stereo features of one frame as the verification library's FrameFeatures."""
+    from mrslam.vo.stereo import stereo_features
+
+    f = seq.read(i)
+    sf = stereo_features(f.left, f.right, seq.calib, cfg.vo.n_features, cfg.vo.min_disparity, cfg.vo.max_disparity,
+                         cfg.vo.fast_threshold)
+    return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma,
+                         fb=seq.calib.fx * seq.calib.baseline)

@@ -47,3 +47,10 @@ __all__ = ["ate", "kitti_odometry_error", "umeyama"]
 def rotation_angle_deg(R: np.ndarray) -> float:
     """The angle (degrees) of a rotation matrix."""
     return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def relative_pose_error(G: np.ndarray, T: np.ndarray) -> dict:
+    """An estimated relative pose T_ij against a reference G_ij: translation (m) and rotation (deg) error."""
+    E = np.linalg.inv(G) @ T
+    return {"T_ij": np.asarray(G).tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
+            "rotation_error_deg": rotation_angle_deg(E)}

@@ -127,10 +127,10 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
                  vocabulary: str = "", log=print) -> dict:
     import multiprocessing as mp
 
-    from mrslam.fleet import default_vocabulary
     from mrslam.io import KittiSequence
     from mrslam.progress import ProgressBar
     from mrslam.splits import find_revisits, part_links, sample_trial, split_sequence
+    from mrslam.vocab import default_vocabulary
 
     seq = KittiSequence.open(root, sequence)
     if seq.gt is None:
@@ -143,7 +143,7 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
         raise FleetError(f"--robots up to {max(robots)} exceeds --parts {parts}")
     cfg_toml = out / "config.toml"
     cfg.save(cfg_toml)
-    voc = Path(vocabulary) if vocabulary else default_vocabulary(seq, cfg, out / "x", log)
+    voc = Path(vocabulary) if vocabulary else default_vocabulary(seq, cfg, out, log)
     ids = seq.frame_ids
     ps = split_sequence(len(ids), parts, cfg.run.overlap_frames)
     bounds = [(int(ids[p.start]), int(ids[p.stop - 1]) + 1) for p in ps]

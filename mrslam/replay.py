@@ -98,8 +98,8 @@ def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, c
     """
     rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, compact)
     records = []
-    for dt, r, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
-        q = rp.add_query(r, ki, dt)
+    for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
+        q = rp.add_query(robot, ki, dt)
         rp.results.append(q)
-        records.append(record_of(rp.robots, r, q))
+        records.append(record_of(rp.robots, robot, q))
     return rp, records, rp.timing

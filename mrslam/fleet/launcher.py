@@ -17,7 +17,6 @@ and publishes the alignment; the runner writes the run directory (see the README
 
 from __future__ import annotations
 
-import heapq
 import json
 import os
 import queue
@@ -32,10 +31,12 @@ import numpy as np
 
 from mrslam.config import Config
 from mrslam.errors import FleetError
+from mrslam.fleet.scheduler import ReplayScheduler, RobotState
 from mrslam.io.atomic import write_json_atomic
 from mrslam.net.codec import Message, MsgType
-from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
 from mrslam.net.messages import ALL_ALIGNMENTS, ALL_STATUS, RUNNER_ID, SERVER_ID, robot_key
+from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
+from mrslam.vocab import default_vocabulary
 
 
 @dataclass
@@ -94,27 +95,6 @@ def choose_parts(seq, cfg: Config, opts: RunOptions) -> list[tuple[int, int]]:
             rng = np.random.default_rng([opts.seed, opts.robots, opts.trial])
             chosen = sorted(rng.choice(len(parts), opts.robots, replace=False).tolist())
     return [(int(ids[parts[c].start]), int(ids[parts[c].stop - 1]) + 1) for c in chosen]
-
-
-def default_vocabulary(seq, cfg: Config, out: Path, log) -> Path:
-    """The configured vocabulary, else one trained on this sequence (cached beside the run directory)."""
-    from mrslam.vo.features import detect_orb
-    from place_recognition.vocabulary import VocabularyTree
-
-    if cfg.place_recognition.vocabulary:
-        p = Path(cfg.place_recognition.vocabulary)
-        if not p.is_file():
-            raise FleetError(f"{p}: vocabulary file not found")
-        return p
-    k, L = cfg.place_recognition.vocab_k, min(cfg.place_recognition.vocab_levels, 5)
-    p = out.parent / f".mrslam-vocabulary-{Path(seq.root).name}-{seq.sequence}-k{k}L{L}.npz"
-    if not p.is_file():
-        t = time.perf_counter()
-        ids = seq.frame_ids[:: max(1, len(seq.frame_ids) // 150)]
-        VocabularyTree.train([detect_orb(seq.read(int(i)).left, 1000)[1] for i in ids], k=k, L=L, seed=0).save(p)
-        log(f"vocabulary trained on {len(ids)} frames of the sequence (k={k}, L={L}) in "
-            f"{time.perf_counter() - t:.0f} s -> {p}")
-    return p
 
 
 # ----------------------------------------------------------------------------- the running fleet
@@ -241,18 +221,6 @@ class Fleet:
 
 
 @dataclass
-class RobotState:
-    frames_total: int
-    frames_done: int = 0
-    progress_dt: float = -1.0
-    vo_done: bool = False
-    dead: bool = False
-    keyframes: int = 0
-    adds: int = 0
-    vo: dict = field(default_factory=dict)
-
-
-@dataclass
 class SchemeRun:
     scheme: str
     add_results: list[dict]
@@ -269,132 +237,93 @@ class SchemeRun:
     gone_at: dict[str, float] = field(default_factory=dict)
 
 
+def _pump(fleet: Fleet, sched: ReplayScheduler, log) -> None:
+    """Feed the scheduler what happened: status events, exited robots."""
+    try:
+        r, ev = fleet.events.get(timeout=0.05)
+        sched.on_event(r, ev)
+        while True:
+            r, ev = fleet.events.get_nowait()
+            sched.on_event(r, ev)
+    except queue.Empty:
+        pass
+    for r, s in sched.st.items():
+        if not s.dead and not fleet.alive(r):
+            sched.on_exit(r, f"status {fleet.procs[r].returncode}", fleet.last_log_line(r))
+            log(f"warning: {sched.warnings[-1]}")
+
+
+def _carry_out(fleet: Fleet, sched: ReplayScheduler, cmds, t0: float, killed: list[dict], log) -> None:
+    for c in cmds:
+        if c.kind == "add":
+            fleet.control(c.robot, 2.0, cmd="add", kf=c.kf)
+        elif c.kind == "kill" and fleet.alive(c.robot):
+            fleet.procs[c.robot].send_signal(signal.SIGKILL)
+            s = sched.st[c.robot]
+            killed.append({"robot": c.robot, "at_fraction": c.fraction, "at_s": time.perf_counter() - t0,
+                           "frames_done": s.frames_done, "keyframes": s.keyframes})
+            log(f"fault injection: robot {c.robot} killed (SIGKILL) at {100 * sched.fraction:.0f}% of the run")
+
+
+def _align(fleet: Fleet, sched: ReplayScheduler) -> dict | None:
+    """Ask the lowest live robot to align the fleet; wait for its alignment and summary."""
+    alive = [r for r in range(fleet.n) if fleet.alive(r)]
+    if not alive:
+        return None
+    summary = None
+    fleet.alignment = None
+    fleet.control(alive[0], 2.0, cmd="finish", robots=alive, sync_timeout_s=5.0)
+    # the backend robot publishes the alignment, then says "aligned" with its summary
+    deadline = time.monotonic() + 120.0
+    while summary is None and time.monotonic() < deadline and fleet.alive(alive[0]):
+        try:
+            r, ev = fleet.events.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if ev.get("ev") == "aligned":
+            summary = ev
+        else:
+            sched.on_event(r, ev)
+    t_end = min(deadline, time.monotonic() + 2.0)
+    while fleet.alignment is None and summary is not None and time.monotonic() < t_end:
+        time.sleep(0.05)  # (the two come on different keys: the alignment may land just after)
+    if fleet.alignment is None:
+        sched.warnings.append(f"robot {alive[0]} published no alignment")
+    return summary
+
+
 def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRun:
-    """Start the robots, replay their add-queries, align, collect statistics."""
-    n = fleet.n
+    """Start the robots, replay their add-queries (:class:`ReplayScheduler`), align, collect statistics."""
     parts = fleet.spec["parts"]
-    st = {r: RobotState(frames_total=parts[r][1] - parts[r][0]) for r in range(n)}
-    pending: list[tuple[float, int, int]] = []
-    results: list[dict] = []
-    warnings: list[str] = []
-    in_flight: tuple[int, int, float] | None = None
+    sched = ReplayScheduler({r: parts[r][1] - parts[r][0] for r in range(fleet.n)}, realtime, opts.kill,
+                            opts.query_deadline_s)
     t0 = time.perf_counter()
-    total_frames = sum(s.frames_total for s in st.values())
-    timeouts = 0
     interrupted = False
+    killed: list[dict] = []
     for r in fleet.procs:
         fleet.control(r, 2.0, cmd="start")
-    kills = sorted(opts.kill, key=lambda k: k[1])
-    killed: list[dict] = []
-
-    def handle(r: int, ev: dict) -> None:
-        nonlocal in_flight
-        kind = ev.get("ev")
-        s = st.get(r)
-        if kind == "kf":
-            s.keyframes += 1
-            if not realtime:
-                heapq.heappush(pending, (float(ev["dt"]), r, int(ev["kf"])))
-        elif kind == "progress":
-            s.progress_dt, s.frames_done = float(ev["dt"]), int(ev["frames"])
-        elif kind == "vo_done":
-            s.vo_done, s.frames_done, s.vo = True, s.frames_total, ev
-            s.progress_dt = float("inf")
-        elif kind == "add":
-            s.adds += 1
-            results.append(ev)
-            if in_flight and in_flight[0] == r and in_flight[1] == ev["kf"]:
-                in_flight = None
-        elif kind in ("warning", "error"):
-            warnings.append(ev.get("msg", ""))
-            if kind == "error" and in_flight and in_flight[0] == r:
-                in_flight = None
-
     try:
-        while True:
-            try:
-                r, ev = fleet.events.get(timeout=0.05)
-                handle(r, ev)
-                while True:
-                    r, ev = fleet.events.get_nowait()
-                    handle(r, ev)
-            except queue.Empty:
-                pass
-            for r in range(n):
-                if not st[r].dead and not fleet.alive(r):
-                    st[r].dead = True
-                    st[r].progress_dt = float("inf")
-                    warnings.append(f"robot {r} exited (status {fleet.procs[r].returncode}) after "
-                                    f"{st[r].frames_done} frames: {fleet.last_log_line(r)}")
-                    log(f"warning: {warnings[-1]}")
-                    if in_flight and in_flight[0] == r:
-                        in_flight = None
-            frac = sum(s.frames_done for s in st.values()) / max(1, total_frames)
-            while kills and frac >= kills[0][1]:
-                kr, kf_ = kills.pop(0)
-                if 0 <= kr < n and fleet.alive(kr):
-                    fleet.procs[kr].send_signal(signal.SIGKILL)
-                    killed.append({"robot": kr, "at_fraction": kf_, "at_s": time.perf_counter() - t0,
-                                   "frames_done": st[kr].frames_done, "keyframes": st[kr].keyframes})
-                    log(f"fault injection: robot {kr} killed (SIGKILL) at {100 * frac:.0f}% of the run")
+        while not sched.finished:
+            _pump(fleet, sched, log)
             if SERVER_ID in fleet.procs and not fleet.alive(SERVER_ID):
                 raise FleetError(f"the centralized server exited: {fleet.last_log_line(SERVER_ID)}")
-            now = time.perf_counter()
-            if in_flight and now - in_flight[2] > opts.query_deadline_s:
-                warnings.append(f"add-query of robot {in_flight[0]} keyframe {in_flight[1]} got no result "
-                                f"within {opts.query_deadline_s:.0f} s")
-                timeouts += 1
-                in_flight = None
-            if not realtime and in_flight is None and pending:
-                dt, r, k = pending[0]
-                if st[r].dead:
-                    heapq.heappop(pending)
-                    continue
-                if all(s.dead or s.progress_dt >= dt for s in st.values()):
-                    heapq.heappop(pending)
-                    fleet.control(r, 2.0, cmd="add", kf=k)
-                    in_flight = (r, k, now)
-            done_frames = sum(s.frames_done for s in st.values())
-            bar.update(done_frames + len(results), total_frames + sum(s.keyframes for s in st.values()))
-            vo_all = all(s.vo_done or s.dead for s in st.values())
-            if vo_all and in_flight is None and not pending and \
-                    all(s.dead or s.adds >= s.keyframes for s in st.values()):
-                break
+            _carry_out(fleet, sched, sched.step(time.perf_counter()), t0, killed, log)
+            bar.update(*sched.progress())
     except KeyboardInterrupt:
         interrupted = True
         log("interrupted: stopping the robots, keeping what was done")
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    alive = [r for r in range(n) if fleet.alive(r)]
-    summary = None
-    if alive:
-        fleet.alignment = None
-        fleet.control(alive[0], 2.0, cmd="finish", robots=alive, sync_timeout_s=5.0)
-        # the backend robot publishes the alignment, then says "aligned" with its summary
-        deadline = time.monotonic() + 120.0
-        while summary is None and time.monotonic() < deadline and fleet.alive(alive[0]):
-            try:
-                r, ev = fleet.events.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if ev.get("ev") == "aligned":
-                summary = ev
-            else:
-                handle(r, ev)
-        t_end = min(deadline, time.monotonic() + 2.0)
-        while fleet.alignment is None and summary is not None and time.monotonic() < t_end:
-            time.sleep(0.05)  # (the two come on different keys: the alignment may land just after)
-        if fleet.alignment is None:
-            warnings.append(f"robot {alive[0]} published no alignment")
+    summary = _align(fleet, sched)
     stats = {}
     for r in fleet.procs:
         if fleet.alive(r):
             rep = fleet.control(r, 2.0, cmd="stats")
             if rep:
                 stats[str(r if r != SERVER_ID else "server")] = rep
-    run = SchemeRun(fleet.spec["scheme"], results, stats, fleet.alignment, summary, st, warnings, wall,
-                    interrupted, timeouts, [r for r in range(n) if st[r].dead])
+    run = SchemeRun(fleet.spec["scheme"], sched.results, stats, fleet.alignment, summary, sched.st, sched.warnings,
+                    wall, interrupted, sched.timeouts, [r for r, s in sched.st.items() if s.dead])
     # both on the clock of the replay (seconds since the robots were told to start)
     run.killed, run.gone_at = killed, {k: v - (t0 - fleet.t_launch) for k, v in fleet.gone_at.items()}
     return run
@@ -440,7 +369,13 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     cfg_path = out / "config.toml"
     cfg.save(cfg_path)
     parts = choose_parts(seq, cfg, opts)
-    voc = Path(opts.vocabulary) if opts.vocabulary else default_vocabulary(seq, cfg, out, log)
+    for r, f in opts.kill:
+        if not 0 <= r < len(parts):
+            raise FleetError(f"--kill {r}@{f}: there is no robot {r} in this run (robots 0..{len(parts) - 1})")
+    # the default vocabulary is trained on the frames the run may use (the --frames range, else the robots')
+    span = range(*opts.frames) if opts.frames else ([f for a, b in opts.robot_frames for f in range(a, b)]
+                                                     if opts.robot_frames else None)
+    voc = Path(opts.vocabulary) if opts.vocabulary else default_vocabulary(seq, cfg, out.parent, log, span)
     if not voc.is_file():
         raise FleetError(f"{voc}: vocabulary file not found")
     map_root = out / "robots"

@@ -244,9 +244,9 @@ def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
     of the same frames (../shared/data/kitti/estimates; the ground truth of these first frames is
     contradicted by both published estimates, see the VO tests). 0/2 was rejected before the
     LO-RANSAC refit (scale 0.906 from a far-point-only inlier set)."""
-    from mrslam.cli import frame_features
     from mrslam.config import Config
     from mrslam.io import KittiSequence
+    from mrslam.keyframes import frame_features
 
     seq = KittiSequence.open(kitti_root, "00")
     orb = _kitti_poses(kitti_root / "estimates" / "00_orbslam.txt")
@@ -266,9 +266,9 @@ def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
 def test_real_euroc_widest_pairs_match_the_ground_truth(euroc_dir):
     """The widest-rotation and widest-translation pairs among the 95 real EuRoC frames, through the
     rectification, against the body ground truth moved to the rectified camera by T_BS."""
-    from mrslam.cli import frame_features
     from mrslam.config import Config
     from mrslam.io import EurocSequence
+    from mrslam.keyframes import frame_features
 
     seq = EurocSequence.open(euroc_dir)
     P = seq.groundtruth().poses
@@ -286,9 +286,9 @@ def test_viewpoint_pairs_through_the_real_euroc_cameras(euroc_dir, tmp_path):
     """Rendered loop pairs 0-10 deg apart, through EuRoC V1_01's real cameras (distortion, T_BS,
     11 cm baseline) as a raw ASL folder, verified after our rectification: all accepted within
     5 cm and 1.5 deg of ground truth (benchmarks/bench_viewpoint.py measures 0-40 deg)."""
-    from mrslam.cli import frame_features
     from mrslam.config import Config
     from mrslam.io import EurocSequence
+    from mrslam.keyframes import frame_features
     from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
 
     out = tmp_path / "vp"

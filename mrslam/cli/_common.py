@@ -1,0 +1,59 @@
+"""What several commands share: dataset flags, frame ranges, the printed summary of a run."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mrslam.errors import DatasetError
+
+
+def add_dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kitti", metavar="ROOT", help="KITTI odometry root (holds sequences/ and poses/)")
+    p.add_argument("--sequence", metavar="SEQ", help="KITTI sequence, e.g. 00")
+    p.add_argument("--euroc", metavar="DIR", help="EuRoC ASL folder (holds mav0/)")
+
+
+def frame_range(s: str | None, flag: str = "--frames"):
+    if not s:
+        return None
+    a, _, b = s.partition(":")
+    try:
+        return int(a or 0), int(b)
+    except ValueError:
+        raise DatasetError(f"{flag} {s!r}: expected A:B") from None
+
+
+def print_run(rep: dict, out: Path) -> None:
+    b = rep["bytes_per_query"]
+    rows = [("robots / frames / keyframes", f"{rep['robots']} / {rep['frames']} / {rep['keyframes']} "
+                                           f"({rep['fleet_fps']:.1f} frames/s over the fleet, {rep['wall_s']:.1f} s)"),
+            (f"bytes per add-query ({rep['scheme']})",
+             f"{b['total'] / 1e3:.1f} kB (partial {(b['partial_query'] + b['partial_response']) / 1e3:.1f} kB, "
+             f"full {(b['verification_query'] + b['verification_response']) / 1e3:.1f} kB)")]
+    for s, v in rep["schemes"].items():
+        if s != rep["scheme"]:
+            rows.append((f"bytes per add-query ({s})", f"{v['bytes_per_query']['total'] / 1e3:.1f} kB "
+                                                       f"({v['bytes_per_query']['total'] / max(b['total'], 1):.1f}x)"))
+    if "relative_recall" in rep:
+        rows.append(("relative recall vs centralized", f"{rep['relative_recall']:.3f} "
+                                                       f"({rep['reference_matches']} reference matches)"))
+    c = rep["closures"]
+    correct = f", {c['verified_correct']} right by ground truth, {c['accepted_wrong']} wrong accepted" \
+        if "verified_correct" in c else ""
+    rows.append(("closures", f"{c['accepted']} accepted of {c['verified']} verified ({c['verifications']} "
+                             f"verifications{correct}); robot pairs {[list(p) for p in c['robot_pairs']]}"))
+    if "relative_recall_correct" in rep:
+        rows.append(("  on right matches only", f"{rep['relative_recall_correct']:.3f} "
+                                                f"({rep['reference_matches_correct']} reference matches)"))
+    a = rep.get("accuracy") or {}
+    if "ate_keyframes_aligned_m" in a:
+        rows.append(("ATE (keyframes)", f"odometry only {a['ate_keyframes_odometry_only_m']:.2f} m -> aligned "
+                                        f"{a['ate_keyframes_aligned_m']:.2f} m; robots aligned {a['robots_aligned']}"))
+    if rep.get("warnings"):
+        rows.append(("warnings", f"{len(rep['warnings'])} (see report.json)"))
+    rows.append(("outputs", f"{out}/ (merged.kitti.txt, robot_*.kitti.txt, closures.csv, report.json, plots/, "
+                            f"map.ply)"))
+    w = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"  {k:<{w}}  {v}")

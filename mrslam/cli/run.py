@@ -1,0 +1,72 @@
+"""``mrslam run``: multi-robot mapping, one robot process per robot over zenoh (:mod:`mrslam.fleet`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mrslam.cli._common import add_dataset_args, frame_range, print_run
+from mrslam.errors import DatasetError
+
+
+def add(sub, common) -> None:
+    rn = sub.add_parser("run", parents=[common], help="multi-robot mapping: robot processes over zenoh")
+    add_dataset_args(rn)
+    rn.add_argument("--robots", type=int, default=2, help="robots (processes), default 2")
+    rn.add_argument("--parts", type=int, help="parts the sequence is cut into (default run.parts = 20); "
+                                              "n of them are drawn per trial so that two share a revisit")
+    rn.add_argument("--whole", action="store_true", help="cut the sequence into exactly --robots parts")
+    rn.add_argument("--trial", type=int, default=0)
+    rn.add_argument("--seed", type=int, default=0)
+    rn.add_argument("--frames", metavar="A:B", help="use only frames A..B-1 of the sequence")
+    rn.add_argument("--robot-frames", metavar="A:B,C:D", help="explicit frame range of each robot (sets --robots)")
+    rn.add_argument("--scheme", choices=["dii", "centralized", "query_all", "query_all_gv1"],
+                    help="place-recognition scheme (default place_recognition.scheme = dii)")
+    rn.add_argument("--compare", metavar="S1,S2", help="also run these schemes on the same maps and queries")
+    rn.add_argument("--vocabulary", metavar="FILE", help="vocabulary (default: trained on the sequence, cached)")
+    rn.add_argument("--realtime", action="store_true", help="robots add-query freely (not in dataset-time order)")
+    rn.add_argument("--ports", metavar="P0,P1,...", help="robot ports (default: free ports)")
+    rn.add_argument("--startup-timeout", type=float, default=30.0, help="seconds for every robot to come up")
+    rn.add_argument("--resume", action="store_true", help="continue in an existing RUNDIR (complete maps load)")
+    rn.add_argument("--kill", action="append", default=[], metavar="ROBOT@FRACTION",
+                    help="fault injection: SIGKILL a robot when the fleet has processed this fraction of its frames")
+    rn.add_argument("--drop-rate", type=float, help="fault injection: probability that a data message is lost")
+    rn.add_argument("--delay", type=float, metavar="MS", help="fault injection: delay of every data message")
+    rn.add_argument("--out", required=True, metavar="RUNDIR")
+    rn.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mrslam.config import load_config
+    from mrslam.fleet.launcher import RunOptions, install_sigterm, run_fleet
+
+    if not args.kitti or args.sequence is None:
+        raise DatasetError("mrslam run needs --kitti ROOT and --sequence SEQ")
+    cfg = load_config(args.config, args.set)
+    install_sigterm()
+    opts = RunOptions(root=args.kitti, sequence=args.sequence, out=args.out, robots=args.robots,
+                      parts=args.parts if args.parts is not None else cfg.run.parts, trial=args.trial,
+                      seed=args.seed, scheme=args.scheme or cfg.place_recognition.scheme, realtime=args.realtime,
+                      vocabulary=args.vocabulary or "",
+                      compare=[s for s in (args.compare or "").split(",") if s],
+                      ports=[int(p) for p in (args.ports or "").split(",") if p],
+                      startup_timeout_s=args.startup_timeout, whole_sequence=args.whole,
+                      frames=frame_range(args.frames),
+                      robot_frames=[frame_range(x, "--robot-frames") for x in (args.robot_frames or "").split(",")
+                                    if x])
+    if opts.robot_frames:
+        opts.robots = len(opts.robot_frames)
+    opts.resume = args.resume
+    for k in args.kill:
+        r, _, f = k.partition("@")
+        try:
+            opts.kill.append((int(r), float(f)))
+        except ValueError:
+            raise DatasetError(f"--kill {k!r}: expected ROBOT@FRACTION, e.g. 3@0.5") from None
+    if args.drop_rate is not None:
+        cfg.net.drop_rate = args.drop_rate
+    if args.delay is not None:
+        cfg.net.delay_ms = args.delay
+    report = run_fleet(opts, cfg)
+    print_run(report, Path(args.out))
+    return 130 if report.get("interrupted") else 0

@@ -1,0 +1,277 @@
+"""A run's report, computed (no file is written here): trajectories in the aligned frame, closures with their
+verdicts and ground-truth errors, bytes and timings per add-query, relative recall, accuracy.
+
+:func:`compute_report` takes the run's loaded maps and the fleet's results and returns a :class:`RunReport`;
+the writers of the run directory (:mod:`mrslam.io.rundir`) put its parts on disk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend.graph import Closure
+from mrslam.eval.matches import matches_of, relative_precision, relative_recall
+from mrslam.metrics import ate, rotation_angle_deg
+
+MESSAGE_TYPES = ("partial_query", "partial_response", "verification_query", "verification_response")
+TIMINGS = ("t_lp", "t_ld", "t_rd", "t_rcs", "t_rgv", "t_total")
+
+
+def alignment_poses(msg) -> tuple[dict[int, dict[int, np.ndarray]], dict[int, bool], list[dict]]:
+    if msg is None:
+        return {}, {}, []
+    poses: dict[int, dict[int, np.ndarray]] = {}
+    for r, k, T in zip(msg["kf_robot"], msg["kf_index"], msg["poses"], strict=True):
+        poses.setdefault(int(r), {})[int(k)] = T
+    aligned = {int(r): bool(a) for r, a in zip(msg["robots"], msg["aligned"], strict=True)}
+    reasons = bytes(msg["cl_reasons"]).decode("utf-8", errors="replace").split("\n")
+    verdicts = []
+    for i in range(len(msg["cl_robot_a"])):
+        verdicts.append({"key": (int(msg["cl_robot_a"][i]), int(msg["cl_frame_a"][i]), int(msg["cl_robot_b"][i]),
+                                 int(msg["cl_frame_b"][i])), "accepted": bool(msg["cl_accepted"][i]),
+                         "reason": reasons[i] if i < len(reasons) else ""})
+    return poses, aligned, verdicts
+
+
+def frame_trajectory(rob: dict, kf_poses: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Every tracked frame in the aligned frame: its VO pose relative to its keyframe, on the keyframe's
+    optimised pose."""
+    kfs = rob["keyframes"]
+    out_f, out_P = [], []
+    for f, T, ki in zip(rob["frames"], rob["poses"], rob["keyframe"], strict=True):
+        if ki < 0 or ki >= len(kfs) or kfs[ki].index not in kf_poses:
+            continue
+        k = kfs[ki]
+        out_f.append(int(f))
+        out_P.append(kf_poses[k.index] @ np.linalg.inv(k.T_odom_cam) @ T)
+    return np.asarray(out_f, np.int64), np.asarray(out_P).reshape(-1, 4, 4)
+
+
+def _mean(xs) -> float:
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else 0.0
+
+
+def bytes_summary(add_results: list[dict]) -> dict:
+    q = len(add_results)
+    by = {t: _mean([a["bytes"].get(t, 0) for a in add_results]) if q else 0.0 for t in MESSAGE_TYPES}
+    return {"queries": q, "bytes_per_query": {**by, "total": float(sum(by.values()))},
+            "full_queries_per_query": _mean([a["messages"].get("verification_query", 0) for a in add_results])}
+
+
+def timing_summary(add_results: list[dict], stats: dict) -> dict:
+    out = {}
+    for t in TIMINGS:
+        xs = [a["times"][t] for a in add_results if t in a["times"]]
+        out[t] = {"mean_ms": 1e3 * float(np.mean(xs)) if xs else None,
+                  "median_ms": 1e3 * float(np.median(xs)) if xs else None, "count": len(xs)}
+    remote = [s.get("t_ld_mean") for s in stats.values() if s.get("t_ld_mean")]
+    out["t_ld"]["remote_mean_ms"] = 1e3 * float(np.mean(remote)) if remote else None
+    return out
+
+
+def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net) -> dict:
+    """Re-optimise the same odometry and closures in this process: the backend robot's alignment must match."""
+    from mrslam.alignment import align_graph
+
+    odom = {r: {k.index: (k.frame, k.segment, k.t, k.T_odom_cam) for k in rob["keyframes"]}
+            for r, rob in robots.items()}
+    _used, res = align_graph(odom, closures, cfg.backend)
+    diffs = []
+    for r, (fr, P) in res.poses.items():
+        for k, T in zip(fr, P, strict=True):
+            if int(k) in poses_net.get(r, {}):
+                diffs.append(np.linalg.norm(T[:3, 3] - poses_net[r][int(k)][:3, 3]))
+    acc = sum(1 for c in res.closures if c.status == "accepted")
+    return {"max_position_difference_m": float(max(diffs)) if diffs else None, "accepted": acc,
+            "keyframes_compared": len(diffs)}
+
+
+#: a verified closure is correct when its transform is within this of ground truth
+GT_OK_M, GT_OK_DEG = 1.0, 5.0
+CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_frame", "candidate_robot", "candidate_keyframe",
+                   "candidate_frame", "status", "reason", "inliers", "matches", "gt_error_m", "gt_error_deg",
+                   *[f"T{i}{j}" for i in range(3) for j in range(4)]]
+
+
+def gt_error(T_ab: np.ndarray, gt, frame_a: int, frame_b: int) -> tuple[float, float]:
+    G = np.linalg.inv(gt.poses[frame_a]) @ gt.poses[frame_b]
+    E = np.linalg.inv(G) @ T_ab
+    return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), rotation_angle_deg(E)
+
+
+def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> tuple[list[dict], list[Closure]]:
+    """One row per verification (accepted or not); the verified closures for the back end."""
+    rows, closures = [], []
+    for a in add_results:
+        for v in a["verifications"]:
+            key = (v["cand_robot"], v["cand_frame"], a["robot"], a["kf"])
+            T = np.asarray(v["T_ab"])
+            if v["accepted"]:
+                vd = verdict.get(key)
+                status = ("accepted" if vd["accepted"] else "rejected-backend") if vd else "verified"
+                reason = vd["reason"] if vd and not vd["accepted"] else ""
+                info = v.get("information")
+                closures.append(Closure(*key, T, None if info is None else np.asarray(info), inliers=v["inliers"]))
+            else:
+                status, reason = "rejected-verification", v["reason"]
+            fa, fb = kf_frame.get(key[:2], -1), kf_frame.get(key[2:], -1)
+            et, er = gt_error(T, gt, fa, fb) if gt is not None and fa >= 0 and fb >= 0 else (float("nan"),) * 2
+            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_frame": fb,
+                         "candidate_robot": key[0], "candidate_keyframe": key[1], "candidate_frame": fa,
+                         "status": status, "reason": reason, "inliers": v["inliers"], "matches": v["matches"],
+                         "gt_error_m": et, "gt_error_deg": er,
+                         **{f"T{i}{j}": T[i, j] for i in range(3) for j in range(4)}})
+    return rows, closures
+
+
+def correct_matches(add_results: list[dict], kf_time: dict, kf_frame: dict, gt) -> list:
+    keep = []
+    for a in add_results:
+        vs = [v for v in a["verifications"] if v["accepted"] and all(
+            x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), gt, kf_frame[(v["cand_robot"], v["cand_frame"])],
+                                           kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
+        keep.append({**a, "verifications": vs})
+    return matches_of(keep, kf_time)
+
+
+def closure_counts(rows: list[dict]) -> dict:
+    ver = [r for r in rows if r["status"] != "rejected-verification"]
+    out = {"verifications": len(rows), "verified": len(ver),
+           "accepted": sum(1 for r in ver if r["status"] == "accepted"),
+           "rejected_backend": sum(1 for r in ver if r["status"] == "rejected-backend"),
+           "robot_pairs": sorted({tuple(sorted((r["query_robot"], r["candidate_robot"]))) for r in ver})}
+    if ver and np.isfinite(ver[0]["gt_error_m"]):
+        ok = [r["gt_error_m"] < GT_OK_M and r["gt_error_deg"] < GT_OK_DEG for r in ver]
+        out["verified_correct"] = int(sum(ok))
+        out["accepted_wrong"] = int(sum(1 for r, o in zip(ver, ok, strict=True) if r["status"] == "accepted"
+                                        and not o))
+        acc = [r for r, o in zip(ver, ok, strict=True) if r["status"] == "accepted" and o]
+        out["accepted_gt_error_median_m"] = float(np.median([r["gt_error_m"] for r in acc])) if acc else None
+    return out
+
+
+@dataclass
+class RunReport:
+    report: dict  # report.json
+    trajectories: dict[int, tuple[np.ndarray, np.ndarray]]  # robot -> (frames, T_world_cam), aligned or own frame
+    merged: tuple[np.ndarray, np.ndarray] | None  # the aligned robots' frames, sorted by frame number
+    rows: dict[str, list[dict]]  # closures.csv rows per scheme
+    accepted: list[Closure]  # closures the back end accepted (for the plots)
+    poses_net: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)  # optimised keyframe poses
+    aligned: dict[int, bool] = field(default_factory=dict)
+    per_scheme: dict[str, dict] = field(default_factory=dict)
+
+
+def trajectories(robots: dict[int, dict], poses_net, aligned) -> tuple[dict, tuple | None]:
+    traj, mf, mp = {}, [], []
+    for r, rob in robots.items():
+        if r not in poses_net:
+            continue
+        fr, P = frame_trajectory(rob, poses_net[r])
+        if len(fr):
+            traj[r] = (fr, P)
+            if aligned.get(r):
+                mf.append(fr)
+                mp.append(P)
+    if not mf:
+        return traj, None
+    f, P = np.concatenate(mf), np.concatenate(mp)
+    o = np.argsort(f, kind="stable")
+    return traj, (f[o], P[o])
+
+
+def accuracy(robots: dict[int, dict], poses_net, aligned, traj, merged, gt) -> dict:
+    """ATE of the keyframes (aligned and odometry only), of the merged frames and per robot."""
+    if gt is None:
+        return {}
+    al = [r for r in robots if aligned.get(r) and r in poses_net and robots[r]["keyframes"]]
+    acc: dict = {"robots_aligned": al}
+    if al:
+        G, E, O = [], [], []
+        for r in al:
+            kfs = [k for k in robots[r]["keyframes"] if k.index in poses_net[r]]
+            G.append(gt.poses[[k.frame for k in kfs], :3, 3])
+            E.append(np.array([poses_net[r][k.index][:3, 3] for k in kfs]))
+            O.append(np.array([k.T_odom_cam[:3, 3] for k in kfs]))
+        G = np.concatenate(G)
+        acc.update(ate_keyframes_aligned_m=ate(G, np.concatenate(E)), ate_keyframes_odometry_only_m=ate(
+            G, np.concatenate(O)))
+        if merged is not None:
+            acc["ate_merged_frames_m"] = ate(gt.poses[merged[0], :3, 3], merged[1][:, :3, 3])
+    acc["ate_per_robot_m"] = {str(r): ate(gt.poses[fr, :3, 3], P[:, :3, 3]) for r, (fr, P) in traj.items()
+                              if len(fr) >= 3}
+    return acc
+
+
+def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float) -> dict:
+    """Relative recall and precision of ``scheme`` against the centralized run, when there is one."""
+    if "centralized" not in runs or scheme == "centralized":
+        return {}
+    found = matches_of(runs[scheme].add_results, kf_time)
+    ref = matches_of(runs["centralized"].add_results, kf_time)
+    rel = {"relative_recall": relative_recall(found, ref, window_s),
+           "relative_precision": relative_precision(found, ref, window_s), "reference_matches": len(ref),
+           "window_s": window_s}
+    if gt is not None:  # the same on the matches that are right (ground truth), aliasing left out
+        good = correct_matches(runs["centralized"].add_results, kf_time, kf_frame, gt)
+        rel.update(relative_recall_correct=relative_recall(found, good, window_s), reference_matches_correct=len(good))
+    return rel
+
+
+def _faults(primary, cfg, stats) -> dict:
+    adds = primary.add_results
+    return {"killed": primary.killed, "liveliness_gone_at_s": primary.gone_at, "drop_rate": cfg.net.drop_rate,
+            "delay_ms": cfg.net.delay_ms, "retries": sum(a.get("retries", 0) for a in adds),
+            "queries_affected": sum(1 for a in adds if a["timeouts"] or a.get("unreachable")),
+            "affected_robots": sorted({r for a in adds for r in a["timeouts"] + a.get("unreachable", [])}),
+            "handler_errors": sum(s.get("net", {}).get("handler_errors", 0) for s in stats.values()),
+            "query_errors": [e for a in adds for e in a.get("errors", [])][:20],
+            "transport": {r: s.get("net") for r, s in stats.items()}}
+
+
+def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, wall_s: float) -> RunReport:
+    """Everything the run directory holds, from the loaded maps (``robots``: r -> load_robot(...)) and the
+    fleet's results per scheme (``runs``: scheme -> SchemeRun; ``opts.scheme`` is the primary)."""
+    primary = runs[opts.scheme]
+    kf_time = {(r, k.index): float(k.t) for r, rob in robots.items() for k in rob["keyframes"]}
+    kf_frame = {(r, k.index): int(k.frame) for r, rob in robots.items() for k in rob["keyframes"]}
+    poses_net, aligned, verdicts = alignment_poses(primary.alignment)
+    verdict = {v["key"]: v for v in verdicts}
+    gt = getattr(seq, "gt", None)
+    traj, merged = trajectories(robots, poses_net, aligned)
+    rows_primary, closures = closure_rows(primary.add_results, kf_frame, verdict, gt)
+    rows = {s: rows_primary if s == opts.scheme else closure_rows(run.add_results, kf_frame, {}, gt)[0]
+            for s, run in runs.items()}
+    per_scheme = {s: {**bytes_summary(run.add_results), "wall_s": run.wall_s, "closures": closure_counts(rows[s]),
+                      "verified_matches": len(matches_of(run.add_results, kf_time)),
+                      "timings": timing_summary(run.add_results, run.stats)} for s, run in runs.items()}
+    bq = per_scheme[opts.scheme]["bytes_per_query"]["total"]
+    ratios = {f"{s}_over_{opts.scheme}": per_scheme[s]["bytes_per_query"]["total"] / bq
+              for s in per_scheme if s != opts.scheme and bq > 0}
+    stats, frames_total = primary.stats, sum(b - a for a, b in parts)
+    report = {
+        "sequence": str(seq.sequence), "root": str(seq.root), "scheme": opts.scheme, "robots": len(parts),
+        "parts": parts, "trial": opts.trial, "seed": opts.seed, "realtime": opts.realtime,
+        "interrupted": primary.interrupted, "frames": frames_total,
+        "keyframes": sum(len(r["keyframes"]) for r in robots.values()), "wall_s": primary.wall_s,
+        "fleet_fps": frames_total / max(primary.wall_s, 1e-9), "total_wall_s": wall_s,
+        "vo": {str(r): s.vo for r, s in primary.robots.items()}, **per_scheme[opts.scheme],
+        "schemes": per_scheme, "bytes_ratios": ratios,
+        **relative(runs, opts.scheme, kf_time, kf_frame, gt, cfg.revisits.match_window_s),
+        "closures": closure_counts(rows_primary),
+        "closure_information": cfg.backend.closure_information,
+        "backend": primary.aligned_summary.get("summary") if primary.aligned_summary else None,
+        "dii_memory_bytes": {r: s.get("dii_memory_bytes") for r, s in stats.items() if r != "server"},
+        "network": {r: {"sent": s.get("sent"), "received": s.get("received")} for r, s in stats.items()},
+        "accuracy": accuracy(robots, poses_net, aligned, traj, merged, gt), "warnings": primary.warnings,
+        "dead_robots": primary.dead,
+        "query_timeouts": sum(len(a["timeouts"]) for a in primary.add_results) + primary.timeouts,
+        "faults": _faults(primary, cfg, stats),
+    }
+    if primary.alignment is not None:
+        report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)
+    accepted = [c for c in closures if verdict.get((c.robot_a, c.frame_a, c.robot_b, c.frame_b), {}).get("accepted")]
+    return RunReport(report, traj, merged, rows, accepted, poses_net, aligned, per_scheme)
