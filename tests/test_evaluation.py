@@ -1,6 +1,7 @@
 import numpy as np
 
-from mrslam.evaluation import Match, relative_precision, relative_recall, rpe
+from mrslam.eval.matches import Match, relative_precision, relative_recall
+from mrslam.eval.run_eval import rpe
 
 
 def test_relative_recall_is_symmetrised_and_windowed():

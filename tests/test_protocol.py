@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from mrslam.config import Config
-from mrslam.protocol import parse_counts, run_protocol
+from mrslam.eval.protocol import parse_counts, run_protocol
 from mrslam.sim.route import grid_route
 from mrslam.sim.simulate import simulate
 

@@ -1,4 +1,4 @@
-"""``mrslam bench protocol``: the paper's evaluation protocol (:mod:`mrslam.protocol`)."""
+"""``mrslam bench protocol``: the paper's evaluation protocol (:mod:`mrslam.eval.protocol`)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def add(sub, common) -> None:
 
 def protocol(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
-    from mrslam.protocol import SCHEMES, VARIANTS, parse_counts, run_protocol
+    from mrslam.eval.protocol import SCHEMES, VARIANTS, parse_counts, run_protocol
 
     if not args.kitti or args.sequence is None:
         raise DatasetError("mrslam bench protocol needs --kitti ROOT and --sequence SEQ")

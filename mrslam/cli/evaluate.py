@@ -16,7 +16,7 @@ def add(sub, common) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mrslam.evaluation import evaluate_run, print_eval
+    from mrslam.eval.run_eval import evaluate_run, print_eval
 
     ev = evaluate_run(args.run, args.reference)
     if args.json:

@@ -8,6 +8,7 @@ import numpy as np
 from mrslam.eval.matches import matches_of, relative_precision, relative_recall
 from mrslam.metrics import rotation_angle_deg
 
+
 def rpe(frames: np.ndarray, est: np.ndarray, gt: np.ndarray, delta: int = 1) -> dict:
     """Relative pose error between lines ``delta`` frames apart (consecutive frame numbers only):
     translation RMSE (m) and rotation RMSE (deg), as evo's RPE with delta in frames."""
@@ -95,13 +96,12 @@ def evaluate_run(run_dir, reference=None) -> dict:
     """``mrslam eval``: relative precision/recall against a centralized reference (another run, or replayed
     here from the run's persisted keyframes), closures per robot pair, ATE/RPE, bytes per query."""
     import csv
-    import json
     from pathlib import Path
 
     from mrslam.config import load_config
     from mrslam.errors import DatasetError
-    from mrslam.io import KittiSequence, read_kitti
     from mrslam.eval.report import bytes_summary
+    from mrslam.io import KittiSequence, read_kitti
 
     run = Path(run_dir)
     spec = _read_spec(run)

@@ -405,7 +405,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
                 f"matches in {r.wall_s:.1f} s")
         if runs[scheme].interrupted:
             break
-    from mrslam.outputs import write_run
+    from mrslam.io.rundir import write_run
 
     return write_run(out, seq, cfg, opts, parts, runs, time.perf_counter() - t_all)
 

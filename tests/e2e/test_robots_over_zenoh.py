@@ -60,7 +60,7 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     same = {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in records for v in a["verifications"]}
     assert same == {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in net for v in a["verifications"]}
     # mrslam eval: the centralized reference replayed from the persisted keyframes; ATE cross-checked with evo
-    from mrslam.evaluation import evaluate_run
+    from mrslam.eval.run_eval import evaluate_run
 
     ev = evaluate_run(out)
     assert ev["reference_matches"] > 0 and ev["relative_recall"] >= 0.5 and ev["queries"] == rep["queries"]

@@ -56,9 +56,9 @@ def _trial(args) -> dict:
     import cv2
 
     from mrslam.config import load_config
-    from mrslam.evaluation import matches_of, relative_recall
+    from mrslam.eval.matches import matches_of, relative_recall
+    from mrslam.eval.report import bytes_summary, correct_matches
     from mrslam.io import KittiSequence
-    from mrslam.outputs import bytes_summary, correct_matches
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
 
