@@ -32,10 +32,10 @@ install: $(VENV)/.install-stamp
 demo: install
 	$(BIN)/mrslam demo
 
-# pytest exits 5 when it collects no test: reported loudly, not as a failure.
+# pytest exits 5 when it collects no test: a broken collection must not pass, so that is a failure too.
 test: install
 	@$(BIN)/python -m pytest -q; rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; rc=0; fi; exit $$rc
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 lint: install
 	$(BIN)/ruff check mrslam place_recognition backend tests benchmarks

@@ -43,3 +43,30 @@ def test_bad_config_names_file_and_key(tmp_path, text, msg):
 def test_bad_override():
     with pytest.raises(ConfigError, match="override"):
         load_config(None, ["vo.n_features"])
+
+
+def test_every_config_key_is_read_somewhere():
+    """A key nothing reads is a promise the code does not keep: each one must be read by code outside the
+    config module, as ``<section>.<key>`` or through an alias of its section (``b = cfg.backend``: ``b.pcm``);
+    keys with a specific name (``n_features``, ``min_disparity``) may be read from any object (the VO receives
+    its section as ``cfg``)."""
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    from mrslam.config import Config
+
+    root = Path(__file__).resolve().parents[1]
+    src = "\n".join(p.read_text() for pkg in ("mrslam", "place_recognition", "backend")
+                    for p in (root / pkg).rglob("*.py") if p.name != "config.py")
+    unread = []
+    for sec in dataclasses.fields(Config):
+        aliases = {sec.name} | set(re.findall(rf"\b(\w+) = [\w.]*\.{sec.name}\b\s*$", src, re.M))
+        for f in dataclasses.fields(getattr(Config(), sec.name)):
+            names = "|".join(sorted(aliases))
+            if re.search(rf"\b(?:{names})\.{f.name}\b", src):
+                continue
+            if "_" in f.name and re.search(rf"\.{f.name}\b", src):
+                continue
+            unread.append(f"{sec.name}.{f.name}")
+    assert not unread, f"config keys nothing reads: {unread}"

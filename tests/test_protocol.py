@@ -32,7 +32,12 @@ def test_protocol_small(tmp_path):
     # a compact full query (features with depth, float16 landmarks) is smaller than the full one
     assert t["schemes"]["dii_compact"]["bytes_per_query"]["verification_query"] < \
         t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
-    assert 0.0 <= sch["dii"]["2"]["relative_recall_mean"] <= 1.0
+    # the trials share revisits: the centralized reference verifies matches, dii finds most of them, the
+    # centralized run is its own reference, and query_all (never verified) has no recall at all
+    assert t["schemes"]["centralized"]["matches"] > 0
+    assert t["schemes"]["centralized"]["relative_recall"] == 1.0
+    assert sch["dii"]["2"]["relative_recall_mean"] >= 0.75
+    assert t["schemes"]["query_all"]["relative_recall"] is None and sch["query_all"]["2"]["relative_recall_mean"] is None
     for f in ("protocol.json", "report.md", "fig1_bytes_per_query.png", "fig7_relative_recall.png",
               "fig8_subroutine_times.png", "fig_memory_per_robot.png"):
         assert (tmp_path / "p" / f).is_file(), f

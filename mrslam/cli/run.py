@@ -12,12 +12,12 @@ from mrslam.errors import DatasetError
 def add(sub, common) -> None:
     rn = sub.add_parser("run", parents=[common], help="multi-robot mapping: robot processes over zenoh")
     add_dataset_args(rn)
-    rn.add_argument("--robots", type=int, default=2, help="robots (processes), default 2")
+    rn.add_argument("--robots", type=int, help="robots (processes), default run.robots = 2")
     rn.add_argument("--parts", type=int, help="parts the sequence is cut into (default run.parts = 20); "
                                               "n of them are drawn per trial so that two share a revisit")
     rn.add_argument("--whole", action="store_true", help="cut the sequence into exactly --robots parts")
-    rn.add_argument("--trial", type=int, default=0)
-    rn.add_argument("--seed", type=int, default=0)
+    rn.add_argument("--trial", type=int, help="trial number (default run.trial = 0)")
+    rn.add_argument("--seed", type=int, help="seed of the trial's draw of parts (default run.seed = 0)")
     rn.add_argument("--frames", metavar="A:B", help="use only frames A..B-1 of the sequence")
     rn.add_argument("--robot-frames", metavar="A:B,C:D", help="explicit frame range of each robot (sets --robots)")
     rn.add_argument("--scheme", choices=["dii", "centralized", "query_all", "query_all_gv1"],
@@ -44,9 +44,12 @@ def run(args: argparse.Namespace) -> int:
         raise DatasetError("mrslam run needs --kitti ROOT and --sequence SEQ")
     cfg = load_config(args.config, args.set)
     install_sigterm()
-    opts = RunOptions(root=args.kitti, sequence=args.sequence, out=args.out, robots=args.robots,
-                      parts=args.parts if args.parts is not None else cfg.run.parts, trial=args.trial,
-                      seed=args.seed, scheme=args.scheme or cfg.place_recognition.scheme, realtime=args.realtime,
+    rc = cfg.run
+    opts = RunOptions(root=args.kitti, sequence=args.sequence, out=args.out,
+                      robots=args.robots if args.robots is not None else rc.robots,
+                      parts=args.parts if args.parts is not None else rc.parts,
+                      trial=args.trial if args.trial is not None else rc.trial,
+                      seed=args.seed if args.seed is not None else rc.seed, scheme=args.scheme or cfg.place_recognition.scheme, realtime=args.realtime,
                       vocabulary=args.vocabulary or "",
                       compare=[s for s in (args.compare or "").split(",") if s],
                       ports=[int(p) for p in (args.ports or "").split(",") if p],

@@ -329,7 +329,13 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
     return run
 
 
-def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str) -> dict:
+def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str,
+               fleet_prefix: str = "mrslam") -> dict:
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", fleet_prefix):
+        raise FleetError(f"net.fleet = {fleet_prefix!r}: a fleet name is 1-64 letters, digits, '_', '.' or '-' "
+                         "(it prefixes zenoh key expressions)")
     n = len(parts)
     ports = list(opts.ports) if opts.ports else []
     if ports and len(ports) != n:
@@ -343,7 +349,8 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
             ports.append(p)
     runner = free_port()
     server = free_port() if scheme == "centralized" else 0
-    return {"fleet": f"run-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports, "runner_port": runner,
+    # the fleet's name (its key expressions' prefix and wire id): net.fleet, made unique per run and scheme
+    return {"fleet": f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports, "runner_port": runner,
             "server_port": server, "scheme": scheme, "root": str(opts.root), "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
             "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed),
@@ -382,7 +389,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     runs: dict[str, SchemeRun] = {}
     t_all = time.perf_counter()
     for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
-        spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme)
+        spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet)
         sdir = out if i == 0 else out / "compare" / scheme
         sdir.mkdir(parents=True, exist_ok=True)
         fleet = Fleet(spec, sdir, opts)

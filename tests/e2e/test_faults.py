@@ -64,3 +64,26 @@ def test_broken_images_stay_with_their_robot(world, tmp_path):
     assert rep["vo"]["2"]["keyframes"] == 0 and rep["vo"]["2"]["tracked"] == 0
     assert rep["accuracy"]["robots_aligned"] == [0, 1] and rep["closures"]["accepted"] >= 1
     assert not fleet_processes(out / "fleet.json")
+
+
+def test_eval_against_a_reference_when_a_robot_died(world, tmp_path):
+    """Robot 1 (which revisits robot 0's streets) is killed half-way; ``mrslam eval RUN --reference BASE``
+    evaluates what exists and counts the reference matches the dead robot could not make."""
+    import json
+    import subprocess
+    import sys
+
+    base, run = tmp_path / "base", tmp_path / "run"
+    common = dict(root=str(world / "data"), sequence="00", robot_frames=PARTS, vocabulary=str(world / "voc.npz"),
+                  quiet=True)
+    run_fleet(RunOptions(out=str(base), scheme="centralized", **common), Config(), log=lambda *a: None)
+    rep = run_fleet(RunOptions(out=str(run), kill=[(1, 0.5)], **common), Config(), log=lambda *a: None)
+    assert rep["dead_robots"] == [1]
+    r = subprocess.run([sys.executable, "-m", "mrslam", "eval", str(run), "--reference", str(base), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    ev = json.loads(r.stdout)
+    assert ev["dead_robots"] == [1] and ev["reference_matches"] > 0
+    # the reference's 0-1 matches after robot 1 died are ones the run could not make
+    assert 0 < ev["reference_matches_of_dead_robots"] <= ev["reference_matches"]
+    assert ev["relative_recall"] < 1.0

@@ -41,6 +41,15 @@ def test_missing_sequence_is_one_line(tmp_path):
     assert time.monotonic() - t < 20
 
 
+def test_kill_of_a_robot_that_does_not_exist(tiny, tmp_path):
+    root, voc = tiny
+    r = run_cli("run", "--kitti", str(root), "--sequence", "00", "--robots", "2", "--whole", "--vocabulary", str(voc),
+                "--kill", "5@0.5", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "--kill 5@0.5" in r.stderr and "no robot 5" in r.stderr and "0..1" in r.stderr
+    assert not (tmp_path / "o" / "fleet.json").exists()  # refused before any robot started
+
+
 def test_port_already_taken(tiny, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -19,7 +19,8 @@ from tests.e2e.conftest import PARTS, fleet_processes
 def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     out = tmp_path / "run"
     opts = RunOptions(root=str(world / "data"), sequence="00", out=str(out), robots=3, robot_frames=PARTS,
-                      vocabulary=str(world / "voc.npz"), quiet=True)
+                      vocabulary=str(world / "voc.npz"), quiet=True,
+                      compare=["centralized", "query_all", "query_all_gv1"])
     rep = run_fleet(opts, Config(), log=lambda *a: None)
     assert not fleet_processes(out / "fleet.json"), "robot processes left behind"
     # every keyframe was add-queried over the network, and partial queries went to the other robots
@@ -43,22 +44,32 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert len(frames) >= 100  # robots 0 and 1 are both in the merged trajectory (60 frames each)
     err = [np.linalg.norm((world0 @ gt[f])[:3, 3] - P[:3, 3]) for f, P in zip(frames, est, strict=True)]
     assert max(err) < 0.5, max(err)
-    # the in-process replay (the protocol's instrument) counts exactly the bytes the wire carried
+    # the in-process replay (the protocol's instrument) runs the same engine: for every scheme, the same
+    # add-queries, the same candidates verified, exactly the bytes the wire carried
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
 
     seq = KittiSequence.open(world / "data", "00")
     maps = {r: list(MapStore(out / "robots" / f"robot_{r}" / "map")) for r in range(3)}
     t0 = {r: float(seq.times_all[a]) for r, (a, _b) in enumerate(PARTS)}
-    _fleet, records, _t = replay(maps, t0, "dii", Config(), seq.calib.K, seq.calib.fx * seq.calib.baseline)
-    net = [json.loads(x) for x in (out / "queries.jsonl").read_text().splitlines()]
-    assert [(a["robot"], a["kf"]) for a in records] == [(a["robot"], a["kf"]) for a in net]
-    for t in ("partial_query", "partial_response", "verification_query"):
-        assert sum(a["bytes"].get(t, 0) for a in records) == sum(a["bytes"].get(t, 0) for a in net), t
-    vr = [sum(a["bytes"].get("verification_response", 0) for a in x) for x in (records, net)]
-    assert abs(vr[0] - vr[1]) <= 0.02 * vr[1]  # (a response's size includes its reason's text)
-    same = {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in records for v in a["verifications"]}
-    assert same == {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in net for v in a["verifications"]}
+    for scheme in ("dii", "centralized", "query_all", "query_all_gv1"):
+        _fleet, records, _t = replay(maps, t0, scheme, Config(), seq.calib.K, seq.calib.fx * seq.calib.baseline)
+        d = out if scheme == "dii" else out / "compare" / scheme
+        net = [json.loads(x) for x in (d / "queries.jsonl").read_text().splitlines()]
+        assert [(a["robot"], a["kf"]) for a in records] == [(a["robot"], a["kf"]) for a in net], scheme
+        for t in ("partial_query", "partial_response", "verification_query"):
+            assert sum(a["bytes"].get(t, 0) for a in records) == sum(a["bytes"].get(t, 0) for a in net), (scheme, t)
+        vr = [sum(a["bytes"].get("verification_response", 0) for a in x) for x in (records, net)]
+        assert abs(vr[0] - vr[1]) <= 0.02 * vr[1], scheme  # (a response's size includes its reason's text)
+        same = {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in records for v in a["verifications"]}
+        assert same == {(a["robot"], a["kf"], v["cand_robot"], v["cand_frame"]) for a in net
+                        for v in a["verifications"]}, scheme
+        assert not any(a.get("errors") or a["timeouts"] for a in net), scheme
+    # the centralized server and the robots' whole-vector queries (query_all_gv1) served over the network
+    sch = rep["schemes"]
+    assert sch["centralized"]["verified_matches"] > 0 and sch["query_all_gv1"]["verified_matches"] > 0
+    assert sch["query_all_gv1"]["bytes_per_query"]["partial_query"] > 0
+    assert sch["centralized"]["bytes_per_query"]["partial_query"] == 0  # the server derives v_q itself
     # mrslam eval: the centralized reference replayed from the persisted keyframes; ATE cross-checked with evo
     from mrslam.eval.run_eval import evaluate_run
 

@@ -116,7 +116,9 @@ def test_top1_picks_centralized_best_when_one_word_carries_the_score(seed, n):
 def test_wire_objects_roundtrip_with_exact_sizes():
     pq = PartialQuery(3, 77, 12.5, 1, np.array([2, 9, 40]), np.array([0.1, 0.2, 0.7]), True, 0.25)
     b = pq.to_bytes()
-    assert len(b) == pq.nbytes == pq.nbytes and pq.nbytes == 28 + 3 * 8
+    # header: magic 2 + version 1 + flags 1 + robot 2 + target 2 + frame 4 + t 8 + ref 4 + count 4 = 28 B,
+    # then 4 B word id + 4 B weight per word
+    assert len(b) == pq.nbytes == 28 + 3 * 8
     back = PartialQuery.from_bytes(b)
     assert back.words.tolist() == [2, 9, 40] and back.insert and back.ref_score == 0.25 and back.frame == 77
     pr = PartialResponse(1, 3, 77, np.array([0]), np.array([5]), np.array([0.125]))

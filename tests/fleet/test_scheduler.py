@@ -1,0 +1,65 @@
+"""The runner's replay order without processes: events in, commands out."""
+
+from mrslam.fleet.scheduler import Command, ReplayScheduler
+
+
+def _kf(s, r, k, dt):
+    s.on_event(r, {"ev": "kf", "kf": k, "dt": dt})
+
+
+def _progress(s, r, dt, frames):
+    s.on_event(r, {"ev": "progress", "dt": dt, "frames": frames})
+
+
+def test_add_queries_in_dataset_time_once_everyone_got_there():
+    s = ReplayScheduler({0: 10, 1: 10})
+    _kf(s, 0, 0, 0.0)
+    _kf(s, 1, 0, 0.2)
+    _kf(s, 0, 1, 0.5)
+    assert s.step(0.0) == []  # robot 1 has not processed its part up to t = 0 yet
+    _progress(s, 1, 0.1, 1)
+    _progress(s, 0, 0.6, 6)
+    assert s.step(0.0) == [Command("add", 0, 0)]
+    assert s.step(0.0) == []  # one add-query at a time
+    s.on_event(0, {"ev": "add", "kf": 0})
+    assert s.step(0.1) == []  # robot 1's keyframe at 0.2 waits: robot 1 is only at 0.1
+    _progress(s, 1, 0.3, 3)
+    assert s.step(0.2) == [Command("add", 1, 0)]
+    s.on_event(1, {"ev": "add", "kf": 0})
+    assert s.step(0.3) == []  # robot 0's keyframe at 0.5: robot 1 is at 0.3
+    s.on_event(1, {"ev": "vo_done"})
+    assert s.step(0.4) == [Command("add", 0, 1)]
+    s.on_event(0, {"ev": "add", "kf": 1})
+    assert not s.finished
+    s.on_event(0, {"ev": "vo_done"})
+    assert s.finished and len(s.results) == 3
+
+
+def test_a_dead_robot_neither_blocks_nor_gets_queries():
+    s = ReplayScheduler({0: 10, 1: 10})
+    _kf(s, 0, 0, 1.0)
+    _kf(s, 1, 0, 0.5)
+    _progress(s, 0, 2.0, 5)
+    s.on_exit(1, "status -9", "killed")
+    assert "robot 1 exited (status -9)" in s.warnings[-1]
+    assert s.step(0.0) == [Command("add", 0, 0)]  # robot 1's pending keyframe is dropped, robot 0 goes on
+
+
+def test_kills_at_their_fraction_and_deadline():
+    s = ReplayScheduler({0: 10, 1: 10}, kills=[(1, 0.5)], deadline_s=5.0)
+    _progress(s, 0, 1.0, 5)
+    assert s.step(0.0) == []
+    _progress(s, 1, 1.0, 5)
+    assert s.step(0.0) == [Command("kill", 1, fraction=0.5)]
+    _kf(s, 0, 0, 0.5)
+    assert s.step(1.0) == [Command("add", 0, 0)]
+    assert s.step(7.0) == [] and s.timeouts == 1 and "got no result within 5 s" in s.warnings[-1]
+
+
+def test_realtime_only_follows():
+    s = ReplayScheduler({0: 2}, realtime=True)
+    _kf(s, 0, 0, 0.0)
+    assert s.step(0.0) == []
+    s.on_event(0, {"ev": "add", "kf": 0})
+    s.on_event(0, {"ev": "vo_done"})
+    assert s.finished and s.progress() == (3, 3)
