@@ -37,7 +37,8 @@ def test_protocol_small(tmp_path):
     assert t["schemes"]["centralized"]["matches"] > 0
     assert t["schemes"]["centralized"]["relative_recall"] == 1.0
     assert sch["dii"]["2"]["relative_recall_mean"] >= 0.75
-    assert t["schemes"]["query_all"]["relative_recall"] is None and sch["query_all"]["2"]["relative_recall_mean"] is None
+    assert t["schemes"]["query_all"]["relative_recall"] is None
+    assert sch["query_all"]["2"]["relative_recall_mean"] is None
     for f in ("protocol.json", "report.md", "fig1_bytes_per_query.png", "fig7_relative_recall.png",
               "fig8_subroutine_times.png", "fig_memory_per_robot.png"):
         assert (tmp_path / "p" / f).is_file(), f
