@@ -2,7 +2,7 @@
 
 Implements Cieslewski & Scaramuzza, "Efficient Decentralized Visual Place
 Recognition Using a Distributed Inverted Index" (RA-L 2017) as the front end of a
-GTSAM pose-graph back end. See README.md and DESIGN.md.
+GTSAM pose-graph back end. See README.md and docs/ARCHITECTURE.md.
 """
 
 __version__ = "0.1.0"

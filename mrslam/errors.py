@@ -6,7 +6,7 @@ exits with code 2. Messages name the offending file or item and say what is
 wrong with it.
 
 The libraries ``place_recognition`` and ``backend`` never import ``mrslam``
-(see DESIGN.md); they raise their own ``ValueError`` subclasses, which the CLI
+(see docs/ARCHITECTURE.md); they raise their own ``ValueError`` subclasses, which the CLI
 treats the same way (see :data:`USER_ERRORS`).
 """
 

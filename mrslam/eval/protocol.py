@@ -52,12 +52,14 @@ def _vo_part(args) -> dict:
 
 
 def _trial(args) -> dict:
+    import dataclasses
+
     (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
     import cv2
 
     from mrslam.config import load_config
     from mrslam.eval.matches import matches_of, relative_recall
-    from mrslam.eval.report import bytes_summary, correct_matches
+    from mrslam.eval.report import align_records, bytes_summary, correct_matches
     from mrslam.io import KittiSequence
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
@@ -79,13 +81,18 @@ def _trial(args) -> dict:
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
                                      compact=o.get("compact", False))
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt))
+        backend = {}
+        if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
+            for mode in ("verification", "sigmas"):
+                b = dataclasses.replace(cfg.backend, closure_information=mode)
+                backend[mode] = align_records(maps, recs, b, seq.gt)
         mem = fleet.memory_per_robot()
         res["schemes"][name] = {**bytes_summary(recs), "matches": len(matches[name][0]),
                                 "matches_correct": len(matches[name][1]), "memory_per_robot_bytes": mem,
                                 "memory_mean_bytes": float(np.mean(mem)), "t_rgv_mean_ms":
                                 1e3 * float(np.mean(timing["t_rgv"])) if timing["t_rgv"] else None,
                                 "verifications": timing["verifications"], "replay_s": time.perf_counter() - t,
-                                **timing_of(fleet)}
+                                "backend": backend, **timing_of(fleet)}
     if "centralized" in matches:
         ref_all, ref_ok = matches["centralized"]
         w = cfg.revisits.match_window_s
@@ -218,6 +225,22 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     return summary
 
 
+def _backend_summary(vs: list[dict]) -> dict:
+    """Per closure weighting: the back end's decisions summed over the trials, the aligned ATE averaged."""
+    out = {}
+    for mode in ("verification", "sigmas"):
+        bs = [v["backend"][mode] for v in vs if v.get("backend", {}).get(mode)]
+        if not bs:
+            continue
+        ates = [b["ate_aligned_m"] for b in bs if b.get("ate_aligned_m") is not None]
+        out[mode] = {k: int(sum(b.get(k, 0) for b in bs)) for k in ("closures", "accepted", "accepted_wrong",
+                                                                     "rejected_right")}
+        out[mode].update(aligned_fraction=float(np.mean([b["aligned_robots"] / b["robots"] for b in bs])),
+                         ate_aligned_m_mean=float(np.mean(ates)) if ates else None,
+                         ate_aligned_m_max=float(np.max(ates)) if ates else None)
+    return out
+
+
 def summarise(results: list[dict], robots: list[int]) -> dict:
     by: dict = {}
     for r in results:
@@ -245,6 +268,7 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                 "t_rgv_ms": float(np.mean([v["t_rgv_mean_ms"] for v in vs if v["t_rgv_mean_ms"]]))
                 if any(v["t_rgv_mean_ms"] for v in vs) else None,
                 **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms")},
+                "backend": _backend_summary(vs),
             }
         out["schemes"][s] = rows
     if "dii" in out["schemes"] and "query_all" in out["schemes"]:
@@ -338,6 +362,17 @@ def report_md(out: Path, s: dict) -> None:
                if d.get("relative_recall_mean") is not None else "-")
         lines.append(f"| {n} | " + " | ".join(f"{sch[x][n]['bytes_per_query'] / 1e3:.1f}" if n in sch[x] else "-"
                                              for x in sch) + f" | {rec} | {d.get('memory_per_robot_mb', 0):.1f} |")
+    lines += ["", "## The back end on dii's verified closures: the verification's information vs configured sigmas",
+              "", "PCM + GNC on each trial's maps and closures; wrong = accepted but over 1 m or 5 deg from ground "
+              "truth; lost = right but rejected; ATE of the aligned robots' keyframes (mean, max over trials).", "",
+              "| n | weighting | closures | accepted | wrong | lost | robots aligned | ATE mean (max) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for n in [str(x) for x in s["robots"]]:
+        for mode, b in sch.get("dii", {}).get(n, {}).get("backend", {}).items():
+            ate = (f"{b['ate_aligned_m_mean']:.2f} m ({b['ate_aligned_m_max']:.2f})"
+                   if b.get("ate_aligned_m_mean") is not None else "-")
+            lines.append(f"| {n} | {mode} | {b['closures']} | {b['accepted']} | {b['accepted_wrong']} | "
+                         f"{b['rejected_right']} | {100 * b['aligned_fraction']:.0f} % | {ate} |")
     lines += ["", "## The paper's published figures beside ours", ""]
     for k, v in PAPER.items():
         lines.append(f"- {k}: {v}")

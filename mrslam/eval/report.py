@@ -275,3 +275,38 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
         report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)
     accepted = [c for c in closures if verdict.get((c.robot_a, c.frame_a, c.robot_b, c.frame_b), {}).get("accepted")]
     return RunReport(report, traj, merged, rows, accepted, poses_net, aligned, per_scheme)
+
+
+def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -> dict:
+    """The back end on a replay's verified closures (the protocol's trials): PCM's decisions, wrong closures
+    it let through (by ground truth), robots aligned and the ATE of their keyframes."""
+    from mrslam.alignment import align_graph
+
+    odom = {r: {k.index: (k.frame, k.segment, k.t, k.T_odom_cam) for k in ks} for r, ks in maps.items() if ks}
+    kf_frame = {(r, k.index): k.frame for r, ks in maps.items() for k in ks}
+    closures = [Closure(v["cand_robot"], v["cand_frame"], a["robot"], a["kf"], np.asarray(v["T_ab"]),
+                        None if v.get("information") is None else np.asarray(v["information"]), inliers=v["inliers"])
+                for a in records for v in a["verifications"] if v["accepted"]]
+    if not odom:
+        return {}
+    used, res = align_graph(odom, closures, backend_cfg)
+    acc = [c for c, rep in zip(used, res.closures, strict=True) if rep.status == "accepted"]
+
+    def right(c) -> bool:
+        e = gt_error(c.T_ab, gt, kf_frame[(c.robot_a, c.frame_a)], kf_frame[(c.robot_b, c.frame_b)])
+        return e[0] < GT_OK_M and e[1] < GT_OK_DEG
+
+    out = {"closures": len(used), "accepted": len(acc), "rejected": len(used) - len(acc),
+           "aligned_robots": sum(1 for r in odom if res.aligned(r)), "robots": len(odom)}
+    if gt is not None:
+        out["accepted_wrong"] = sum(1 for c in acc if not right(c))
+        out["rejected_right"] = sum(1 for c, rep in zip(used, res.closures, strict=True)
+                                    if rep.status != "accepted" and right(c))
+        G, E = [], []
+        for r in odom:
+            if res.aligned(r) and r in res.poses:
+                fr, P = res.poses[r]
+                G.append(gt.poses[[odom[r][int(k)][0] for k in fr], :3, 3])
+                E.append(P[:, :3, 3])
+        out["ate_aligned_m"] = ate(np.concatenate(G), np.concatenate(E)) if G else None
+    return out

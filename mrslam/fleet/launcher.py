@@ -351,7 +351,8 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
     server = free_port() if scheme == "centralized" else 0
     # the fleet's name (its key expressions' prefix and wire id): net.fleet, made unique per run and scheme
     return {"fleet": f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports,
-            "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root), "sequence": str(opts.sequence),
+            "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root),
+            "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
             "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed),
             "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}

@@ -1,7 +1,7 @@
 """Trajectory files: KITTI (12 numbers per line, row-major 3x4 T_world_cam) and
 TUM (``timestamp tx ty tz qx qy qz qw``).
 
-Poses are 4x4 float64 matrices T_world_body (DESIGN.md conventions). Readers
+Poses are 4x4 float64 matrices T_world_body (docs/ARCHITECTURE.md conventions). Readers
 validate every line (column count, finite numbers, rigid rotation) and raise
 :class:`~mrslam.errors.TrajectoryError` naming the file and line. Writers are
 atomic.

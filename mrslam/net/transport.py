@@ -83,7 +83,8 @@ def _endpoint(p) -> str:
 
 def read_auth(path: str) -> tuple[str, str]:
     try:
-        line = open(path, encoding="utf-8").readline().strip()
+        with open(path, encoding="utf-8") as fh:
+            line = fh.readline().strip()
     except OSError as e:
         raise NetError(f"{path}: cannot read the fleet's credentials ({e})") from None
     user, sep, pw = line.partition(":")

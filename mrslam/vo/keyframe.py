@@ -1,4 +1,4 @@
-"""The keyframe record (DESIGN.md) and its persistence: one .npz per keyframe plus an index.
+"""The keyframe record (docs/ARCHITECTURE.md) and its persistence: one .npz per keyframe plus an index.
 
 ``RUN/robot_X/map/kf_000123.npz`` holds one keyframe's arrays; ``index.json``
 lists the keyframes in order with their segment, frame number and time. Both
