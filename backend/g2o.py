@@ -157,7 +157,7 @@ def format_g2o(g: PoseGraph, poses: dict[int, tuple[np.ndarray, np.ndarray]] | N
         if closure_ids is not None and c.id not in closure_ids:
             continue
         info = default_cl if c.information is None else c.information
-        lines.append(f"EDGE_SE3:QUAT {key(c.robot_a, c.frame_a)} {key(c.robot_b, c.frame_b)} "
+        lines.append(f"EDGE_SE3:QUAT {key(c.robot_a, c.kf_a)} {key(c.robot_b, c.kf_b)} "
                      f"{_fmt_pose(c.T_ab)} {_fmt_info(info)}")
     return "\n".join(lines) + "\n"
 

@@ -47,9 +47,9 @@ CHI2_7_99 = 18.475
 @dataclass
 class Closure:
     robot_a: int
-    frame_a: int
+    kf_a: int
     robot_b: int
-    frame_b: int
+    kf_b: int
     T_ab: np.ndarray  # 4x4; for Sim(3) the top-left block is s R
     information: np.ndarray | None = None  # 6x6 (Pose3) or 7x7 (Sim(3)); None = configured sigmas
     id: int = -1
@@ -64,9 +64,9 @@ class Closure:
 class ClosureReport:
     id: int
     robot_a: int
-    frame_a: int
+    kf_a: int
     robot_b: int
-    frame_b: int
+    kf_b: int
     status: str  # accepted | rejected
     reason: str = ""
     weight: float = 1.0
@@ -230,10 +230,10 @@ class PoseGraph:
 
     def add_closure(self, c: Closure) -> Closure:
         cid = c.id if c.id >= 0 else len(self.closures)
-        what = f"closure {cid} ({c.robot_a},{c.frame_a})-({c.robot_b},{c.frame_b})"
-        self._locate(c.robot_a, c.frame_a, what)
-        self._locate(c.robot_b, c.frame_b, what)
-        if c.robot_a == c.robot_b and c.frame_a == c.frame_b:
+        what = f"closure {cid} ({c.robot_a},{c.kf_a})-({c.robot_b},{c.kf_b})"
+        self._locate(c.robot_a, c.kf_a, what)
+        self._locate(c.robot_b, c.kf_b, what)
+        if c.robot_a == c.robot_b and c.kf_a == c.kf_b:
             raise BackendError(f"{what}: a closure needs two different keyframes")
         c.T_ab = _check_pose(c.T_ab, what, self.sim)
         if c.information is not None:
@@ -271,15 +271,15 @@ class PoseGraph:
 
     def _consistency_matrix(self, cl: list[Closure]) -> np.ndarray:
         """Pairwise PCM test for closures between the same two chains, vectorised over all pairs."""
-        ca = self.chain_of(cl[0].robot_a, cl[0].frame_a)
+        ca = self.chain_of(cl[0].robot_a, cl[0].kf_a)
         m = len(cl)
         Z, OA, OB = np.empty((m, 4, 4)), np.empty((m, 4, 4)), np.empty((m, 4, 4))
         pa, pb, st, sr = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
         for i, c in enumerate(cl):
-            if self.chain_of(c.robot_a, c.frame_a) != ca:
-                c = Closure(c.robot_b, c.frame_b, c.robot_a, c.frame_a, _inv(c.T_ab), c.information, c.id)
-            Z[i], OA[i], OB[i] = c.T_ab, self._odom(c.robot_a, c.frame_a), self._odom(c.robot_b, c.frame_b)
-            pa[i], pb[i] = self._path(c.robot_a, c.frame_a), self._path(c.robot_b, c.frame_b)
+            if self.chain_of(c.robot_a, c.kf_a) != ca:
+                c = Closure(c.robot_b, c.kf_b, c.robot_a, c.kf_a, _inv(c.T_ab), c.information, c.id)
+            Z[i], OA[i], OB[i] = c.T_ab, self._odom(c.robot_a, c.kf_a), self._odom(c.robot_b, c.kf_b)
+            pa[i], pb[i] = self._path(c.robot_a, c.kf_a), self._path(c.robot_b, c.kf_b)
             st[i], sr[i] = self._sig(c)
         inv = np.linalg.inv
         # E_kl = Z_k inv(OB_k) OB_l inv(Z_l) inv(OA_l) OA_k  (a cycle k -> l through both chains)
@@ -303,7 +303,7 @@ class PoseGraph:
         """Reject inter-chain closures outside the largest consistent set per chain pair; returns id -> reason."""
         groups: dict[tuple, list[Closure]] = defaultdict(list)
         for c in self.closures:
-            a, b = self.chain_of(c.robot_a, c.frame_a), self.chain_of(c.robot_b, c.frame_b)
+            a, b = self.chain_of(c.robot_a, c.kf_a), self.chain_of(c.robot_b, c.kf_b)
             if a != b:
                 groups[tuple(sorted((a, b)))].append(c)
         rejected: dict[int, str] = {}
@@ -324,7 +324,7 @@ class PoseGraph:
         chains = self.all_chains()
         edges: dict[tuple[int, int], list[Closure]] = defaultdict(list)
         for c in trusted:
-            a, b = self.chain_of(c.robot_a, c.frame_a), self.chain_of(c.robot_b, c.frame_b)
+            a, b = self.chain_of(c.robot_a, c.kf_a), self.chain_of(c.robot_b, c.kf_b)
             if a != b:
                 edges[a].append(c)
                 edges[b].append(c)
@@ -338,15 +338,15 @@ class PoseGraph:
             while queue:
                 cur = queue.pop(0)
                 for c in sorted(edges[cur], key=lambda c: c.id):
-                    a, b = self.chain_of(c.robot_a, c.frame_a), self.chain_of(c.robot_b, c.frame_b)
+                    a, b = self.chain_of(c.robot_a, c.kf_a), self.chain_of(c.robot_b, c.kf_b)
                     if a == cur and b not in W:  # X_b = X_a T_ab
-                        Xa = W[a] @ self._odom(c.robot_a, c.frame_a)
-                        W[b] = Xa @ c.T_ab @ _inv(self._odom(c.robot_b, c.frame_b))
+                        Xa = W[a] @ self._odom(c.robot_a, c.kf_a)
+                        W[b] = Xa @ c.T_ab @ _inv(self._odom(c.robot_b, c.kf_b))
                         comp.append(b)
                         queue.append(b)
                     elif b == cur and a not in W:
-                        Xb = W[b] @ self._odom(c.robot_b, c.frame_b)
-                        W[a] = Xb @ _inv(c.T_ab) @ _inv(self._odom(c.robot_a, c.frame_a))
+                        Xb = W[b] @ self._odom(c.robot_b, c.kf_b)
+                        W[a] = Xb @ _inv(c.T_ab) @ _inv(self._odom(c.robot_a, c.kf_a))
                         comp.append(a)
                         queue.append(a)
             components.append(sorted(comp))
@@ -418,7 +418,7 @@ class PoseGraph:
             elif robust == "cauchy":
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), noise)
             closure_factor[c.id] = graph.size()
-            graph.add(self._between(key(c.robot_a, c.frame_a), key(c.robot_b, c.frame_b), c.T_ab, noise))
+            graph.add(self._between(key(c.robot_a, c.kf_a), key(c.robot_b, c.kf_b), c.T_ab, noise))
         initial_error = float(graph.error(init))
         weights = np.ones(graph.size())
         lm = gtsam.LevenbergMarquardtParams()
@@ -476,14 +476,14 @@ class PoseGraph:
             e1 = float(sum(graph.at(i).error(result) for i in range(graph.size()) if i not in out_f))
         reports = []
         for c in self.closures:
-            rep = ClosureReport(c.id, c.robot_a, c.frame_a, c.robot_b, c.frame_b, "accepted")
+            rep = ClosureReport(c.id, c.robot_a, c.kf_a, c.robot_b, c.kf_b, "accepted")
             if c.id in rejected:
                 rep.status, rep.reason = "rejected", rejected[c.id]
                 rep.weight = float(weights[cf[c.id]]) if c.id in cf else 0.0
             elif c.id in cf:
                 rep.weight = float(weights[cf[c.id]])
-            Xa = self._matrix(result, key(c.robot_a, c.frame_a))
-            Xb = self._matrix(result, key(c.robot_b, c.frame_b))
+            Xa = self._matrix(result, key(c.robot_a, c.kf_a))
+            Xb = self._matrix(result, key(c.robot_b, c.kf_b))
             E = _inv(c.T_ab) @ _inv(Xa) @ Xb
             sc = float(np.cbrt(np.linalg.det(E[:3, :3])))
             rep.residual_t = float(np.linalg.norm(E[:3, 3]))

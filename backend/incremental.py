@@ -83,7 +83,7 @@ class IncrementalPoseGraph:
     def add_closure(self, c: Closure) -> str:
         """Add a closure; returns 'accepted', 'pending' (waiting for support) or 'rejected: ...'."""
         c = self.g.add_closure(c)
-        a, b = self.g.chain_of(c.robot_a, c.frame_a), self.g.chain_of(c.robot_b, c.frame_b)
+        a, b = self.g.chain_of(c.robot_a, c.kf_a), self.g.chain_of(c.robot_b, c.kf_b)
         pair = tuple(sorted((a, b)))
         if a == b:
             if a in self.W:
@@ -116,12 +116,12 @@ class IncrementalPoseGraph:
         del self.pending[pair]
         placed, new = (a, b) if a in self.W else (b, a)
         first = support[0]
-        if self.g.chain_of(first.robot_a, first.frame_a) == placed:
-            Xa = self.W[placed] @ self.g._odom(first.robot_a, first.frame_a)
-            W_new = Xa @ first.T_ab @ _inv(self.g._odom(first.robot_b, first.frame_b))
+        if self.g.chain_of(first.robot_a, first.kf_a) == placed:
+            Xa = self.W[placed] @ self.g._odom(first.robot_a, first.kf_a)
+            W_new = Xa @ first.T_ab @ _inv(self.g._odom(first.robot_b, first.kf_b))
         else:
-            Xb = self.W[placed] @ self.g._odom(first.robot_b, first.frame_b)
-            W_new = Xb @ _inv(first.T_ab) @ _inv(self.g._odom(first.robot_a, first.frame_a))
+            Xb = self.W[placed] @ self.g._odom(first.robot_b, first.kf_b)
+            W_new = Xb @ _inv(first.T_ab) @ _inv(self.g._odom(first.robot_a, first.kf_a))
         self.accepted[pair].extend(support)
         self._place(new, W_new, support)
         return "accepted" if c.id in keep else f"rejected: {self.rejected.get(c.id, 'pcm')}"
@@ -162,7 +162,7 @@ class IncrementalPoseGraph:
     def _closure_factor(self, c: Closure):
         noise = self.g._noise(c.information, self.g.closure_sigmas)
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), noise)
-        return self.g._between(key(c.robot_a, c.frame_a), key(c.robot_b, c.frame_b), c.T_ab, noise)
+        return self.g._between(key(c.robot_a, c.kf_a), key(c.robot_b, c.kf_b), c.T_ab, noise)
 
     def _insert_closures(self, closures: list[Closure]) -> None:
         graph = gtsam.NonlinearFactorGraph()

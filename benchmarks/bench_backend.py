@@ -53,16 +53,16 @@ def main() -> None:
     odo_ate = ate_rmse(np.concatenate([odo[:, :3, 3] for _p, _g, odo in chains]), poses[:, :3, 3])
     oracle_ate = ate_rmse(np.concatenate([(g[0] @ odo)[:, :3, 3] for _p, g, odo in chains]), poses[:, :3, 3])
 
-    clean = build(chains, [Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab) for c in closures])
+    clean = build(chains, [Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab) for c in closures])
     res_clean = clean.optimize("gnc")
     aligned = {r for r in range(args.robots) if res_clean.aligned(r)}
-    dirty = build(chains, [Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab)
+    dirty = build(chains, [Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab)
                            for c in closures + outliers])
     t0 = time.perf_counter()
     res = dirty.optimize("gnc")
     batch_s = time.perf_counter() - t0
     out_ids = set(range(len(closures), len(closures) + len(outliers)))
-    gnc_only = build(chains, [Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab)
+    gnc_only = build(chains, [Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab)
                               for c in closures + outliers], min_support=1)
     t0 = time.perf_counter()
     res_gnc = gnc_only.optimize("gnc", pcm=False)
@@ -79,11 +79,11 @@ def main() -> None:
     for r, (p, _g, odo) in enumerate(chains):
         inc.add_chain(r, np.arange(p.start, p.stop), odo)
     for c in closures[:-30]:
-        inc.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab))
+        inc.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab))
     upd = []
     for c in closures[-30:]:  # the last 30 closures, one update each (relinearisation every 10th)
         t0 = time.perf_counter()
-        inc.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab))
+        inc.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab))
         upd.append((time.perf_counter() - t0) * 1e3)
     isam_ms, isam_max_ms = float(np.median(upd)), float(np.max(upd))
     inc_W = inc.T_world_odom()

@@ -37,10 +37,10 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
             g.add_chain(r, np.array(ks), np.array([odom[r][k][3] for k in ks]), np.array([odom[r][k][1] for k in ks]))
     use_info = b.closure_information == "verification"
     usable = []
-    for c in sorted(closures, key=lambda c: (c.robot_b, c.frame_b, c.robot_a, c.frame_a)):
-        if c.frame_a in odom.get(c.robot_a, {}) and c.frame_b in odom.get(c.robot_b, {}):
+    for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
+        if c.kf_a in odom.get(c.robot_a, {}) and c.kf_b in odom.get(c.robot_b, {}):
             info = usable_information(c.information) if use_info else None
-            g.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab, info, id=len(usable),
+            g.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab, info, id=len(usable),
                                   inliers=c.inliers))
             usable.append(c)
     return usable, g.optimize(robust=b.robust, pcm=b.pcm)

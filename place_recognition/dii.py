@@ -104,7 +104,7 @@ class PartialResponse:
 
     responder: int
     query_robot: int
-    query_frame: int
+    query_kf: int
     robots: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -116,7 +116,7 @@ class PartialResponse:
     def to_bytes(self) -> bytes:
         items = np.zeros(len(self.robots), _PR_ITEM)
         items["robot"], items["frame"], items["score"] = self.robots, self.frames, self.scores
-        return _PR_HEAD.pack(b"PR", VERSION, 0, self.responder, self.query_robot, self.query_frame,
+        return _PR_HEAD.pack(b"PR", VERSION, 0, self.responder, self.query_robot, self.query_kf,
                              len(items)) + items.tobytes()
 
     @classmethod

@@ -79,7 +79,7 @@ class VerificationReply:
     """A receiver's answer to a full query: its best candidate's verification, or no candidate."""
 
     cand_robot: int
-    cand_frame: int
+    cand_kf: int
     accepted: bool
     T_ab: np.ndarray  # maps the query keyframe's camera into the candidate's
     inliers: int = 0
@@ -94,7 +94,7 @@ class VerificationReply:
         return self.reason != NO_CANDIDATE
 
     def to_dict(self) -> dict:
-        return {"cand_robot": self.cand_robot, "cand_frame": self.cand_frame, "accepted": self.accepted,
+        return {"cand_robot": self.cand_robot, "cand_kf": self.cand_kf, "accepted": self.accepted,
                 "T_ab": np.asarray(self.T_ab).tolist(), "inliers": self.inliers, "matches": self.matches,
                 "reason": self.reason, "t_rcs": self.t_cs, "t_rgv": self.t_gv,
                 "information": None if self.information is None else np.asarray(self.information).tolist()}
@@ -125,7 +125,7 @@ class QueryResult:
     @property
     def matches(self) -> list[tuple[int, int]]:
         """Verified (robot, frame) matches."""
-        return [(v.cand_robot, v.cand_frame) for v in self.verifications if v.accepted]
+        return [(v.cand_robot, v.cand_kf) for v in self.verifications if v.accepted]
 
     def count(self, kind: str, nbytes: int) -> None:
         self.bytes[kind] += int(nbytes)

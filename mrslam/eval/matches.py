@@ -60,7 +60,7 @@ def matches_of(add_results: list[dict], kf_time: dict[tuple[int, int], float], m
         for v in r.get("verifications", []):
             if not v["accepted"]:
                 continue
-            qa, cb = (r["robot"], r["kf"]), (v["cand_robot"], v["cand_frame"])
+            qa, cb = (r["robot"], r["kf"]), (v["cand_robot"], v["cand_kf"])
             if qa in kf_time and cb in kf_time:
                 out.append(Match(qa[0], kf_time[qa], cb[0], kf_time[cb]))
             elif missing is not None:

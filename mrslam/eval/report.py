@@ -29,8 +29,8 @@ def alignment_poses(msg) -> tuple[dict[int, dict[int, np.ndarray]], dict[int, bo
     reasons = bytes(msg["cl_reasons"]).decode("utf-8", errors="replace").split("\n")
     verdicts = []
     for i in range(len(msg["cl_robot_a"])):
-        verdicts.append({"key": (int(msg["cl_robot_a"][i]), int(msg["cl_frame_a"][i]), int(msg["cl_robot_b"][i]),
-                                 int(msg["cl_frame_b"][i])), "accepted": bool(msg["cl_accepted"][i]),
+        verdicts.append({"key": (int(msg["cl_robot_a"][i]), int(msg["cl_kf_a"][i]), int(msg["cl_robot_b"][i]),
+                                 int(msg["cl_kf_b"][i])), "accepted": bool(msg["cl_accepted"][i]),
                          "reason": reasons[i] if i < len(reasons) else ""})
     return poses, aligned, verdicts
 
@@ -91,13 +91,14 @@ def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net
 
 #: a verified closure is correct when its transform is within this of ground truth
 GT_OK_M, GT_OK_DEG = 1.0, 5.0
-CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_frame", "candidate_robot", "candidate_keyframe",
+CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_kf", "candidate_robot", "candidate_keyframe",
                    "candidate_frame", "status", "reason", "inliers", "matches", "gt_error_m", "gt_error_deg",
                    *[f"T{i}{j}" for i in range(3) for j in range(4)]]
 
 
-def gt_error(T_ab: np.ndarray, gt, frame_a: int, frame_b: int) -> tuple[float, float]:
-    G = np.linalg.inv(gt.poses[frame_a]) @ gt.poses[frame_b]
+def gt_error(T_ab: np.ndarray, gt, image_a: int, image_b: int) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) error of T_ab against ground truth (``image_*``: dataset frames)."""
+    G = np.linalg.inv(gt.poses[image_a]) @ gt.poses[image_b]
     E = np.linalg.inv(G) @ T_ab
     return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), rotation_angle_deg(E)
 
@@ -107,7 +108,7 @@ def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> 
     rows, closures = [], []
     for a in add_results:
         for v in a["verifications"]:
-            key = (v["cand_robot"], v["cand_frame"], a["robot"], a["kf"])
+            key = (v["cand_robot"], v["cand_kf"], a["robot"], a["kf"])
             T = np.asarray(v["T_ab"])
             if v["accepted"]:
                 vd = verdict.get(key)
@@ -119,7 +120,7 @@ def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> 
                 status, reason = "rejected-verification", v["reason"]
             fa, fb = kf_frame.get(key[:2], -1), kf_frame.get(key[2:], -1)
             et, er = gt_error(T, gt, fa, fb) if gt is not None and fa >= 0 and fb >= 0 else (float("nan"),) * 2
-            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_frame": fb,
+            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_kf": fb,
                          "candidate_robot": key[0], "candidate_keyframe": key[1], "candidate_frame": fa,
                          "status": status, "reason": reason, "inliers": v["inliers"], "matches": v["matches"],
                          "gt_error_m": et, "gt_error_deg": er,
@@ -131,7 +132,7 @@ def correct_matches(add_results: list[dict], kf_time: dict, kf_frame: dict, gt) 
     keep = []
     for a in add_results:
         vs = [v for v in a["verifications"] if v["accepted"] and all(
-            x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), gt, kf_frame[(v["cand_robot"], v["cand_frame"])],
+            x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), gt, kf_frame[(v["cand_robot"], v["cand_kf"])],
                                            kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
         keep.append({**a, "verifications": vs})
     return matches_of(keep, kf_time)
@@ -273,7 +274,7 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
     }
     if primary.alignment is not None:
         report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)
-    accepted = [c for c in closures if verdict.get((c.robot_a, c.frame_a, c.robot_b, c.frame_b), {}).get("accepted")]
+    accepted = [c for c in closures if verdict.get((c.robot_a, c.kf_a, c.robot_b, c.kf_b), {}).get("accepted")]
     return RunReport(report, traj, merged, rows, accepted, poses_net, aligned, per_scheme)
 
 
@@ -284,7 +285,7 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
 
     odom = {r: {k.index: (k.frame, k.segment, k.t, k.T_odom_cam) for k in ks} for r, ks in maps.items() if ks}
     kf_frame = {(r, k.index): k.frame for r, ks in maps.items() for k in ks}
-    closures = [Closure(v["cand_robot"], v["cand_frame"], a["robot"], a["kf"], np.asarray(v["T_ab"]),
+    closures = [Closure(v["cand_robot"], v["cand_kf"], a["robot"], a["kf"], np.asarray(v["T_ab"]),
                         None if v.get("information") is None else np.asarray(v["information"]), inliers=v["inliers"])
                 for a in records for v in a["verifications"] if v["accepted"]]
     if not odom:
@@ -293,7 +294,7 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
     acc = [c for c, rep in zip(used, res.closures, strict=True) if rep.status == "accepted"]
 
     def right(c) -> bool:
-        e = gt_error(c.T_ab, gt, kf_frame[(c.robot_a, c.frame_a)], kf_frame[(c.robot_b, c.frame_b)])
+        e = gt_error(c.T_ab, gt, kf_frame[(c.robot_a, c.kf_a)], kf_frame[(c.robot_b, c.kf_b)])
         return e[0] < GT_OK_M and e[1] < GT_OK_DEG
 
     out = {"closures": len(used), "accepted": len(acc), "rejected": len(used) - len(acc),

@@ -32,7 +32,7 @@ from place_recognition.verification import VerificationParams, verify
 
 def closure_of(r: int, kf: int, v) -> Closure:
     """The closure of an accepted verification of robot r's keyframe kf (the candidate is ``a``)."""
-    return Closure(v.cand_robot, v.cand_frame, r, kf, np.asarray(v.T_ab), v.information, inliers=v.inliers)
+    return Closure(v.cand_robot, v.cand_kf, r, kf, np.asarray(v.T_ab), v.information, inliers=v.inliers)
 
 
 class RobotNode:
@@ -78,8 +78,8 @@ class RobotNode:
     def closure_fields(self, closures=None) -> dict:
         with self.lock:
             cl = list(self.closures.values()) if closures is None else closures
-        return dict(robot_a=[c.robot_a for c in cl], frame_a=[c.frame_a for c in cl],
-                    robot_b=[c.robot_b for c in cl], frame_b=[c.frame_b for c in cl],
+        return dict(robot_a=[c.robot_a for c in cl], kf_a=[c.kf_a for c in cl],
+                    robot_b=[c.robot_b for c in cl], kf_b=[c.kf_b for c in cl],
                     T_ab=np.array([c.T_ab for c in cl]).reshape(-1, 4, 4), inliers=[c.inliers for c in cl],
                     information=np.array([c.information if c.information is not None else np.zeros((6, 6))
                                           for c in cl]).reshape(-1, 6, 6))
@@ -110,7 +110,7 @@ class RobotNode:
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
         with self.lock:
             for c in new:
-                self.closures[(c.robot_a, c.frame_a, c.robot_b, c.frame_b)] = c
+                self.closures[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] = c
         if new:
             self.ep.publish(robot_key(self.robot, "closure"), MsgType.CLOSURE, **self.closure_fields(new))
         return res
@@ -162,10 +162,10 @@ class GraphCollector:
     def _on_closures(self, m: Message) -> None:
         with self.lock:
             for i in range(len(m["robot_a"])):
-                c = Closure(int(m["robot_a"][i]), int(m["frame_a"][i]), int(m["robot_b"][i]), int(m["frame_b"][i]),
+                c = Closure(int(m["robot_a"][i]), int(m["kf_a"][i]), int(m["robot_b"][i]), int(m["kf_b"][i]),
                             m["T_ab"][i].copy(), m["information"][i].copy() if np.any(m["information"][i]) else None,
                             inliers=int(m["inliers"][i]))
-                self.closures[(c.robot_a, c.frame_a, c.robot_b, c.frame_b)] = c
+                self.closures[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] = c
 
     def sync(self, robots: list[int], timeout_s: float) -> list[int]:
         """Fetch every robot's complete odometry and closures (publications may have been lost)."""
@@ -194,7 +194,7 @@ class GraphCollector:
 
         with self.lock:
             odom = {r: dict(d) for r, d in self.odom.items()}
-            closures = sorted(self.closures.values(), key=lambda c: (c.robot_b, c.frame_b, c.robot_a, c.frame_a))
+            closures = sorted(self.closures.values(), key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a))
         usable, res = align_graph(odom, closures, self.cfg.backend)
         robots = sorted(odom)
         kr, ki, P = [], [], []
@@ -207,8 +207,8 @@ class GraphCollector:
         reasons = "\n".join(rep.reason or rep.status for rep in res.closures)
         fields = dict(robots=robots, aligned=[int(res.aligned(r)) for r in robots], kf_robot=kr, kf_index=ki,
                       poses=np.concatenate(P) if P else np.zeros((0, 4, 4)),
-                      cl_robot_a=[c.robot_a for c in usable], cl_frame_a=[c.frame_a for c in usable],
-                      cl_robot_b=[c.robot_b for c in usable], cl_frame_b=[c.frame_b for c in usable],
+                      cl_robot_a=[c.robot_a for c in usable], cl_kf_a=[c.kf_a for c in usable],
+                      cl_robot_b=[c.robot_b for c in usable], cl_kf_b=[c.kf_b for c in usable],
                       cl_accepted=[int(rep.status == "accepted") for rep in res.closures],
                       cl_reasons=np.frombuffer(reasons.encode("utf-8"), np.uint8))
         return fields, res

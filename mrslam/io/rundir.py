@@ -119,7 +119,7 @@ def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, aligned) ->
         ax.plot(P[:, 0, 3], P[:, 2, 3], "-" if ok else ":", color=cmap(r % 20), lw=1.2 if ok else 0.8,
                 label=f"robot {r}" if ok else f"robot {r} (not aligned: own frame)")
     for c in closures:
-        pa, pb = poses_net.get(c.robot_a, {}).get(c.frame_a), poses_net.get(c.robot_b, {}).get(c.frame_b)
+        pa, pb = poses_net.get(c.robot_a, {}).get(c.kf_a), poses_net.get(c.robot_b, {}).get(c.kf_b)
         if pa is not None and pb is not None:
             ax.plot([pa[0, 3], pb[0, 3]], [pa[2, 3], pb[2, 3]], "k-", lw=0.5, alpha=0.5)
     ax.set_aspect("equal")

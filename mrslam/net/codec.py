@@ -58,34 +58,34 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
     # BoW entries as word id + occurrence count; the receiver's weight is count * idf(word) / norm (the fleet
     # shares the vocabulary; norm = sum of count * idf over the whole vector): exact, 6 B per word
     MsgType.PARTIAL_QUERY: (
-        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("t", "<f8", 0, ()),
+        ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("t", "<f8", 0, ()),
         ("ref_score", "<f8", 0, ()), ("insert", "u1", 0, ()), ("top_k", "<u2", 0, ()), ("norm", "<f8", 0, ()),
         ("words", "<u4", 1, ()), ("counts", "<u2", 1, ())),
     MsgType.PARTIAL_RESPONSE: (
-        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()),
+        ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()),
         ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("scores", "<f8", 1, ())),
     # the full query: features (keypoint, octave, descriptor) of which the first len(points) have stereo
     # depth; the receiver derives the BoW vector (the fleet shares the vocabulary) and the depth std (from fb)
     MsgType.VERIFICATION_QUERY: (
-        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("t", "<f8", 0, ()),
+        ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("t", "<f8", 0, ()),
         ("ref_score", "<f8", 0, ()), ("fb", "<f8", 0, ()), ("keypoints", "<f4", 2, (2,)), ("octaves", "u1", 1, ()),
         ("descriptors", "u1", 2, (32,)), ("points", "<f4", 2, (3,))),
     MsgType.VERIFICATION_RESPONSE: (
-        ("query_robot", "<u2", 0, ()), ("query_frame", "<u4", 0, ()), ("cand_robot", "<u2", 0, ()),
-        ("cand_frame", "<u4", 0, ()), ("accepted", "u1", 0, ()), ("T_ab", "<f8", 2, (4,)),
+        ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("cand_robot", "<u2", 0, ()),
+        ("cand_kf", "<u4", 0, ()), ("accepted", "u1", 0, ()), ("T_ab", "<f8", 2, (4,)),
         ("inliers", "<u4", 0, ()), ("matches", "<u4", 0, ()), ("information", "<f8", 2, (6,)),
         ("t_cs", "<f8", 0, ()), ("t_gv", "<f8", 0, ()), ("reason", "u1", 1, ())),
     MsgType.ODOMETRY: (
         ("keyframes", "<u4", 1, ()), ("frames", "<u4", 1, ()), ("segments", "<u2", 1, ()), ("times", "<f8", 1, ()),
         ("poses", "<f8", 3, (4, 4))),
     MsgType.CLOSURE: (  # a batch of verified closures (T_ab maps b's camera into a's)
-        ("robot_a", "<u2", 1, ()), ("frame_a", "<u4", 1, ()), ("robot_b", "<u2", 1, ()), ("frame_b", "<u4", 1, ()),
+        ("robot_a", "<u2", 1, ()), ("kf_a", "<u4", 1, ()), ("robot_b", "<u2", 1, ()), ("kf_b", "<u4", 1, ()),
         ("T_ab", "<f8", 3, (4, 4)), ("inliers", "<u4", 1, ()), ("information", "<f8", 3, (6, 6))),
     MsgType.CONTROL: (("text", "u1", 1, ()),),
     MsgType.ALIGNMENT: (  # the backend's result: optimised keyframe poses and the closures' verdicts
         ("robots", "<u2", 1, ()), ("aligned", "u1", 1, ()), ("kf_robot", "<u2", 1, ()), ("kf_index", "<u4", 1, ()),
-        ("poses", "<f8", 3, (4, 4)), ("cl_robot_a", "<u2", 1, ()), ("cl_frame_a", "<u4", 1, ()),
-        ("cl_robot_b", "<u2", 1, ()), ("cl_frame_b", "<u4", 1, ()), ("cl_accepted", "u1", 1, ()),
+        ("poses", "<f8", 3, (4, 4)), ("cl_robot_a", "<u2", 1, ()), ("cl_kf_a", "<u4", 1, ()),
+        ("cl_robot_b", "<u2", 1, ()), ("cl_kf_b", "<u4", 1, ()), ("cl_accepted", "u1", 1, ()),
         ("cl_reasons", "u1", 1, ())),
     MsgType.ERROR: (("reason", "u1", 1, ()),),
 }

@@ -95,14 +95,14 @@ def _depth_count(f: FrameFeatures) -> int:
 def full_query_fields(fq: FullQuery) -> dict:
     f = fq.features
     m = _depth_count(f)
-    return dict(query_robot=fq.robot, query_frame=fq.frame, t=fq.t, ref_score=fq.ref_score, fb=f.fb or 0.0,
+    return dict(query_robot=fq.robot, query_kf=fq.frame, t=fq.t, ref_score=fq.ref_score, fb=f.fb or 0.0,
                 keypoints=f.keypoints, octaves=f.octaves.astype(np.uint8), descriptors=f.descriptors,
                 points=f.points[:m])
 
 
 def full_query_from(m: Message) -> FullQuery:
     feats = features_from_arrays(m["keypoints"], m["octaves"], m["descriptors"], m["points"], m.scalar("fb"))
-    return FullQuery(m.scalar("query_robot"), m.scalar("query_frame"), m.scalar("t"), m.scalar("ref_score"), feats)
+    return FullQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), m.scalar("ref_score"), feats)
 
 
 # ----------------------------------------------------------------------------- partial queries
@@ -111,7 +111,7 @@ def partial_query_fields(pq: PartialQuery, idf: np.ndarray, top_k: int) -> dict:
     count * idf / norm); the counts must travel with the query."""
     if pq.counts is None:
         raise ValueError("a partial query for the wire needs its word counts")
-    return dict(query_robot=pq.robot, query_frame=pq.frame, t=pq.t, ref_score=pq.ref_score, insert=int(pq.insert),
+    return dict(query_robot=pq.robot, query_kf=pq.frame, t=pq.t, ref_score=pq.ref_score, insert=int(pq.insert),
                 top_k=top_k, norm=pq.norm, words=pq.words, counts=pq.counts.astype(np.uint16))
 
 
@@ -122,17 +122,17 @@ def partial_query_from(m: Message, target: int, idf: np.ndarray) -> PartialQuery
         return None
     norm = m.scalar("norm")
     w = m["counts"].astype(np.float64) * idf[words] / norm if norm > 0 else np.zeros(len(words))
-    return PartialQuery(m.scalar("query_robot"), m.scalar("query_frame"), m.scalar("t"), target, words, w,
+    return PartialQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), target, words, w,
                         bool(m.scalar("insert")), m.scalar("ref_score"))
 
 
 def partial_response_fields(r: PartialResponse) -> dict:
-    return dict(query_robot=r.query_robot, query_frame=r.query_frame, robots=r.robots, frames=r.frames,
+    return dict(query_robot=r.query_robot, query_kf=r.query_kf, robots=r.robots, frames=r.frames,
                 scores=r.scores)
 
 
 def partial_response_from(m: Message, responder: int) -> PartialResponse:
-    return PartialResponse(responder, m.scalar("query_robot"), m.scalar("query_frame"),
+    return PartialResponse(responder, m.scalar("query_robot"), m.scalar("query_kf"),
                            m["robots"].astype(np.int64), m["frames"].astype(np.int64), m["scores"])
 
 
@@ -152,16 +152,16 @@ def _reason_bytes(s: str) -> np.ndarray:
 
 def reply_fields(fq: FullQuery | Message, v: VerificationReply, me: int) -> dict:
     qr, qf = (fq.robot, fq.frame) if isinstance(fq, FullQuery) else (fq.scalar("query_robot"),
-                                                                      fq.scalar("query_frame"))
+                                                                      fq.scalar("query_kf"))
     info = v.information if v.information is not None else np.zeros((6, 6))  # all zeros: none
-    return dict(query_robot=qr, query_frame=qf, cand_robot=v.cand_robot if v.candidate else me,
-                cand_frame=v.cand_frame, accepted=int(v.accepted), T_ab=v.T_ab, inliers=v.inliers,
+    return dict(query_robot=qr, query_kf=qf, cand_robot=v.cand_robot if v.candidate else me,
+                cand_kf=v.cand_kf, accepted=int(v.accepted), T_ab=v.T_ab, inliers=v.inliers,
                 matches=v.matches, information=info, t_cs=v.t_cs, t_gv=v.t_gv, reason=_reason_bytes(v.reason))
 
 
 def reply_from(m: Message) -> VerificationReply:
     info = m["information"]
-    return VerificationReply(m.scalar("cand_robot"), m.scalar("cand_frame"), bool(m.scalar("accepted")),
+    return VerificationReply(m.scalar("cand_robot"), m.scalar("cand_kf"), bool(m.scalar("accepted")),
                              m["T_ab"], m.scalar("inliers"), m.scalar("matches"), info if np.any(info) else None,
                              m.text("reason"), m.scalar("t_cs"), m.scalar("t_gv"))
 

@@ -166,7 +166,7 @@ def _noisy_pair(seed=0):
 def test_outlier_rejected_and_solution_matches_outlier_free(mode):
     g_clean, good, bad, W = _noisy_pair()
     for c in good:
-        g_clean.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab))
+        g_clean.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab))
     clean = g_clean.optimize("none")
     g, good, bad, W = _noisy_pair()
     for c in good + [bad]:
@@ -277,7 +277,7 @@ def test_incremental_matches_batch():
     assert states[0] == "accepted"
     assert inc.add_closure(bad).startswith("rejected")
     for c in good:
-        g.add_closure(Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab))
+        g.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab))
     batch = g.optimize("none")
     Wi = inc.T_world_odom()[(1, 0)]
     assert np.abs(Wi - batch.T_world_odom[(1, 0)]).max() < 1e-3
@@ -296,7 +296,7 @@ def test_real_kitti00_ten_robots_with_outliers(kitti_root):
         return ate_rmse(est, np.concatenate([chains[r][1][:, :3, 3] for r in robots]))
 
     def copy(cs):
-        return [Closure(c.robot_a, c.frame_a, c.robot_b, c.frame_b, c.T_ab) for c in cs]
+        return [Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab) for c in cs]
 
     clean = build(chains, copy(closures)).optimize()
     aligned = [r for r in range(10) if clean.aligned(r)]

@@ -9,7 +9,7 @@ FLEET = fleet_id("test-fleet")
 
 
 def _pq(n=5):
-    return encode(MsgType.PARTIAL_QUERY, FLEET, 2, 1, 7, query_robot=2, query_frame=40, t=4.0, ref_score=0.3,
+    return encode(MsgType.PARTIAL_QUERY, FLEET, 2, 1, 7, query_robot=2, query_kf=40, t=4.0, ref_score=0.3,
                   insert=1, top_k=1, norm=2.5, words=np.arange(n) * 3, counts=np.ones(n))
 
 
@@ -19,8 +19,8 @@ def test_roundtrip_and_exact_size():
     assert len(data) == HEADER.size + scalars + (1 + 4 + 100 * 4) + (1 + 4 + 100 * 2)  # + ndim, shape, data
     m = decode(data, FLEET)
     assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
-    assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_frame") == 40
-    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_frame=9, t=1.0, ref_score=0.5,
+    assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_kf") == 40
+    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
                fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
                points=np.ones((7, 3)))
     back = decode(v, FLEET)
@@ -48,7 +48,7 @@ def test_wrong_fleet_oversized_and_nonfinite():
         decode(_pq(), fleet_id("other"))
     with pytest.raises(WireError, match="oversized"):
         decode(_pq(1000), FLEET, max_bytes=1000)
-    bad = encode(MsgType.PARTIAL_RESPONSE, FLEET, 1, 2, 3, query_robot=2, query_frame=1, robots=[1], frames=[2],
+    bad = encode(MsgType.PARTIAL_RESPONSE, FLEET, 1, 2, 3, query_robot=2, query_kf=1, robots=[1], frames=[2],
                  scores=[np.nan])
     with pytest.raises(WireError, match="non-finite"):
         decode(bad, FLEET)
@@ -101,7 +101,7 @@ def test_message_size_is_the_encoded_length():
     from mrslam.net.codec import message_size
 
     assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))
-    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_frame=9, t=1.0, ref_score=0.5,
+    v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
                fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
                points=np.ones((7, 3)))
     assert message_size(MsgType.VERIFICATION_QUERY, keypoints=(10, 2), octaves=(10,), descriptors=(10, 32),

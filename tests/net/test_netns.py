@@ -20,7 +20,7 @@ SERVER = textwrap.dedent("""
     from mrslam.net.transport import Endpoint
     ep = Endpoint("ns", 1, 7447, [], host="10.213.77.1")  # (a namespace of its own: no port to share)
     ep.serve("robot/1/pq", lambda m: (MsgType.PARTIAL_RESPONSE, dict(
-        query_robot=m.scalar("query_robot"), query_frame=m.scalar("query_frame"), robots=[1], frames=[7],
+        query_robot=m.scalar("query_robot"), query_kf=m.scalar("query_kf"), robots=[1], frames=[7],
         scores=[0.5])))
     print("ready", flush=True)
     sys.stdin.readline()
@@ -34,7 +34,7 @@ CLIENT = textwrap.dedent("""
     ep = Endpoint("ns", 0, None, ["10.213.77.1:7447"], host="10.213.77.2")
     for line in sys.stdin:
         t = time.monotonic()
-        got = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_frame=int(line),
+        got = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_kf=int(line),
                          t=0.0, ref_score=0.0, insert=0, top_k=1, norm=1.0, words=[3], counts=[1])
         print(json.dumps({"ok": bool(got), "s": time.monotonic() - t}), flush=True)
     ep.close()

@@ -79,7 +79,7 @@ def test_engine_over_the_wire_matches_the_loopback(pair):
                                      counts, norm))
     wire, loop = results
     assert wire.best is not None and wire.best[:2] == (1, 0) and loop.best == wire.best
-    assert [(v.cand_robot, v.cand_frame, v.accepted, v.inliers) for v in wire.verifications] == [(1, 0, True, 42)]
+    assert [(v.cand_robot, v.cand_kf, v.accepted, v.inliers) for v in wire.verifications] == [(1, 0, True, 42)]
     assert wire.matches == loop.matches
     # every byte that crossed the wire is the loopback's model of it
     for t in ("partial_query", "partial_response", "verification_query"):

@@ -15,7 +15,7 @@ SERVER = textwrap.dedent("""
     from mrslam.net.codec import MsgType
     ep = Endpoint("t", 1, int(sys.argv[1]), [])
     def h(m):
-        return MsgType.PARTIAL_RESPONSE, dict(query_robot=m.scalar("query_robot"), query_frame=m.scalar("query_frame"),
+        return MsgType.PARTIAL_RESPONSE, dict(query_robot=m.scalar("query_robot"), query_kf=m.scalar("query_kf"),
                                               robots=[1], frames=[7],
                                               scores=[float(m["counts"].sum()) / m.scalar("norm")])
     ep.serve("robot/1/pq", h)
@@ -40,7 +40,7 @@ def test_query_reply_between_processes_counts_bytes():
         ep = Endpoint("t", 0, p2, [p1])
         reps = []
         for _ in range(50):  # the link comes up within a moment
-            reps = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_frame=3, t=0.3,
+            reps = ep.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.5, query_robot=0, query_kf=3, t=0.3,
                               ref_score=0.1, insert=1, top_k=1, norm=100.0, words=np.arange(100), counts=np.ones(100))
             if reps:
                 break
@@ -55,7 +55,7 @@ def test_query_reply_between_processes_counts_bytes():
         other.fid = fleet_id("intruder")
         answers = []
         for _ in range(10):
-            answers += other.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.3, query_robot=5, query_frame=1,
+            answers += other.request("robot/1/pq", 1, MsgType.PARTIAL_QUERY, 0.3, query_robot=5, query_kf=1,
                                      t=0.0, ref_score=0.0, insert=0, top_k=1, norm=1.0, words=[1], counts=[1])
         assert answers == []
         other.close()
@@ -117,7 +117,7 @@ def test_several_replies_to_one_query_all_arrive():
 def _closure_fields():
     import numpy as np
 
-    return dict(robot_a=[0], frame_a=[3], robot_b=[1], frame_b=[9], T_ab=np.eye(4)[None], inliers=[50],
+    return dict(robot_a=[0], kf_a=[3], robot_b=[1], kf_b=[9], T_ab=np.eye(4)[None], inliers=[50],
                 information=np.eye(6)[None])
 
 

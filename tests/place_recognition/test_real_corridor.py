@@ -47,7 +47,7 @@ def _second_pass(bows, gt, scheme, rank) -> tuple[int, int]:
         if not gt[j, :40].any():
             continue
         total += 1
-        hits += bool(res.verifications) and gt[j, res.verifications[0].cand_frame]
+        hits += bool(res.verifications) and gt[j, res.verifications[0].cand_kf]
     return hits, total
 
 
