@@ -114,10 +114,11 @@ class KittiSequence:
             raise DatasetError(f"{seq_dir}: KITTI sequence folder not found (expected ROOT/sequences/{seq})")
         proj = read_calib(seq_dir / "calib.txt")
         left = _frame_numbers(seq_dir / "image_0")
-        right = _frame_numbers(seq_dir / "image_1")
+        mono = not (seq_dir / "image_1").is_dir()  # a left camera only: monocular
+        right = {} if mono else _frame_numbers(seq_dir / "image_1")
         if not left:
             raise DatasetError(f"{seq_dir / 'image_0'}: no images")
-        missing = sorted(set(left) ^ set(right))
+        missing = [] if mono else sorted(set(left) ^ set(right))
         if missing:
             cam = "image_1" if missing[0] in left else "image_0"
             raise DatasetError(
@@ -163,16 +164,24 @@ class KittiSequence:
             ids = ids[ids < stop]
         return ids
 
-    def image_paths(self, frame: int) -> tuple[Path, Path]:
+    @property
+    def monocular(self) -> bool:
+        """True when the sequence has no right camera (no image_1 folder)."""
+        return not self.right_paths
+
+    def image_paths(self, frame: int) -> tuple[Path, Path | None]:
         try:
-            return self.left_paths[int(frame)], self.right_paths[int(frame)]
+            return self.left_paths[int(frame)], (None if self.monocular else self.right_paths[int(frame)])
         except KeyError:
             raise DatasetError(f"{self.seq_dir}: frame {frame} not in the sequence") from None
 
     def read(self, frame: int) -> StereoFrame:
+        """The frame's images (``right`` is None for a monocular sequence)."""
         lp, rp = self.image_paths(frame)
-        left, right = read_grey(lp), read_grey(rp)
+        left, right = read_grey(lp), (None if rp is None else read_grey(rp))
         for p, im in ((lp, left), (rp, right)):
+            if im is None:
+                continue
             if im.shape != (self.calib.height, self.calib.width):
                 raise DatasetError(
                     f"{p}: image is {im.shape[1]}x{im.shape[0]}, sequence is {self.calib.width}x{self.calib.height}"

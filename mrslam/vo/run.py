@@ -49,6 +49,47 @@ def _write_trajectories(out: Path, frames, poses, segs, times, keyframes: list[K
     write_text_atomic(out / "frames.ids.txt", "\n".join(lines) + "\n")
 
 
+def _mono_trajectory(vo) -> tuple[list, list, list, list]:
+    """A monocular run's frames on their keyframes' refined poses (frames, poses, segments, keyframe)."""
+    fr, P, seg = vo.trajectory()
+    kf_of = {k.frame: k.index for k in vo.keyframes}
+    ref, last = [], -1
+    for f in fr.tolist():
+        last = kf_of.get(f, last)
+        ref.append(last)
+    return fr.tolist(), list(P), seg.tolist(), ref
+
+
+def mono_report(seq, frames, poses, segs, window: int = 50) -> dict:
+    """A monocular trajectory's first segment against ground truth after Sim(3) alignment: ATE (and its
+    share of the path), and the scale drift: the scale (ground-truth over estimated step length) over the
+    last ``window`` frames divided by that over the first."""
+    from backend.align import umeyama
+
+    gt = seq.groundtruth(np.asarray(frames)) if len(frames) else None
+    if gt is None or len(gt) != len(frames) or len(frames) <= 2:
+        return {}
+    P, segs_a = np.asarray(poses), np.asarray(segs)
+    main = segs_a == segs_a[0]
+    G, E = gt.poses[main, :3, 3], P[main, :3, 3]
+    R, t, s = umeyama(E, G, with_scale=True)
+    err = np.linalg.norm(E @ R.T * s + t - G, axis=1)
+    path = float(np.linalg.norm(np.diff(G, axis=0), axis=1).sum())
+    rep = {"ate_sim3_m": float(np.sqrt(np.mean(err ** 2))), "path_length_m": path, "sim3_scale": float(s),
+           "frames_compared": int(main.sum())}
+    rep["ate_sim3_pct"] = 100 * rep["ate_sim3_m"] / path if path > 0 else float("nan")
+    w = min(window, len(G) // 3)
+    if w >= 5:
+        def scale(a: int, b: int) -> float:
+            ge = np.linalg.norm(np.diff(G[a:b], axis=0), axis=1).sum()
+            ee = np.linalg.norm(np.diff(E[a:b], axis=0), axis=1).sum()
+            return float(ge / ee) if ee > 0 else float("nan")
+
+        rep["scale_first"], rep["scale_last"] = scale(0, w), scale(len(G) - w, len(G))
+        rep["scale_drift"] = rep["scale_last"] / rep["scale_first"]
+    return rep
+
+
 def trajectory_report(seq, frames, poses, segs) -> dict:
     """Errors of the first segment against the sequence's ground truth (empty without one)."""
     gt = seq.groundtruth(np.asarray(frames)) if len(frames) else None
@@ -70,10 +111,28 @@ def trajectory_report(seq, frames, poses, segs) -> dict:
     return rep
 
 
+def make_vo(seq, cfg: Config, robot: int, on_kf, mono: bool | None = None):
+    """Stereo VO, or monocular VO when asked (``mono``) or when the sequence has no right camera (None:
+    automatic). Returns (vo, mono, a message saying why mono was chosen or None)."""
+    from mrslam.vo.mono import MonoVO
+
+    auto = mono is None
+    if auto:
+        mono = bool(getattr(seq, "monocular", False))
+    elif not mono and getattr(seq, "monocular", False):
+        raise DatasetError(f"{getattr(seq, 'seq_dir', seq)}: no right camera (image_1): stereo VO is impossible; "
+                           "use --mono")
+    if not mono:
+        return StereoVO(seq.calib, cfg.vo, robot=robot, on_keyframe=on_kf), False, None
+    c = seq.calib
+    msg = "no right camera: monocular VO (scale unknown)" if auto else None
+    return MonoVO(c.K, c.width, c.height, cfg.vo, robot=robot, on_keyframe=on_kf), True, msg
+
+
 def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=None,
            on_keyframe: Callable[[Keyframe], None] | None = None,
            on_frame: Callable[[int, int, str | None], None] | None = None,
-           should_stop: Callable[[], bool] | None = None, fresh: bool = True) -> dict:
+           should_stop: Callable[[], bool] | None = None, fresh: bool = True, mono: bool | None = None) -> dict:
     """VO over ``frames`` (frame ids; default every frame of ``seq``) into ``out``; returns vo.json's dict.
 
     ``voc``: a vocabulary: each keyframe gets its words and BoW vector (``extra``: words, bow_words,
@@ -103,9 +162,12 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
             kf.extra["t_bow"] = np.float64(time.perf_counter() - t)
         new.append(kf)
 
-    vo = StereoVO(seq.calib, cfg.vo, robot=robot, on_keyframe=on_kf)
+    vo, mono, why = make_vo(seq, cfg, robot, on_kf, mono)
     ids = seq.ids_in(None, None) if frames is None else [int(f) for f in frames]
     tracked, poses, ref, segs, times, events = [], [], [], [], [], []
+    frame_time: dict[int, float] = {}
+    if why:
+        events.append(why)
     t0 = time.perf_counter()
     stopped = False
     for i, f in enumerate(ids):
@@ -115,7 +177,7 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
         msg, t = None, float("nan")
         try:
             frame = seq.read(int(f))
-            t = float(frame.t)
+            t = frame_time[int(f)] = float(frame.t)
             r = vo.process(frame)
             msg = r.message
         except Exception as e:  # noqa: BLE001 - a corrupt image: report, count it lost, go on
@@ -137,12 +199,22 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
             on_frame(i, int(f), msg)
         if i % 100 == 99:
             _save_frames(out, tracked, poses, ref, segs)
+    if mono:  # the keyframes still in the BA window, then every frame on its keyframe's final pose
+        vo.finish()
+        for kf in new:
+            store.append(kf)
+            if on_keyframe is not None:
+                on_keyframe(kf)
+        new.clear()
+        tracked, poses, segs, ref = _mono_trajectory(vo)
+        times = [frame_time.get(f, float("nan")) for f in tracked]
     vo_s = time.perf_counter() - t0
     _save_frames(out, tracked, poses, ref, segs)
     _write_trajectories(out, tracked, poses, segs, times, vo.keyframes)
     st = vo.stats
-    report = {"done": not stopped, "frames": len(ids), "tracked": len(tracked), "keyframes": len(store),
+    report = {"done": not stopped, "mono": mono, "frames": len(ids), "tracked": len(tracked), "keyframes": len(store),
               "segments": st.segments + 1 if len(store) else 0, "tracking_losses": st.lost, "events": events,
-              "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0, **trajectory_report(seq, tracked, poses, segs)}
+              "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0,
+              **(mono_report(seq, tracked, poses, segs) if mono else trajectory_report(seq, tracked, poses, segs))}
     write_json_atomic(out / "vo.json", report)
     return report
