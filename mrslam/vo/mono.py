@@ -11,9 +11,9 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   and matched by descriptor within a radius; PnP RANSAC + LM refinement; a fallback against the newest
   keyframe's points by descriptor alone.
 * Keyframes: when the tracked share of the reference keyframe's points drops, after a number of frames, or
-  a rotation. New points are triangulated between the new keyframe and the previous ones (descriptor
-  matches of unassociated features that satisfy the epipolar constraint, enough parallax, positive depth,
-  small reprojection error).
+  a rotation. New points are triangulated between the new keyframe and the two previous ones (descriptor
+  matches of unassociated features that satisfy the epipolar constraint, over 0.5 deg of parallax, positive
+  depth, small reprojection error).
 * Windowed BA: the last ``window`` keyframes' poses and every point they see (GTSAM projection factors,
   Huber loss, Levenberg-Marquardt); keyframes before the window that see those points are held fixed, so
   the gauge and the scale stay put. Observations with large errors are dropped afterwards.
@@ -87,10 +87,10 @@ def _score_f(F: np.ndarray, pa: np.ndarray, pb: np.ndarray, sigma: float = 1.0) 
     return float(((CHI2_2 - d1) * ok + (CHI2_2 - d2) * ok).sum()), ok
 
 
-def triangulate(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray, pa: np.ndarray, pb: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
+def triangulate(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray, pa: np.ndarray, pb: np.ndarray,
+                min_parallax_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Points (odometry frame) from two views with poses T_odom_cam; and a mask of the good ones: in front
-    of both cameras, reprojection within 2 px in both, parallax over 1 degree."""
+    of both cameras, reprojection within 2 px in both, parallax over ``min_parallax_deg``."""
     Pa = K @ np.linalg.inv(T_a)[:3]
     Pb = K @ np.linalg.inv(T_b)[:3]
     X = cv2.triangulatePoints(Pa, Pb, pa.T.astype(np.float64), pb.T.astype(np.float64))
@@ -110,8 +110,42 @@ def triangulate(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray, pa: np.ndarray,
     ra, rb = X - T_a[:3, 3], X - T_b[:3, 3]
     cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
     good = (ok & (ca[:, 2] > 0) & (cb[:, 2] > 0) & (np.linalg.norm(ua - pa, axis=1) < 2.0)
-            & (np.linalg.norm(ub - pb, axis=1) < 2.0) & (cos < math.cos(math.radians(1.0))))
+            & (np.linalg.norm(ub - pb, axis=1) < 2.0) & (cos < math.cos(math.radians(min_parallax_deg))))
     return X, good
+
+
+def refine_relative_pose(K: np.ndarray, R: np.ndarray, t: np.ndarray, pa: np.ndarray, pb: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of X_b = R X_a + t, |t| = 1, refined on inlier pixels by minimising their Sampson distances
+    (robust loss), 5 degrees of freedom: a rotation vector and the direction of t."""
+    from scipy.optimize import least_squares
+
+    Ki = np.linalg.inv(K)
+    ha, hb = np.c_[pa, np.ones(len(pa))] @ Ki.T, np.c_[pb, np.ones(len(pb))] @ Ki.T
+    t = t / np.linalg.norm(t)
+    # t = Rt @ (sin a cos b, sin a sin b, cos a): Rt's third column is the initial direction
+    u = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(t, u)
+    e1 /= np.linalg.norm(e1)
+    Rt = np.c_[e1, np.cross(t, e1), t]
+    f = K[0, 0]
+
+    def unpack(x):
+        Rx = cv2.Rodrigues(x[:3])[0] @ R
+        a, b = x[3], x[4]
+        tx = Rt @ np.array([math.sin(a) * math.cos(b), math.sin(a) * math.sin(b), math.cos(a)])
+        return Rx, tx
+
+    def resid(x):
+        Rx, tx = unpack(x)
+        E = np.array([[0, -tx[2], tx[1]], [tx[2], 0, -tx[0]], [-tx[1], tx[0], 0]]) @ Rx
+        Ea, Etb = ha @ E.T, hb @ E
+        num = (hb * Ea).sum(1)
+        den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
+        return f * num / np.sqrt(np.maximum(den, 1e-18))  # in pixels
+
+    x = least_squares(resid, np.zeros(5), loss="huber", f_scale=1.0, max_nfev=50).x
+    return unpack(x)
 
 
 def two_view(K: np.ndarray, pa: np.ndarray, pb: np.ndarray, min_points: int = 80):
@@ -136,7 +170,7 @@ def two_view(K: np.ndarray, pa: np.ndarray, pb: np.ndarray, min_points: int = 80
         model, mask = "homography", ok_h
     else:
         _n, R, t, _m = cv2.recoverPose(E, pa, pb, K, mask=(ok_f.astype(np.uint8) * 255).reshape(-1, 1))
-        cands = [(R, t.ravel())]
+        cands = [refine_relative_pose(K, R, t.ravel(), pa[ok_f], pb[ok_f])]
         model, mask = "essential", ok_f
     best = None
     for R, t in cands:  # R, t map a's camera into b's: X_b = R X_a + t
@@ -191,14 +225,18 @@ class MonoVO:
     """Monocular VO over :class:`mrslam.io.common.StereoFrame`-like frames (only ``left`` is used)."""
 
     def __init__(self, K: np.ndarray, width: int, height: int, cfg: VOConfig | None = None, robot: int = 0,
-                 on_keyframe: KeyframeHook | None = None, window: int = 6, local_keyframes: int = 5,
-                 min_inliers: int = 40, max_kf_gap: int = 8, ba_iterations: int = 6):
+                 on_keyframe: KeyframeHook | None = None, window: int = 5, local_keyframes: int = 5,
+                 min_inliers: int = 40, max_kf_gap: int = 8, ba_iterations: int = 6,
+                 new_point_parallax_deg: float = 0.5):
         self.K = np.asarray(K, np.float64)
         self.width, self.height = width, height
         self.cfg, self.robot = cfg or VOConfig(), robot
         self.hooks: list[KeyframeHook] = [on_keyframe] if on_keyframe else []
         self.window, self.local_n, self.min_inliers = window, local_keyframes, min_inliers
         self.max_kf_gap, self.ba_iterations = max_kf_gap, ba_iterations
+        # new points need this much parallax (the initialisation 1 deg): in sharp turns a stricter gate starves
+        # the tracking of points (real KITTI 00 frame 764 was lost with 1 deg)
+        self.new_point_parallax_deg = new_point_parallax_deg
         self.kfs: list[_KF] = []
         self.keyframes: list[Keyframe] = []  # handed out (refined)
         self.map = _Map()
@@ -312,7 +350,7 @@ class MonoVO:
             Ki = np.linalg.inv(self.K)
             F = Ki.T @ tx @ R @ Ki
             _s, ok = _score_f(F, pa, pb, 1.5)
-            X, good = triangulate(self.K, prev.T, k.T, pa, pb)
+            X, good = triangulate(self.K, prev.T, k.T, pa, pb, self.new_point_parallax_deg)
             good &= ok
             for j in np.flatnonzero(good):
                 if prev.pid[ia[j]] >= 0 or k.pid[ib[j]] >= 0:

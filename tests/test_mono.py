@@ -1,0 +1,81 @@
+"""Monocular VO: two-view initialisation on known geometry, and the VO on the real KITTI 00 left images."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mrslam.vo.mono import two_view
+from tests.conftest import need_data
+
+K = np.array([[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1.0]])
+
+
+def _project(T_cam_world, X):
+    Xc = X @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    uv = Xc @ K.T
+    return uv[:, :2] / uv[:, 2:3], Xc[:, 2]
+
+
+def _motion(deg, t):
+    a = np.radians(deg)
+    T = np.eye(4)  # T_a_b: camera b in camera a's frame (a yaw and a translation)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = t
+    return T
+
+
+@pytest.mark.parametrize("scene", ["street", "wall"])
+def test_two_view_recovers_a_known_motion(scene):
+    """A street (depth spread over 5-40 m) is an essential-matrix scene, a wall facing the camera a homography
+    scene: both recover the relative pose (translation up to scale) and triangulate the points."""
+    rng = np.random.default_rng(3)
+    n = 400
+    if scene == "street":
+        X = np.c_[rng.uniform(-15, 15, n), rng.uniform(-3, 2, n), rng.uniform(5, 40, n)]
+    else:
+        X = np.c_[rng.uniform(-8, 8, n), rng.uniform(-3, 3, n), np.full(n, 12.0)]
+    T_ab = _motion(3.0, [1.2, 0.0, 0.6])  # (enough sideways motion that most points have > 1 deg parallax)
+    ua, za = _project(np.eye(4), X)
+    ub, zb = _project(np.linalg.inv(T_ab), X)
+    keep = (za > 0) & (zb > 0) & (ua[:, 0] > 0) & (ua[:, 0] < 1241) & (ub[:, 0] > 0) & (ub[:, 0] < 1241)
+    noise = rng.normal(0, 0.5, (n, 2))
+    pa, pb = ua[keep] + noise[keep], ub[keep] + rng.normal(0, 0.5, (int(keep.sum()), 2))
+    out = two_view(K, pa, pb)
+    assert out is not None
+    T, model, good = out
+    assert model == ("essential" if scene == "street" else "homography")
+    R_err = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ T_ab[:3, :3]) - 1) / 2, -1, 1)))
+    t_true = T_ab[:3, 3] / np.linalg.norm(T_ab[:3, 3])
+    assert R_err < 1.0, R_err  # (before any bundle adjustment)
+    assert np.degrees(np.arccos(np.clip(T[:3, 3] @ t_true, -1, 1))) < 3.0
+    assert good.sum() > 0.8 * keep.sum()
+
+
+def test_two_view_refuses_too_few_matches():
+    rng = np.random.default_rng(0)
+    pa = rng.uniform(0, 500, (20, 2))
+    assert two_view(K, pa, pa + 5.0) is None
+
+
+def test_mono_vo_on_real_kitti_left_images(tmp_path):
+    """Real KITTI 00 frames 500-599 (left camera only; the folder has no image_1, so mono is chosen): every
+    frame tracked, ATE after Sim(3) alignment under 1 % of the path, scale steady."""
+    need_data("kitti_mono", "sequences", "00", "image_0")
+    from tests.conftest import run_cli
+
+    root = need_data("kitti_mono")
+    r = run_cli("vo", "--kitti", str(root), "--sequence", "00", "--frames", "500:600", "--out", str(tmp_path / "v"))
+    assert r.returncode == 0, r.stderr
+    assert "no right camera: monocular VO" in r.stdout
+    rep = json.loads((tmp_path / "v" / "vo.json").read_text())
+    print({k: v for k, v in rep.items() if k != "events"})
+    assert rep["mono"] is True and rep["tracked"] == rep["frames"] == 100 and rep["tracking_losses"] == 0
+    assert rep["ate_sim3_pct"] < 1.0 and 0.9 < rep["scale_drift"] < 1.1
+    from mrslam.vo.keyframe import MapStore
+
+    kfs = list(MapStore(tmp_path / "v" / "map"))
+    assert len(kfs) == rep["keyframes"] > 10 and all(bool(k.extra["mono"]) for k in kfs)
+    # each keyframe carries its map points in its camera frame (arbitrary scale), in front of the camera
+    depth = np.concatenate([k.points_cam[np.isfinite(k.points_cam[:, 2]), 2] for k in kfs])
+    assert len(depth) > 50 * len(kfs) and (depth > 0).all()
