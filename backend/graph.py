@@ -85,6 +85,7 @@ class GraphResult:
     final_error: float
     time_s: float
     scales: dict[int, np.ndarray] = field(default_factory=dict)  # Sim(3): robot -> per-keyframe scale
+    world_scale: str = "metric"  # what one unit of the world frame is (set by the caller of a Sim(3) graph)
 
     def aligned(self, robot: int) -> bool:
         """Whether all of the robot's chains are in the root component (the world frame)."""
@@ -100,7 +101,7 @@ class GraphResult:
                                         for r in {c.reason for c in self.closures if c.status != "accepted"}}.items())),
             "components": [[list(c) for c in comp] for comp in self.components],
             "iterations": self.iterations, "initial_error": self.initial_error, "final_error": self.final_error,
-            "time_s": self.time_s,
+            "time_s": self.time_s, "world_scale": self.world_scale,
         }
 
 

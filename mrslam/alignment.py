@@ -3,6 +3,8 @@ GTSAM pose graph (:mod:`backend.graph`), used by the backend robot and by the ru
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from backend.graph import Closure, GraphResult, PoseGraph
@@ -24,23 +26,73 @@ def usable_information(info) -> np.ndarray | None:
     return a
 
 
-def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], backend_cfg) -> tuple[list, GraphResult]:
+#: Sim(3) graphs: the log-scale sigma of a stereo robot's odometry edge (metric: the scale is known) and of a
+#: monocular one's (its scale drifts), and of a closure's when its verification's information has none
+STEREO_SCALE_SIGMA, MONO_SCALE_SIGMA, CLOSURE_SCALE_SIGMA = 1e-4, 0.02, 0.05
+
+
+def _odometry_information(n: int, b, scale_sigma: float) -> np.ndarray:
+    r, t = math.radians(b.odometry_sigma_r_deg), b.odometry_sigma_t
+    return np.repeat(np.diag(1.0 / np.array([r, r, r, t, t, t, scale_sigma]) ** 2)[None], max(n - 1, 0), axis=0)
+
+
+def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], backend_cfg, mono=()
+                ) -> tuple[list, GraphResult]:
     """``odom``: robot -> keyframe -> (frame, segment, t, T_odom_cam). Closures whose keyframes are missing
     are left out; returns (the closures used, in their graph order, and the optimisation's result).
     ``backend_cfg.closure_information``: "verification" weights each closure by its verification's
-    information matrix (PCM's Mahalanobis test and the factor), "sigmas" by the configured sigmas."""
+    information matrix (PCM's Mahalanobis test and the factor), "sigmas" by the configured sigmas.
+
+    ``mono``: the monocular robots. With any, the graph is Sim(3) (``BetweenFactorSimilarity3``): the
+    robots' frames and scales are aligned; stereo chains keep their metric scale (a tight scale sigma), and
+    when the root robot is monocular but a stereo robot is aligned with it, the world is rescaled to metric
+    (:func:`world_scale` says which)."""
     b = backend_cfg
-    g = PoseGraph(odom_sigma_t=b.odometry_sigma_t, odom_sigma_r_deg=b.odometry_sigma_r_deg)
+    sim = bool(set(mono) & set(odom))
+    g = PoseGraph(mode="sim3" if sim else "se3", odom_sigma_t=b.odometry_sigma_t,
+                  odom_sigma_r_deg=b.odometry_sigma_r_deg)
     for r in sorted(odom):
         ks = sorted(odom[r])
         if ks:
-            g.add_chain(r, np.array(ks), np.array([odom[r][k][3] for k in ks]), np.array([odom[r][k][1] for k in ks]))
+            info = _odometry_information(len(ks), b, MONO_SCALE_SIGMA if r in mono else STEREO_SCALE_SIGMA) \
+                if sim else None
+            g.add_chain(r, np.array(ks), np.array([odom[r][k][3] for k in ks]), np.array([odom[r][k][1] for k in ks]),
+                        information=info)
     use_info = b.closure_information == "verification"
     usable = []
     for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
         if c.kf_a in odom.get(c.robot_a, {}) and c.kf_b in odom.get(c.robot_b, {}):
             info = usable_information(c.information) if use_info else None
+            if info is not None and sim:
+                info = np.pad(info, ((0, 1), (0, 1)))
+                info[6, 6] = 1.0 / CLOSURE_SCALE_SIGMA ** 2
             g.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab, info, id=len(usable),
                                   inliers=c.inliers))
             usable.append(c)
-    return usable, g.optimize(robust=b.robust, pcm=b.pcm)
+    res = g.optimize(robust=b.robust, pcm=b.pcm)
+    if sim:
+        _metric_world(res, mono)
+    return usable, res
+
+
+def _metric_world(res: GraphResult, mono) -> None:
+    """Rescale a Sim(3) solution whose root robot is monocular to the metric scale of an aligned stereo robot."""
+    root = res.components[0][0][0] if res.components and res.components[0] else None
+    stereo = [r for r in res.poses if r not in mono and res.aligned(r) and r in res.scales]
+    res.world_scale = "metric" if root is not None and root not in mono else f"robot {root}'s unit (monocular)"
+    if root in mono and stereo:
+        k = float(np.median(res.scales[stereo[0]]))  # the stereo robot's metres per world unit, inverted
+        for r, (_fr, P) in res.poses.items():
+            P[:, :3, 3] /= k
+            res.scales[r] = res.scales[r] / k
+        res.world_scale = f"metric (stereo robot {stereo[0]})"
+
+
+def sim3_poses(res: GraphResult, r: int) -> np.ndarray:
+    """Robot r's optimised keyframe poses as [sR | t] (Sim(3); plain poses in an SE(3) graph)."""
+    _fr, P = res.poses[r]
+    if r not in res.scales:
+        return P
+    out = P.copy()
+    out[:, :3, :3] *= np.asarray(res.scales[r])[:, None, None]
+    return out

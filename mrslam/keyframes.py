@@ -29,9 +29,21 @@ def bow_hook(voc: VocabularyTree):
     return hook
 
 
+def is_mono(kf: Keyframe) -> bool:
+    """A monocular keyframe: its points are in its segment's unknown scale."""
+    return bool(kf.extra.get("mono", False))
+
+
+def stereo_fb(kf: Keyframe, fb: float | None) -> float:
+    """The stereo constant fx * baseline to use with this keyframe's points: 0 for a monocular one."""
+    return 0.0 if is_mono(kf) or not fb else float(fb)
+
+
 def features_of(kf: Keyframe, fb: float | None = None) -> FrameFeatures:
-    """A keyframe's features for verification; ``fb`` = fx * baseline of its stereo camera."""
-    return FrameFeatures(kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, depth_sigma=kf.depth_sigma, fb=fb)
+    """A keyframe's features for verification; ``fb`` = fx * baseline of its stereo camera (ignored for a
+    monocular keyframe)."""
+    return FrameFeatures(kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, depth_sigma=kf.depth_sigma,
+                         fb=stereo_fb(kf, fb) or None)
 
 
 def verification_params(cfg) -> VerificationParams:
@@ -56,3 +68,16 @@ def frame_features(seq, i: int, cfg):
                          cfg.vo.fast_threshold)
     return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma,
                          fb=seq.calib.fx * seq.calib.baseline)
+
+
+def verify_pair(cand: FrameFeatures, query: FrameFeatures, K: np.ndarray, params: VerificationParams):
+    """Geometric verification of a candidate against a query: SE(3) with metric depth when both frames are
+    stereo, Sim(3) (scale estimated, the paper's method) when either is monocular (no ``fb``): a stereo
+    side's metric scale then anchors the mono one's."""
+    import dataclasses
+
+    from place_recognition.verification import verify
+
+    if not (cand.fb and query.fb) and params.fix_scale:
+        params = dataclasses.replace(params, fix_scale=False)
+    return verify(cand, query, K, params)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from mrslam.config import Config
-from mrslam.keyframes import features_of, keyframe_bow, selection_params, verification_params
+from mrslam.keyframes import features_of, keyframe_bow, selection_params, stereo_fb, verification_params, verify_pair
 from mrslam.net.messages import SERVER_ID, WireSizes, full_query_of
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.schemes import (
@@ -25,7 +25,7 @@ from place_recognition.schemes import (
     RobotServices,
     SchemeEngine,
 )
-from place_recognition.verification import VerificationResult, verify
+from place_recognition.verification import VerificationResult
 
 
 class _Replay:
@@ -45,7 +45,7 @@ class _Replay:
             if not verify_candidates:
                 return VerificationResult(False, "not verified")
             t = time.perf_counter()
-            res = verify(cand, query, K, params)
+            res = verify_pair(cand, query, K, params)
             self.timing["t_rgv"].append(time.perf_counter() - t)
             self.timing["verifications"] += 1
             return res
@@ -64,7 +64,8 @@ class _Replay:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)
         bow = keyframe_bow(kf)
         return self.engines[r].add_query(ki, dt, bow, lambda ref: full_query_of(
-            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, self.fb, bow, self.compact))
+            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
+            self.compact))
 
     def memory_per_robot(self) -> list[int]:
         if SERVER_ID in self.services:

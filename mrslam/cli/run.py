@@ -24,6 +24,8 @@ def add(sub, common) -> None:
                     help="place-recognition scheme (default place_recognition.scheme = dii)")
     rn.add_argument("--compare", metavar="S1,S2", help="also run these schemes on the same maps and queries")
     rn.add_argument("--vocabulary", metavar="FILE", help="vocabulary (default: trained on the sequence, cached)")
+    rn.add_argument("--mono", action="store_true",
+                    help="monocular VO on every robot (chosen automatically when the sequence has no right camera)")
     rn.add_argument("--realtime", action="store_true", help="robots add-query freely (not in dataset-time order)")
     rn.add_argument("--ports", metavar="P0,P1,...", help="robot ports (default: free ports)")
     rn.add_argument("--startup-timeout", type=float, default=30.0, help="seconds for every robot to come up")
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if opts.robot_frames:
         opts.robots = len(opts.robot_frames)
     opts.resume = args.resume
+    opts.mono = True if args.mono else None
     for k in args.kill:
         r, _, f = k.partition("@")
         try:

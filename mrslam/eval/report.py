@@ -45,7 +45,9 @@ def frame_trajectory(rob: dict, kf_poses: dict[int, np.ndarray]) -> tuple[np.nda
             continue
         k = kfs[ki]
         out_f.append(int(f))
-        out_P.append(kf_poses[k.index] @ np.linalg.inv(k.T_odom_cam) @ T)
+        M = kf_poses[k.index] @ np.linalg.inv(k.T_odom_cam) @ T  # (a Sim(3) keyframe pose scales the motion)
+        M[:3, :3] /= np.cbrt(np.linalg.det(M[:3, :3]))
+        out_P.append(M)
     return np.asarray(out_f, np.int64), np.asarray(out_P).reshape(-1, 4, 4)
 
 
@@ -72,13 +74,17 @@ def timing_summary(add_results: list[dict], stats: dict) -> dict:
     return out
 
 
+def _mono_robots(robots: dict[int, dict]) -> set[int]:
+    return {r for r, rob in robots.items() if any(bool(k.extra.get("mono", False)) for k in rob["keyframes"])}
+
+
 def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net) -> dict:
     """Re-optimise the same odometry and closures in this process: the backend robot's alignment must match."""
     from mrslam.alignment import align_graph
 
     odom = {r: {k.index: (k.frame, k.segment, k.t, k.T_odom_cam) for k in rob["keyframes"]}
             for r, rob in robots.items()}
-    _used, res = align_graph(odom, closures, cfg.backend)
+    _used, res = align_graph(odom, closures, cfg.backend, _mono_robots(robots))
     diffs = []
     for r, (fr, P) in res.poses.items():
         for k, T in zip(fr, P, strict=True):
@@ -91,20 +97,44 @@ def batch_check(robots: dict[int, dict], closures: list[Closure], cfg, poses_net
 
 #: a verified closure is correct when its transform is within this of ground truth
 GT_OK_M, GT_OK_DEG = 1.0, 5.0
-CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_kf", "candidate_robot", "candidate_keyframe",
+CLOSURE_COLUMNS = ["query_robot", "query_keyframe", "query_frame", "candidate_robot", "candidate_keyframe",
                    "candidate_frame", "status", "reason", "inliers", "matches", "gt_error_m", "gt_error_deg",
                    *[f"T{i}{j}" for i in range(3) for j in range(4)]]
 
 
-def gt_error(T_ab: np.ndarray, gt, image_a: int, image_b: int) -> tuple[float, float]:
-    """Translation (m) and rotation (deg) error of T_ab against ground truth (``image_*``: dataset frames)."""
+def gt_error(T_ab: np.ndarray, gt, image_a: int, image_b: int, unit_a: float = 1.0) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) error of T_ab against ground truth (``image_*``: dataset frames).
+    A Sim(3) T_ab (a monocular robot a) is in a's unit: ``unit_a`` metres each (see :func:`metric_units`)."""
+    T = np.array(T_ab, np.float64)
+    T[:3, :3] /= np.cbrt(np.linalg.det(T[:3, :3]))
+    T[:3, 3] *= unit_a
     G = np.linalg.inv(gt.poses[image_a]) @ gt.poses[image_b]
-    E = np.linalg.inv(G) @ T_ab
-    return float(np.linalg.norm(T_ab[:3, 3] - G[:3, 3])), rotation_angle_deg(E)
+    E = np.linalg.inv(G) @ T
+    return float(np.linalg.norm(T[:3, 3] - G[:3, 3])), rotation_angle_deg(E)
 
 
-def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> tuple[list[dict], list[Closure]]:
-    """One row per verification (accepted or not); the verified closures for the back end."""
+def metric_units(maps: dict[int, list], gt) -> dict[int, float]:
+    """Metres per unit of each monocular robot's map (evaluation only: its keyframes' positions aligned to
+    ground truth by Sim(3)); stereo robots are metric (1)."""
+    from backend.align import umeyama
+
+    out = {}
+    for r, ks in maps.items():
+        mono = [k for k in ks if bool(k.extra.get("mono", False))]
+        if gt is None or len(mono) < 3:
+            continue
+        seg = [k for k in mono if k.segment == mono[0].segment]
+        if len(seg) >= 3:
+            out[r] = float(umeyama(np.array([k.T_odom_cam[:3, 3] for k in seg]),
+                                   gt.poses[[k.frame for k in seg], :3, 3], with_scale=True)[2])
+    return out
+
+
+def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt, units: dict | None = None
+                 ) -> tuple[list[dict], list[Closure]]:
+    """One row per verification (accepted or not); the verified closures for the back end. ``units``:
+    metres per unit of monocular robots (:func:`metric_units`)."""
+    units = units or {}
     rows, closures = [], []
     for a in add_results:
         for v in a["verifications"]:
@@ -119,8 +149,9 @@ def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> 
             else:
                 status, reason = "rejected-verification", v["reason"]
             fa, fb = kf_frame.get(key[:2], -1), kf_frame.get(key[2:], -1)
-            et, er = gt_error(T, gt, fa, fb) if gt is not None and fa >= 0 and fb >= 0 else (float("nan"),) * 2
-            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_kf": fb,
+            et, er = gt_error(T, gt, fa, fb, units.get(key[0], 1.0)) if gt is not None and fa >= 0 and fb >= 0 \
+                else (float("nan"),) * 2
+            rows.append({"query_robot": a["robot"], "query_keyframe": a["kf"], "query_frame": fb,
                          "candidate_robot": key[0], "candidate_keyframe": key[1], "candidate_frame": fa,
                          "status": status, "reason": reason, "inliers": v["inliers"], "matches": v["matches"],
                          "gt_error_m": et, "gt_error_deg": er,
@@ -128,12 +159,14 @@ def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt) -> 
     return rows, closures
 
 
-def correct_matches(add_results: list[dict], kf_time: dict, kf_frame: dict, gt) -> list:
+def correct_matches(add_results: list[dict], kf_time: dict, kf_frame: dict, gt, units: dict | None = None) -> list:
+    units = units or {}
     keep = []
     for a in add_results:
         vs = [v for v in a["verifications"] if v["accepted"] and all(
             x < y for x, y in zip(gt_error(np.asarray(v["T_ab"]), gt, kf_frame[(v["cand_robot"], v["cand_kf"])],
-                                           kf_frame[(a["robot"], a["kf"])]), (GT_OK_M, GT_OK_DEG), strict=True))]
+                                           kf_frame[(a["robot"], a["kf"])], units.get(v["cand_robot"], 1.0)),
+                                  (GT_OK_M, GT_OK_DEG), strict=True))]
         keep.append({**a, "verifications": vs})
     return matches_of(keep, kf_time)
 
@@ -199,7 +232,7 @@ def accuracy(robots: dict[int, dict], poses_net, aligned, traj, merged, gt) -> d
             O.append(np.array([k.T_odom_cam[:3, 3] for k in kfs]))
         G = np.concatenate(G)
         acc.update(ate_keyframes_aligned_m=ate(G, np.concatenate(E)), ate_keyframes_odometry_only_m=ate(
-            G, np.concatenate(O)))
+            G, np.concatenate(O)), ate_keyframes_aligned_sim3_m=ate(G, np.concatenate(E), with_scale=True))
         if merged is not None:
             acc["ate_merged_frames_m"] = ate(gt.poses[merged[0], :3, 3], merged[1][:, :3, 3])
     acc["ate_per_robot_m"] = {str(r): ate(gt.poses[fr, :3, 3], P[:, :3, 3]) for r, (fr, P) in traj.items()
@@ -207,7 +240,7 @@ def accuracy(robots: dict[int, dict], poses_net, aligned, traj, merged, gt) -> d
     return acc
 
 
-def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float) -> dict:
+def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float, units: dict | None = None) -> dict:
     """Relative recall and precision of ``scheme`` against the centralized run, when there is one."""
     if "centralized" not in runs or scheme == "centralized":
         return {}
@@ -217,7 +250,7 @@ def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float) ->
            "relative_precision": relative_precision(found, ref, window_s), "reference_matches": len(ref),
            "window_s": window_s}
     if gt is not None:  # the same on the matches that are right (ground truth), aliasing left out
-        good = correct_matches(runs["centralized"].add_results, kf_time, kf_frame, gt)
+        good = correct_matches(runs["centralized"].add_results, kf_time, kf_frame, gt, units)
         rel.update(relative_recall_correct=relative_recall(found, good, window_s), reference_matches_correct=len(good))
     return rel
 
@@ -243,8 +276,9 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
     verdict = {v["key"]: v for v in verdicts}
     gt = getattr(seq, "gt", None)
     traj, merged = trajectories(robots, poses_net, aligned)
-    rows_primary, closures = closure_rows(primary.add_results, kf_frame, verdict, gt)
-    rows = {s: rows_primary if s == opts.scheme else closure_rows(run.add_results, kf_frame, {}, gt)[0]
+    units = metric_units({r: rob["keyframes"] for r, rob in robots.items()}, gt)
+    rows_primary, closures = closure_rows(primary.add_results, kf_frame, verdict, gt, units)
+    rows = {s: rows_primary if s == opts.scheme else closure_rows(run.add_results, kf_frame, {}, gt, units)[0]
             for s, run in runs.items()}
     per_scheme = {s: {**bytes_summary(run.add_results), "wall_s": run.wall_s, "closures": closure_counts(rows[s]),
                       "verified_matches": len(matches_of(run.add_results, kf_time)),
@@ -261,7 +295,9 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
         "fleet_fps": frames_total / max(primary.wall_s, 1e-9), "total_wall_s": wall_s,
         "vo": {str(r): s.vo for r, s in primary.robots.items()}, **per_scheme[opts.scheme],
         "schemes": per_scheme, "bytes_ratios": ratios,
-        **relative(runs, opts.scheme, kf_time, kf_frame, gt, cfg.revisits.match_window_s),
+        **relative(runs, opts.scheme, kf_time, kf_frame, gt, cfg.revisits.match_window_s, units),
+        "monocular_robots": sorted(_mono_robots(robots)),
+        "metres_per_unit": {str(r): u for r, u in units.items()},
         "closures": closure_counts(rows_primary),
         "closure_information": cfg.backend.closure_information,
         "backend": primary.aligned_summary.get("summary") if primary.aligned_summary else None,
@@ -290,11 +326,15 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
                 for a in records for v in a["verifications"] if v["accepted"]]
     if not odom:
         return {}
-    used, res = align_graph(odom, closures, backend_cfg)
+    mono = {r for r, ks in maps.items() if any(bool(k.extra.get("mono", False)) for k in ks)}
+    used, res = align_graph(odom, closures, backend_cfg, mono)
     acc = [c for c, rep in zip(used, res.closures, strict=True) if rep.status == "accepted"]
 
+    units = metric_units(maps, gt)
+
     def right(c) -> bool:
-        e = gt_error(c.T_ab, gt, kf_frame[(c.robot_a, c.kf_a)], kf_frame[(c.robot_b, c.kf_b)])
+        e = gt_error(c.T_ab, gt, kf_frame[(c.robot_a, c.kf_a)], kf_frame[(c.robot_b, c.kf_b)],
+                     units.get(c.robot_a, 1.0))
         return e[0] < GT_OK_M and e[1] < GT_OK_DEG
 
     out = {"closures": len(used), "accepted": len(acc), "rejected": len(used) - len(acc),

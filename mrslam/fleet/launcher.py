@@ -63,6 +63,7 @@ class RunOptions:
     kill: list[tuple[int, float]] = field(default_factory=list)  # fault injection: SIGKILL robot r at fraction f
     resume: bool = False  # continue in an existing RUNDIR: robots with a complete map load it
     authenticate: bool = True  # zenoh user/password links with a fresh per-run secret: outsiders cannot join
+    mono: bool | None = None  # monocular VO on every robot (None: when the sequence has no right camera)
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -354,7 +355,7 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
             "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root),
             "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
-            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed),
+            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed), "mono": opts.mono,
             "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
 
 

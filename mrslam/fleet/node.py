@@ -19,7 +19,7 @@ import threading
 import numpy as np
 
 from backend.graph import Closure, PoseGraph
-from mrslam.keyframes import features_of, keyframe_bow
+from mrslam.keyframes import features_of, is_mono, keyframe_bow, stereo_fb, verify_pair
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, bow_counts, full_query_of, robot_key
 from mrslam.net.rpc import WireTransport, serve
@@ -27,7 +27,7 @@ from mrslam.net.transport import Endpoint
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.schemes import VQ, CentralServices, QueryResult, RobotServices, SchemeEngine, Selection
-from place_recognition.verification import VerificationParams, verify
+from place_recognition.verification import VerificationParams
 
 
 def closure_of(r: int, kf: int, v) -> Closure:
@@ -50,7 +50,7 @@ class RobotNode:
         self.closures: dict[tuple, Closure] = {}  # verified closures this robot found as the querier
         self.lock = threading.Lock()
         self.services = RobotServices(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
-                                      lambda a, b: verify(a, b, self.K, self.params), self.bow_of, top_k=top_k,
+                                      lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, top_k=top_k,
                                       selection=selection)
         self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
                                                                    verify_timeout_s, retries), self.services,
@@ -73,7 +73,8 @@ class RobotNode:
             kfs = [self.keyframes[k] for k in ks]
         return dict(keyframes=[k.index for k in kfs], frames=[k.frame for k in kfs],
                     segments=[k.segment for k in kfs], times=[k.t for k in kfs],
-                    poses=np.array([k.T_odom_cam for k in kfs]).reshape(-1, 4, 4))
+                    poses=np.array([k.T_odom_cam for k in kfs]).reshape(-1, 4, 4),
+                    mono=int(any(is_mono(k) for k in kfs)))
 
     def closure_fields(self, closures=None) -> dict:
         with self.lock:
@@ -105,7 +106,8 @@ class RobotNode:
         counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
         res = self.engine.add_query(
             kf.index, dt, bow, lambda ref: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints, kf.octaves,
-                                                         kf.descriptors, kf.points_cam, self.fb), counts, norm)
+                                                         kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb)),
+            counts, norm)
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
         with self.lock:
@@ -123,7 +125,7 @@ class CentralNode:
                  selection: Selection | None = None):
         self.ep, self.K, self.voc = endpoint, np.asarray(K, np.float64), voc
         self.params = params or VerificationParams()
-        self.services = CentralServices(lambda a, b: verify(a, b, self.K, self.params), self.bow_of, selection)
+        self.services = CentralServices(lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, selection)
         serve(endpoint, self.services, voc.weights, kinds=(VQ,))
 
     def bow_of(self, descriptors: np.ndarray) -> BowVector:
@@ -149,6 +151,7 @@ class GraphCollector:
         self.node, self.cfg = node, cfg
         self.odom: dict[int, dict[int, tuple[int, int, float, np.ndarray]]] = {}
         self.closures: dict[tuple, Closure] = {}
+        self.mono: set[int] = set()  # monocular robots (their chains' scale is free)
         self.lock = threading.Lock()
         node.ep.subscribe(ALL_ODOMETRY, self._on_odometry)
         node.ep.subscribe(ALL_CLOSURES, self._on_closures)
@@ -156,6 +159,8 @@ class GraphCollector:
     def _on_odometry(self, m: Message) -> None:
         with self.lock:
             d = self.odom.setdefault(int(m.sender), {})
+            if m.scalar("mono"):
+                self.mono.add(int(m.sender))
             for k, f, s, t, T in zip(m["keyframes"], m["frames"], m["segments"], m["times"], m["poses"], strict=True):
                 d[int(k)] = (int(f), int(s), float(t), T.copy())
 
@@ -185,25 +190,27 @@ class GraphCollector:
         f = self.node.odometry_fields()
         with self.lock:
             d = self.odom.setdefault(self.node.robot, {})
+            if f["mono"]:
+                self.mono.add(self.node.robot)
             for k, fr, s, t, T in zip(f["keyframes"], f["frames"], f["segments"], f["times"], f["poses"], strict=True):
                 d[int(k)] = (int(fr), int(s), float(t), T)
             self.closures.update(self.node.closures)
 
     def align(self) -> tuple[dict, object]:
-        from mrslam.alignment import align_graph
+        from mrslam.alignment import align_graph, sim3_poses
 
         with self.lock:
             odom = {r: dict(d) for r, d in self.odom.items()}
             closures = sorted(self.closures.values(), key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a))
-        usable, res = align_graph(odom, closures, self.cfg.backend)
+        usable, res = align_graph(odom, closures, self.cfg.backend, self.mono)
         robots = sorted(odom)
         kr, ki, P = [], [], []
         for r in robots:
             if r in res.poses:
-                fr, poses = res.poses[r]
+                fr, _poses = res.poses[r]
                 kr += [r] * len(fr)
                 ki += list(fr)
-                P.append(poses)
+                P.append(sim3_poses(res, r))  # [sR | t]: a monocular robot's keyframes carry their scale
         reasons = "\n".join(rep.reason or rep.status for rep in res.closures)
         fields = dict(robots=robots, aligned=[int(res.aligned(r)) for r in robots], kf_robot=kr, kf_index=ki,
                       poses=np.concatenate(P) if P else np.zeros((0, 4, 4)),

@@ -27,7 +27,7 @@ import numpy as np
 from mrslam.errors import MrslamError
 
 MAGIC = b"MRSL"
-VERSION = 1
+VERSION = 2  # 2: ERROR messages, ODOMETRY says whether the robot is monocular
 HEADER = struct.Struct("<4sBBHIHHII")
 BROADCAST = 0xFFFF
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
@@ -77,7 +77,7 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
         ("t_cs", "<f8", 0, ()), ("t_gv", "<f8", 0, ()), ("reason", "u1", 1, ())),
     MsgType.ODOMETRY: (
         ("keyframes", "<u4", 1, ()), ("frames", "<u4", 1, ()), ("segments", "<u2", 1, ()), ("times", "<f8", 1, ()),
-        ("poses", "<f8", 3, (4, 4))),
+        ("poses", "<f8", 3, (4, 4)), ("mono", "u1", 0, ())),
     MsgType.CLOSURE: (  # a batch of verified closures (T_ab maps b's camera into a's)
         ("robot_a", "<u2", 1, ()), ("kf_a", "<u4", 1, ()), ("robot_b", "<u2", 1, ()), ("kf_b", "<u4", 1, ()),
         ("T_ab", "<f8", 3, (4, 4)), ("inliers", "<u4", 1, ()), ("information", "<f8", 3, (6, 6))),

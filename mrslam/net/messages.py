@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from mrslam.net.codec import Message, MsgType, message_size
+from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector
 from place_recognition.dii import PartialQuery, PartialResponse
@@ -75,7 +76,8 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
 def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
                          fb: float) -> FrameFeatures:
     """The features a receiver rebuilds from a full query: NaN points past the ones with depth, each
-    depth's std from the disparity model (sigma_Z = Z^2 sigma_d / (f b))."""
+    depth's std from the disparity model (sigma_Z = Z^2 sigma_d / (f b)), or, from a monocular sender
+    (fb = 0), the mono map's model (a share of the depth)."""
     octv = np.asarray(octv).astype(np.int8)
     n, k = len(kp), len(pts3)
     pts = np.full((n, 3), np.nan, np.float32)
@@ -83,6 +85,8 @@ def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts
     sig = np.full(n, np.nan, np.float32)
     if k and fb > 0:
         sig[:k] = pts3[:, 2] ** 2 * DISPARITY_SIGMA_PX * SCALE_FACTOR ** octv[:k].astype(np.float32) / fb
+    elif k:
+        sig[:k] = MONO_DEPTH_SIGMA_REL * np.abs(pts3[:, 2])
     pts[:k][~(pts3[:, 2] > 0)] = np.nan  # (the codec admits no NaN; a sender never puts z <= 0 here)
     return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig,
                          fb=float(fb) if fb > 0 else None)
@@ -153,7 +157,8 @@ def _reason_bytes(s: str) -> np.ndarray:
 def reply_fields(fq: FullQuery | Message, v: VerificationReply, me: int) -> dict:
     qr, qf = (fq.robot, fq.frame) if isinstance(fq, FullQuery) else (fq.scalar("query_robot"),
                                                                       fq.scalar("query_kf"))
-    info = v.information if v.information is not None else np.zeros((6, 6))  # all zeros: none
+    # all zeros: none; a Sim(3) verification's 7x7 travels as its pose block (the back end's scale sigma rules)
+    info = np.zeros((6, 6)) if v.information is None else np.asarray(v.information)[:6, :6]
     return dict(query_robot=qr, query_kf=qf, cand_robot=v.cand_robot if v.candidate else me,
                 cand_kf=v.cand_kf, accepted=int(v.accepted), T_ab=v.T_ab, inliers=v.inliers,
                 matches=v.matches, information=info, t_cs=v.t_cs, t_gv=v.t_gv, reason=_reason_bytes(v.reason))

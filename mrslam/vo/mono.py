@@ -39,6 +39,8 @@ from mrslam.vo.tracker import FrameResult, KeyframeHook, VOStats
 from place_recognition.verification import SCALE_FACTOR
 
 CHI2_1, CHI2_2 = 3.841, 5.991
+#: a mono map point's depth std as a share of its depth (keyframe records and received full queries)
+MONO_DEPTH_SIGMA_REL = 0.05
 
 
 def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -453,8 +455,7 @@ class MonoVO:
             pts[has] = (P @ Tcw[:3, :3].T + Tcw[:3, 3]).astype(np.float32)
         bad = has & ~(pts[:, 2] > 0)
         pts[bad] = np.nan
-        # depth std: a 1-pixel ray error over the point's parallax is out of reach here; 5 % of the depth
-        sig = np.where(np.isfinite(pts[:, 2]), 0.05 * pts[:, 2], np.nan).astype(np.float32)
+        sig = np.where(np.isfinite(pts[:, 2]), MONO_DEPTH_SIGMA_REL * pts[:, 2], np.nan).astype(np.float32)
         kf = Keyframe(self.robot, len(self.keyframes), k.frame, k.t, k.T.copy(), k.kp, k.octv, k.desc, pts, sig,
                       np.full(len(k.kp), np.nan, np.float32), self.segment_of(k), extra={"mono": np.bool_(True)})
         for h in self.hooks:
@@ -540,9 +541,10 @@ class MonoVO:
         self.track.append((frame.index, kb.index, np.eye(4)))
         self.T_prev, self.T_last = Ta, Tb
         self.init_ref = None
+        self.stats.events.append({"frame": frame.index, "status": "initialised", "message": (
+            f"initialised from frames {f0}-{frame.index} ({model}, {int(good.sum())} points)")})
         msg = (f"frame {frame.index}: new map segment {self.segment} (tracking was lost; its frame and scale are "
-               "unknown relative to the previous segment)") if starting_new else \
-            f"frame {frame.index}: initialised from frames {f0}-{frame.index} ({model}, {int(good.sum())} points)"
+               "unknown relative to the previous segment)") if starting_new else ""
         return FrameResult(frame.index, frame.t, Tb.copy(), "new_segment" if starting_new else "keyframe",
                            int(good.sum()), self.segment, msg)
 
