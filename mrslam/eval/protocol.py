@@ -135,8 +135,7 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     import multiprocessing as mp
 
     from mrslam.io import KittiSequence
-    from mrslam.progress import ProgressBar
-    from mrslam.splits import find_revisits, part_links, sample_trial, split_sequence
+    from mrslam.splits import find_revisits, part_links, split_sequence
     from mrslam.vocab import default_vocabulary
 
     seq = KittiSequence.open(root, sequence)
@@ -158,24 +157,46 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     links = part_links(find_revisits(seq.gt.poses[ids], rv.max_dist_m, rv.max_angle_deg, rv.min_gap_frames), ps)
     t_start = time.perf_counter()
     ctx = mp.get_context("spawn")
-    # ------------------------------------------------------------------ VO once per part
     parts_dir = out / "parts"
-    todo = [p for p in range(parts) if not _vo_done(parts_dir / f"part_{p:02d}")]
-    if todo:
-        import shutil
+    _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir, log, t_start)
+    done = _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, robots, trials, seed, schemes,
+                   variants, out / "trials", log, t_start)
+    summary = summarise(done, robots)
+    summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed,
+                   wall_s=time.perf_counter() - t_start, paper=PAPER)
+    write_json_atomic(out / "protocol.json", summary)
+    figures(out, summary)
+    report_md(out, summary)
+    return summary
 
-        for p in todo:  # an unfinished part restarts from scratch
-            shutil.rmtree(parts_dir / f"part_{p:02d}", ignore_errors=True)
-        bar = ProgressBar("VO per part", len(todo))
-        jobs = [(str(root), sequence, p, *bounds[p], str(cfg_toml), str(voc), str(parts_dir / f"part_{p:02d}"))
-                for p in todo]
-        with ctx.Pool(workers) as pool:
-            for k, _info in enumerate(pool.imap_unordered(_vo_part, jobs), 1):
-                bar.update(k, len(todo))
-        bar.close()
-        log(f"[{time.perf_counter() - t_start:6.0f} s] VO of {len(todo)} parts done")
-    # ------------------------------------------------------------------ trials
-    tdir = out / "trials"
+
+def _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir: Path, log, t_start) -> None:
+    """VO once per part (cached: a part whose vo.json says done is kept; an unfinished one restarts)."""
+    import shutil
+
+    from mrslam.progress import ProgressBar
+
+    todo = [p for p in range(len(bounds)) if not _vo_done(parts_dir / f"part_{p:02d}")]
+    if not todo:
+        return
+    for p in todo:
+        shutil.rmtree(parts_dir / f"part_{p:02d}", ignore_errors=True)
+    bar = ProgressBar("VO per part", len(todo))
+    jobs = [(str(root), sequence, p, *bounds[p], str(cfg_toml), str(voc), str(parts_dir / f"part_{p:02d}"))
+            for p in todo]
+    with ctx.Pool(workers) as pool:
+        for k, _info in enumerate(pool.imap_unordered(_vo_part, jobs), 1):
+            bar.update(k, len(todo))
+    bar.close()
+    log(f"[{time.perf_counter() - t_start:6.0f} s] VO of {len(todo)} parts done")
+
+
+def _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, robots, trials, seed, schemes,
+            variants, tdir: Path, log, t_start) -> list[dict]:
+    """Every (n, trial): finished ones read back, draws of the same parts copied, the rest run in parallel."""
+    from mrslam.progress import ProgressBar
+    from mrslam.splits import sample_trial
+
     tdir.mkdir(exist_ok=True)
     jobs, done, copies = [], [], []
     for n in robots:
@@ -206,23 +227,16 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
                 bar.update(k, len(jobs))
                 if not bar.p:
                     log(f"[{time.perf_counter() - t_start:6.0f} s] n = {res['n']:2d} trial {res['trial']}: "
-                        + ", ".join(
-                        f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
+                        + ", ".join(f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
                             f" r={v['relative_recall']:.2f}" if v.get("relative_recall") is not None else "")
-                        for s, v in res["schemes"].items()))
+                            for s, v in res["schemes"].items()))
         bar.close()
     for k0, n, k, f in copies:
         src = json.loads((tdir / f"n{n:02d}_t{k0:02d}.json").read_text())
         res = {**src, "trial": k, "same_parts_as_trial": k0}
         write_json_atomic(f, res)
         done.append(res)
-    summary = summarise(done, robots)
-    summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed,
-                   wall_s=time.perf_counter() - t_start, paper=PAPER)
-    write_json_atomic(out / "protocol.json", summary)
-    figures(out, summary)
-    report_md(out, summary)
-    return summary
+    return done
 
 
 def _backend_summary(vs: list[dict]) -> dict:

@@ -111,6 +111,63 @@ def trajectory_report(seq, frames, poses, segs) -> dict:
     return rep
 
 
+class _Track:
+    """Every tracked frame of a run: frame ids, poses, reference keyframes, segments, times."""
+
+    def __init__(self) -> None:
+        self.frames, self.poses, self.ref, self.segs, self.times = [], [], [], [], []
+        self.frame_time: dict[int, float] = {}
+
+    def step(self, vo, seq, f: int):
+        """Read and track frame f; (result or None, message or None). A frame that cannot be read or
+        processed is reported and skipped."""
+        try:
+            frame = seq.read(f)
+            t = self.frame_time[f] = float(frame.t)
+            r = vo.process(frame)
+        except Exception as e:  # noqa: BLE001 - a corrupt image: report, count it lost, go on
+            return None, f"frame {f}: {e}"
+        if r.T_odom_cam is not None:
+            self.frames.append(f)
+            self.poses.append(r.T_odom_cam)
+            self.ref.append(len(vo.keyframes) - 1)
+            self.segs.append(r.segment)
+            self.times.append(t)
+        return r, r.message or None
+
+    def save(self, out: Path) -> None:
+        _save_frames(out, self.frames, self.poses, self.ref, self.segs)
+
+
+def _open_store(out: Path, fresh: bool) -> MapStore:
+    out.mkdir(parents=True, exist_ok=True)
+    store = MapStore(out / "map")
+    if len(store):
+        if fresh:
+            raise DatasetError(f"{out / 'map'}: already holds a map of {len(store)} keyframes; choose another --out")
+        import shutil
+
+        shutil.rmtree(out / "map", ignore_errors=True)  # an unfinished map is redone from its start
+        store = MapStore(out / "map")
+    return store
+
+
+def _keyframe_hook(voc, new: list):
+    """Each new keyframe gets its words and BoW vector (when there is a vocabulary), then waits in ``new``."""
+    from mrslam.keyframes import bow_hook
+
+    hook = bow_hook(voc) if voc is not None else None
+
+    def on_kf(kf: Keyframe) -> None:
+        if hook is not None:
+            t = time.perf_counter()
+            hook(kf)
+            kf.extra["t_bow"] = np.float64(time.perf_counter() - t)
+        new.append(kf)
+
+    return on_kf
+
+
 def make_vo(seq, cfg: Config, robot: int, on_kf, mono: bool | None = None):
     """Stereo VO, or monocular VO when asked (``mono``) or when the sequence has no right camera (None:
     automatic). Returns (vo, mono, a message saying why mono was chosen or None)."""
@@ -140,81 +197,47 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
     after each frame; ``should_stop()`` ends the run early (vo.json then says done: false). A frame that
     cannot be read or processed is reported in ``events`` and skipped. ``fresh``: refuse a folder that
     already holds a map (else an unfinished map is redone from its start)."""
-    from mrslam.keyframes import bow_hook
-
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    store = MapStore(out / "map")
-    if len(store):
-        if fresh:
-            raise DatasetError(f"{out / 'map'}: already holds a map of {len(store)} keyframes; choose another --out")
-        import shutil
-
-        shutil.rmtree(out / "map", ignore_errors=True)
-        store = MapStore(out / "map")
-    hook = bow_hook(voc) if voc is not None else None
+    store = _open_store(out, fresh)
     new: list[Keyframe] = []
-
-    def on_kf(kf: Keyframe) -> None:
-        if hook is not None:
-            t = time.perf_counter()
-            hook(kf)
-            kf.extra["t_bow"] = np.float64(time.perf_counter() - t)
-        new.append(kf)
-
-    vo, mono, why = make_vo(seq, cfg, robot, on_kf, mono)
+    vo, mono, why = make_vo(seq, cfg, robot, _keyframe_hook(voc, new), mono)
     ids = seq.ids_in(None, None) if frames is None else [int(f) for f in frames]
-    tracked, poses, ref, segs, times, events = [], [], [], [], [], []
-    frame_time: dict[int, float] = {}
-    if why:
-        events.append(why)
+    tr = _Track()
+    events = [why] if why else []
+
+    def hand_out() -> None:
+        for kf in new:
+            store.append(kf)
+            if on_keyframe is not None:
+                on_keyframe(kf)
+        new.clear()
+
     t0 = time.perf_counter()
     stopped = False
     for i, f in enumerate(ids):
         if should_stop is not None and should_stop():
             stopped = True
             break
-        msg, t = None, float("nan")
-        try:
-            frame = seq.read(int(f))
-            t = frame_time[int(f)] = float(frame.t)
-            r = vo.process(frame)
-            msg = r.message
-        except Exception as e:  # noqa: BLE001 - a corrupt image: report, count it lost, go on
-            r, msg = None, f"frame {int(f)}: {e}"
+        r, msg = tr.step(vo, seq, int(f))
         if msg:
             events.append(msg)
-        for kf in new:
-            store.append(kf)
-            if on_keyframe is not None:
-                on_keyframe(kf)
-        new.clear()
-        if r is not None and r.T_odom_cam is not None:
-            tracked.append(int(f))
-            poses.append(r.T_odom_cam)
-            ref.append(len(vo.keyframes) - 1)
-            segs.append(r.segment)
-            times.append(t)
+        hand_out()
         if on_frame is not None:
             on_frame(i, int(f), msg)
         if i % 100 == 99:
-            _save_frames(out, tracked, poses, ref, segs)
+            tr.save(out)
     if mono:  # the keyframes still in the BA window, then every frame on its keyframe's final pose
         vo.finish()
-        for kf in new:
-            store.append(kf)
-            if on_keyframe is not None:
-                on_keyframe(kf)
-        new.clear()
-        tracked, poses, segs, ref = _mono_trajectory(vo)
-        times = [frame_time.get(f, float("nan")) for f in tracked]
+        hand_out()
+        tr.frames, tr.poses, tr.segs, tr.ref = _mono_trajectory(vo)
+        tr.times = [tr.frame_time.get(f, float("nan")) for f in tr.frames]
     vo_s = time.perf_counter() - t0
-    _save_frames(out, tracked, poses, ref, segs)
-    _write_trajectories(out, tracked, poses, segs, times, vo.keyframes)
+    tr.save(out)
+    _write_trajectories(out, tr.frames, tr.poses, tr.segs, tr.times, vo.keyframes)
     st = vo.stats
-    report = {"done": not stopped, "mono": mono, "frames": len(ids), "tracked": len(tracked), "keyframes": len(store),
-              "segments": st.segments + 1 if len(store) else 0, "tracking_losses": st.lost, "events": events,
-              "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0,
-              **(mono_report(seq, tracked, poses, segs) if mono else trajectory_report(seq, tracked, poses, segs))}
+    errors = (mono_report if mono else trajectory_report)(seq, tr.frames, tr.poses, tr.segs)
+    report = {"done": not stopped, "mono": mono, "frames": len(ids), "tracked": len(tr.frames),
+              "keyframes": len(store), "segments": st.segments + 1 if len(store) else 0, "tracking_losses": st.lost,
+              "events": events, "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0, **errors}
     write_json_atomic(out / "vo.json", report)
     return report
