@@ -45,6 +45,9 @@ class PlaceRecognitionConfig:
     scheme: str = field(default="dii", metadata=_range(choices=("dii", "centralized", "query_all", "query_all_gv1")))
     top_k: int = field(default=1, metadata=_range(1, 100))  # minimal partial responses: top-1
     min_score: float = field(default=0.0, metadata=_range(0.0, 1.0))
+    # a robot's own keyframes are candidates too (its own loops), outside this many seconds of the query
+    intra_robot: bool = True
+    intra_exclusion_s: float = field(default=20.0, metadata=_range(0.0, 1e6))
 
 
 @dataclass

@@ -56,7 +56,8 @@ def verification_params(cfg) -> VerificationParams:
 
 def selection_params(cfg) -> Selection:
     """The configuration's candidate selection (at the receiver of a full query)."""
-    return Selection(min_score=cfg.place_recognition.min_score)
+    pr = cfg.place_recognition
+    return Selection(min_score=pr.min_score, intra_robot=pr.intra_robot, intra_exclusion_s=pr.intra_exclusion_s)
 
 
 def frame_features(seq, i: int, cfg):

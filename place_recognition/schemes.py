@@ -60,6 +60,15 @@ class Selection:
     island_gap_s: float = 1.0
     max_candidates: int = 1
     rank: str = "max"
+    # a robot's own keyframes are candidates too (its own loops), except those within this many seconds of
+    # the query (the paper's Fig. 4 scores all frames outside a radius of 50 keyframes)
+    intra_robot: bool = False
+    intra_exclusion_s: float = 20.0
+
+    def exclusion(self, robot: int, t: float) -> Exclusion:
+        if self.intra_robot:
+            return Exclusion(robot=robot, t=t, radius_s=self.intra_exclusion_s)
+        return Exclusion(robot=robot, same_robot=True)
 
 
 @dataclass
@@ -192,14 +201,14 @@ class RobotServices:
         self.served[PQ] += 1
         t = time.perf_counter()
         with self.lock:
-            r = self.shard.respond(pq, self.top_k, Exclusion(robot=pq.robot, same_robot=True))
+            r = self.shard.respond(pq, self.top_k, self.selection.exclusion(pq.robot, pq.t))
         self.t_ld.append(time.perf_counter() - t)
         return r
 
     def on_local(self, pq: PartialQuery) -> PartialResponse:
         self.served[LQ] += 1
         with self.lock:
-            top = self.local.query(pq.words, pq.weights, 1, Exclusion(robot=pq.robot, same_robot=True))
+            top = self.local.query(pq.words, pq.weights, 1, self.selection.exclusion(pq.robot, pq.t))
         return PartialResponse(self.robot, pq.robot, pq.frame, np.array([x[0] for x in top], np.int64),
                                np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top], np.float64))
 
@@ -213,7 +222,7 @@ class RobotServices:
     def _select_and_verify(self, index: InvertedIndex, fq: FullQuery, lookup) -> VerificationReply:
         t0 = time.perf_counter()
         s = self.selection
-        cands = select_candidates(index, self._bow(fq), fq.ref_score, Exclusion(robot=fq.robot, same_robot=True),
+        cands = select_candidates(index, self._bow(fq), fq.ref_score, s.exclusion(fq.robot, fq.t),
                                   alpha=s.alpha, min_score=s.min_score, island_gap_s=s.island_gap_s,
                                   max_candidates=s.max_candidates, rank=s.rank)
         t_cs = time.perf_counter() - t0
@@ -292,12 +301,15 @@ class SchemeEngine:
             return [SERVER]
         res.unreachable += [r for r in others if r in self.gone]
         live = [r for r in others if r not in self.gone]
+        intra = self.own.selection.intra_robot
         if self.scheme == "query_all":
-            return live
+            return live + ([self.robot] if intra else [])
         if self.scheme == "query_all_gv1":
             targets = [(r, PartialQuery(self.robot, frame, t, r, bow.words, bow.weights, False, ref, counts, norm))
                        for r in live]
-            res.best = self._partial_round(LQ, targets, [], res)
+            own = [self.own.on_local(PartialQuery(self.robot, frame, t, self.robot, bow.words, bow.weights, False,
+                                                  ref))] if intra else []
+            res.best = self._partial_round(LQ, targets, own, res)
             return [res.best[0]] if res.best else []
         responses, targets = [], []
         for pq in split_query(bow, self.robot, frame, t, self.n, self.owner, ref, counts, norm):
@@ -321,10 +333,12 @@ class SchemeEngine:
         dests = self._destinations(frame, t, bow, ref, counts, norm, res)
         if dests:
             fq = full_query(ref)
-            res.contacted = list(dests)
+            res.contacted = [d for d in dests if d != self.robot]
             t_full = time.perf_counter()
-            got = self.transport.request_many(VQ, [(d, fq) for d in dests], res)
+            remote = self.transport.request_many(VQ, [(d, fq) for d in res.contacted], res)
             res.times["t_full"] = time.perf_counter() - t_full
+            it = iter(remote)  # its own keyframes (intra-robot candidates) it verifies itself: nothing sent
+            got = [self.own.on_full(fq) if d == self.robot else next(it) for d in dests]
             for d, v in zip(dests, got, strict=True):
                 if v is None:
                     res.timeouts.append(int(d))

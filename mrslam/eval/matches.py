@@ -50,15 +50,16 @@ def relative_precision(test: list[Match], reference: list[Match], window_s: floa
     return relative_recall(reference, test, window_s)
 
 
-def matches_of(add_results: list[dict], kf_time: dict[tuple[int, int], float], missing: list | None = None
-               ) -> list[Match]:
-    """Accepted verifications of a run's add-query records (``QueryResult.to_dict``). A match whose keyframe
+def matches_of(add_results: list[dict], kf_time: dict[tuple[int, int], float], missing: list | None = None,
+               intra: bool = False) -> list[Match]:
+    """Accepted inter-robot verifications of a run's add-query records (``QueryResult.to_dict``), as the
+    paper counts them; ``intra``: a robot's matches with its own keyframes instead. A match whose keyframe
     is not in ``kf_time`` (e.g. of a robot that died before its map reached the disk) is left out, and its
     (robot, keyframe) pair appended to ``missing`` when given."""
     out = []
     for r in add_results:
         for v in r.get("verifications", []):
-            if not v["accepted"]:
+            if not v["accepted"] or (v["cand_robot"] == r["robot"]) != intra:
                 continue
             qa, cb = (r["robot"], r["kf"]), (v["cand_robot"], v["cand_kf"])
             if qa in kf_time and cb in kf_time:

@@ -88,6 +88,7 @@ def _trial(args) -> dict:
                 backend[mode] = align_records(maps, recs, b, seq.gt)
         mem = fleet.memory_per_robot()
         res["schemes"][name] = {**bytes_summary(recs), "matches": len(matches[name][0]),
+                                "intra_matches": len(matches_of(recs, kf_time, intra=True)),
                                 "matches_correct": len(matches[name][1]), "memory_per_robot_bytes": mem,
                                 "memory_mean_bytes": float(np.mean(mem)), "t_rgv_mean_ms":
                                 1e3 * float(np.mean(timing["t_rgv"])) if timing["t_rgv"] else None,

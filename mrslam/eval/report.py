@@ -176,7 +176,11 @@ def closure_counts(rows: list[dict]) -> dict:
     out = {"verifications": len(rows), "verified": len(ver),
            "accepted": sum(1 for r in ver if r["status"] == "accepted"),
            "rejected_backend": sum(1 for r in ver if r["status"] == "rejected-backend"),
-           "robot_pairs": sorted({tuple(sorted((r["query_robot"], r["candidate_robot"]))) for r in ver})}
+           "robot_pairs": sorted({tuple(sorted((r["query_robot"], r["candidate_robot"]))) for r in ver
+                                  if r["query_robot"] != r["candidate_robot"]}),
+           "intra_robot": {"verified": sum(1 for r in ver if r["query_robot"] == r["candidate_robot"]),
+                           "accepted": sum(1 for r in ver if r["query_robot"] == r["candidate_robot"]
+                                           and r["status"] == "accepted")}}
     if ver and np.isfinite(ver[0]["gt_error_m"]):
         ok = [r["gt_error_m"] < GT_OK_M and r["gt_error_deg"] < GT_OK_DEG for r in ver]
         out["verified_correct"] = int(sum(ok))
@@ -282,6 +286,7 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
             for s, run in runs.items()}
     per_scheme = {s: {**bytes_summary(run.add_results), "wall_s": run.wall_s, "closures": closure_counts(rows[s]),
                       "verified_matches": len(matches_of(run.add_results, kf_time)),
+                      "verified_intra_matches": len(matches_of(run.add_results, kf_time, intra=True)),
                       "timings": timing_summary(run.add_results, run.stats)} for s, run in runs.items()}
     bq = per_scheme[opts.scheme]["bytes_per_query"]["total"]
     ratios = {f"{s}_over_{opts.scheme}": per_scheme[s]["bytes_per_query"]["total"] / bq

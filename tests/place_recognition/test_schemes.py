@@ -77,3 +77,25 @@ def test_bytes_dii_vs_query_all():
 def test_unknown_scheme():
     with pytest.raises(PlaceRecognitionError, match="unknown scheme"):
         InProcessFleet(3, "gossip")
+
+
+@pytest.mark.parametrize("scheme", ["dii", "centralized", "query_all", "query_all_gv1"])
+def test_a_robot_closes_its_own_loop_outside_the_window(scheme):
+    """With intra-robot candidates on, a robot that comes back to its own place (later than the exclusion
+    window) finds its own keyframe; nearby own keyframes never match; off, only other robots are sought."""
+    from place_recognition.schemes import Selection
+
+    rng = np.random.default_rng(1)
+    frame = _world(rng)
+    for intra in (True, False):
+        fleet = InProcessFleet(3, scheme, verify=_same_place,
+                               selection=Selection(intra_robot=intra, intra_exclusion_s=20.0))
+        for step in range(6):
+            for r in range(3):
+                fleet.add_keyframe(r, step, float(step), frame(r * 6 + step), _tagged(r * 6 + step))
+        again = fleet.add_keyframe(1, 6, 100.0, frame(6 + 2), _tagged(6 + 2))  # robot 1 back at its place 8
+        near = fleet.add_keyframe(2, 6, 6.0, frame(12 + 5), _tagged(12 + 5))  # robot 2 still at place 17
+        assert again.matches == ([(1, 2)] if intra else [])
+        assert near.matches == []
+        if scheme == "dii" and intra:  # its own keyframe verified where it lives: no full query sent
+            assert again.contacted == [] and again.bytes["verification_query"] == 0
