@@ -355,4 +355,9 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
                 G.append(gt.poses[[odom[r][int(k)][0] for k in fr], :3, 3])
                 E.append(P[:, :3, 3])
         out["ate_aligned_m"] = ate(np.concatenate(G), np.concatenate(E)) if G else None
+        out["ate_aligned_sim3_m"] = ate(np.concatenate(G), np.concatenate(E), with_scale=True) if G else None
+        O = [(gt.poses[[v[0] for _k, v in sorted(odom[r].items())], :3, 3],
+              np.array([v[3][:3, 3] for _k, v in sorted(odom[r].items())])) for r in odom]
+        out["ate_odometry_sim3_m"] = {str(r): ate(g, e, with_scale=True) for r, (g, e) in zip(odom, O, strict=True)
+                                      if len(g) >= 3}
     return out
