@@ -44,8 +44,8 @@ def default_vocabulary(seq, cfg, cache_dir: Path, log, frames=None, max_images: 
     ids = np.array(sorted(have if frames is None else have & {int(f) for f in frames}), np.int64)
     if not len(ids):
         raise FleetError(f"{seq.root}: no frames to train a vocabulary on")
-    ids = ids[:: max(1, len(ids) // max_images)]
     span = f"{ids[0]}-{ids[-1]}" if frames is not None else "all"
+    ids = ids[:: max(1, len(ids) // max_images)]
     p = Path(cache_dir) / f".mrslam-vocabulary-{Path(seq.root).name}-{seq.sequence}-{span}-k{k}L{L}.npz"
     if not p.is_file():
         t = time.perf_counter()
