@@ -65,6 +65,11 @@ def frame_features(seq, i: int, cfg):
     from mrslam.vo.stereo import stereo_features
 
     f = seq.read(i)
+    if f.right is None:
+        from mrslam.errors import DatasetError
+
+        raise DatasetError(f"{getattr(seq, 'seq_dir', seq)}: no right camera (image_1): verifying single frames needs "
+                           "stereo depth; monocular keyframes are verified by mrslam run --mono")
     sf = stereo_features(f.left, f.right, seq.calib, cfg.vo.n_features, cfg.vo.min_disparity, cfg.vo.max_disparity,
                          cfg.vo.fast_threshold)
     return FrameFeatures(sf.keypoints, sf.octaves, sf.descriptors, sf.points, depth_sigma=sf.depth_sigma,

@@ -79,3 +79,11 @@ def test_mono_vo_on_real_kitti_left_images(tmp_path):
     # each keyframe carries its map points in its camera frame (arbitrary scale), in front of the camera
     depth = np.concatenate([k.points_cam[np.isfinite(k.points_cam[:, 2]), 2] for k in kfs])
     assert len(depth) > 50 * len(kfs) and (depth > 0).all()
+
+
+def test_verify_on_a_left_only_sequence_is_one_line():
+    root = need_data("kitti_mono")
+    from tests.conftest import run_cli
+
+    r = run_cli("verify", "--kitti", str(root), "--sequence", "00", "--frames", "500", "505")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no right camera" in r.stderr
