@@ -30,37 +30,21 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.tracker import FrameResult, KeyframeHook, VOStats
-from place_recognition.verification import SCALE_FACTOR
+from mrslam.vo.stereo import keypoint_arrays
+from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, match_by_projection, pnp_pose
+from place_recognition.verification import SCALE_FACTOR, match_descriptors
 
 CHI2_1, CHI2_2 = 3.841, 5.991
 #: a mono map point's depth std as a share of its depth (keyframe records and received full queries)
 MONO_DEPTH_SIGMA_REL = 0.05
 
 
-def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.bitwise_count(a.view(np.uint64) ^ b.view(np.uint64)).sum(1)
-
-
 def _rot_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
-
-
-def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ham: int = 64) -> np.ndarray:
-    """Mutual nearest neighbours passing the ratio test: (k, 2) index pairs into a and b."""
-    if len(da) < 2 or len(db) < 2:
-        return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    knn = bf.knnMatch(da, db, k=2)
-    back = {m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(db, da, k=1) if m}
-    out = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance
-           and m[0].distance <= max_ham and back.get(m[0].trainIdx) == m[0].queryIdx]
-    return np.asarray(out, np.int64).reshape(-1, 2)
 
 
 def _score_h(H: np.ndarray, pa: np.ndarray, pb: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
@@ -223,7 +207,7 @@ class _Map:
         return len(self.P) - 1
 
 
-class MonoVO:
+class MonoVO(TimedVO):
     """Monocular VO over :class:`mrslam.io.common.StereoFrame`-like frames (only ``left`` is used)."""
 
     def __init__(self, K: np.ndarray, width: int, height: int, cfg: VOConfig | None = None, robot: int = 0,
@@ -256,8 +240,7 @@ class MonoVO:
     # ------------------------------------------------------------------ helpers
     def _features(self, img):
         kps, desc = detect_orb(img, self.cfg.n_features, fast_threshold=self.cfg.fast_threshold)
-        kp = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        octv = np.array([k.octave for k in kps], np.int8)
+        kp, octv = keypoint_arrays(kps)
         return kp, octv, (desc if desc is not None else np.zeros((0, 32), np.uint8))
 
     def _local_points(self) -> np.ndarray:
@@ -267,61 +250,18 @@ class MonoVO:
         return np.array(sorted(i for i in ids if self.map.alive[i]), np.int64)
 
     def _match_projected(self, ids, kp, octv, desc, T_pred, radius=10.0):
-        if len(ids) == 0 or len(kp) == 0:
+        if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        P = np.array([self.map.P[i] for i in ids])
-        D = np.array([self.map.D[i] for i in ids])
-        O = np.array([self.map.O[i] for i in ids])
-        Tcw = np.linalg.inv(T_pred)
-        Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = self.K[0, 0] * Pc[:, 0] / Pc[:, 2] + self.K[0, 2]
-            v = self.K[1, 1] * Pc[:, 1] / Pc[:, 2] + self.K[1, 2]
-        vis = np.flatnonzero((Pc[:, 2] > 0) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height))
-        if len(vis) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        tree = cKDTree(kp.astype(np.float64))
-        lists = tree.query_ball_point(np.c_[u[vis], v[vis]], radius * SCALE_FACTOR ** O[vis].astype(np.float64))
-        cnt = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        if cnt.sum() == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        mi = np.repeat(vis, cnt)
-        fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
-        ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
-        mi, fi = mi[ok], fi[ok]
-        ham = _hamming(D[mi], desc[fi])
-        o = np.lexsort((ham, mi))
-        mi, fi, ham = mi[o], fi[o], ham[o]
-        first = np.r_[True, mi[1:] != mi[:-1]] if len(mi) else np.zeros(0, bool)
-        mi, fi, ham = mi[first], fi[first], ham[first]
-        good = ham <= 64
-        mi, fi, ham = mi[good], fi[good], ham[good]
-        o = np.lexsort((ham, fi))
-        keep = np.r_[True, fi[o][1:] != fi[o][:-1]] if len(o) else np.zeros(0, bool)
-        return ids[mi[o][keep]], fi[o][keep]
+        mi, fi = match_by_projection(np.array([self.map.P[i] for i in ids]), np.array([self.map.D[i] for i in ids]),
+                                     np.array([self.map.O[i] for i in ids]), T_pred, self.K, self.width, self.height,
+                                     kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
+        return ids[mi], fi
 
     def _pnp(self, pids, kp, octv, fi, T_guess):
         if len(pids) < 6:
             return None, np.zeros(0, np.int64)
-        P = np.array([self.map.P[i] for i in pids])
-        uv = kp[fi].astype(np.float64)
-        Tcw = np.linalg.inv(T_guess)
-        rvec, tvec = cv2.Rodrigues(Tcw[:3, :3])[0], Tcw[:3, 3].reshape(3, 1).copy()
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, self.K, None, rvec, tvec, useExtrinsicGuess=True,
-                                                 iterationsCount=150, reprojectionError=2.5, confidence=0.999,
-                                                 flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inl is None or len(inl) < 6:
-            return None, np.zeros(0, np.int64)
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], self.K, None, rvec, tvec)
-        proj, _ = cv2.projectPoints(P, rvec, tvec, self.K, None)
-        err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
-        inl2 = np.flatnonzero(err < 2.45 * SCALE_FACTOR ** octv[fi].astype(np.float64))
-        if len(inl2) >= 6:
-            rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], self.K, None, rvec, tvec)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-        return np.linalg.inv(T), inl2
+        return pnp_pose(np.array([self.map.P[i] for i in pids]), kp[fi], octv[fi], self.K, T_guess, iterations=150,
+                        reprojection_px=2.5)
 
     # ------------------------------------------------------------------ keyframes and the map
     def _new_kf(self, frame, t, T, kp, octv, desc, pid) -> _KF:
@@ -475,15 +415,6 @@ class MonoVO:
             self._emit(k)
 
     # ------------------------------------------------------------------ per frame
-    def process(self, frame) -> FrameResult:
-        t0 = time.perf_counter()
-        self.stats.frames += 1
-        res = self._process(frame)
-        self.stats.seconds += time.perf_counter() - t0
-        if res.status in ("lost", "new_segment"):
-            self.stats.events.append({"frame": frame.index, "status": res.status, "message": res.message})
-        return res
-
     def _lose(self, frame, msg: str) -> FrameResult:
         if self.T_last is not None:
             self.pose_at_loss = self.T_last.copy()

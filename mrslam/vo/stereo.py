@@ -47,7 +47,7 @@ class StereoFeatures:
         return SCALE_FACTOR ** self.octaves.astype(np.float32)
 
 
-def _kp_arrays(kps: list[cv2.KeyPoint]) -> tuple[np.ndarray, np.ndarray]:
+def keypoint_arrays(kps: list[cv2.KeyPoint]) -> tuple[np.ndarray, np.ndarray]:
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.int8)
     pts = np.array([k.pt for k in kps], dtype=np.float32)
@@ -140,8 +140,8 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
     """ORB features of the left image with stereo depth from the right image."""
     kl, dl = detect_orb(left, n_features, fast_threshold=fast_threshold)
     kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
-    pl, ol = _kp_arrays(kl)
-    pr, orr = _kp_arrays(kr)
+    pl, ol = keypoint_arrays(kl)
+    pr, orr = keypoint_arrays(kr)
     if not max_disp:
         max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
         max_disp = min(max_disp, calib.width / 2)

@@ -66,7 +66,94 @@ class VOStats:
     events: list = field(default_factory=list)
 
 
-class StereoVO:
+def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.ndarray, K: np.ndarray,
+                        width: int, height: int, kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, radius: float,
+                        max_hamming: int, min_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Map points P (odometry frame; descriptors D, octaves O) projected with the predicted pose T_pred and
+    matched to the frame's features (kp, octv, desc) within radius x octave scale, octaves at most one apart,
+    the best descriptor within ``max_hamming``; one map point per feature. Returns (map index, feature index)."""
+    none = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    Tcw = np.linalg.inv(T_pred)
+    Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
+    front = Pc[:, 2] > min_depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Pc[:, 0] / Pc[:, 2] + K[0, 2]
+        v = K[1, 1] * Pc[:, 1] / Pc[:, 2] + K[1, 2]
+    vis = np.flatnonzero(front & (u >= 0) & (u < width) & (v >= 0) & (v < height))
+    if len(vis) == 0 or len(kp) == 0:
+        return none
+    tree = cKDTree(np.asarray(kp, np.float64))
+    rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
+    lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
+    cnt = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+    if cnt.sum() == 0:
+        return none
+    mi = np.repeat(vis, cnt)
+    fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
+    ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
+    mi, fi = mi[ok], fi[ok]
+    if len(mi) == 0:
+        return none
+    ham = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64)).sum(1)
+    order = np.lexsort((ham, mi))
+    mi, fi, ham = mi[order], fi[order], ham[order]
+    first = np.r_[True, mi[1:] != mi[:-1]]
+    mi, fi, ham = mi[first], fi[first], ham[first]
+    good = ham <= max_hamming
+    mi, fi, ham = mi[good], fi[good], ham[good]
+    if len(mi) == 0:
+        return none
+    o = np.lexsort((ham, fi))  # one map point per feature
+    keep = np.r_[True, fi[o][1:] != fi[o][:-1]]
+    return mi[o][keep], fi[o][keep]
+
+
+def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,
+             iterations: int, reprojection_px: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """T_odom_cam from 3-D points P and their pixels kp (octaves octv): PnP RANSAC from T_guess, LM on its
+    inliers, inliers re-selected with the refined pose (2.45 px x octave scale), LM once more. Returns
+    (pose or None, the re-selected inliers' indices)."""
+    uv = np.asarray(kp, np.float64)
+    Tcw = np.linalg.inv(T_guess)
+    rvec = cv2.Rodrigues(Tcw[:3, :3])[0]
+    tvec = Tcw[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
+                                             iterationsCount=iterations, reprojectionError=reprojection_px,
+                                             confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inl is None or len(inl) < 6:
+        return None, np.zeros(0, np.int64)
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], K, None, rvec, tvec)
+    proj, _ = cv2.projectPoints(P, rvec, tvec, K, None)
+    err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
+    inl2 = np.flatnonzero(err < 2.45 * SCALE_FACTOR ** np.asarray(octv).astype(np.float64))
+    if len(inl2) >= 6:
+        rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return np.linalg.inv(T), inl2
+
+
+class TimedVO:
+    """Per-frame bookkeeping shared by the stereo and monocular trackers: ``process`` times ``_process``
+    and records losses and new segments in ``stats.events``."""
+
+    stats: VOStats
+
+    def _process(self, frame) -> FrameResult:
+        raise NotImplementedError
+
+    def process(self, frame) -> FrameResult:
+        t0 = time.perf_counter()
+        self.stats.frames += 1
+        res = self._process(frame)
+        self.stats.seconds += time.perf_counter() - t0
+        if res.status in ("lost", "new_segment"):
+            self.stats.events.append({"frame": frame.index, "status": res.status, "message": res.message})
+        return res
+
+
+class StereoVO(TimedVO):
     def __init__(self, calib: StereoCalib, cfg: VOConfig | None = None, robot: int = 0,
                  on_keyframe: KeyframeHook | None = None, local_map_keyframes: int = 3,
                  max_step_m: float = 4.0, max_step_deg: float = 20.0, min_inliers: int = 25):
@@ -103,43 +190,11 @@ class StereoVO:
     # ------------------------------------------------------------------ matching
     def _match_projected(self, sf: StereoFeatures, T_pred: np.ndarray, radius: float):
         """Local-map points projected with T_pred, matched by descriptor within radius x octave scale."""
-        P = np.concatenate([m.P_odom for m in self.local])
-        D = np.concatenate([m.desc for m in self.local])
-        O = np.concatenate([m.octaves for m in self.local])
-        Tcw = np.linalg.inv(T_pred)
-        Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
-        front = Pc[:, 2] > 0.3
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = self.K[0, 0] * Pc[:, 0] / Pc[:, 2] + self.K[0, 2]
-            v = self.K[1, 1] * Pc[:, 1] / Pc[:, 2] + self.K[1, 2]
-        W, H = self.calib.width, self.calib.height
-        vis = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        if len(vis) == 0 or len(sf) == 0:
-            return np.zeros(0, int), np.zeros(0, int)
-        tree = cKDTree(sf.keypoints.astype(np.float64))
-        rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
-        lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
-        cnt = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        if cnt.sum() == 0:
-            return np.zeros(0, int), np.zeros(0, int)
-        mi = np.repeat(vis, cnt)
-        fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
-        ok = np.abs(O[mi].astype(int) - sf.octaves[fi].astype(int)) <= 1
-        mi, fi = mi[ok], fi[ok]
-        if len(mi) == 0:
-            return np.zeros(0, int), np.zeros(0, int)
-        ham = np.bitwise_count(D[mi].view(np.uint64) ^ sf.descriptors[fi].view(np.uint64)).sum(1)
-        order = np.lexsort((ham, mi))
-        mi, fi, ham = mi[order], fi[order], ham[order]
-        first = np.r_[True, mi[1:] != mi[:-1]]
-        mi, fi, ham = mi[first], fi[first], ham[first]
-        good = ham <= 70
-        mi, fi, ham = mi[good], fi[good], ham[good]
-        if len(mi) == 0:
-            return np.zeros(0, int), np.zeros(0, int)
-        o = np.lexsort((ham, fi))  # one map point per feature
-        keep = np.r_[True, fi[o][1:] != fi[o][:-1]]
-        return mi[o][keep], fi[o][keep]
+        return match_by_projection(np.concatenate([m.P_odom for m in self.local]),
+                                   np.concatenate([m.desc for m in self.local]),
+                                   np.concatenate([m.octaves for m in self.local]), T_pred, self.K,
+                                   self.calib.width, self.calib.height, sf.keypoints, sf.octaves, sf.descriptors,
+                                   radius, max_hamming=70, min_depth=0.3)
 
     def _match_global(self, sf: StereoFeatures):
         """Fallback: descriptor matching against the newest keyframe without a prediction."""
@@ -156,44 +211,13 @@ class StereoVO:
         return p[:, 0] + off, p[:, 1]
 
     def _pnp(self, sf, mi, fi, T_guess):
-        P = np.concatenate([m.P_odom for m in self.local])[mi]
-        uv = sf.keypoints[fi].astype(np.float64)
         if len(mi) < 6:
             return None, 0
-        Tcw = np.linalg.inv(T_guess)
-        rvec = cv2.Rodrigues(Tcw[:3, :3])[0]
-        tvec = Tcw[:3, 3].reshape(3, 1).copy()
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, self.K, None, rvec, tvec, useExtrinsicGuess=True,
-                                                 iterationsCount=200, reprojectionError=2.0, confidence=0.999,
-                                                 flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inl is None or len(inl) < 6:
-            return None, 0
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], self.K, None, rvec, tvec)
-        # re-select inliers with the refined pose, refine once more
-        Tcw = np.eye(4)
-        Tcw[:3, :3] = cv2.Rodrigues(rvec)[0]
-        Tcw[:3, 3] = tvec.ravel()
-        proj, _ = cv2.projectPoints(P, rvec, tvec, self.K, None)
-        err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
-        sig = SCALE_FACTOR ** sf.octaves[fi].astype(np.float64)
-        inl2 = np.flatnonzero(err < 2.45 * sig)
-        if len(inl2) >= 6:
-            rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], self.K, None, rvec, tvec)
-            Tcw[:3, :3] = cv2.Rodrigues(rvec)[0]
-            Tcw[:3, 3] = tvec.ravel()
-        return np.linalg.inv(Tcw), int(len(inl2))
+        P = np.concatenate([m.P_odom for m in self.local])[mi]
+        T, inl = pnp_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, iterations=200, reprojection_px=2.0)
+        return T, int(len(inl))
 
     # ------------------------------------------------------------------ main
-    def process(self, frame: StereoFrame) -> FrameResult:
-        t0 = time.perf_counter()
-        self.stats.frames += 1
-        res = self._process(frame)
-        self.stats.seconds += time.perf_counter() - t0
-        if res.status in ("lost", "new_segment"):
-            self.stats.events.append({"frame": frame.index, "status": res.status, "message": res.message})
-        return res
-
     def _lose(self, frame: StereoFrame, msg: str) -> FrameResult:
         if not self.lost:
             self.lost = True
