@@ -56,8 +56,14 @@ class VerificationConfig:
     max_hamming: int = field(default=80, metadata=_range(1, 256))
     min_matches: int = field(default=12, metadata=_range(3, 100000))
     min_inliers: int = field(default=20, metadata=_range(3, 100000))
+    # Sim(3) verifications (a monocular side): the scale is free, aliased places fit 7 dof more easily
+    min_inliers_sim3: int = field(default=40, metadata=_range(3, 100000))
     stereo_fix_scale: bool = True
     max_scale_deviation: float = field(default=0.05, metadata=_range(0.0, 10.0))
+    # reject a pose the verification's own information says is poorly constrained (largest 1-sigma of
+    # its translation, m, and rotation, deg); on real EuRoC revisits the measured error tracks that sigma
+    max_sigma_t_m: float = field(default=0.5, metadata=_range(1e-6, 1e6))
+    max_sigma_r_deg: float = field(default=2.0, metadata=_range(1e-6, 180.0))
 
 
 @dataclass

@@ -50,8 +50,10 @@ def verification_params(cfg) -> VerificationParams:
     """The configuration's [verification] section as the library's parameters."""
     v = cfg.verification
     return VerificationParams(ratio=v.ratio, max_hamming=v.max_hamming, min_matches=v.min_matches,
-                              min_inliers=v.min_inliers, fix_scale=v.stereo_fix_scale,
-                              max_scale_deviation=v.max_scale_deviation)
+                              min_inliers=v.min_inliers, min_inliers_sim3=v.min_inliers_sim3,
+                              fix_scale=v.stereo_fix_scale,
+                              max_scale_deviation=v.max_scale_deviation, max_sigma_t_m=v.max_sigma_t_m,
+                              max_sigma_r_deg=v.max_sigma_r_deg)
 
 
 def selection_params(cfg) -> Selection:

@@ -17,9 +17,13 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    reprojection error: when both frames are stereo (``fb`` known), a two-view
    stereo bundle adjustment (the pose and every inlier's 3-D point, observed
    as (u_left, u_right, v) in both frames, Huber-robust; depth errors of the
-   single-frame triangulations would otherwise bias the pose), else OpenCV's
-   solvePnPRefineLM; and an information matrix J^T J from the reprojection
-   residuals.
+   single-frame triangulations would otherwise bias the pose) with its Schur
+   complement as the information matrix; in Sim(3) (a monocular side) the
+   similarity minimising the reprojection errors in both images with the map
+   points fixed (ORB-SLAM's Sim3 optimisation), at least ``min_inliers_sim3``
+   inliers, and J^T J of those residuals as the information.
+4. A pose whose information predicts more than ``max_sigma_t_m`` /
+   ``max_sigma_r_deg`` (1 sigma) is rejected as poorly constrained.
 
 ``T_ab`` maps points from frame b's camera into frame a's: x_a = T_ab x_b.
 Rejections carry a reason and never raise on degenerate data.
@@ -79,6 +83,8 @@ class VerificationParams:
     min_matches: int = 12
     min_initial_inliers: int = 8  # RANSAC on descriptor matches, before guided matching
     min_inliers: int = 20  # after guided matching and refinement
+    # Sim(3) (a monocular side, scale free: 7 dof that aliased places fit more easily): ORB-SLAM's 40
+    min_inliers_sim3: int = 40
     guided_radius_px: float = 4.0  # search radius (times the octave scale) for guided matching
     guided_max_hamming: int = 90
     min_inlier_ratio: float = 0.0
@@ -270,6 +276,32 @@ def _information(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K, with_scale: bool) -> 
         D[:3, 3] = xi[3:6]
         J[:, j] = (_reproj_residuals(T @ D, Pa, Pb, ka, kb, sa, sb, K) - r0) / eps
     return J.T @ J
+
+
+def _perturbed(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """T Exp(xi), xi = (rotation vector, translation, log scale): a right Sim(3) perturbation."""
+    D = np.eye(4)
+    D[:3, :3] = cv2.Rodrigues(np.asarray(xi[:3], np.float64).reshape(3, 1))[0] * math.exp(xi[6])
+    D[:3, 3] = xi[3:6]
+    return T @ D
+
+
+def sim3_refine(T: np.ndarray, Pa, Pb, ka, kb, sa, sb, K, huber: float = 1.345) -> np.ndarray:
+    """The Sim(3) T_ab minimising the reprojection error of b's points in a and a's in b (whitened by the
+    keypoints' octave sigmas, Huber-robust), the points held fixed: ORB-SLAM's Sim3 optimisation. 3D-3D
+    alignment alone weighs each point by its depth, the worst-known coordinate of a monocular map point;
+    the reprojections weigh it by what the images measured. Returns T unchanged when that does not lower
+    the cost."""
+    from scipy.optimize import least_squares
+
+    def fun(xi):
+        return _reproj_residuals(_perturbed(T, xi), Pa, Pb, ka, kb, sa, sb, K)
+
+    r0 = fun(np.zeros(7))
+    if not np.all(np.isfinite(r0)):
+        return T
+    sol = least_squares(fun, np.zeros(7), loss="huber", f_scale=huber, method="trf", max_nfev=20, x_scale=1.0)
+    return _perturbed(T, sol.x) if np.all(np.isfinite(sol.x)) and sol.cost < 0.5 * float((r0**2).sum()) else T
 
 
 def _stereo_project(P: np.ndarray, K: np.ndarray, fb: float) -> tuple[np.ndarray, np.ndarray]:
@@ -469,30 +501,11 @@ def _pair_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
     return sa, sb, sa**2, sb**2, rel_a, rel_b
 
 
-def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: VerificationParams | None = None,
-           pairs: np.ndarray | None = None) -> VerificationResult:
-    """Verify that frames a and b show the same place; estimate T_ab. Never raises on bad geometry."""
-    p = params or VerificationParams()
-    t0 = time.perf_counter()
-    K = np.asarray(K, dtype=np.float64)
-
-    def reject(reason: str, **kw) -> VerificationResult:
-        return VerificationResult(False, reason, time_s=time.perf_counter() - t0, **kw)
-
-    da_ok = np.flatnonzero(np.isfinite(a.points).all(1))
-    db_ok = np.flatnonzero(np.isfinite(b.points).all(1))
-    if pairs is None:
-        na = None if a.nodes is None else a.nodes[da_ok]
-        nb = None if b.nodes is None else b.nodes[db_ok]
-        m = match_descriptors(a.descriptors[da_ok], b.descriptors[db_ok], p.ratio, p.max_hamming, p.mutual, na, nb)
-        pairs = np.stack([da_ok[m[:, 0]], db_ok[m[:, 1]]], 1) if len(m) else np.zeros((0, 2), np.int64)
-    else:
-        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-        pairs = pairs[np.isfinite(a.points[pairs[:, 0]]).all(1) & np.isfinite(b.points[pairs[:, 1]]).all(1)]
+def _ransac(Pa, Pb, ka, kb, va, vb, rel_a, rel_b, pairs, a: FrameFeatures, b: FrameFeatures, K,
+            p: VerificationParams):
+    """Batched 3-point RANSAC with local optimisation: (best inlier mask or None, its size, iterations,
+    the refit of the best mask when the last local optimisation made one, else None)."""
     M = len(pairs)
-    if M < max(3, p.min_matches):
-        return reject(f"too few matches ({M} < {max(3, p.min_matches)})", matches=M)
-    Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b = _pair_arrays(a, b, pairs)
     rng = np.random.default_rng(p.seed)
     best_mask, best_n, it, needed, best_fit = None, 0, 0, p.max_iterations, None
     while it < needed:
@@ -524,6 +537,69 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
             w = best_n / M
             needed = min(p.max_iterations, max(it, int(math.ceil(math.log(1 - p.confidence)
                                                                 / math.log(max(1e-12, 1 - w**3))))))
+    return best_mask, best_n, it, best_fit
+
+
+def _sim3_finish(T, mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K, rounds: int = 2):
+    """Sim(3) after RANSAC: :func:`sim3_refine` on the inliers, the inliers re-gated under the refined pose
+    (kept only when that does not lose any), refined again. Returns (T, inlier mask)."""
+    for _round in range(rounds):
+        T = sim3_refine(T, Pa[mask], Pb[mask], ka[mask], kb[mask], sa[mask], sb[mask], K)
+        sc = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        m = _inliers((T[:3, :3] / sc)[None], T[:3, 3][None], np.array([sc]), Pa, Pb, ka, kb, va, vb, K,
+                     rel_a, rel_b)[0]
+        if m.sum() < mask.sum():
+            break
+        mask = m
+    return T, mask
+
+
+def _precision_reason(info: np.ndarray, p: VerificationParams) -> str:
+    """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds), or ''."""
+    try:
+        cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
+    except np.linalg.LinAlgError:
+        cov = None
+    if cov is None or not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+        return "degenerate geometry (singular estimate)"
+    sig_r = math.degrees(math.sqrt(max(np.diag(cov)[:3])))
+    sig_t = math.sqrt(max(np.diag(cov)[3:6]))
+    if sig_r > p.max_sigma_r_deg or sig_t > p.max_sigma_t_m:
+        return f"degenerate geometry (poorly constrained: sigma {sig_t:.2f} m, {sig_r:.2f} deg)"
+    return ""
+
+
+def _candidate_pairs(a: FrameFeatures, b: FrameFeatures, p: VerificationParams, da_ok: np.ndarray,
+                     pairs: np.ndarray | None) -> np.ndarray:
+    """(M, 2) correspondences between points with depth: descriptor matches, or the given ``pairs`` kept
+    where both points have depth."""
+    if pairs is not None:
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        return pairs[np.isfinite(a.points[pairs[:, 0]]).all(1) & np.isfinite(b.points[pairs[:, 1]]).all(1)]
+    db_ok = np.flatnonzero(np.isfinite(b.points).all(1))
+    na = None if a.nodes is None else a.nodes[da_ok]
+    nb = None if b.nodes is None else b.nodes[db_ok]
+    m = match_descriptors(a.descriptors[da_ok], b.descriptors[db_ok], p.ratio, p.max_hamming, p.mutual, na, nb)
+    return np.stack([da_ok[m[:, 0]], db_ok[m[:, 1]]], 1) if len(m) else np.zeros((0, 2), np.int64)
+
+
+def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: VerificationParams | None = None,
+           pairs: np.ndarray | None = None) -> VerificationResult:
+    """Verify that frames a and b show the same place; estimate T_ab. Never raises on bad geometry."""
+    p = params or VerificationParams()
+    t0 = time.perf_counter()
+    K = np.asarray(K, dtype=np.float64)
+
+    def reject(reason: str, **kw) -> VerificationResult:
+        return VerificationResult(False, reason, time_s=time.perf_counter() - t0, **kw)
+
+    da_ok = np.flatnonzero(np.isfinite(a.points).all(1))
+    pairs = _candidate_pairs(a, b, p, da_ok, pairs)
+    M = len(pairs)
+    if M < max(3, p.min_matches):
+        return reject(f"too few matches ({M} < {max(3, p.min_matches)})", matches=M)
+    Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b = _pair_arrays(a, b, pairs)
+    best_mask, best_n, it, best_fit = _ransac(Pa, Pb, ka, kb, va, vb, rel_a, rel_b, pairs, a, b, K, p)
     if best_mask is None:
         return reject("degenerate geometry (no non-degenerate sample)", matches=M, iterations=it)
     if best_n < max(3, p.min_initial_inliers):
@@ -551,8 +627,9 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
     n_in = int(best_mask.sum())
     scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
-    if n_in < max(3, p.min_inliers):
-        return reject(f"too few inliers ({n_in} < {p.min_inliers})", matches=M, inliers=n_in, iterations=it)
+    need = max(3, p.min_inliers if p.fix_scale else max(p.min_inliers, p.min_inliers_sim3))
+    if n_in < need:
+        return reject(f"too few inliers ({n_in} < {need})", matches=M, inliers=n_in, iterations=it)
     X = Pb[best_mask] - Pb[best_mask].mean(0)
     sv = np.linalg.svd(X, compute_uv=False)
     if sv[1] / math.sqrt(n_in) < p.min_spread_m:
@@ -567,27 +644,22 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         if a.fb and b.fb:
             T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, a.fb, b.fb, K, p.ba_max_points)
         scale = 1.0
-    else:
+    else:  # Sim(3): refined on the reprojection errors, the inliers re-gated once and refined again
         T = np.eye(4)
         T[:3, :3] = s[0] * R[0]
         T[:3, 3] = t[0]
+        T, best_mask = _sim3_finish(T, best_mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K)
+        n_in = int(best_mask.sum())
+        scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     if p.fix_scale and a.fb and b.fb:
         info = stereo_pose_information(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb, Pb[best_mask],
                                        kb[best_mask], sb[best_mask], b.fb, K)
     else:
         info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
                             sb[best_mask], K, with_scale=not p.fix_scale)
-    try:
-        cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
-    except np.linalg.LinAlgError:
-        cov = None
-    if cov is None or not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
-        return reject("degenerate geometry (singular estimate)", matches=M, inliers=n_in, iterations=it)
-    sig_r = math.degrees(math.sqrt(max(np.diag(cov)[:3])))
-    sig_t = math.sqrt(max(np.diag(cov)[3:6]))
-    if sig_r > p.max_sigma_r_deg or sig_t > p.max_sigma_t_m:
-        return reject(f"degenerate geometry (poorly constrained: sigma {sig_t:.2f} m, {sig_r:.2f} deg)",
-                      matches=M, inliers=n_in, iterations=it)
+    why = _precision_reason(info, p)
+    if why:
+        return reject(why, matches=M, inliers=n_in, iterations=it)
     ratio = n_in / M
     if ratio < p.min_inlier_ratio:
         return reject(f"inlier ratio {ratio:.2f} below {p.min_inlier_ratio}", matches=M, inliers=n_in, iterations=it)

@@ -375,3 +375,54 @@ def test_stereo_pose_information_predicts_the_actual_error():
     print(f"MSE / predicted: Schur {ratio:.2f}, fixed points {np.mean(err2) / np.mean(pred_fixed):.2f}")
     assert 0.5 < ratio < 2.0, ratio
     assert np.mean(err2) / np.mean(pred_fixed) > 2.0, np.mean(err2) / np.mean(pred_fixed)
+
+
+# ----------------------------------------------------------------------------- Sim(3): monocular map points
+def _mono_views(rng, s=2.5, n=200, depth_noise=0.08):
+    """Two monocular maps of one scene: exact keypoints, map points whose depths are off by a relative
+    ``depth_noise`` (a monocular map's worst coordinate), b's map in its own scale (x_a = s R x_b + t)."""
+    R = cv2.Rodrigues(np.array([0.02, 0.2, -0.01]))[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s * R, [0.6, -0.1, 2.0]
+    Xa = np.c_[rng.uniform(-12, 12, n), rng.uniform(-3, 2, n), rng.uniform(6, 40, n)]
+    Xb = (Xa - T[:3, 3]) @ R / s
+    keep = Xb[:, 2] > 0.5
+    Xa, Xb = Xa[keep], Xb[keep]
+    ka, kb = _proj(Xa), _proj(Xb)
+    Pa = Xa * (1 + rng.normal(0, depth_noise, len(Xa)))[:, None]  # along the ray: the keypoint stays exact
+    Pb = Xb * (1 + rng.normal(0, depth_noise, len(Xb)))[:, None]
+    return T, ka, Pa, kb, Pb
+
+
+def test_sim3_refinement_on_reprojections_beats_the_3d_fit_on_noisy_map_depths():
+    """Depth-weighted Umeyama on map points with 8 % depth noise, then the reprojection refinement
+    (points fixed, ORB-SLAM's Sim3 optimisation): rotation and scale several times closer to the truth."""
+    from mrslam.metrics import rotation_angle_deg
+    from place_recognition.verification import sim3_refine, umeyama_batch
+
+    rng = np.random.default_rng(11)
+    e_fit, e_ref, s_fit, s_ref = [], [], [], []
+    for _ in range(8):
+        T, ka, Pa, kb, Pb = _mono_views(rng)
+        R, t, s, ok = umeyama_batch(Pa[None], Pb[None], with_scale=True)
+        assert ok[0]
+        T0 = np.eye(4)
+        T0[:3, :3], T0[:3, 3] = s[0] * R[0], t[0]
+        ones = np.ones(len(ka))
+        T1 = sim3_refine(T0, Pa, Pb, ka, kb, ones, ones, K)
+        for Te, e, se in ((T0, e_fit, s_fit), (T1, e_ref, s_ref)):
+            sc = np.cbrt(np.linalg.det(Te[:3, :3]))
+            e.append(rotation_angle_deg((Te[:3, :3] / sc).T @ (T[:3, :3] / 2.5)))
+            se.append(abs(sc / 2.5 - 1))
+    assert np.mean(e_ref) < 0.3 * np.mean(e_fit), (np.mean(e_ref), np.mean(e_fit))
+    assert np.mean(s_ref) < 0.5 * np.mean(s_fit), (np.mean(s_ref), np.mean(s_fit))
+
+
+def test_sim3_verification_needs_more_inliers_than_se3():
+    """A scale-free (Sim(3)) verification is held to min_inliers_sim3 (40, ORB-SLAM's), SE(3) to min_inliers."""
+    a, b, T, inl = _scene(np.random.default_rng(4), n=60, outlier_frac=0.45)
+    assert 20 <= inl.sum() < 40
+    assert verify(a, b, K, VerificationParams(fix_scale=True)).accepted
+    r = verify(a, b, K, VerificationParams(fix_scale=False))
+    assert not r.accepted and "too few inliers" in r.reason and "< 40" in r.reason, r.reason
+    assert verify(a, b, K, VerificationParams(fix_scale=False, min_inliers_sim3=20)).accepted
