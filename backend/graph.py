@@ -191,11 +191,13 @@ class PoseGraph:
 
     # ------------------------------------------------------------------ input
     def add_chain(self, robot: int, frames: np.ndarray, poses: np.ndarray, segments: np.ndarray | None = None,
-                  information: np.ndarray | None = None) -> None:
+                  information: np.ndarray | None = None, metric: bool = False) -> None:
         """A robot's keyframes (ids, T_odom_cam) in time order; ``segments`` splits it into chains.
 
         ``information`` (N-1, d, d), optional: per odometry edge (edges across a
-        segment boundary are ignored).
+        segment boundary are ignored). ``metric`` (Sim(3) graphs): the chain's scale is known (a stereo
+        robot's metres), so each of its segments gets a scale prior of 1 and a component that holds one is
+        solved in metres; False for a monocular robot, whose unit is unknown.
         """
         frames = np.asarray(frames, dtype=np.int64)
         poses = np.asarray(poses, dtype=np.float64)
@@ -221,7 +223,8 @@ class PoseGraph:
             for i, m in enumerate(information):
                 _check_info(m, self.dim, f"robot {robot} odometry edge {frames[i]}-{frames[i + 1]}")
         self.chains[robot] = {"frames": frames, "poses": poses, "segments": segments, "path": path,
-                              "index": {int(f): i for i, f in enumerate(frames)}, "information": information}
+                              "index": {int(f): i for i, f in enumerate(frames)}, "information": information,
+                              "metric": bool(metric)}
 
     def _locate(self, robot: int, frame: int, what: str) -> int:
         ch = self.chains.get(robot)
@@ -331,7 +334,8 @@ class PoseGraph:
                 edges[b].append(c)
         W: dict[tuple[int, int], np.ndarray] = {}
         components = []
-        for root in chains:
+        # a component is rooted at a metric chain when it has one: its world is then in metres
+        for root in sorted(chains, key=lambda c: (not self.chains[c[0]]["metric"], c)):
             if root in W:
                 continue
             W[root] = np.eye(4)
@@ -380,6 +384,13 @@ class PoseGraph:
             return gtsam.PriorFactorSimilarity3(k, self._value(T), noise)
         return gtsam.PriorFactorPose3(k, self._value(T), noise)
 
+    def _scale_prior(self, k: int, T: np.ndarray):
+        """A prior on a Sim(3) keyframe's scale alone (1, metres): free rotation and translation."""
+        A = T[:3, :3] / float(np.cbrt(np.linalg.det(T[:3, :3])))
+        value = gtsam.Similarity3(gtsam.Rot3(A), gtsam.Point3(T[:3, 3]), 1.0)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3] * 6 + [1e-4]))
+        return gtsam.PriorFactorSimilarity3(k, value, noise)
+
     def _matrix(self, values: gtsam.Values, k: int) -> np.ndarray:
         if not self.sim:
             return values.atPose3(k).matrix()
@@ -397,11 +408,20 @@ class PoseGraph:
         init = gtsam.Values()
         known: list[int] = []
         for comp in components:
-            r, s = comp[0]
+            # the gauge on the component's root: its first metric chain when it has one (see _spanning_tree)
+            r, s = next((c for c in comp if self.chains[c[0]]["metric"]), comp[0])
             ch = self.chains[r]
             first = int(np.flatnonzero(ch["segments"] == s)[0])
             known.append(graph.size())
             graph.add(self._prior(key(r, int(ch["frames"][first])), W[(r, s)] @ ch["poses"][first]))
+        if self.sim:  # metric chains in a component rooted at one (see _spanning_tree): their scale is 1
+            metric_root = {c: any(self.chains[x[0]]["metric"] for x in comp) for comp in components for c in comp}
+            for (r, s), T in W.items():
+                ch = self.chains[r]
+                if ch["metric"] and metric_root[(r, s)]:
+                    first = int(np.flatnonzero(ch["segments"] == s)[0])
+                    known.append(graph.size())
+                    graph.add(self._scale_prior(key(r, int(ch["frames"][first])), T @ ch["poses"][first]))
         for r, ch in self.chains.items():
             fr, P, seg = ch["frames"], ch["poses"], ch["segments"]
             for i in range(len(fr)):

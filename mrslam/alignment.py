@@ -44,9 +44,9 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
     information matrix (PCM's Mahalanobis test and the factor), "sigmas" by the configured sigmas.
 
     ``mono``: the monocular robots. With any, the graph is Sim(3) (``BetweenFactorSimilarity3``): the
-    robots' frames and scales are aligned; stereo chains keep their metric scale (a tight scale sigma), and
-    when the root robot is monocular but a stereo robot is aligned with it, the world is rescaled to metric
-    (:func:`world_scale` says which)."""
+    robots' frames and scales are aligned; stereo chains are metric (a tight scale sigma on their edges and a
+    scale prior of 1), so a component with a stereo robot is solved in metres, whichever robot is its root
+    (``res.world_scale`` says which)."""
     b = backend_cfg
     sim = bool(set(mono) & set(odom))
     g = PoseGraph(mode="sim3" if sim else "se3", odom_sigma_t=b.odometry_sigma_t,
@@ -57,7 +57,7 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
             info = _odometry_information(len(ks), b, MONO_SCALE_SIGMA if r in mono else STEREO_SCALE_SIGMA) \
                 if sim else None
             g.add_chain(r, np.array(ks), np.array([odom[r][k][3] for k in ks]), np.array([odom[r][k][1] for k in ks]),
-                        information=info)
+                        information=info, metric=r not in mono)
     use_info = b.closure_information == "verification"
     usable = []
     for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
@@ -76,16 +76,14 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
 
 
 def _metric_world(res: GraphResult, mono) -> None:
-    """Rescale a Sim(3) solution whose root robot is monocular to the metric scale of an aligned stereo robot."""
-    root = res.components[0][0][0] if res.components and res.components[0] else None
-    stereo = [r for r in res.poses if r not in mono and res.aligned(r) and r in res.scales]
-    res.world_scale = "metric" if root is not None and root not in mono else f"robot {root}'s unit (monocular)"
-    if root in mono and stereo:
-        k = float(np.median(res.scales[stereo[0]]))  # the stereo robot's metres per world unit, inverted
-        for r, (_fr, P) in res.poses.items():
-            P[:, :3, 3] /= k
-            res.scales[r] = res.scales[r] / k
-        res.world_scale = f"metric (stereo robot {stereo[0]})"
+    """Say the scale of a Sim(3) solution: a component holding a stereo robot is solved in metres (the graph
+    roots it there and holds every stereo chain's scale at 1), else in its lowest robot's monocular unit."""
+    comp = res.components[0] if res.components else []
+    stereo = sorted({r for r, _s in comp if r not in mono})
+    if stereo:
+        res.world_scale = "metric" if comp[0][0] not in mono else f"metric (stereo robot {stereo[0]})"
+    else:
+        res.world_scale = f"robot {comp[0][0]}'s unit (monocular)" if comp else "none"
 
 
 def sim3_poses(res: GraphResult, r: int) -> np.ndarray:
