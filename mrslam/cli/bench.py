@@ -21,6 +21,7 @@ def add(sub, common) -> None:
     bp.add_argument("--schemes", default="dii,centralized,query_all,query_all_gv1")
     bp.add_argument("--variants", help="beyond the paper: dii_k2,dii_k4,dii_compact,centralized_compact")
     bp.add_argument("--vocabulary", metavar="FILE")
+    bp.add_argument("--mono", action="store_true", help="monocular VO on every part (the paper's setting)")
     bp.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     bp.add_argument("--out", required=True, metavar="DIR", help="output (resumable: finished trials are kept)")
     bp.set_defaults(func=protocol)
@@ -47,7 +48,7 @@ def protocol(args: argparse.Namespace) -> int:
         raise DatasetError(f"--robots {args.robots!r}: expected e.g. 2..20 or 2,5,10,20") from None
     s = run_protocol(args.kitti, args.sequence, args.out, cfg, parts=args.parts, robots=robots, trials=args.trials,
                      seed=args.seed, schemes=schemes, variants=variants, workers=args.workers,
-                     vocabulary=args.vocabulary or "")
+                     vocabulary=args.vocabulary or "", mono=args.mono)
     print((Path(args.out) / "report.md").read_text())
     print(f"wrote {args.out}/protocol.json, report.md and the figures (PNG) in {s['wall_s'] / 60:.1f} min")
     return 0

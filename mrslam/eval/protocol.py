@@ -37,7 +37,7 @@ PAPER = {
 
 
 def _vo_part(args) -> dict:
-    root, sequence, p, start, stop, cfg_toml, voc_path, out = args
+    root, sequence, p, start, stop, cfg_toml, voc_path, out, mono = args
     import cv2
 
     from mrslam.config import load_config
@@ -48,7 +48,7 @@ def _vo_part(args) -> dict:
     cv2.setNumThreads(1)
     seq = KittiSequence.open(root, sequence)
     return run_vo(seq, out, load_config(cfg_toml, []), range(start, stop), robot=p, voc=VocabularyTree.load(voc_path),
-                  fresh=False)
+                  fresh=False, mono=mono)
 
 
 def _trial(args) -> dict:
@@ -59,7 +59,14 @@ def _trial(args) -> dict:
 
     from mrslam.config import load_config
     from mrslam.eval.matches import matches_of, relative_recall
-    from mrslam.eval.report import align_records, bytes_summary, correct_matches
+    from mrslam.eval.report import (
+        align_records,
+        bytes_summary,
+        closure_angle_bins,
+        closure_scale_errors,
+        correct_matches,
+        metric_units,
+    )
     from mrslam.io import KittiSequence
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
@@ -72,6 +79,7 @@ def _trial(args) -> dict:
     t0 = {i: float(seq.times_all[bounds[p][0]]) for i, p in enumerate(chosen)}
     kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
     kf_frame = {(r, k.index): int(k.frame) for r, ks in maps.items() for k in ks}
+    units = metric_units(maps, seq.gt)  # monocular robots' metres per unit (evaluation only)
     res: dict = {"n": n, "trial": trial, "parts": list(chosen), "keyframes": len(kf_time), "schemes": {}}
     runs = [(s, {"scheme": s}) for s in schemes] + [(v, {"scheme": "dii", **VARIANTS[v]}) for v in variants]
     matches = {}
@@ -80,7 +88,7 @@ def _trial(args) -> dict:
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
                                      compact=o.get("compact", False))
-        matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt))
+        matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
             for mode in ("verification", "sigmas"):
@@ -93,7 +101,10 @@ def _trial(args) -> dict:
                                 "memory_mean_bytes": float(np.mean(mem)), "t_rgv_mean_ms":
                                 1e3 * float(np.mean(timing["t_rgv"])) if timing["t_rgv"] else None,
                                 "verifications": timing["verifications"], "replay_s": time.perf_counter() - t,
-                                "backend": backend, **timing_of(fleet)}
+                                "backend": backend, "by_viewpoint_angle": closure_angle_bins(maps, recs, seq.gt, units),
+                                **timing_of(fleet)}
+        if units:  # monocular robots: each accepted Sim(3) closure's scale against ground truth
+            res["schemes"][name]["closure_scale_error"] = closure_scale_errors(maps, recs, seq.gt)
     if "centralized" in matches:
         ref_all, ref_ok = matches["centralized"]
         w = cfg.revisits.match_window_s
@@ -132,7 +143,7 @@ def parse_counts(s: str) -> list[int]:
 def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: int = 20,
                  robots: list[int] | None = None, trials: int = 10, seed: int = 0,
                  schemes: tuple[str, ...] = SCHEMES, variants: tuple[str, ...] = (), workers: int = 2,
-                 vocabulary: str = "", log=print) -> dict:
+                 vocabulary: str = "", mono: bool = False, log=print) -> dict:
     import multiprocessing as mp
 
     from mrslam.io import KittiSequence
@@ -159,11 +170,12 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     t_start = time.perf_counter()
     ctx = mp.get_context("spawn")
     parts_dir = out / "parts"
-    _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir, log, t_start)
+    _check_parts_mode(parts_dir, mono)
+    _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir, log, t_start, mono)
     done = _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, robots, trials, seed, schemes,
                    variants, out / "trials", log, t_start)
     summary = summarise(done, robots)
-    summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed,
+    summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed, mono=mono,
                    wall_s=time.perf_counter() - t_start, paper=PAPER)
     write_json_atomic(out / "protocol.json", summary)
     figures(out, summary)
@@ -171,7 +183,19 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
     return summary
 
 
-def _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir: Path, log, t_start) -> None:
+def _check_parts_mode(parts_dir: Path, mono: bool) -> None:
+    """Cached parts of the other VO (stereo vs monocular) are an error, not a silent mix."""
+    for d in sorted(parts_dir.glob("part_*")):
+        try:
+            info = json.loads((d / "vo.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if bool(info.get("mono", False)) != mono:
+            raise FleetError(f"{d / 'vo.json'}: this part was run with {'monocular' if info.get('mono') else 'stereo'}"
+                             f" VO; the protocol now asks for {'monocular' if mono else 'stereo'} (use another --out)")
+
+
+def _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir: Path, log, t_start, mono) -> None:
     """VO once per part (cached: a part whose vo.json says done is kept; an unfinished one restarts)."""
     import shutil
 
@@ -183,7 +207,7 @@ def _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir: Pa
     for p in todo:
         shutil.rmtree(parts_dir / f"part_{p:02d}", ignore_errors=True)
     bar = ProgressBar("VO per part", len(todo))
-    jobs = [(str(root), sequence, p, *bounds[p], str(cfg_toml), str(voc), str(parts_dir / f"part_{p:02d}"))
+    jobs = [(str(root), sequence, p, *bounds[p], str(cfg_toml), str(voc), str(parts_dir / f"part_{p:02d}"), mono)
             for p in todo]
     with ctx.Pool(workers) as pool:
         for k, _info in enumerate(pool.imap_unordered(_vo_part, jobs), 1):
@@ -248,12 +272,20 @@ def _backend_summary(vs: list[dict]) -> dict:
         if not bs:
             continue
         ates = [b["ate_aligned_m"] for b in bs if b.get("ate_aligned_m") is not None]
+        sims = [b["ate_aligned_sim3_m"] for b in bs if b.get("ate_aligned_sim3_m") is not None]
         out[mode] = {k: int(sum(b.get(k, 0) for b in bs)) for k in ("closures", "accepted", "accepted_wrong",
                                                                      "rejected_right")}
         out[mode].update(aligned_fraction=float(np.mean([b["aligned_robots"] / b["robots"] for b in bs])),
                          ate_aligned_m_mean=float(np.mean(ates)) if ates else None,
-                         ate_aligned_m_max=float(np.max(ates)) if ates else None)
+                         ate_aligned_m_max=float(np.max(ates)) if ates else None,
+                         ate_aligned_sim3_m_mean=float(np.mean(sims)) if sims else None,
+                         ate_aligned_sim3_m_max=float(np.max(sims)) if sims else None)
     return out
+
+
+def _median_of(xs) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.median(v)) if v else None
 
 
 def summarise(results: list[dict], robots: list[int]) -> dict:
@@ -285,6 +317,19 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                 **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms")},
                 "backend": _backend_summary(vs),
             }
+            bins = [v["by_viewpoint_angle"] for v in vs if v.get("by_viewpoint_angle")]
+            if bins:  # verifications by viewpoint angle, summed over the trials
+                rows[str(n)]["by_viewpoint_angle"] = {
+                    b: {k: int(sum(x[b][k] for x in bins)) for k in ("verifications", "accepted", "right")}
+                    | {"median_err_m": _median_of(x[b]["median_err_m"] for x in bins),
+                       "median_err_deg": _median_of(x[b]["median_err_deg"] for x in bins)}
+                    for b in bins[0]}
+            sc = [v["closure_scale_error"] for v in vs if v.get("closure_scale_error", {}).get("closures")]
+            if sc:  # monocular robots: |scale error| of every trial's closures pooled
+                e = np.concatenate([x["abs_errors"] for x in sc])
+                rows[str(n)]["closure_scale_error"] = {
+                    "closures": len(e), "median_abs": float(np.median(e)), "p90_abs": float(np.percentile(e, 90)),
+                    "within_5pct": float(np.mean(e < 0.05)), "max_abs": float(e.max())}
         out["schemes"][s] = rows
     if "dii" in out["schemes"] and "query_all" in out["schemes"]:
         out["query_all_over_dii"] = {n: out["schemes"]["query_all"][n]["bytes_per_query"] /
@@ -364,7 +409,8 @@ def figures(out: Path, s: dict) -> None:
 
 def report_md(out: Path, s: dict) -> None:
     sch = s["schemes"]
-    lines = [f"# Protocol on synthetic KITTI {s['sequence']}: {s['parts']} parts, {s['trials']} trials, "
+    vo = "monocular" if s.get("mono") else "stereo"
+    lines = [f"# Protocol on synthetic KITTI {s['sequence']}, {vo} robots: {s['parts']} parts, {s['trials']} trials, "
              f"n in {s['robots']}", "",
              f"Wall time {s['wall_s'] / 60:.1f} min. Bytes are the wire's exact message sizes; relative recall is "
              "against centralized (all its verified matches; in brackets only the ones right by ground truth).", "",
@@ -380,14 +426,41 @@ def report_md(out: Path, s: dict) -> None:
     lines += ["", "## The back end on dii's verified closures: the verification's information vs configured sigmas",
               "", "PCM + GNC on each trial's maps and closures; wrong = accepted but over 1 m or 5 deg from ground "
               "truth; lost = right but rejected; ATE of the aligned robots' keyframes (mean, max over trials).", "",
-              "| n | weighting | closures | accepted | wrong | lost | robots aligned | ATE mean (max) |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| n | weighting | closures | accepted | wrong | lost | robots aligned | ATE mean (max) | "
+              "ATE after Sim(3) mean (max) |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for n in [str(x) for x in s["robots"]]:
         for mode, b in sch.get("dii", {}).get(n, {}).get("backend", {}).items():
             ate = (f"{b['ate_aligned_m_mean']:.2f} m ({b['ate_aligned_m_max']:.2f})"
                    if b.get("ate_aligned_m_mean") is not None else "-")
+            sim = (f"{b['ate_aligned_sim3_m_mean']:.2f} m ({b['ate_aligned_sim3_m_max']:.2f})"
+                   if b.get("ate_aligned_sim3_m_mean") is not None else "-")
             lines.append(f"| {n} | {mode} | {b['closures']} | {b['accepted']} | {b['accepted_wrong']} | "
-                         f"{b['rejected_right']} | {100 * b['aligned_fraction']:.0f} % | {ate} |")
+                         f"{b['rejected_right']} | {100 * b['aligned_fraction']:.0f} % | {ate} | {sim} |")
+    angles = [(n, sch["dii"][n]["by_viewpoint_angle"]) for n in [str(y) for y in s["robots"]]
+              if "by_viewpoint_angle" in sch.get("dii", {}).get(n, {})]
+    if angles:
+        lines += ["", "## dii's verifications by viewpoint angle (ground truth, between the keyframes' optical axes)",
+                  "",
+                  "Summed over the trials; right = within 1 m and 5 deg of ground truth; error = median over trials of "
+                  "the trials' median error of the right ones.", "",
+                  "| n | angle (deg) | verifications | accepted | right | error |", "|---|---|---|---|---|---|"]
+        for n, bins in angles:
+            for b, x in bins.items():
+                err = (f"{100 * x['median_err_m']:.1f} cm {x['median_err_deg']:.2f} deg"
+                       if x.get("median_err_m") is not None else "-")
+                lines.append(f"| {n} | {b} | {x['verifications']} | {x['accepted']} | {x['right']} | {err} |")
+    scale = [(n, x, sch[x][n]["closure_scale_error"]) for n in [str(y) for y in s["robots"]] for x in sch
+             if "closure_scale_error" in sch[x].get(n, {})]
+    if scale:
+        lines += ["", "## Monocular closures' Sim(3) scale against ground truth", "",
+                  "Relative error of each accepted closure's scale against the ratio of its two keyframes' local "
+                  "metres per unit (each map's keyframes within 10 of it aligned to ground truth by Sim(3)).", "",
+                  "| n | scheme | closures (all trials) | median abs | p90 abs | within 5 % | worst |",
+                  "|---|---|---|---|---|---|---|"]
+        for n, x, e in scale:
+            lines.append(f"| {n} | {x} | {e['closures']} | {100 * e['median_abs']:.1f} % | "
+                         f"{100 * e['p90_abs']:.1f} % | {100 * e['within_5pct']:.0f} % | {100 * e['max_abs']:.1f} % |")
     lines += ["", "## The paper's published figures beside ours", ""]
     for k, v in PAPER.items():
         lines.append(f"- {k}: {v}")

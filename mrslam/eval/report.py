@@ -130,6 +130,74 @@ def metric_units(maps: dict[int, list], gt) -> dict[int, float]:
     return out
 
 
+def local_unit(ks: list, i: int, gt, window: int = 10) -> float | None:
+    """Metres per unit of a monocular map around its keyframe ``ks[i]``: the Sim(3) scale of the keyframes
+    of its segment within ``window`` of it against ground truth (its scale drifts: a whole-map unit is not
+    the closure's); 1 for a stereo keyframe; None when fewer than 3 keyframes or they barely move."""
+    from backend.align import umeyama
+
+    k = ks[i]
+    if not bool(k.extra.get("mono", False)):
+        return 1.0
+    near = [x for x in ks[max(0, i - window):i + window + 1] if x.segment == k.segment]
+    P = np.array([x.T_odom_cam[:3, 3] for x in near])
+    G = gt.poses[[x.frame for x in near], :3, 3]
+    if len(near) < 3 or np.linalg.norm(G - G.mean(0), axis=1).max() < 1.0:
+        return None
+    return float(umeyama(P, G, with_scale=True)[2])
+
+
+def closure_scale_errors(maps: dict[int, list], records: list[dict], gt) -> dict:
+    """Accepted closures with a monocular side: their Sim(3) scale s (b's unit in a's) against ground truth
+    (the two keyframes' local units, :func:`local_unit`): relative error s * unit_a / unit_b - 1."""
+    pos = {(r, k.index): (r, i) for r, ks in maps.items() for i, k in enumerate(ks)}
+    errs = []
+    for a in records:
+        for v in a["verifications"]:
+            ra, ia = pos[(v["cand_robot"], v["cand_kf"])]
+            rb, ib = pos[(a["robot"], a["kf"])]
+            if not v["accepted"] or not (maps[ra][ia].extra.get("mono") or maps[rb][ib].extra.get("mono")):
+                continue
+            ua, ub = local_unit(maps[ra], ia, gt), local_unit(maps[rb], ib, gt)
+            if ua is None or ub is None:
+                continue
+            s = float(np.cbrt(np.linalg.det(np.asarray(v["T_ab"], np.float64)[:3, :3])))
+            errs.append(s * ua / ub - 1.0)
+    e = np.abs(errs)
+    return {"closures": len(errs), "median_abs": float(np.median(e)) if len(e) else None,
+            "p90_abs": float(np.percentile(e, 90)) if len(e) else None,
+            "max_abs": float(e.max()) if len(e) else None, "abs_errors": [round(float(x), 5) for x in e]}
+
+
+#: viewpoint-angle bins (deg, between the two keyframes' optical axes by ground truth) of the closure statistics
+ANGLE_BINS = ((0, 10), (10, 20), (20, 30), (30, 45), (45, 180))
+
+
+def closure_angle_bins(maps: dict[int, list], records: list[dict], gt, units: dict | None = None) -> dict:
+    """Verifications by the ground-truth angle between the two keyframes' optical axes: how many were
+    verified, how many of those are right (< 1 m and 5 deg) and their median error."""
+    units = units or {}
+    kf = {(r, k.index): k for r, ks in maps.items() for k in ks}
+    rows = []
+    for a in records:
+        for v in a["verifications"]:
+            ka, kb = kf[(v["cand_robot"], v["cand_kf"])], kf[(a["robot"], a["kf"])]
+            za, zb = gt.poses[ka.frame][:3, 2], gt.poses[kb.frame][:3, 2]
+            ang = float(np.degrees(np.arccos(np.clip(za @ zb, -1.0, 1.0))))
+            e = gt_error(np.asarray(v["T_ab"]), gt, ka.frame, kb.frame, units.get(v["cand_robot"], 1.0)) \
+                if v["accepted"] else (np.nan, np.nan)
+            rows.append((ang, bool(v["accepted"]), *e))
+    out = {}
+    for lo, hi in ANGLE_BINS:
+        b = [r for r in rows if lo <= r[0] < hi]
+        acc = [r for r in b if r[1]]
+        ok = [r for r in acc if r[2] < GT_OK_M and r[3] < GT_OK_DEG]
+        out[f"{lo}-{hi}"] = {"verifications": len(b), "accepted": len(acc), "right": len(ok),
+                             "median_err_m": float(np.median([r[2] for r in ok])) if ok else None,
+                             "median_err_deg": float(np.median([r[3] for r in ok])) if ok else None}
+    return out
+
+
 def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt, units: dict | None = None
                  ) -> tuple[list[dict], list[Closure]]:
     """One row per verification (accepted or not); the verified closures for the back end. ``units``:
