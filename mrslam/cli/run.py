@@ -26,6 +26,8 @@ def add(sub, common) -> None:
     rn.add_argument("--vocabulary", metavar="FILE", help="vocabulary (default: trained on the sequence, cached)")
     rn.add_argument("--mono", action="store_true",
                     help="monocular VO on every robot (chosen automatically when the sequence has no right camera)")
+    rn.add_argument("--mono-robots", metavar="R1,R2", help="a mixed fleet: monocular VO on these robots, stereo on "
+                    "the others (a stereo robot's metres then anchor the monocular ones' scale)")
     rn.add_argument("--realtime", action="store_true", help="robots add-query freely (not in dataset-time order)")
     rn.add_argument("--ports", metavar="P0,P1,...", help="robot ports (default: free ports)")
     rn.add_argument("--startup-timeout", type=float, default=30.0, help="seconds for every robot to come up")
@@ -64,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         opts.robots = len(opts.robot_frames)
     opts.resume = args.resume
     opts.mono = True if args.mono else None
+    try:
+        opts.mono_robots = [int(x) for x in (args.mono_robots or "").split(",") if x]
+    except ValueError:
+        raise DatasetError(f"--mono-robots {args.mono_robots!r}: expected robot ids, e.g. 1,3") from None
     for k in args.kill:
         r, _, f = k.partition("@")
         try:

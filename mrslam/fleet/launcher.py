@@ -64,6 +64,7 @@ class RunOptions:
     resume: bool = False  # continue in an existing RUNDIR: robots with a complete map load it
     authenticate: bool = True  # zenoh user/password links with a fresh per-run secret: outsiders cannot join
     mono: bool | None = None  # monocular VO on every robot (None: when the sequence has no right camera)
+    mono_robots: list[int] = field(default_factory=list)  # a mixed fleet: monocular VO on these robots only
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -356,6 +357,7 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
             "sequence": str(opts.sequence),
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
             "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed), "mono": opts.mono,
+            "mono_robots": [int(r) for r in opts.mono_robots],
             "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
 
 
@@ -381,6 +383,11 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     for r, f in opts.kill:
         if not 0 <= r < len(parts):
             raise FleetError(f"--kill {r}@{f}: there is no robot {r} in this run (robots 0..{len(parts) - 1})")
+    for r in opts.mono_robots:
+        if not 0 <= r < len(parts):
+            raise FleetError(f"--mono-robots {r}: there is no robot {r} in this run (robots 0..{len(parts) - 1})")
+    if opts.mono_robots and (opts.mono or getattr(seq, "monocular", False)):
+        raise FleetError("--mono-robots makes a mixed fleet: it needs stereo images and no --mono")
     # the default vocabulary is trained on the frames the run may use (the --frames range, else the robots')
     span = range(*opts.frames) if opts.frames else ([f for a, b in opts.robot_frames for f in range(a, b)]
                                                      if opts.robot_frames else None)

@@ -176,7 +176,8 @@ class RobotProcess:
                 self.status(ev="progress", dt=float(self.seq.times_all[f]) - self.t0, frames=i + 1)
 
         rep = run_vo(self.seq, self.dir, self.cfg, self.frames, self.robot, self.voc, on_keyframe, on_frame,
-                     self.quit_evt.is_set, fresh=False, mono=self.spec.get("mono"))
+                     self.quit_evt.is_set, fresh=False,
+                     mono=True if self.robot in self.spec.get("mono_robots", []) else self.spec.get("mono"))
         self.status(ev="vo_done", frames=rep["frames"], tracked=rep["tracked"], keyframes=rep["keyframes"],
                     vo_s=rep["vo_s"], loaded=False, events=rep["events"])
 

@@ -41,3 +41,21 @@ def test_two_mono_robots_close_loops_between_real_images(tmp_path):
     # the two trajectories, aligned in one frame and one scale, within a few metres of the truth
     assert rep["accuracy"]["ate_keyframes_aligned_sim3_m"] < 3.0
     assert json.loads((out / "robots" / "robot_1" / "vo.json").read_text())["mono"] is True
+
+
+def test_a_mixed_fleet_is_aligned_in_the_stereo_robots_metres(world, tmp_path):
+    """Robot 0 stereo, robot 1 monocular on the same streets (synthetic city): stereo-mono closures by Sim(3),
+    the fleet aligned in metres (the stereo robot's), the monocular robot's keyframes metric after alignment."""
+    from tests.e2e.conftest import PARTS
+
+    out = tmp_path / "run"
+    rep = run_fleet(RunOptions(root=str(world / "data"), sequence="00", out=str(out), robot_frames=PARTS[:2],
+                               mono_robots=[1], vocabulary=str(world / "voc.npz"), quiet=True), Config(),
+                    log=lambda *a: None)
+    assert rep["monocular_robots"] == [1]
+    assert rep["backend"]["world_scale"] == "metric"
+    assert rep["accuracy"]["robots_aligned"] == [0, 1]
+    assert json.loads((out / "robots" / "robot_0" / "vo.json").read_text())["mono"] is False
+    assert json.loads((out / "robots" / "robot_1" / "vo.json").read_text())["mono"] is True
+    # metric without any scale fitted at evaluation: the plain (SE(3)) ATE of the aligned keyframes is small
+    assert rep["accuracy"]["ate_keyframes_aligned_m"] < 1.0, rep["accuracy"]
