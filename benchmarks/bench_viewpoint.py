@@ -8,7 +8,7 @@ prints, per angle, how many pairs were accepted, how many of those are within 5 
 1.5 deg of the ground truth, and the error percentiles; then the real EuRoC micro pairs
 with the widest baseline.
 
-    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 6] [--seeds 1,2] [--out DIR]
+    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 12] [--seeds 1,2] [--out DIR]
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def pair_error(seq, cfg, i: int, j: int):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--pairs", type=int, default=6, help="pairs per angle and seed")
+    ap.add_argument("--pairs", type=int, default=12, help="pairs per angle and seed (2 seeds: 24 per angle)")
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--out", help="keep the rendered ASL folders here")
     args = ap.parse_args()

@@ -54,3 +54,17 @@ def relative_pose_error(G: np.ndarray, T: np.ndarray) -> dict:
     E = np.linalg.inv(G) @ T
     return {"T_ij": np.asarray(G).tolist(), "translation_error_m": float(np.linalg.norm(E[:3, 3])),
             "rotation_error_deg": rotation_angle_deg(E)}
+
+
+def sampson_distances(T_ab: np.ndarray, K: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Sampson distances (px) of pixel correspondences xa <-> xb (N, 2) under the relative pose T_ab
+    (x_a = T_ab x_b; its translation's scale is irrelevant): how far the matches are from their epipolar
+    lines, whatever their depth. A relative pose that the images support puts real matches within ~1 px."""
+    t = np.asarray(T_ab, np.float64)[:3, 3]
+    t = t / max(float(np.linalg.norm(t)), 1e-12)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ tx @ np.asarray(T_ab, np.float64)[:3, :3] @ Ki
+    ha, hb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
+    Fb, Fa = hb @ F.T, ha @ F
+    return np.sqrt(np.sum(ha * Fb, 1) ** 2 / (Fb[:, 0] ** 2 + Fb[:, 1] ** 2 + Fa[:, 0] ** 2 + Fa[:, 1] ** 2))

@@ -1,0 +1,209 @@
+"""Verification on REAL revisits: the EuRoC V1_01 sparse frames' ground-truth revisit pairs (issue 18).
+
+``revisit_pairs.txt`` lists 54 frame pairs more than 15 s apart, < 1.5 m and < 45 deg apart by the Vicon
+ground truth (geometry only: not every pair sees the same scene). Every pair is verified as
+``mrslam verify --euroc`` does (stereo features of both frames, the configured verification) and its
+accepted pose compared with two references, both through cam0's T_BS:
+
+- ``body``: the sparse folder's ``groundtruth_tum.txt`` (EuRoC's state_groundtruth_estimate0, body frame);
+- ``evo``: ``V1_01_micro/groundtruth_tum.txt`` (evo's EuRoC V1_01 ground truth, the whole flight at 20 Hz),
+  a constant 5.6 deg / 4 cm from ``body`` (and 0.2-0.4 deg of jitter about it);
+- ``body_evo``: ``body`` at 200 Hz moved by that constant offset (its mean over the flight, from the two
+  files alone, no image involved): evo's frame without its jitter.
+
+Which one the images support is measured, not assumed: the median Sampson distance (px) of every
+accepted pair's inlier correspondences under each reference's relative pose (a right relative pose puts
+the matches on their epipolar lines, whatever the depth). Prints, per reference, overall and per
+optical-axis angle bin: accepted, within 5 cm and 1.5 deg, wrong (over 0.3 m or 3 deg), error
+percentiles, the measured error over the predicted sigma (the information matrix); then unrelated places
+(pairs > 3 m or > 90 deg apart), which must be rejected.
+
+    .venv/bin/python benchmarks/bench_real_revisits.py [--verbose] [--set SECTION.KEY=VALUE ...] [--tag T]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, save
+
+from mrslam.config import load_config
+from mrslam.io import EurocSequence
+from mrslam.io.euroc import interpolate
+from mrslam.io.trajectory import read_tum
+from mrslam.keyframes import frame_features, verification_params
+from mrslam.metrics import rotation_angle_deg, sampson_distances
+from place_recognition.verification import verify
+
+OK_M, OK_DEG = 0.05, 1.5
+WRONG_M, WRONG_DEG = 0.3, 3.0
+BINS = [(0, 10), (10, 20), (20, 30), (30, 45)]
+
+
+def read_pairs(path: Path) -> list[tuple[int, int, float, float, float]]:
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            a, b, d, r, ax = line.split()[:5]
+            rows.append((int(a), int(b), float(d), float(r), float(ax)))
+    return rows
+
+
+def predicted_sigma(info: np.ndarray | None) -> tuple[float, float]:
+    """(translation m, rotation deg) 1-sigma predicted by a 6x6 (rotation, translation) information."""
+    if info is None:
+        return float("nan"), float("nan")
+    cov = np.linalg.inv(np.asarray(info)[:6, :6])
+    return float(np.sqrt(np.trace(cov[3:6, 3:6]))), float(np.degrees(np.sqrt(np.trace(cov[:3, :3]))))
+
+
+def reference_poses(seq, traj, ids, offset: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    """T_world_cam of the frames from a body-frame trajectory (interpolated; ``offset`` on the body; cam0's T_BS)."""
+    P, ok = interpolate(traj, seq.times[np.asarray(ids)], max_gap=0.1)
+    D = np.eye(4) if offset is None else offset
+    return {int(i): p @ D @ seq.T_body_cam for i, p, v in zip(ids, P, ok, strict=True) if v}
+
+
+def offset_between(a, b) -> np.ndarray:
+    """The constant right offset D with b(t) = a(t) D, averaged over b's samples inside a's span."""
+    from scipy.spatial.transform import Rotation
+
+    keep = (b.times > a.times[0]) & (b.times < a.times[-1])
+    A, _ = interpolate(a, b.times[keep])
+    D = np.linalg.inv(A) @ b.poses[keep]
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(D[:, :3, :3]).as_rotvec().mean(0)).as_matrix()
+    out[:3, 3] = D[:, :3, 3].mean(0)
+    return out
+
+
+def evaluate(seq, feats: dict, pairs, params, refs: dict) -> list[dict]:
+    rows = []
+    for i, j, dist, rot, axis in pairs:
+        r = verify(feats[i], feats[j], seq.calib.K, params)
+        st, sr = predicted_sigma(r.information) if r.accepted else (float("nan"), float("nan"))
+        row = {"pair": [i, j], "distance_m": dist, "rotation_deg": rot, "axis_deg": axis,
+               "accepted": r.accepted, "reason": r.reason, "matches": r.matches, "inliers": r.inliers,
+               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s}
+        for name, poses in refs.items():
+            G = np.linalg.inv(poses[i]) @ poses[j]
+            E = np.linalg.inv(G) @ r.T_ab
+            row[name] = {"err_m": float(np.linalg.norm(E[:3, 3])), "err_deg": rotation_angle_deg(E[:3, :3])}
+            if r.accepted:
+                xa, xb = feats[i].keypoints[r.pairs[:, 0]], feats[j].keypoints[r.pairs[:, 1]]
+                row[name]["sampson_px"] = float(np.median(sampson_distances(G, seq.calib.K, xa, xb)))
+        if r.accepted:
+            xa, xb = feats[i].keypoints[r.pairs[:, 0]], feats[j].keypoints[r.pairs[:, 1]]
+            row["sampson_px"] = float(np.median(sampson_distances(r.T_ab, seq.calib.K, xa, xb)))
+        rows.append(row)
+    return rows
+
+
+def table(rows: list[dict], ref: str) -> dict:
+    rows = [{**r, **r[ref]} for r in rows]
+    acc = [r for r in rows if r["accepted"]]
+    ok = [r for r in acc if r["err_m"] < OK_M and r["err_deg"] < OK_DEG]
+    wrong = [r for r in acc if r["err_m"] > WRONG_M or r["err_deg"] > WRONG_DEG]
+    et = np.array([r["err_m"] for r in acc])
+    er = np.array([r["err_deg"] for r in acc])
+    zt = np.array([r["err_m"] / r["sigma_m"] for r in acc if np.isfinite(r["sigma_m"]) and r["sigma_m"] > 0])
+    out = {"pairs": len(rows), "accepted": len(acc), "within_5cm_1.5deg": len(ok), "wrong": len(wrong),
+           "accepted_fraction": len(acc) / max(1, len(rows)),
+           "within_fraction_of_accepted": len(ok) / max(1, len(acc))}
+    if len(acc):
+        out.update({f"err_m_p{q}": float(np.percentile(et, q)) for q in (50, 90)})
+        out.update({f"err_deg_p{q}": float(np.percentile(er, q)) for q in (50, 90)})
+        out["err_m_max"], out["err_deg_max"] = float(et.max()), float(er.max())
+    if len(zt):
+        out["measured_over_predicted_t_median"] = float(np.median(zt))
+    sp = [r["sampson_px"] for r in acc if "sampson_px" in r]
+    if sp:
+        out["reference_sampson_px_median"] = float(np.median(sp))
+    return out
+
+
+def line(name: str, t: dict) -> str:
+    s = (f"{name:>10}: {t['pairs']:3d} pairs, {t['accepted']:3d} accepted ({100 * t['accepted_fraction']:.0f} %), "
+         f"{t['within_5cm_1.5deg']:3d} within 5 cm/1.5 deg ({100 * t['within_fraction_of_accepted']:.0f} % of "
+         f"accepted), {t['wrong']} wrong")
+    if t["accepted"]:
+        s += (f"; error median {100 * t['err_m_p50']:.1f} cm / {t['err_deg_p50']:.2f} deg, p90 "
+              f"{100 * t['err_m_p90']:.1f} cm / {t['err_deg_p90']:.2f} deg, max {100 * t['err_m_max']:.1f} cm / "
+              f"{t['err_deg_max']:.2f} deg")
+    if "measured_over_predicted_t_median" in t:
+        s += f"; measured/predicted sigma (t) median {t['measured_over_predicted_t_median']:.1f}"
+    if "reference_sampson_px_median" in t:
+        s += f"; the reference's Sampson on the inliers {t['reference_sampson_px_median']:.2f} px"
+    return s
+
+
+def unrelated_pairs(poses: dict[int, np.ndarray], n: int = 60, seed: int = 0) -> list[tuple]:
+    """Frame pairs far apart by ground truth (> 3 m or optical axes > 90 deg): different places."""
+    ids = sorted(poses)
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        a, b = sorted(rng.choice(ids, 2, replace=False))
+        d = float(np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]))
+        ax = float(np.degrees(np.arccos(np.clip(poses[a][:3, 2] @ poses[b][:3, 2], -1, 1))))
+        if d > 3.0 or ax > 90.0:
+            out.append((int(a), int(b), d, 0.0, ax))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--verbose", action="store_true", help="one line per pair")
+    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
+    args = ap.parse_args()
+    data = Path(os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
+    d = data / "euroc" / "V1_01_sparse"
+    cfg = load_config(None, args.set)
+    seq = EurocSequence.open(d)
+    pairs = read_pairs(d / "revisit_pairs.txt")
+    t0 = time.perf_counter()
+    feats = {int(i): frame_features(seq, int(i), cfg) for i in seq.frame_ids}
+    t_feat = time.perf_counter() - t0
+    params = verification_params(cfg)
+    body, evo = seq.groundtruth_body(), read_tum(data / "euroc" / "V1_01_micro" / "groundtruth_tum.txt")
+    D = offset_between(body, evo)
+    refs = {"body": reference_poses(seq, body, seq.frame_ids), "evo": reference_poses(seq, evo, seq.frame_ids),
+            "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
+    rows = evaluate(seq, feats, pairs, params, refs)
+    res = {}
+    for ref in refs:
+        res[ref] = {"all": table(rows, ref)}
+        for lo, hi in BINS:
+            res[ref][f"axis_{lo}_{hi}"] = table([r for r in rows if lo <= r["axis_deg"] < hi], ref)
+    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs)
+    res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far)}
+    print(f"EuRoC V1_01 sparse, real images: features {t_feat:.1f} s for {len(feats)} frames; verification "
+          f"median {1e3 * np.median([r['time_s'] for r in rows]):.1f} ms")
+    if args.verbose:
+        for r in rows:
+            print(f"  {r['pair'][0]:2d}/{r['pair'][1]:2d} {r['axis_deg']:5.1f} deg {r['distance_m']:.2f} m: "
+                  + (f"accepted {r['inliers']:3d}/{r['matches']:3d} (Sampson {r['sampson_px']:.2f} px), err body "
+                     f"{100 * r['body']['err_m']:6.1f} cm {r['body']['err_deg']:5.2f} deg "
+                     f"({r['body']['sampson_px']:.1f} px), "
+                     f"evo {100 * r['evo']['err_m']:6.1f} cm {r['evo']['err_deg']:5.2f} deg "
+                     f"({r['evo']['sampson_px']:.1f} px), "
+                     f"body_evo {100 * r['body_evo']['err_m']:6.1f} cm "
+                     f"{r['body_evo']['err_deg']:5.2f} deg ({r['body_evo']['sampson_px']:.1f} px), "
+                     f"sigma {100 * r['sigma_m']:.1f} cm"
+                     if r["accepted"] else f"rejected ({r['reason']}), {r['matches']} matches"))
+    for ref in refs:
+        print(f"against {ref}:")
+        for k, t in res[ref].items():
+            print(line(k, t))
+    print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted")
+    save("real_revisits" + (f"_{args.tag}" if args.tag else ""), {"config_overrides": args.set, "table": res, "rows": rows,
+                           "verification_median_ms": 1e3 * float(np.median([r["time_s"] for r in rows]))})
+
+
+if __name__ == "__main__":
+    main()

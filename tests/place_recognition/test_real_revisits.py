@@ -1,0 +1,81 @@
+"""Verification on the REAL EuRoC V1_01 revisits (../shared/data/euroc/V1_01_sparse), and which ground truth
+the images support.
+
+The sparse folder's ground truth (EuRoC's state_groundtruth_estimate0, body frame) through cam0's T_BS puts
+the verified matches several pixels off their epipolar lines; evo's V1_01 ground truth (V1_01_micro's
+groundtruth_tum.txt, a constant 5.6 deg from it) puts them within a pixel. Accuracy is measured against the
+one the images support (benchmarks/bench_real_revisits.py prints both).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.conftest import need_data
+
+
+@pytest.fixture(scope="module")
+def revisits():
+    from mrslam.config import Config
+    from mrslam.io import EurocSequence
+    from mrslam.io.euroc import interpolate
+    from mrslam.io.trajectory import read_tum
+    from mrslam.keyframes import frame_features, verification_params
+    from place_recognition.verification import verify
+
+    d = need_data("euroc", "V1_01_sparse")
+    evo_file = need_data("euroc", "V1_01_micro", "groundtruth_tum.txt")
+    seq = EurocSequence.open(d)
+    ids = seq.frame_ids
+    refs = {}
+    for name, traj in (("body", seq.groundtruth_body()), ("evo", read_tum(evo_file))):
+        P, ok = interpolate(traj, seq.times[ids], max_gap=0.1)
+        assert ok.all(), name
+        refs[name] = {int(i): p @ seq.T_body_cam for i, p in zip(ids, P, strict=True)}
+    pairs = [tuple(int(x) for x in line.split()[:2]) for line in (d / "revisit_pairs.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    cfg = Config()
+    feats = {i: frame_features(seq, i, cfg) for i in sorted({x for p in pairs for x in p})}
+    res = {p: verify(feats[p[0]], feats[p[1]], seq.calib.K, verification_params(cfg)) for p in pairs}
+    return seq, refs, feats, res
+
+
+def test_the_images_support_evos_ground_truth_not_the_body_files(revisits):
+    from mrslam.metrics import sampson_distances
+
+    seq, refs, feats, res = revisits
+    med = {"body": [], "evo": [], "ours": []}
+    for (i, j), r in res.items():
+        if not r.accepted or r.inliers < 150:  # many matches: an epipolar test that can tell poses apart
+            continue
+        xa, xb = feats[i].keypoints[r.pairs[:, 0]], feats[j].keypoints[r.pairs[:, 1]]
+        med["ours"].append(np.median(sampson_distances(r.T_ab, seq.calib.K, xa, xb)))
+        for name, P in refs.items():
+            G = np.linalg.inv(P[i]) @ P[j]
+            med[name].append(np.median(sampson_distances(G, seq.calib.K, xa, xb)))
+    assert len(med["ours"]) >= 20
+    assert np.median(med["ours"]) < 0.8
+    assert np.median(med["evo"]) < 1.2, np.median(med["evo"])
+    assert np.median(med["body"]) > 3.0, np.median(med["body"])
+
+
+def test_accepted_real_revisits_against_the_supported_ground_truth(revisits):
+    """Most of the 54 listed pairs accepted; the accepted ones a few cm from evo's ground truth, and the
+    verification's information predicting that error (measured / predicted translation sigma near 1)."""
+    from mrslam.metrics import rotation_angle_deg
+
+    seq, refs, feats, res = revisits
+    P = refs["evo"]
+    et, er, z = [], [], []
+    for (i, j), r in res.items():
+        if not r.accepted:
+            continue
+        E = np.linalg.inv(np.linalg.inv(P[i]) @ P[j]) @ r.T_ab
+        et.append(float(np.linalg.norm(E[:3, 3])))
+        er.append(rotation_angle_deg(E[:3, :3]))
+        cov = np.linalg.inv(r.information)
+        z.append(et[-1] / np.sqrt(np.trace(cov[3:6, 3:6])))
+    assert len(et) >= 0.6 * len(res), (len(et), len(res))
+    assert np.median(et) < 0.04 and np.median(er) < 1.0, (np.median(et), np.median(er))
+    assert 0.5 < np.median(z) < 2.0, np.median(z)
