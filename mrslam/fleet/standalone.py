@@ -1,0 +1,317 @@
+"""``mrslam robot``: one robot of a fleet without a runner, on its own data and its own host.
+
+A standalone robot is a :class:`mrslam.fleet.node.RobotNode` (its DII shard, its own keyframes' index,
+verification, its odometry and closures on the wire) driven by its own VO instead of a runner's orders:
+
+1. it opens its zenoh endpoint (peer, explicit endpoints, the fleet's secret authenticating every link),
+   declares its liveliness token and waits until the fleet's ``robots`` members are up (or
+   ``startup_timeout_s``);
+2. runs VO on its frames at the camera's rate (``rate_hz``; 0 = as fast as it can), add-querying each
+   keyframe as it is made (a worker thread: the VO does not wait for the network);
+3. aligns the fleet from the odometry and closures it heard (the batch back end, PCM + GNC) every
+   ``align_every_s`` seconds and rewrites its outputs atomically;
+4. keeps serving ``linger_s`` seconds after its last add-query (others still query its shard), then aligns
+   once more after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
+   it the same way, with complete outputs.
+
+Membership is the fixed fleet of ``robots`` ids (word w is owned by robot w mod n, the paper's scheme); a
+member whose liveliness token vanishes is skipped by the engine from then on (its shard's postings are
+lost with it: no replication yet). Outputs in ``out``::
+
+    OUT/robot_<r>/            this robot's keyframe map (map/), frames.npz, vo.json
+    OUT/merged.kitti.txt      every aligned robot's keyframes in the frame of its component's lowest robot
+    OUT/merged.frames.txt     "robot frame" of each line of merged.kitti.txt
+    OUT/robot_<c>.kitti.txt   each robot's keyframes as aligned (or in its own frame)
+    OUT/closures.csv          every closure this robot heard, with the back end's verdict
+    OUT/report.json           membership events, bytes per add-query by message type, closures, alignments
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mrslam.fleet.node import GraphCollector, RobotNode
+from mrslam.io.atomic import write_json_atomic, write_text_atomic
+from mrslam.keyframes import selection_params, verification_params
+from mrslam.net.messages import ALL_CLOSURES, member_id, member_name, robot_key
+from mrslam.net.transport import Endpoint
+from mrslam.vo.keyframe import Keyframe
+
+
+@dataclass
+class RobotOptions:
+    robot: int
+    robots: int  # the fleet's size: ids 0..robots-1
+    root: str
+    sequence: str
+    fleet: str
+    secret: str  # the fleet's credentials file (``mrslam fleet secret``)
+    listen: str  # HOST:PORT
+    out: str
+    connect: list[str] = field(default_factory=list)  # HOST:PORT of other members
+    frames: tuple[int, int] | None = None
+    vocabulary: str = ""
+    rate_hz: float | None = None  # frames per second; None = the dataset's camera rate; 0 = as fast as it can
+    linger_s: float = 30.0
+    align_every_s: float = 1.0
+    startup_timeout_s: float = 60.0
+    mono: bool | None = None
+
+
+class StandaloneRobot:
+    """One robot of a fleet without a runner (see the module docstring)."""
+
+    def __init__(self, opts: RobotOptions, cfg, log=print):
+        from mrslam.errors import FleetError
+        from mrslam.io import KittiSequence
+        from place_recognition.vocabulary import VocabularyTree
+
+        if not 0 <= opts.robot < opts.robots:
+            raise FleetError(f"--id {opts.robot}: not a member of a fleet of {opts.robots} robots "
+                             f"(0..{opts.robots - 1})")
+        self.opts, self.cfg, self.log = opts, cfg, log
+        self.robot, self.n = opts.robot, opts.robots
+        self.seq = KittiSequence.open(opts.root, opts.sequence)
+        ids = self.seq.frame_ids
+        a, b = opts.frames if opts.frames else (int(ids[0]), int(ids[-1]) + 1)
+        self.frames = np.array([f for f in ids if a <= f < b], np.int64)
+        if not len(self.frames):
+            raise FleetError(f"--frames {a}:{b}: no frame of sequence {opts.sequence} in that range")
+        if not opts.vocabulary:
+            raise FleetError("mrslam robot needs --vocabulary FILE: every member of a fleet uses the same one")
+        self.voc = VocabularyTree.load(opts.vocabulary)
+        self.out = Path(opts.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        host, port = _host_port(opts.listen, "--listen")
+        c = self.seq.calib
+        net = cfg.net
+        self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
+                           set(range(self.n)), auth_file=opts.secret, host=host)
+        self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
+                              cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
+                              verify_timeout_s=net.verify_timeout_s, retries=net.retries,
+                              selection=selection_params(cfg))
+        self.graph = GraphCollector(self.node, cfg)
+        self.t_start = time.time()
+        self.events: list[dict] = []  # membership: joined / left, with times since this robot started
+        self.alive: set[int] = set()
+        self.closure_seen: dict[tuple, float] = {}  # closure -> when this robot first heard of it
+        self.alignments: list[dict] = []
+        self.queries: list[dict] = []
+        self.merged_ate: dict | None = None
+        self.jobs: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.ep.subscribe(ALL_CLOSURES, self._on_closures)
+        self.ep.watch_alive(self._on_alive)
+        self.ep.declare_alive(member_name(self.robot))
+
+    # ----------------------------------------------------------------- membership and the wire
+    def _now(self) -> float:
+        return time.time() - self.t_start
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        r = member_id(name)
+        if r is None or not 0 <= r < self.n:
+            return
+        with self.lock:
+            if alive and r not in self.alive:
+                self.alive.add(r)
+                self.events.append({"t": self._now(), "robot": r, "event": "joined"})
+                self.node.gone.discard(r)
+            elif not alive and r in self.alive:
+                self.alive.discard(r)
+                self.events.append({"t": self._now(), "robot": r, "event": "left"})
+                if r != self.robot:
+                    self.node.gone.add(r)
+
+    def _on_closures(self, m) -> None:
+        t = self._now()
+        with self.lock:
+            for i in range(len(m["robot_a"])):
+                k = (int(m["robot_a"][i]), int(m["kf_a"][i]), int(m["robot_b"][i]), int(m["kf_b"][i]))
+                self.closure_seen.setdefault(k, t)
+
+    def wait_for_fleet(self) -> list[int]:
+        """Until every member's liveliness token is up (or the startup timeout): the members missing."""
+        deadline = time.monotonic() + self.opts.startup_timeout_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            with self.lock:
+                if len(self.alive) >= self.n:
+                    return []
+            time.sleep(0.1)
+        with self.lock:
+            missing = sorted(set(range(self.n)) - self.alive)
+        for r in missing:
+            self.node.gone.add(r)
+        return missing
+
+    # ----------------------------------------------------------------- VO and add-queries
+    def _worker(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            kf = self.node.keyframes[job]
+            res = self.node.add_query(kf, self.node.dts[job])
+            t = self._now()
+            with self.lock:
+                for v in res.verifications:
+                    if v.accepted:
+                        self.closure_seen.setdefault((v.cand_robot, v.cand_kf, self.robot, kf.index), t)
+                self.queries.append(res.to_dict())
+
+    def _run_vo(self) -> dict:
+        from mrslam.net.codec import MsgType
+        from mrslam.vo.run import run_vo
+
+        t0 = float(self.seq.times_all[self.frames[0]])
+        rate = self.opts.rate_hz
+        if rate is None:  # the camera's rate
+            dts = np.diff(self.seq.times_all[self.frames])
+            rate = 1.0 / float(np.median(dts)) if len(dts) and np.median(dts) > 0 else 0.0
+        wall0 = time.monotonic()
+
+        def on_keyframe(kf: Keyframe) -> None:
+            self.node.add_keyframe(kf, kf.t - t0)
+            self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
+            self.jobs.put(kf.index)
+
+        def on_frame(i: int, _f: int, msg: str | None) -> None:
+            if msg:
+                self.log(f"robot {self.robot}: {msg}")
+            if rate > 0:  # at the camera's pace: frame i is due i / rate seconds after the first
+                wait = wall0 + (i + 1) / rate - time.monotonic()
+                if wait > 0:
+                    self.stop.wait(wait)
+
+        return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
+                      on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono)
+
+    # ----------------------------------------------------------------- alignment and outputs
+    def align_and_write(self, sync: bool = False) -> dict:
+        if sync:
+            with self.lock:
+                live = sorted(self.alive - {self.robot})
+            self.graph.sync(live, self.cfg.net.verify_timeout_s)
+        else:
+            self.graph._on_odometry_local()
+        t_begin = self._now()
+        fields, res = self.graph.align()
+        t_done = self._now()
+        used = [(c.robot_a, c.kf_a, c.robot_b, c.kf_b) for c in (self.graph.closures[k] for k in sorted(
+            self.graph.closures))]
+        with self.lock:
+            new = [k for k in used if k in self.closure_seen and not any(k in a["closures_set"]
+                                                                        for a in self.alignments[-1:])]
+            lat = [t_done - self.closure_seen[k] for k in new]
+            self.alignments.append({"t": t_done, "s": t_done - t_begin, "closures": len(used),
+                                    "closures_set": set(used), "new_closures": len(new),
+                                    "latency_s": lat})
+        self._write(fields, res)
+        return fields
+
+    def _write(self, fields: dict, res) -> None:
+        from backend.keys import robot_char
+        from mrslam.io import Trajectory, write_kitti
+
+        kr, ki, P = np.asarray(fields["kf_robot"], int), np.asarray(fields["kf_index"], int), fields["poses"]
+        odom = self.graph.odom
+        lines, frames = [], []
+        for r in fields["robots"]:
+            sel = kr == r
+            if not sel.any():
+                continue
+            fr = np.array([odom[r][int(k)][0] for k in ki[sel]])
+            write_kitti(self.out / f"robot_{robot_char(r)}.kitti.txt", Trajectory(P[sel]))
+            if fields["aligned"][fields["robots"].index(r)]:
+                lines.append(P[sel])
+                frames += [f"{r} {int(f)}" for f in fr]
+        merged = np.concatenate(lines) if lines else np.zeros((0, 4, 4))
+        write_kitti(self.out / "merged.kitti.txt", Trajectory(merged))
+        write_text_atomic(self.out / "merged.frames.txt", "".join(f"{x}\n" for x in frames))
+        self.merged_ate: dict | None = None
+        if self.seq.gt is not None and len(merged) >= 3:  # evaluation only: the dataset's ground truth
+            from mrslam.metrics import ate
+
+            G = self.seq.gt.poses[[int(x.split()[1]) for x in frames], :3, 3]
+            self.merged_ate = {"se3_m": ate(G, merged[:, :3, 3]), "sim3_m": ate(G, merged[:, :3, 3], with_scale=True)}
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["robot_a", "kf_a", "robot_b", "kf_b", "inliers", "status", "reason"])
+        for i, rep in enumerate(res.closures):  # the closures the back end used, in its order
+            k = (fields["cl_robot_a"][i], fields["cl_kf_a"][i], fields["cl_robot_b"][i], fields["cl_kf_b"][i])
+            c = self.graph.closures.get(tuple(int(x) for x in k))
+            w.writerow([*k, c.inliers if c is not None else "", rep.status, rep.reason])
+        write_text_atomic(self.out / "closures.csv", buf.getvalue())
+        write_json_atomic(self.out / "report.json", self.report(fields, res))
+
+    def report(self, fields: dict, res) -> dict:
+        from mrslam.eval.report import MESSAGE_TYPES
+
+        with self.lock:
+            qs = list(self.queries)
+            events = list(self.events)
+            al = [{k: v for k, v in a.items() if k != "closures_set"} for a in self.alignments]
+        nq = max(1, len(qs))
+        by_type = {t: sum(q["bytes"].get(t, 0) for q in qs) / nq for t in MESSAGE_TYPES}
+        lat = [x for a in al for x in a["latency_s"]]
+        return {"robot": self.robot, "fleet_size": self.n, "fleet": self.opts.fleet, "membership": events,
+                "add_queries": len(qs), "bytes_per_add_query": {**by_type, "total": float(sum(by_type.values()))},
+                "sent": self.ep.sent.to_dict(), "received": self.ep.received.to_dict(), "net": dict(self.ep.stats),
+                "closures": {"heard": len(self.graph.closures),
+                             "accepted": sum(1 for r in res.closures if r.status == "accepted"),
+                             "found_by_this_robot": len(self.node.closures)},
+                "aligned_robots": [r for r, a in zip(fields["robots"], fields["aligned"], strict=True) if a],
+                "alignments": al, "alignment_latency_s_median": float(np.median(lat)) if lat else None,
+                "world_scale": res.world_scale, "ate_merged_keyframes": self.merged_ate,
+                "wall_s": self._now()}
+
+    # ----------------------------------------------------------------- the whole life
+    def run(self) -> dict:
+        missing = self.wait_for_fleet()
+        if missing:
+            self.log(f"robot {self.robot}: members {missing} did not come up within "
+                     f"{self.opts.startup_timeout_s:.0f} s; going on without them")
+        worker = threading.Thread(target=self._worker, daemon=True)
+        worker.start()
+        ticker = threading.Thread(target=self._tick, daemon=True)
+        ticker.start()
+        vo = self._run_vo()
+        self.jobs.put(None)
+        worker.join()
+        self.log(f"robot {self.robot}: {vo['frames']} frames, {vo['keyframes']} keyframes, "
+                 f"{len(self.queries)} add-queries; lingering {self.opts.linger_s:.0f} s")
+        self.stop.wait(self.opts.linger_s)
+        self.stop.set()
+        ticker.join()
+        fields = self.align_and_write(sync=True)
+        return json.loads((self.out / "report.json").read_text()) | {"vo": vo, "aligned": fields["aligned"]}
+
+    def _tick(self) -> None:
+        while not self.stop.wait(self.opts.align_every_s):
+            try:
+                self.align_and_write()
+            except Exception as e:  # noqa: BLE001 - a failed intermediate alignment must not end the robot
+                self.log(f"robot {self.robot}: alignment failed: {type(e).__name__}: {e}")
+
+    def close(self) -> None:
+        self.ep.close()
+
+
+def _host_port(s: str, flag: str) -> tuple[str, int]:
+    from mrslam.errors import FleetError
+
+    host, sep, port = s.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise FleetError(f"{flag} {s!r}: expected HOST:PORT, e.g. 127.0.0.1:7447")
+    return host, int(port)

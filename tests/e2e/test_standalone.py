@@ -1,0 +1,71 @@
+"""A fleet without a runner: three ``mrslam robot`` processes, each on its own frames, finding each other over
+zenoh with the fleet's secret, add-querying as they map, each aligning the fleet itself."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from mrslam.net.transport import free_port
+from tests.e2e.conftest import PARTS
+
+
+def _robot(world, tmp_path, r, ports, secret, n=3, connect=None, extra=()):
+    connect = [f"127.0.0.1:{p}" for p in ports[:r]] if connect is None else connect
+    cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(n), "--kitti",
+           str(world / "data"), "--sequence", "00", "--frames", f"{PARTS[r][0]}:{PARTS[r][1]}", "--vocabulary",
+           str(world / "voc.npz"), "--fleet", "standalone-test", "--secret", str(secret), "--listen",
+           f"127.0.0.1:{ports[r]}", "--out", str(tmp_path / f"r{r}"), *extra]
+    if connect:
+        cmd += ["--connect", ",".join(connect)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_three_standalone_robots_map_and_align_without_a_runner(world, tmp_path):
+    secret = tmp_path / "secret"
+    assert subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)]).returncode == 0
+    assert secret.stat().st_mode & 0o777 == 0o600
+    ports = [free_port() for _ in range(3)]
+    procs = [_robot(world, tmp_path, r, ports, secret, extra=("--fast", "--linger", "3")) for r in range(3)]
+    outs = [p.communicate(timeout=240)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], outs
+    reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(3)]
+    for r, rep in enumerate(reps):
+        assert {e["robot"] for e in rep["membership"] if e["event"] == "joined"} == {0, 1, 2}
+        assert rep["add_queries"] > 10 and rep["bytes_per_add_query"]["total"] > 0
+        # robots 0 and 1 drive the same streets: every robot heard their closures and aligned them
+        assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1], rep
+        assert rep["ate_merged_keyframes"]["se3_m"] < 0.5, rep["ate_merged_keyframes"]
+        assert len(rep["alignments"]) >= 2  # online: realigned while mapping, and at the end
+    # each robot's own alignment of the fleet: the same trajectories, to a few centimetres
+    merged = [np.loadtxt(tmp_path / f"r{r}" / "merged.kitti.txt").reshape(-1, 12) for r in range(3)]
+    frames = [(tmp_path / f"r{r}" / "merged.frames.txt").read_text().split("\n") for r in range(3)]
+    assert frames[0] == frames[1] == frames[2]
+    assert max(np.abs(m[:, [3, 7, 11]] - merged[0][:, [3, 7, 11]]).max() for m in merged) < 0.1
+
+
+def test_a_standalone_robot_alone_ends_on_sigterm_with_complete_outputs(world, tmp_path):
+    secret = tmp_path / "secret"
+    subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True)
+    ports = [free_port(), free_port()]
+    # robot 0 of 2: robot 1 never comes; it goes on alone after the startup timeout, at the camera's rate
+    p = _robot(world, tmp_path, 0, ports, secret, n=2, extra=("--startup-timeout", "1", "--linger", "60"))
+    out = tmp_path / "r0"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out / "report.json").is_file():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    text = p.communicate(timeout=60)[0]
+    assert p.returncode == 0, text
+    assert "did not come up" in text
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["robot"] == 0 and rep["fleet_size"] == 2 and rep["closures"]["heard"] == 0
+    vo = json.loads((out / "robot_0" / "vo.json").read_text())
+    assert vo["done"] is False and 0 < vo["tracked"] < 60  # stopped mid-way, and said so in complete outputs
+    assert (out / "merged.kitti.txt").is_file() and (out / "closures.csv").read_text().startswith("robot_a")
