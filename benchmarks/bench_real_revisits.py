@@ -201,7 +201,8 @@ def main() -> None:
         for k, t in res[ref].items():
             print(line(k, t))
     print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted")
-    save("real_revisits" + (f"_{args.tag}" if args.tag else ""), {"config_overrides": args.set, "table": res, "rows": rows,
+    save("real_revisits" + (f"_{args.tag}" if args.tag else ""), {"config_overrides": args.set, "table": res,
+                                                                  "rows": rows,
                            "verification_median_ms": 1e3 * float(np.median([r["time_s"] for r in rows]))})
 
 

@@ -23,6 +23,7 @@ lost with it: no replication yet). Outputs in ``out``::
     OUT/merged.frames.txt     "robot frame" of each line of merged.kitti.txt
     OUT/robot_<c>.kitti.txt   each robot's keyframes as aligned (or in its own frame)
     OUT/closures.csv          every closure this robot heard, with the back end's verdict
+    OUT/queries.jsonl         this robot's add-queries (bytes by message type, verifications, timings)
     OUT/report.json           membership events, bytes per add-query by message type, closures, alignments
 """
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.io.atomic import write_json_atomic, write_text_atomic
+from mrslam.io.rundir import write_queries
 from mrslam.keyframes import selection_params, verification_params
 from mrslam.net.messages import ALL_CLOSURES, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint
@@ -253,6 +255,9 @@ class StandaloneRobot:
             c = self.graph.closures.get(tuple(int(x) for x in k))
             w.writerow([*k, c.inliers if c is not None else "", rep.status, rep.reason])
         write_text_atomic(self.out / "closures.csv", buf.getvalue())
+        with self.lock:
+            queries = list(self.queries)
+        write_queries(self.out / "queries.jsonl", queries)
         write_json_atomic(self.out / "report.json", self.report(fields, res))
 
     def report(self, fields: dict, res) -> dict:

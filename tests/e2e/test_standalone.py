@@ -35,7 +35,7 @@ def test_three_standalone_robots_map_and_align_without_a_runner(world, tmp_path)
     outs = [p.communicate(timeout=240)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], outs
     reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(3)]
-    for r, rep in enumerate(reps):
+    for rep in reps:
         assert {e["robot"] for e in rep["membership"] if e["event"] == "joined"} == {0, 1, 2}
         assert rep["add_queries"] > 10 and rep["bytes_per_add_query"]["total"] > 0
         # robots 0 and 1 drive the same streets: every robot heard their closures and aligned them
