@@ -30,6 +30,8 @@ def add(sub, common) -> None:
     ro.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="wait this long for every member to come up (then go on without the missing ones)")
     ro.add_argument("--mono", action="store_true", help="monocular VO")
+    ro.add_argument("--tls", metavar="DIR", help="every link over TLS with the fleet's certificates (mrslam fleet "
+                    "certs): ca.pem, robot_<id>.cert.pem, robot_<id>.key.pem")
     ro.add_argument("--out", required=True, metavar="DIR")
     ro.set_defaults(func=robot)
     fl = sub.add_parser("fleet", help="fleet credentials")
@@ -37,6 +39,12 @@ def add(sub, common) -> None:
     se = fsub.add_parser("secret", help="write a new fleet secret (mode 0600) to share with every member")
     se.add_argument("file")
     se.set_defaults(func=secret)
+    ce = fsub.add_parser("certs", help="make a fleet CA and one TLS certificate per robot")
+    ce.add_argument("dir")
+    ce.add_argument("--robots", type=int, required=True, metavar="N")
+    ce.add_argument("--hosts", metavar="IP,...", help="also valid for these addresses (besides 127.0.0.1)")
+    ce.add_argument("--days", type=int, default=365)
+    ce.set_defaults(func=certs)
 
 
 def robot(args: argparse.Namespace) -> int:
@@ -53,7 +61,7 @@ def robot(args: argparse.Namespace) -> int:
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
-                        mono=True if args.mono else None)
+                        mono=True if args.mono else None, tls=args.tls or "")
     rb = StandaloneRobot(opts, cfg)
 
     def on_term(_sig, _frm) -> None:
@@ -77,4 +85,13 @@ def secret(args: argparse.Namespace) -> int:
 
     write_auth(args.file)
     print(f"wrote a new fleet secret to {args.file} (mode 0600): give it to every member, e.g. over ssh")
+    return 0
+
+
+def certs(args: argparse.Namespace) -> int:
+    from mrslam.net.certs import make_fleet_certs
+
+    files = make_fleet_certs(args.dir, args.robots, [h for h in (args.hosts or "").split(",") if h], args.days)
+    print(f"wrote {len(files)} files to {args.dir}: give ca.pem and robot_<r>.cert.pem + robot_<r>.key.pem to robot r "
+          "(keep ca.key.pem off the robots)")
     return 0

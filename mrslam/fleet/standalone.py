@@ -3,7 +3,8 @@
 A standalone robot is a :class:`mrslam.fleet.node.RobotNode` (its DII shard, its own keyframes' index,
 verification, its odometry and closures on the wire) driven by its own VO instead of a runner's orders:
 
-1. it opens its zenoh endpoint (peer, explicit endpoints, the fleet's secret authenticating every link),
+1. it opens its zenoh endpoint (peer, explicit endpoints, the fleet's secret authenticating every link;
+   with ``tls``, every link TLS with mutual certificates of the fleet's CA),
    declares its liveliness token and waits until the fleet's ``robots`` members are up (or
    ``startup_timeout_s``);
 2. runs VO on its frames at the camera's rate (``rate_hz``; 0 = as fast as it can), add-querying each
@@ -45,7 +46,7 @@ from mrslam.io.atomic import write_json_atomic, write_text_atomic
 from mrslam.io.rundir import write_queries
 from mrslam.keyframes import selection_params, verification_params
 from mrslam.net.messages import ALL_CLOSURES, member_id, member_name, robot_key
-from mrslam.net.transport import Endpoint
+from mrslam.net.transport import Endpoint, TlsFiles
 from mrslam.vo.keyframe import Keyframe
 
 
@@ -67,6 +68,7 @@ class RobotOptions:
     align_every_s: float = 1.0
     startup_timeout_s: float = 60.0
     mono: bool | None = None
+    tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
 
 
 class StandaloneRobot:
@@ -96,8 +98,9 @@ class StandaloneRobot:
         host, port = _host_port(opts.listen, "--listen")
         c = self.seq.calib
         net = cfg.net
+        tls = TlsFiles.of(opts.tls, self.robot) if opts.tls else None
         self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
-                           set(range(self.n)), auth_file=opts.secret, host=host)
+                           set(range(self.n)), auth_file=opts.secret, host=host, tls=tls)
         self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,

@@ -56,29 +56,59 @@ def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
     return False
 
 
+@dataclass(frozen=True)
+class TlsFiles:
+    """A member's TLS credentials (``mrslam fleet certs``): the fleet CA and its own certificate and key."""
+
+    ca: str
+    cert: str
+    key: str
+
+    @classmethod
+    def of(cls, directory, robot: int) -> TlsFiles:
+        from pathlib import Path
+
+        d = Path(directory)
+        out = cls(str(d / "ca.pem"), str(d / f"robot_{robot}.cert.pem"), str(d / f"robot_{robot}.key.pem"))
+        for f in (out.ca, out.cert, out.key):
+            if not Path(f).is_file():
+                raise NetError(f"{f}: TLS file not found (make the fleet's with: mrslam fleet certs {d} --robots N)")
+        return out
+
+
 def session_config(listen_port: int | None, connect_ports: list, auth_file: str | None = None,
-                   host: str = "127.0.0.1") -> str:
-    """The zenoh JSON5 configuration: peer, loopback only, no scouting; with ``auth_file`` (a zenoh
+                   host: str = "127.0.0.1", tls: TlsFiles | None = None) -> str:
+    """The zenoh JSON5 configuration: peer, explicit endpoints, no scouting; with ``auth_file`` (a zenoh
     user:password dictionary, the fleet's secret) links are authenticated, so that only fleet members can
-    connect, publish or query."""
+    connect, publish or query; with ``tls`` every link is TLS with mutual certificates of the fleet's CA
+    (encrypted, and a peer without such a certificate cannot connect)."""
+    proto = "tls" if tls else "tcp"
     cfg: dict = {
         "mode": "peer",
-        "listen": {"endpoints": [f"tcp/{host}:{listen_port}"] if listen_port else []},
-        "connect": {"endpoints": [_endpoint(p) for p in connect_ports]},
+        "listen": {"endpoints": [f"{proto}/{host}:{listen_port}"] if listen_port else []},
+        "connect": {"endpoints": [_endpoint(p, proto) for p in connect_ports]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
+    transport: dict = {}
     if auth_file:
         user, pw = read_auth(auth_file)
-        cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": pw, "dictionary_file": str(auth_file)}}}
+        transport["auth"] = {"usrpwd": {"user": user, "password": pw, "dictionary_file": str(auth_file)}}
+    if tls:
+        transport["link"] = {"tls": {"root_ca_certificate": tls.ca, "enable_mtls": True,
+                                     "listen_certificate": tls.cert, "listen_private_key": tls.key,
+                                     "connect_certificate": tls.cert, "connect_private_key": tls.key,
+                                     "verify_name_on_connect": False}}
+    if transport:
+        cfg["transport"] = transport
     return json.dumps(cfg)
 
 
-def _endpoint(p) -> str:
+def _endpoint(p, proto: str = "tcp") -> str:
     """A connect endpoint: a port on loopback, or "HOST:PORT" (only for addresses of network namespaces
-    you created yourself, e.g. veth pairs in failure tests)."""
+    you created yourself, e.g. veth pairs in failure tests, or other hosts of a deployed fleet)."""
     if isinstance(p, str) and ":" in p:
-        return f"tcp/{p}"
-    return f"tcp/127.0.0.1:{int(p)}"
+        return f"{proto}/{p}"
+    return f"{proto}/127.0.0.1:{int(p)}"
 
 
 def read_auth(path: str) -> tuple[str, str]:
@@ -104,13 +134,14 @@ def write_auth(path) -> None:
 
 
 def open_session(listen_port: int | None, connect_ports: list = (), auth_file: str | None = None,
-                 host: str = "127.0.0.1"):
+                 host: str = "127.0.0.1", tls: TlsFiles | None = None):
     import zenoh
 
     if listen_port is not None and port_in_use(listen_port, host):
         raise NetError(f"tcp/{host}:{listen_port} is already in use; choose another port")
     try:
-        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file, host)))
+        return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file, host,
+                                                                 tls)))
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError and others
         raise NetError(f"cannot open a zenoh session on tcp/{host}:{listen_port}: {e}") from None
 
@@ -167,9 +198,9 @@ class Endpoint:
 
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
-                 auth_file: str | None = None, host: str = "127.0.0.1"):
+                 auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
-        self.session = open_session(listen_port, list(connect_ports), auth_file, host)
+        self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls)
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
         self.members = members

@@ -1,5 +1,6 @@
 """A fleet without a runner: three ``mrslam robot`` processes, each on its own frames, finding each other over
-zenoh with the fleet's secret, add-querying as they map, each aligning the fleet itself."""
+zenoh (TLS with the fleet's certificates, and its secret), add-querying as they map, each aligning the fleet
+itself."""
 
 from __future__ import annotations
 
@@ -30,8 +31,13 @@ def test_three_standalone_robots_map_and_align_without_a_runner(world, tmp_path)
     secret = tmp_path / "secret"
     assert subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)]).returncode == 0
     assert secret.stat().st_mode & 0o777 == 0o600
+    # every link over TLS with the fleet's certificates, as between hosts
+    certs = tmp_path / "certs"
+    made = subprocess.run([sys.executable, "-m", "mrslam", "fleet", "certs", str(certs), "--robots", "3"])
+    assert made.returncode == 0
     ports = [free_port() for _ in range(3)]
-    procs = [_robot(world, tmp_path, r, ports, secret, extra=("--fast", "--linger", "3")) for r in range(3)]
+    procs = [_robot(world, tmp_path, r, ports, secret, extra=("--fast", "--linger", "3", "--tls", str(certs)))
+             for r in range(3)]
     outs = [p.communicate(timeout=240)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], outs
     reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(3)]

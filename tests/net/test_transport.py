@@ -156,3 +156,41 @@ def test_outsiders_cannot_inject_a_closure(tmp_path):
     finally:
         for ep in (backend, member, outsider, wrong_secret, rogue):
             ep.close()
+
+
+def test_tls_links_with_the_fleets_certificates_and_none_without(tmp_path):
+    """mrslam fleet certs: members with certificates of the fleet's CA connect over TLS (mutual); a peer with
+    another CA's certificate, and one speaking plain TCP, get no link and cannot deliver a closure."""
+    import time
+
+    from mrslam.net.certs import make_fleet_certs
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, TlsFiles
+
+    files = make_fleet_certs(tmp_path / "fleet", 2)
+    assert {f.name for f in files} >= {"ca.pem", "robot_0.cert.pem", "robot_1.key.pem"}
+    assert (tmp_path / "fleet" / "robot_1.key.pem").stat().st_mode & 0o777 == 0o600
+    make_fleet_certs(tmp_path / "other", 2)
+    assert '"tls/127.0.0.1:' in session_config(7447, [], tls=TlsFiles.of(tmp_path / "fleet", 0))
+    with pytest.raises(NetError, match="robot_5.cert.pem: TLS file not found"):
+        TlsFiles.of(tmp_path / "fleet", 5)
+    p0 = free_port()
+    backend = Endpoint("f", 0, p0, [], members={0, 1}, tls=TlsFiles.of(tmp_path / "fleet", 0))
+    got = []
+    backend.subscribe("robot/*/closure", got.append)
+    member = Endpoint("f", 1, free_port(), [f"127.0.0.1:{p0}"], tls=TlsFiles.of(tmp_path / "fleet", 1))
+    foreign = Endpoint("f", 1, free_port(), [f"127.0.0.1:{p0}"], tls=TlsFiles.of(tmp_path / "other", 1))
+    plain = Endpoint("f", 1, free_port(), [p0])
+    try:
+        time.sleep(1.5)
+        assert backend.peers() == 1  # the member only
+        for ep in (foreign, plain, member):
+            ep.publish("robot/1/closure", MsgType.CLOSURE, **_closure_fields())
+        deadline = time.monotonic() + 3
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        assert [m.sender for m in got] == [1] and backend.received.rejected == {}
+    finally:
+        for ep in (backend, member, foreign, plain):
+            ep.close()
