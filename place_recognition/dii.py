@@ -61,6 +61,7 @@ class PartialQuery:
     ref_score: float = 0.0  # querier's score against its own previous keyframe
     counts: np.ndarray | None = None  # occurrences of each word in the image (a wire's exact encoding), optional
     norm: float = 0.0  # with counts: the whole vector's sum of count * idf (weight = count * idf / norm)
+    top_k: int | None = None  # candidates wanted back (None: the receiver's own); 0 = a replica's insert only
 
     def __post_init__(self) -> None:
         self.words = np.asarray(self.words, dtype=np.int64)
@@ -151,14 +152,15 @@ def split_query(bow: BowVector, robot: int, frame: int, t: float, n: int, owner:
 class Shard:
     """One robot's part of the distributed inverted index (postings of its words, all robots' frames)."""
 
-    def __init__(self, robot: int, n: int, owner: Owner = owner_mod):
-        self.robot, self.n, self.owner = robot, n, owner
+    def __init__(self, robot: int, n: int, owner: Owner = owner_mod, check_owner: bool = True):
+        self.robot, self.n, self.owner, self.check_owner = robot, n, owner, check_owner
         self.index = InvertedIndex()
 
     def _check(self, pq: PartialQuery) -> None:
         if pq.target != self.robot:
             raise PlaceRecognitionError(f"shard {self.robot}: partial query addressed to robot {pq.target}")
-        if len(pq.words) and np.any(self.owner(pq.words, self.n) != self.robot):
+        # (a fleet whose membership changes has no fixed owner to check against: the querier's view decides)
+        if self.check_owner and len(pq.words) and np.any(self.owner(pq.words, self.n) != self.robot):
             raise PlaceRecognitionError(f"shard {self.robot}: partial query holds words owned by other robots")
 
     def partial_scores(self, pq: PartialQuery) -> np.ndarray:
@@ -169,12 +171,22 @@ class Shard:
     def respond(self, pq: PartialQuery, top_k: int = 1, exclusion: Exclusion | None = None) -> PartialResponse:
         """Score, keep the top-k (minimal partial response), then insert if it is an add-query (once: a
         repeated add-query, e.g. re-sent after a lost response, is answered the same and inserts nothing)."""
-        s = self.partial_scores(pq)
-        if len(s):
-            s[~self.index.mask(exclusion)] = -np.inf
-        top = self.index.top(s, top_k) if top_k > 0 else []
-        if pq.insert and self.index.slot(pq.robot, pq.frame) is None:
-            self.index.add(pq.robot, pq.frame, pq.t, pq.words, pq.weights)
+        top_k = top_k if pq.top_k is None else pq.top_k
+        if top_k > 0:
+            s = self.partial_scores(pq)
+            if len(s):
+                s[~self.index.mask(exclusion)] = -np.inf
+            top = self.index.top(s, top_k)
+        else:  # a replica's copy: insert only
+            self._check(pq)
+            top = []
+        if pq.insert:
+            if self.index.slot(pq.robot, pq.frame) is None:
+                self.index.add(pq.robot, pq.frame, pq.t, pq.words, pq.weights)
+            elif not self.check_owner:  # the frame's slot exists from a hand-off: add what it lacks
+                m = len(pq.words)
+                self.index.merge(np.full(m, pq.robot), np.full(m, pq.frame), np.full(m, pq.t), pq.words,
+                                 pq.weights)
         return PartialResponse(self.robot, pq.robot, pq.frame, np.array([x[0] for x in top], np.int64),
                                np.array([x[1] for x in top], np.int64), np.array([x[2] for x in top]))
 

@@ -135,6 +135,52 @@ class InvertedIndex:
             self._compact()
         return s
 
+    def merge(self, robots, frames, times, words, weights) -> int:
+        """Insert postings (one row each: a frame's key and time, a word, its weight), creating the frames'
+        slots where needed and skipping every (frame, word) posting already present: a re-sent add-query
+        or a hand-off of postings a shard partly holds adds nothing twice. Returns the postings added."""
+        robots, frames = np.asarray(robots, np.int64), np.asarray(frames, np.int64)
+        times, words = np.asarray(times, np.float64), np.asarray(words, np.int64)
+        weights = np.asarray(weights, np.float64)
+        if not (robots.shape == frames.shape == times.shape == words.shape == weights.shape):
+            raise PlaceRecognitionError("inverted index: postings' arrays differ in shape")
+        if not len(words):
+            return 0
+        slots = np.empty(len(words), np.int64)
+        for i, (r, f) in enumerate(zip(robots.tolist(), frames.tolist(), strict=True)):
+            s = self._slot_of.get((r, f))
+            slots[i] = self._new_slot(r, f, float(times[i])) if s is None else s
+        new = np.ones(len(words), bool)
+        key = slots * (1 << 32) + words
+        for run in self._runs:  # postings already there (one pass over the runs, only for these slots)
+            m = np.isin(run.slots, slots)
+            if m.any():
+                new &= ~np.isin(key, run.slots[m].astype(np.int64) * (1 << 32) + run.words[m].astype(np.int64))
+        _u, first = np.unique(key, return_index=True)  # and duplicates within this batch
+        keep = np.zeros(len(words), bool)
+        keep[first] = True
+        new &= keep
+        if new.any():
+            self._runs.append(_Run(words[new], slots[new], weights[new]))
+            self._compact()
+        return int(new.sum())
+
+    def postings(self, words) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every posting of ``words``: (robots, frames, times, words, weights), for a hand-off."""
+        w = np.asarray(words, np.int64)
+        parts = [(run.words[m], run.slots[m], run.weights[m]) for run in self._runs
+                 if (m := np.isin(run.words, w)).any()]
+        if not parts:
+            z = np.zeros(0, np.int64)
+            return z, z, np.zeros(0), z, np.zeros(0)
+        ww, sl, wt = (np.concatenate(x) for x in zip(*parts, strict=True))
+        return (self.robots[sl].copy(), self.frames[sl].copy(), self.times[sl].copy(), ww.astype(np.int64),
+                wt.astype(np.float64))
+
+    def words(self) -> np.ndarray:
+        """The distinct words this index holds postings of."""
+        return np.unique(np.concatenate([r.words for r in self._runs])) if self._runs else np.zeros(0, np.int64)
+
     def _compact(self) -> None:
         # merge while the newest run is at least 1/8 of the one before it: few runs to search
         # per query (the per-run numpy overhead dominates small shards), amortised O(log N) inserts

@@ -42,6 +42,7 @@ from place_recognition.dii import (
 )
 from place_recognition.errors import PlaceRecognitionError
 from place_recognition.index import Exclusion, InvertedIndex
+from place_recognition.ownership import HRW, Ownership
 from place_recognition.verification import FrameFeatures, VerificationResult
 
 #: the centralized scheme's server as a destination (and a wire sender id)
@@ -182,11 +183,11 @@ class RobotServices:
 
     def __init__(self, robot: int, n: int, lookup: Callable[[int], FrameFeatures], verify: Verify,
                  bow_of: Callable[[np.ndarray], BowVector] | None = None, owner: Owner = owner_mod, top_k: int = 1,
-                 selection: Selection | None = None):
+                 selection: Selection | None = None, check_owner: bool = True):
         self.robot, self.n, self.top_k = robot, n, top_k
         self.lookup, self.verify, self.bow_of = lookup, verify, bow_of
         self.selection = selection or Selection()
-        self.shard = Shard(robot, n, owner)
+        self.shard = Shard(robot, n, owner, check_owner)
         self.local = InvertedIndex()  # this robot's own keyframes, whole vectors
         self.lock = threading.Lock()
         self.served = {PQ: 0, LQ: 0, VQ: 0}
@@ -196,6 +197,32 @@ class RobotServices:
         with self.lock:
             if self.local.slot(self.robot, frame) is None:
                 self.local.add(self.robot, frame, t, bow.words, bow.weights.astype(np.float32))
+
+    def handoff(self, old, new) -> dict[int, tuple]:
+        """Membership changed from ``old`` to ``new`` (:class:`place_recognition.ownership.Ownership`): the
+        postings this shard must send, per new owner. For each word it holds, the word's new owners that were
+        not its owners before get its postings from the first of its old owners still alive (one sender)."""
+        with self.lock:
+            words = self.shard.index.words()
+            if not len(words):
+                return {}
+            Oo, On = old.owners(words), new.owners(words)
+            alive = np.isin(Oo, new.members)
+            first = np.where(alive.any(1), Oo[np.arange(len(words)), np.argmax(alive, 1)], -1)
+            mine = first == self.robot
+            out = {}
+            for r in np.unique(On[mine]).tolist():
+                if r == self.robot:
+                    continue
+                m = mine & np.any(On == r, 1) & ~np.any(Oo == r, 1)
+                if m.any():
+                    out[r] = self.shard.index.postings(words[m])
+            return out
+
+    def on_postings(self, postings: tuple) -> int:
+        """A hand-off's postings (robots, frames, times, words, weights): merged, none twice."""
+        with self.lock:
+            return self.shard.index.merge(*postings)
 
     def on_partial(self, pq: PartialQuery) -> PartialResponse:
         self.served[PQ] += 1
@@ -272,13 +299,15 @@ class SchemeEngine:
     (its shard answers its own partial query locally, its index of own frames gets each new keyframe)."""
 
     def __init__(self, robot: int, n: int, scheme: str, transport: Transport, own: RobotServices,
-                 owner: Owner = owner_mod, top_k: int = 1):
+                 owner: Owner = owner_mod, top_k: int = 1, owners: Callable[[np.ndarray], np.ndarray] | None = None):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
             raise PlaceRecognitionError("a fleet needs at least one robot")
         self.robot, self.n, self.scheme, self.transport, self.own = robot, n, scheme, transport, own
         self.owner, self.top_k = owner, top_k
+        # replicated DII: ``owners(words)`` -> (W, R) live owners of each word, primary first (else ``owner``)
+        self.owners = owners
         self.prev_bow: BowVector | None = None
         self.gone: set[int] = set()  # robots whose liveliness vanished: not queried any more
 
@@ -312,7 +341,12 @@ class SchemeEngine:
             res.best = self._partial_round(LQ, targets, own, res)
             return [res.best[0]] if res.best else []
         responses, targets = [], []
-        for pq in split_query(bow, self.robot, frame, t, self.n, self.owner, ref, counts, norm):
+        own_of = self.owner
+        if self.owners is not None:
+            O = self.owners(bow.words) if len(bow.words) else np.zeros((0, 1), np.int64)
+            own_of = (lambda _w, _n, O=O: O[:, 0])  # noqa: E731 - the primaries of this query's words
+            self._replicate(frame, t, bow, O, counts, norm, res)
+        for pq in split_query(bow, self.robot, frame, t, self.n, own_of, ref, counts, norm):
             if pq.target == self.robot:
                 t_ld = time.perf_counter()
                 responses.append(self.own.on_partial(pq))
@@ -321,6 +355,30 @@ class SchemeEngine:
                 targets.append((pq.target, pq))
         res.best = self._partial_round(PQ, targets, responses, res)
         return [res.best[0]] if res.best else []
+
+    def _replicate(self, frame: int, t: float, bow: BowVector, O: np.ndarray, counts, norm: float,
+                   res: QueryResult) -> None:
+        """A replicated DII: the copies of this keyframe's postings for its words' other owners (insert only,
+        nothing scored; their bytes are counted apart, as ``replication``)."""
+        if O.shape[1] < 2:
+            return
+        targets = []
+        for r in np.unique(O[:, 1:]).tolist():
+            m = np.any(O[:, 1:] == r, axis=1)
+            pq = PartialQuery(self.robot, frame, t, r, bow.words[m], bow.weights[m], True, 0.0,
+                              None if counts is None else np.asarray(counts)[m], norm, top_k=0)
+            if r == self.robot:
+                self.own.on_partial(pq)
+            elif r not in self.gone:
+                targets.append((r, pq))
+        kinds = ("partial_query", "partial_response")
+        before = {k: (res.bytes[k], res.messages[k]) for k in kinds}
+        got = self.transport.request_many(PQ, targets, res)
+        res.timeouts += [d for (d, _pq), g in zip(targets, got, strict=True) if g is None]
+        for k, (b, n) in before.items():  # moved from the partial messages to their own line
+            res.bytes["replication"] += res.bytes[k] - b
+            res.messages["replication"] += res.messages[k] - n
+            res.bytes[k], res.messages[k] = b, n
 
     def add_query(self, frame: int, t: float, bow: BowVector, full_query: Callable[[float], FullQuery],
                   counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:
@@ -396,6 +454,10 @@ class LoopbackTransport:
         return out
 
 
+#: a handed-off posting on the wire: robot u2, frame u4, time f8, word u4, weight f4
+POSTING_BYTES = 22
+
+
 class InProcessFleet:
     """n robots (and, for ``centralized``, the server) in one process, one engine each, on the loopback.
 
@@ -405,7 +467,7 @@ class InProcessFleet:
 
     def __init__(self, n: int, scheme: str = "dii", top_k: int = 1, owner: Owner = owner_mod,
                  verify: Verify | None = None, selection: Selection | None = None, sizes: MessageSizes | None = None,
-                 lookup: Callable[[int, int], FrameFeatures] | None = None):
+                 lookup: Callable[[int, int], FrameFeatures] | None = None, replicas: int | None = None):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
@@ -414,14 +476,38 @@ class InProcessFleet:
         self.features: dict[tuple[int, int], FrameFeatures] = {}
         verify = verify or (lambda a, b: VerificationResult(True, "accepted"))
         look = lookup or (lambda r, f: self.features[(r, f)])
+        # replicas: a replicated DII over rendezvous hashing of the live members (kill() removes one)
+        self.ownership = None if replicas is None else Ownership(range(n), replicas, HRW)
+        dyn = self.ownership is not None
         self.services: dict[int, RobotServices] = {
-            r: RobotServices(r, n, (lambda f, r=r: look(r, f)), verify, owner=owner, top_k=top_k, selection=selection)
+            r: RobotServices(r, n, (lambda f, r=r: look(r, f)), verify, owner=owner, top_k=top_k, selection=selection,
+                             check_owner=not dyn)
             for r in range(n)}
         if scheme == "centralized":
             self.services[SERVER] = CentralServices(verify, selection=selection)
         self.transport = LoopbackTransport(self.services, sizes)
-        self.engines = [SchemeEngine(r, n, scheme, self.transport, self.services[r], owner, top_k) for r in range(n)]
+        owners = (lambda w: self.ownership.owners(w)) if dyn else None
+        self.engines = [SchemeEngine(r, n, scheme, self.transport, self.services[r], owner, top_k, owners)
+                        for r in range(n)]
         self.results: list[QueryResult] = []
+        self.handoff_bytes = 0
+
+    def kill(self, robot: int) -> int:
+        """Robot ``robot`` dies (its shard is gone); with replicas, the survivors hand its words' postings on
+        to their new owners. Returns the postings handed off."""
+        self.services.pop(robot, None)
+        for e in self.engines:
+            e.gone.add(robot)
+        if self.ownership is None:
+            return 0
+        old = self.ownership
+        self.ownership = old.with_members([r for r in old.members.tolist() if r != robot])
+        moved = 0
+        for r in self.ownership.members.tolist():
+            for dest, postings in self.services[r].handoff(old, self.ownership).items():
+                moved += self.services[dest].on_postings(postings)
+                self.handoff_bytes += POSTING_BYTES * len(postings[0])
+        return moved
 
     def add_keyframe(self, robot: int, frame: int, t: float, bow: BowVector, features: FrameFeatures,
                      counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:

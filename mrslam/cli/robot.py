@@ -30,6 +30,9 @@ def add(sub, common) -> None:
     ro.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="wait this long for every member to come up (then go on without the missing ones)")
     ro.add_argument("--mono", action="store_true", help="monocular VO")
+    ro.add_argument("--replicas", type=int, default=1, metavar="R",
+                    help="1: the paper's DII (w mod n); >= 2: each word on R live members, handed off when members "
+                         "die or join (default 1)")
     ro.add_argument("--tls", metavar="DIR", help="every link over TLS with the fleet's certificates (mrslam fleet "
                     "certs): ca.pem, robot_<id>.cert.pem, robot_<id>.key.pem")
     ro.add_argument("--out", required=True, metavar="DIR")
@@ -61,7 +64,7 @@ def robot(args: argparse.Namespace) -> int:
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
-                        mono=True if args.mono else None, tls=args.tls or "")
+                        mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas)
     rb = StandaloneRobot(opts, cfg)
 
     def on_term(_sig, _frm) -> None:

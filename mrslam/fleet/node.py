@@ -26,6 +26,7 @@ from mrslam.net.rpc import WireTransport, serve
 from mrslam.net.transport import Endpoint
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
+from place_recognition.ownership import HRW, Ownership
 from place_recognition.schemes import VQ, CentralServices, QueryResult, RobotServices, SchemeEngine, Selection
 from place_recognition.verification import VerificationParams
 
@@ -41,7 +42,7 @@ class RobotNode:
     def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
                  scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
                  params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1,
-                 selection: Selection | None = None):
+                 selection: Selection | None = None, replicas: int | None = None):
         self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
         self.voc, self.fb, self.max_retries = voc, fb, retries
         self.params = params or VerificationParams()
@@ -49,18 +50,50 @@ class RobotNode:
         self.dts: dict[int, float] = {}
         self.closures: dict[tuple, Closure] = {}  # verified closures this robot found as the querier
         self.lock = threading.Lock()
+        # replicas: a replicated DII over rendezvous hashing of the live members (set_members), else w mod n
+        self.ownership = None if replicas is None else Ownership(range(n), replicas, HRW)
+        self.handoff_bytes = 0
         self.services = RobotServices(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
                                       lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, top_k=top_k,
-                                      selection=selection)
+                                      selection=selection, check_owner=self.ownership is None)
+        owners = None if self.ownership is None else (lambda w: self.ownership.owners(w))
         self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
                                                                    verify_timeout_s, retries), self.services,
-                                   top_k=top_k)
+                                   top_k=top_k, owners=owners)
+        self.timeout_s = timeout_s
         serve(endpoint, self.services, voc.weights)
         endpoint.serve(robot_key(robot, "graph"), self._on_graph)
+        endpoint.serve(robot_key(robot, "ho"), self._on_postings)
 
     @property
     def gone(self) -> set[int]:
         return self.engine.gone
+
+    # ----------------------------------------------------------------- a replicated DII's membership
+    def set_members(self, live) -> int:
+        """The live members changed: the words' owners move (rendezvous hashing) and this robot hands the
+        postings it is the first surviving holder of on to their new owners. Returns the postings sent."""
+        if self.ownership is None:
+            return 0
+        old = self.ownership
+        new = old.with_members(live)
+        if np.array_equal(new.members, old.members):
+            return 0
+        self.ownership = new
+        sent = 0
+        for dest, (rb, fr, t, w, v) in self.services.handoff(old, new).items():
+            fields = dict(robots=rb, frames=fr, times=t, words=w, weights=v.astype(np.float32))
+            before = self.ep.sent.bytes.get("handoff", 0)
+            self.ep.request_many([(robot_key(dest, "ho"), dest, fields)], MsgType.POSTINGS,
+                                 max(1.0, 4 * self.timeout_s), retries=self.max_retries)
+            self.handoff_bytes += self.ep.sent.bytes.get("handoff", 0) - before
+            sent += len(rb)
+        return sent
+
+    def _on_postings(self, m: Message):
+        n = self.services.on_postings((m["robots"], m["frames"], m["times"], m["words"],
+                                       m["weights"].astype(np.float64)))
+        return MsgType.CONTROL, dict(text=f"merged {n}")
 
     def bow_of(self, descriptors: np.ndarray) -> BowVector:
         words = self.voc.quantize(descriptors) if len(descriptors) else np.zeros(0, np.int64)

@@ -15,9 +15,13 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    once more after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
    it the same way, with complete outputs.
 
-Membership is the fixed fleet of ``robots`` ids (word w is owned by robot w mod n, the paper's scheme); a
-member whose liveliness token vanishes is skipped by the engine from then on (its shard's postings are
-lost with it: no replication yet). Outputs in ``out``::
+Membership: with ``replicas`` = 1, the fixed fleet of ``robots`` ids, word w owned by robot w mod n (the
+paper's scheme); a member whose liveliness token vanishes is skipped from then on and its shard's postings
+are lost with it. With ``replicas`` >= 2, words are owned by rendezvous hashing over the LIVE members, each
+by ``replicas`` of them (the primary scores, the others hold copies): when a member dies or joins late, the
+words' owners move and each word's first surviving holder hands its postings on to its new owners
+(:meth:`mrslam.fleet.node.RobotNode.set_members`), so no posting is lost while a replica lives. Outputs in
+``out``::
 
     OUT/robot_<r>/            this robot's keyframe map (map/), frames.npz, vo.json
     OUT/merged.kitti.txt      every aligned robot's keyframes in the frame of its component's lowest robot
@@ -69,6 +73,7 @@ class RobotOptions:
     startup_timeout_s: float = 60.0
     mono: bool | None = None
     tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
+    replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
 
 
 class StandaloneRobot:
@@ -104,8 +109,10 @@ class StandaloneRobot:
         self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(cfg))
+                              selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None)
         self.graph = GraphCollector(self.node, cfg)
+        self.membership_jobs: queue.Queue = queue.Queue()  # live-member sets to apply (replicated DII)
+        self.handed_off = 0
         self.t_start = time.time()
         self.events: list[dict] = []  # membership: joined / left, with times since this robot started
         self.alive: set[int] = set()
@@ -116,6 +123,7 @@ class StandaloneRobot:
         self.jobs: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.lock = threading.Lock()
+        self.started = False
         self.ep.subscribe(ALL_CLOSURES, self._on_closures)
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
@@ -138,6 +146,26 @@ class StandaloneRobot:
                 self.events.append({"t": self._now(), "robot": r, "event": "left"})
                 if r != self.robot:
                     self.node.gone.add(r)
+            else:
+                return
+            if self.started:
+                self.membership_jobs.put(sorted(self.alive))
+
+    def _membership(self) -> None:
+        """Apply membership changes in order (not in zenoh's callback): owners move, postings are handed off."""
+        while True:
+            live = self.membership_jobs.get()
+            if live is None:
+                return
+            try:
+                n = self.node.set_members(live)
+            except Exception as e:  # noqa: BLE001 - a failed hand-off must not end the robot
+                self.log(f"robot {self.robot}: hand-off failed: {type(e).__name__}: {e}")
+                continue
+            with self.lock:
+                self.handed_off += n
+                self.events.append({"t": self._now(), "robot": self.robot, "event": "members",
+                                    "members": list(live), "postings_handed_off": n})
 
     def _on_closures(self, m) -> None:
         t = self._now()
@@ -271,9 +299,11 @@ class StandaloneRobot:
             events = list(self.events)
             al = [{k: v for k, v in a.items() if k != "closures_set"} for a in self.alignments]
         nq = max(1, len(qs))
-        by_type = {t: sum(q["bytes"].get(t, 0) for q in qs) / nq for t in MESSAGE_TYPES}
+        by_type = {t: sum(q["bytes"].get(t, 0) for q in qs) / nq for t in (*MESSAGE_TYPES, "replication")}
         lat = [x for a in al for x in a["latency_s"]]
         return {"robot": self.robot, "fleet_size": self.n, "fleet": self.opts.fleet, "membership": events,
+                "replicas": self.opts.replicas, "handoff": {"postings_sent": self.handed_off,
+                                                            "bytes_sent": self.node.handoff_bytes},
                 "add_queries": len(qs), "bytes_per_add_query": {**by_type, "total": float(sum(by_type.values()))},
                 "sent": self.ep.sent.to_dict(), "received": self.ep.received.to_dict(), "net": dict(self.ep.stats),
                 "closures": {"heard": len(self.graph.closures),
@@ -287,6 +317,12 @@ class StandaloneRobot:
     # ----------------------------------------------------------------- the whole life
     def run(self) -> dict:
         missing = self.wait_for_fleet()
+        with self.lock:
+            self.started = True
+            live = sorted(self.alive)
+        self.node.set_members(live)  # (nothing indexed yet: no hand-off)
+        members = threading.Thread(target=self._membership, daemon=True)
+        members.start()
         if missing:
             self.log(f"robot {self.robot}: members {missing} did not come up within "
                      f"{self.opts.startup_timeout_s:.0f} s; going on without them")
@@ -302,6 +338,8 @@ class StandaloneRobot:
         self.stop.wait(self.opts.linger_s)
         self.stop.set()
         ticker.join()
+        self.membership_jobs.put(None)
+        members.join(timeout=30)
         fields = self.align_and_write(sync=True)
         return json.loads((self.out / "report.json").read_text()) | {"vo": vo, "aligned": fields["aligned"]}
 

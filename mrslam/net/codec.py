@@ -27,7 +27,7 @@ import numpy as np
 from mrslam.errors import MrslamError
 
 MAGIC = b"MRSL"
-VERSION = 2  # 2: ERROR messages, ODOMETRY says whether the robot is monocular
+VERSION = 3  # 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off)
 HEADER = struct.Struct("<4sBBHIHHII")
 BROADCAST = 0xFFFF
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
@@ -51,6 +51,7 @@ class MsgType(IntEnum):
     CONTROL = 7
     ALIGNMENT = 8
     ERROR = 9  # a handler failed on a request: the reason, instead of silence that looks like a timeout
+    POSTINGS = 10  # a replicated DII's hand-off: postings of words whose owners changed
 
 
 # (name, dtype, ndim, fixed trailing shape)
@@ -88,6 +89,9 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
         ("cl_robot_b", "<u2", 1, ()), ("cl_kf_b", "<u4", 1, ()), ("cl_accepted", "u1", 1, ()),
         ("cl_reasons", "u1", 1, ())),
     MsgType.ERROR: (("reason", "u1", 1, ()),),
+    MsgType.POSTINGS: (  # one posting per row: the frame's key and time, the word, its weight
+        ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("times", "<f8", 1, ()), ("words", "<u4", 1, ()),
+        ("weights", "<f4", 1, ())),
 }
 
 #: names used in byte accounting and reports
@@ -95,7 +99,7 @@ TYPE_NAMES = {MsgType.PARTIAL_QUERY: "partial_query", MsgType.PARTIAL_RESPONSE: 
               MsgType.VERIFICATION_QUERY: "verification_query",
               MsgType.VERIFICATION_RESPONSE: "verification_response", MsgType.ODOMETRY: "graph_odometry",
               MsgType.CLOSURE: "graph_odometry", MsgType.CONTROL: "control",
-              MsgType.ALIGNMENT: "graph_odometry", MsgType.ERROR: "handler_error"}
+              MsgType.ALIGNMENT: "graph_odometry", MsgType.ERROR: "handler_error", MsgType.POSTINGS: "handoff"}
 
 
 def fleet_id(name: str) -> int:

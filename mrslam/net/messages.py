@@ -116,7 +116,8 @@ def partial_query_fields(pq: PartialQuery, idf: np.ndarray, top_k: int) -> dict:
     if pq.counts is None:
         raise ValueError("a partial query for the wire needs its word counts")
     return dict(query_robot=pq.robot, query_kf=pq.frame, t=pq.t, ref_score=pq.ref_score, insert=int(pq.insert),
-                top_k=top_k, norm=pq.norm, words=pq.words, counts=pq.counts.astype(np.uint16))
+                top_k=top_k if pq.top_k is None else pq.top_k, norm=pq.norm, words=pq.words,
+                counts=pq.counts.astype(np.uint16))
 
 
 def partial_query_from(m: Message, target: int, idf: np.ndarray) -> PartialQuery | None:
@@ -127,7 +128,7 @@ def partial_query_from(m: Message, target: int, idf: np.ndarray) -> PartialQuery
     norm = m.scalar("norm")
     w = m["counts"].astype(np.float64) * idf[words] / norm if norm > 0 else np.zeros(len(words))
     return PartialQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), target, words, w,
-                        bool(m.scalar("insert")), m.scalar("ref_score"))
+                        bool(m.scalar("insert")), m.scalar("ref_score"), top_k=int(m.scalar("top_k")))
 
 
 def partial_response_fields(r: PartialResponse) -> dict:

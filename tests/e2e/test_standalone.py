@@ -75,3 +75,30 @@ def test_a_standalone_robot_alone_ends_on_sigterm_with_complete_outputs(world, t
     vo = json.loads((out / "robot_0" / "vo.json").read_text())
     assert vo["done"] is False and 0 < vo["tracked"] < 60  # stopped mid-way, and said so in complete outputs
     assert (out / "merged.kitti.txt").is_file() and (out / "closures.csv").read_text().startswith("robot_a")
+
+
+def test_replicated_index_survives_a_sigkilled_robot(world, tmp_path):
+    """--replicas 2: robot 2 is SIGKILLed half-way; the survivors move its words to new owners and hand the
+    postings they hold on (no posting lost while a replica lives), and keep closing their loops."""
+    secret = tmp_path / "secret"
+    subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True)
+    ports = [free_port() for _ in range(3)]
+    procs = [_robot(world, tmp_path, r, ports, secret, extra=("--replicas", "2", "--linger", "3")) for r in range(3)]
+    out2 = tmp_path / "r2"
+    deadline = time.monotonic() + 60  # robot 2 at the camera's rate (6 s): killed once it has indexed a while
+    while time.monotonic() < deadline and not (out2 / "report.json").is_file():
+        time.sleep(0.1)
+    time.sleep(2.0)
+    procs[2].kill()
+    outs = [p.communicate(timeout=240)[0] for p in procs[:2]]
+    assert [p.returncode for p in procs[:2]] == [0, 0], outs
+    reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(2)]
+    for rep in reps:
+        assert rep["replicas"] == 2
+        assert any(e["event"] == "left" and e["robot"] == 2 for e in rep["membership"])
+        assert any(e["event"] == "members" and e["members"] == [0, 1] for e in rep["membership"])
+        assert rep["bytes_per_add_query"]["replication"] > 0
+        assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1]
+    # the words robot 2 held were handed on by their surviving holders
+    assert sum(rep["handoff"]["postings_sent"] for rep in reps) > 0
+    assert sum(rep["handoff"]["bytes_sent"] for rep in reps) > 0

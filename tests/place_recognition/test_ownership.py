@@ -1,0 +1,99 @@
+"""Rendezvous ownership of words, replication of the DII's postings and their hand-off when members change."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from place_recognition.errors import PlaceRecognitionError
+from place_recognition.ownership import HRW, MOD, Ownership
+from tests.place_recognition.test_schemes import _same_place, _tagged, _world
+
+
+def test_every_word_has_its_replicas_among_the_live_members_after_any_joins_and_deaths():
+    rng = np.random.default_rng(3)
+    words = np.arange(50_000)
+    live = set(range(8))
+    o = Ownership(live, 2)
+    for _ in range(40):
+        if len(live) > 1 and rng.random() < 0.5:
+            live.discard(int(rng.choice(sorted(live))))
+        else:
+            live.add(int(rng.integers(0, 30)))
+        new = o.with_members(live)
+        O, N = o.owners(words), new.owners(words)
+        assert N.shape == (len(words), min(2, len(live)))
+        assert np.isin(N, sorted(live)).all() and (N.shape[1] < 2 or (N[:, 0] != N[:, 1]).all())
+        # minimal movement: a word keeps its primary unless that member left or a newcomer outranks it
+        kept = np.isin(O[:, 0], sorted(live)) & (N[:, 0] == O[:, 0])
+        newcomers = sorted(set(new.members.tolist()) - set(o.members.tolist()))
+        moved = ~kept & np.isin(O[:, 0], sorted(live))
+        assert np.isin(N[moved, 0], newcomers).all()
+        o = new
+
+
+def test_mod_is_the_papers_assignment_and_bad_ownerships_are_errors():
+    w = np.arange(1000)
+    assert np.array_equal(Ownership(range(7), 1, MOD).primary(w), w % 7)
+    with pytest.raises(PlaceRecognitionError, match="mod n"):
+        Ownership([0, 2, 3], 1, MOD)
+    with pytest.raises(PlaceRecognitionError, match="replicas"):
+        Ownership(range(3), 0, HRW)
+    with pytest.raises(PlaceRecognitionError, match="at least one member"):
+        Ownership([], 2)
+
+
+def _fleet(replicas, kill=None, n=6, seed=0):
+    """Robot r visits places r*6..r*6+5, the last robot revisits robot 0's; robot ``kill`` dies after 3 steps."""
+    from place_recognition.schemes import InProcessFleet
+
+    rng = np.random.default_rng(seed)
+    frame = _world(rng)
+    fleet = InProcessFleet(n, "dii", verify=_same_place, replicas=replicas)
+    out, moved, inserted = [], 0, []
+    for step in range(6):
+        if step == 3 and kill is not None:
+            moved = fleet.kill(kill)
+        for r in range(n):
+            if r == kill and step >= 3:
+                continue
+            p = step if r == n - 1 else r * 6 + step
+            bow = frame(p)
+            out.append(fleet.add_keyframe(r, step, float(step), bow, _tagged(p)))
+            inserted += [(r, step, int(w)) for w in bow.words]
+    fleet.inserted = inserted
+    return fleet, out, moved
+
+
+def test_with_two_replicas_a_dead_robot_loses_no_posting():
+    n, dead = 6, 2
+    fleet, out, moved = _fleet(2, kill=dead)
+    assert moved > 0 and fleet.handoff_bytes == 22 * moved
+    # every posting of every inserted keyframe is held by both its live owners, once
+    live = [r for r in range(n) if r != dead]
+    held = {}
+    for r in live:
+        rb, fr, _t, w, _v = fleet.services[r].shard.index.postings(np.arange(20000))
+        keys = list(zip(rb.tolist(), fr.tolist(), w.tolist(), strict=True))
+        assert len(keys) == len(set(keys)), r  # no posting twice
+        held[r] = set(keys)
+    want = set(fleet.inserted)
+    words = np.array(sorted({w for _r, _f, w in want}))
+    owners = dict(zip(words.tolist(), fleet.ownership.owners(words).tolist(), strict=True))
+    for r in live:
+        assert held[r] == {k for k in want if r in owners[k[2]]}, r  # exactly the postings of its words
+    # the revisits: found after the death as before it, and as without any death
+    last = [r for r in out if r.robot == n - 1]
+    assert all(res.matches == [(0, res.frame)] for res in last)
+    assert all(r.bytes.get("replication", 0) > 0 for r in out)
+
+
+def test_without_replicas_a_dead_robot_takes_its_postings_with_it():
+    n = 6
+    ref = _fleet(1)[1]
+    _fleet_, out, moved = _fleet(1, kill=2)
+    assert moved == 0
+    rs = [(r.robot, r.frame, r.best) for r in out if r.robot == n - 1 and r.frame >= 3]
+    full = {(r.robot, r.frame): r.best for r in ref}
+    # the scores of the later revisits lost the dead robot's words' contributions
+    assert any(best[2] < full[(rob, fr)][2] - 1e-9 for rob, fr, best in rs)
