@@ -70,9 +70,11 @@ class RobotNode:
         return self.engine.gone
 
     # ----------------------------------------------------------------- a replicated DII's membership
-    def set_members(self, live) -> int:
+    def set_members(self, live, handoff: bool = True) -> int:
         """The live members changed: the words' owners move (rendezvous hashing) and this robot hands the
-        postings it is the first surviving holder of on to their new owners. Returns the postings sent."""
+        postings it is the first surviving holder of on to their new owners (not when ``handoff`` is False: a
+        member that said it is leaving; its words' next owners already hold copies). Returns the postings
+        sent."""
         if self.ownership is None:
             return 0
         old = self.ownership
@@ -80,6 +82,8 @@ class RobotNode:
         if np.array_equal(new.members, old.members):
             return 0
         self.ownership = new
+        if not handoff:
+            return 0
         sent = 0
         for dest, (rb, fr, t, w, v) in self.services.handoff(old, new).items():
             fields = dict(robots=rb, frames=fr, times=t, words=w, weights=v.astype(np.float32))

@@ -49,7 +49,8 @@ from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.io.atomic import write_json_atomic, write_text_atomic
 from mrslam.io.rundir import write_queries
 from mrslam.keyframes import selection_params, verification_params
-from mrslam.net.messages import ALL_CLOSURES, member_id, member_name, robot_key
+from mrslam.net.codec import MsgType
+from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, TlsFiles
 from mrslam.vo.keyframe import Keyframe
 
@@ -124,7 +125,9 @@ class StandaloneRobot:
         self.stop = threading.Event()
         self.lock = threading.Lock()
         self.started = False
+        self.leaving: set[int] = set()  # members that announced a graceful departure
         self.ep.subscribe(ALL_CLOSURES, self._on_closures)
+        self.ep.subscribe(ALL_STATUS, self._on_status)
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
 
@@ -143,22 +146,29 @@ class StandaloneRobot:
                 self.node.gone.discard(r)
             elif not alive and r in self.alive:
                 self.alive.discard(r)
-                self.events.append({"t": self._now(), "robot": r, "event": "left"})
+                self.events.append({"t": self._now(), "robot": r,
+                                    "event": "left" if r in self.leaving else "died"})
                 if r != self.robot:
                     self.node.gone.add(r)
             else:
                 return
-            if self.started:
-                self.membership_jobs.put(sorted(self.alive))
+            if self.started:  # a member that said it was leaving: no re-replication of its words
+                self.membership_jobs.put((sorted(self.alive), not (not alive and r in self.leaving)))
+
+    def _on_status(self, m) -> None:
+        if m.text() == "leaving":
+            with self.lock:
+                self.leaving.add(int(m.sender))
 
     def _membership(self) -> None:
         """Apply membership changes in order (not in zenoh's callback): owners move, postings are handed off."""
         while True:
-            live = self.membership_jobs.get()
-            if live is None:
+            job = self.membership_jobs.get()
+            if job is None:
                 return
+            live, handoff = job
             try:
-                n = self.node.set_members(live)
+                n = self.node.set_members(live, handoff)
             except Exception as e:  # noqa: BLE001 - a failed hand-off must not end the robot
                 self.log(f"robot {self.robot}: hand-off failed: {type(e).__name__}: {e}")
                 continue
@@ -204,7 +214,6 @@ class StandaloneRobot:
                 self.queries.append(res.to_dict())
 
     def _run_vo(self) -> dict:
-        from mrslam.net.codec import MsgType
         from mrslam.vo.run import run_vo
 
         t0 = float(self.seq.times_all[self.frames[0]])
@@ -321,6 +330,8 @@ class StandaloneRobot:
             self.started = True
             live = sorted(self.alive)
         self.node.set_members(live)  # (nothing indexed yet: no hand-off)
+        # a late joiner: what the fleet mapped before it came (publications are not kept)
+        self.graph.sync([r for r in live if r != self.robot], self.cfg.net.verify_timeout_s)
         members = threading.Thread(target=self._membership, daemon=True)
         members.start()
         if missing:
@@ -338,6 +349,7 @@ class StandaloneRobot:
         self.stop.wait(self.opts.linger_s)
         self.stop.set()
         ticker.join()
+        self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL, text="leaving")
         self.membership_jobs.put(None)
         members.join(timeout=30)
         fields = self.align_and_write(sync=True)

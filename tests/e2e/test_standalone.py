@@ -95,7 +95,7 @@ def test_replicated_index_survives_a_sigkilled_robot(world, tmp_path):
     reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(2)]
     for rep in reps:
         assert rep["replicas"] == 2
-        assert any(e["event"] == "left" and e["robot"] == 2 for e in rep["membership"])
+        assert any(e["event"] == "died" and e["robot"] == 2 for e in rep["membership"])
         assert any(e["event"] == "members" and e["members"] == [0, 1] for e in rep["membership"])
         assert rep["bytes_per_add_query"]["replication"] > 0
         assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1]
