@@ -11,6 +11,7 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    keyframe as it is made (a worker thread: the VO does not wait for the network);
 3. aligns the fleet from the odometry and closures it heard (the batch back end, PCM + GNC) every
    ``align_every_s`` seconds and rewrites its outputs atomically;
+   (a restart on the ``out`` of a previous life whose VO finished reloads that map instead);
 4. keeps serving ``linger_s`` seconds after its last add-query (others still query its shard), then aligns
    once more after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
    it the same way, with complete outputs.
@@ -239,6 +240,29 @@ class StandaloneRobot:
         return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
                       on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono)
 
+    def _load_map(self) -> dict | None:
+        """A restart on the ``out`` of a previous life whose VO finished: its keyframes, loaded instead of
+        redone, are published and add-queried again (the shards keep no posting twice). None: no such map."""
+        from mrslam.vo.keyframe import MapStore
+
+        d = self.out / f"robot_{self.robot}"
+        try:
+            info = json.loads((d / "vo.json").read_text())
+        except (OSError, ValueError):
+            return None
+        if not info.get("done"):
+            return None
+        t0 = float(self.seq.times_all[self.frames[0]])
+        for kf in MapStore(d / "map"):
+            self.node.add_keyframe(kf, kf.t - t0)
+            self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
+            self.jobs.put(kf.index)
+        self.log(f"robot {self.robot}: reloaded its map from {d} ({info['keyframes']} keyframes)")
+        with self.lock:
+            self.events.append({"t": self._now(), "robot": self.robot, "event": "reloaded map",
+                                "keyframes": info["keyframes"]})
+        return info
+
     # ----------------------------------------------------------------- alignment and outputs
     def align_and_write(self, sync: bool = False) -> dict:
         if sync:
@@ -341,7 +365,7 @@ class StandaloneRobot:
         worker.start()
         ticker = threading.Thread(target=self._tick, daemon=True)
         ticker.start()
-        vo = self._run_vo()
+        vo = self._load_map() or self._run_vo()
         self.jobs.put(None)
         worker.join()
         self.log(f"robot {self.robot}: {vo['frames']} frames, {vo['keyframes']} keyframes, "

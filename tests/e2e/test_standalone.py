@@ -102,3 +102,29 @@ def test_replicated_index_survives_a_sigkilled_robot(world, tmp_path):
     # the words robot 2 held were handed on by their surviving holders
     assert sum(rep["handoff"]["postings_sent"] for rep in reps) > 0
     assert sum(rep["handoff"]["bytes_sent"] for rep in reps) > 0
+
+
+def test_a_restarted_robot_reloads_its_map_and_rejoins(world, tmp_path):
+    """Robot 0 finishes and leaves; restarted on the same --out it reloads its map (no VO), rejoins robot 1
+    (still serving) and re-queries its keyframes: the closures between them are found again."""
+    secret = tmp_path / "secret"
+    subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True)
+    ports = [free_port(), free_port()]
+    p1 = _robot(world, tmp_path, 1, ports, secret, n=2, connect=[f"127.0.0.1:{ports[0]}"],
+                extra=("--fast", "--linger", "40"))
+    p0 = _robot(world, tmp_path, 0, ports, secret, n=2, connect=[], extra=("--fast", "--linger", "1"))
+    first = p0.communicate(timeout=120)[0]
+    assert p0.returncode == 0, first
+    rep0 = json.loads((tmp_path / "r0" / "report.json").read_text())
+    assert rep0["closures"]["accepted"] >= 10
+    p0 = _robot(world, tmp_path, 0, ports, secret, n=2, connect=[], extra=("--fast", "--linger", "1"))
+    again = p0.communicate(timeout=120)[0]
+    assert p0.returncode == 0 and "reloaded its map" in again, again
+    rep = json.loads((tmp_path / "r0" / "report.json").read_text())
+    assert any(e["event"] == "reloaded map" for e in rep["membership"])
+    assert rep["add_queries"] == rep0["add_queries"] and rep["closures"]["accepted"] >= 10
+    p1.send_signal(signal.SIGTERM)
+    out1 = p1.communicate(timeout=120)[0]
+    assert p1.returncode == 0, out1
+    events = json.loads((tmp_path / "r1" / "report.json").read_text())["membership"]
+    assert [e["event"] for e in events if e["robot"] == 0].count("joined") == 2  # it came back
