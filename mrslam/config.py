@@ -82,6 +82,10 @@ class NetConfig:
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
     verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
     retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
+    # a query's first attempts wait a measured round trip (srtt + 4 rttvar, at least min_timeout_s), its last
+    # the full timeout: a lost message then costs about a round trip instead of the fixed timeout
+    adaptive_timeouts: bool = True
+    min_timeout_s: float = field(default=0.05, metadata=_range(0.001, 600.0))
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay
     max_message_bytes: int = field(default=16 * 1024 * 1024, metadata=_range(1024, 1 << 31))

@@ -59,7 +59,8 @@ class RobotProcess:
         members = set(range(self.n)) | {RUNNER_ID, SERVER_ID}
         faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
         self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
-                           spec.get("auth_file"))
+                           spec.get("auth_file"), adaptive_timeouts=net.adaptive_timeouts,
+                           min_timeout_s=net.min_timeout_s)
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,

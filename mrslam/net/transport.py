@@ -189,6 +189,28 @@ FAULTY = {MsgType.PARTIAL_QUERY, MsgType.PARTIAL_RESPONSE, MsgType.VERIFICATION_
           MsgType.VERIFICATION_RESPONSE, MsgType.ODOMETRY, MsgType.CLOSURE}
 
 
+class RttEstimator:
+    """Round-trip times of one message type (Jacobson/Karels, as TCP): a timeout of srtt + 4 rttvar."""
+
+    def __init__(self) -> None:
+        self.srtt: float | None = None
+        self.rttvar = 0.0
+        self.samples = 0
+
+    def sample(self, rtt: float) -> None:
+        self.samples += 1
+        if self.srtt is None:
+            self.srtt, self.rttvar = rtt, rtt / 2
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
+            self.srtt = 0.875 * self.srtt + 0.125 * rtt
+
+    def timeout(self, ceiling: float, floor: float) -> float:
+        if self.srtt is None:
+            return ceiling
+        return min(ceiling, max(floor, self.srtt + 4 * self.rttvar))
+
+
 class Endpoint:
     """One robot's (or tool's) view of the fleet's network: encode, count, send; receive, decode, count.
 
@@ -198,8 +220,13 @@ class Endpoint:
 
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
-                 auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None):
+                 auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None,
+                 adaptive_timeouts: bool = False, min_timeout_s: float = 0.05):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
+        # adaptive: a query's first attempt waits srtt + 4 rttvar of its type (measured), its last the full
+        # timeout, so a lost message costs about a round trip instead of the fixed timeout
+        self.adaptive, self.min_timeout_s = adaptive_timeouts, min_timeout_s
+        self.rtt: dict[MsgType, RttEstimator] = {}
         self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls)
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
@@ -330,10 +357,16 @@ class Endpoint:
         """
         out: list[list[Message]] = [[] for _ in targets]
         todo = list(range(len(targets)))
+        est = self.rtt.setdefault(mtype, RttEstimator())
         for attempt in range(retries + 1):
             if attempt:
                 self.stats["retries"] += len(todo)
             pending = []
+            t_send = time.monotonic()
+            wait_s = timeout_s
+            if self.adaptive and attempt < retries:
+                wait_s = est.timeout(timeout_s, self.min_timeout_s) * (2**attempt)
+                wait_s = min(wait_s, timeout_s)
             if mtype in FAULTY:
                 self.faults.wait()  # the links' delay (concurrent on the n links)
             for i in todo:
@@ -346,9 +379,9 @@ class Endpoint:
                     pending.append((i, None))
                     continue
                 # no consolidation: a queryable may answer with several messages on the same key
-                pending.append((i, self.session.get(k, payload=data, timeout=timeout_s,
+                pending.append((i, self.session.get(k, payload=data, timeout=wait_s,
                                                     consolidation=self._no_consolidation)))
-            t_end = time.monotonic() + timeout_s
+            t_end = time.monotonic() + wait_s
             for i, replies in pending:
                 if replies is None:
                     continue
@@ -356,6 +389,8 @@ class Endpoint:
                     if r.ok is not None:
                         m = self._decode(r.ok.payload.to_bytes())
                         if m is not None:
+                            if not out[i]:
+                                est.sample(time.monotonic() - t_send)
                             out[i].append(m)
                             if counter is not None:
                                 counter.add(m.type, m.nbytes)

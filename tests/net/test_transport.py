@@ -194,3 +194,45 @@ def test_tls_links_with_the_fleets_certificates_and_none_without(tmp_path):
     finally:
         for ep in (backend, member, foreign, plain):
             ep.close()
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_adaptive_timeouts_make_a_lost_query_cost_a_round_trip(adaptive):
+    """A query lost on the way (fault injection): with adaptive timeouts its retry goes out after about a
+    measured round trip (srtt + 4 rttvar), not after the full 2 s timeout; the last attempt still waits the
+    full one."""
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, Faults, RttEstimator
+
+    e = RttEstimator()
+    assert e.timeout(2.0, 0.05) == 2.0  # nothing measured: the configured timeout
+    for x in (0.010, 0.012, 0.011):
+        e.sample(x)
+    assert 0.05 <= e.timeout(2.0, 0.05) < 0.1
+
+    class LoseThe11th(Faults):
+        n = 0
+
+        def drop(self) -> bool:
+            self.n += 1
+            return self.n == 11
+
+    p0 = free_port()
+    srv = Endpoint("a", 1, p0, [])
+    srv.serve("robot/1/closure", lambda m: (MsgType.CONTROL, dict(text="ok")))
+    cli = Endpoint("a", 0, free_port(), [p0], faults=LoseThe11th(drop_rate=0.5), adaptive_timeouts=adaptive)
+    q = [("robot/1/closure", 1, _closure_fields())]
+    try:
+        time.sleep(1.0)
+        for _ in range(10):
+            assert cli.request_many(q, MsgType.CLOSURE, 2.0, retries=1)[0]
+        t = time.monotonic()
+        got = cli.request_many(q, MsgType.CLOSURE, 2.0, retries=1)
+        took = time.monotonic() - t
+        assert got[0] and cli.stats["retries"] == 1
+        assert (took < 0.5) if adaptive else (took >= 1.9), took
+    finally:
+        cli.close()
+        srv.close()
