@@ -46,8 +46,9 @@ def main() -> None:
     out = Path(tmp.name)
     loss = [f"net.drop_rate={a.drop_rate}", f"net.delay_ms={a.delay}"]
     res = {}
-    for name, sets in (("free_fixed", ["net.adaptive_timeouts=false"]), ("free_adaptive", []),
-                       ("loss_fixed", [*loss, "net.adaptive_timeouts=false"]), ("loss_adaptive", loss)):
+    on = ["net.adaptive_timeouts=true"]
+    runs = (("free_fixed", []), ("free_adaptive", on), ("loss_fixed", loss), ("loss_adaptive", [*loss, *on]))
+    for name, sets in runs:
         d = out / name
         shutil.copytree(a.maps, d / "robots")
         t = time.perf_counter()

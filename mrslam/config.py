@@ -83,8 +83,9 @@ class NetConfig:
     verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
     retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
     # a query's first attempts wait a measured round trip (srtt + 4 rttvar, at least min_timeout_s), its last
-    # the full timeout: a lost message then costs about a round trip instead of the fixed timeout
-    adaptive_timeouts: bool = True
+    # the full timeout: a lost message then costs about a round trip instead of the fixed timeout. Off by
+    # default: on clean links a slow reply (a verification) is re-sent, which adds bytes to the measurements
+    adaptive_timeouts: bool = False
     min_timeout_s: float = field(default=0.05, metadata=_range(0.001, 600.0))
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay
