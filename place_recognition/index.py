@@ -146,10 +146,13 @@ class InvertedIndex:
             raise PlaceRecognitionError("inverted index: postings' arrays differ in shape")
         if not len(words):
             return 0
-        slots = np.empty(len(words), np.int64)
-        for i, (r, f) in enumerate(zip(robots.tolist(), frames.tolist(), strict=True)):
-            s = self._slot_of.get((r, f))
-            slots[i] = self._new_slot(r, f, float(times[i])) if s is None else s
+        # one slot lookup per distinct frame (a hand-off carries many postings of each)
+        uk, first, inv = np.unique(robots * (1 << 32) + frames, return_index=True, return_inverse=True)
+        us = np.empty(len(uk), np.int64)
+        for j, i in enumerate(first.tolist()):
+            s = self._slot_of.get((int(robots[i]), int(frames[i])))
+            us[j] = self._new_slot(int(robots[i]), int(frames[i]), float(times[i])) if s is None else s
+        slots = us[inv.reshape(-1)]
         new = np.ones(len(words), bool)
         key = slots * (1 << 32) + words
         for run in self._runs:  # postings already there (one pass over the runs, only for these slots)

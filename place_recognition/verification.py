@@ -626,7 +626,6 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     if not ok:
         return reject("degenerate geometry (inliers collinear)", matches=M, inliers=best_n, iterations=it)
     n_in = int(best_mask.sum())
-    scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
     need = max(3, p.min_inliers if p.fix_scale else max(p.min_inliers, p.min_inliers_sim3))
     if n_in < need:
         return reject(f"too few inliers ({n_in} < {need})", matches=M, inliers=n_in, iterations=it)
@@ -634,20 +633,17 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     sv = np.linalg.svd(X, compute_uv=False)
     if sv[1] / math.sqrt(n_in) < p.min_spread_m:
         return reject("degenerate geometry (inlier points nearly collinear)", matches=M, inliers=n_in, iterations=it)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s[0] * R[0], t[0]  # (s = 1 in stereo mode: the last refit is already PnP-refined)
     if p.fix_scale:
+        scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
         if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
             return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
                           iterations=it)
-        # the last refit is already PnP-refined (depth-weighted Umeyama, then solvePnPRefineLM)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R[0], t[0]
         if a.fb and b.fb:
             T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, a.fb, b.fb, K, p.ba_max_points)
         scale = 1.0
     else:  # Sim(3): refined on the reprojection errors, the inliers re-gated once and refined again
-        T = np.eye(4)
-        T[:3, :3] = s[0] * R[0]
-        T[:3, 3] = t[0]
         T, best_mask = _sim3_finish(T, best_mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K)
         n_in = int(best_mask.sum())
         scale = float(np.cbrt(np.linalg.det(T[:3, :3])))

@@ -1,5 +1,4 @@
-"""``mrslam robot``: one robot of a fleet without a runner (:mod:`mrslam.fleet.standalone`); ``mrslam fleet
-secret``: a new fleet secret."""
+"""``mrslam robot``: one robot of a fleet without a runner (:mod:`mrslam.fleet.standalone`)."""
 
 from __future__ import annotations
 
@@ -37,17 +36,6 @@ def add(sub, common) -> None:
                     "certs): ca.pem, robot_<id>.cert.pem, robot_<id>.key.pem")
     ro.add_argument("--out", required=True, metavar="DIR")
     ro.set_defaults(func=robot)
-    fl = sub.add_parser("fleet", help="fleet credentials")
-    fsub = fl.add_subparsers(dest="fleet_command", required=True)
-    se = fsub.add_parser("secret", help="write a new fleet secret (mode 0600) to share with every member")
-    se.add_argument("file")
-    se.set_defaults(func=secret)
-    ce = fsub.add_parser("certs", help="make a fleet CA and one TLS certificate per robot")
-    ce.add_argument("dir")
-    ce.add_argument("--robots", type=int, required=True, metavar="N")
-    ce.add_argument("--hosts", metavar="IP,...", help="also valid for these addresses (besides 127.0.0.1)")
-    ce.add_argument("--days", type=int, default=365)
-    ce.set_defaults(func=certs)
 
 
 def robot(args: argparse.Namespace) -> int:
@@ -80,21 +68,4 @@ def robot(args: argparse.Namespace) -> int:
           f"{rep['bytes_per_add_query']['total'] / 1e3:.1f} kB each; "
           f"{rep['closures']['heard']} closures heard ({rep['closures']['accepted']} accepted); robots aligned "
           f"{rep['aligned_robots']}; outputs in {args.out}")
-    return 0
-
-
-def secret(args: argparse.Namespace) -> int:
-    from mrslam.net.transport import write_auth
-
-    write_auth(args.file)
-    print(f"wrote a new fleet secret to {args.file} (mode 0600): give it to every member, e.g. over ssh")
-    return 0
-
-
-def certs(args: argparse.Namespace) -> int:
-    from mrslam.net.certs import make_fleet_certs
-
-    files = make_fleet_certs(args.dir, args.robots, [h for h in (args.hosts or "").split(",") if h], args.days)
-    print(f"wrote {len(files)} files to {args.dir}: give ca.pem and robot_<r>.cert.pem + robot_<r>.key.pem to robot r "
-          "(keep ca.key.pem off the robots)")
     return 0

@@ -84,15 +84,15 @@ class RobotNode:
         self.ownership = new
         if not handoff:
             return 0
-        sent = 0
-        for dest, (rb, fr, t, w, v) in self.services.handoff(old, new).items():
-            fields = dict(robots=rb, frames=fr, times=t, words=w, weights=v.astype(np.float32))
+        plan = self.services.handoff(old, new)
+        targets = [(robot_key(dest, "ho"), dest, dict(robots=rb, frames=fr, times=t, words=w,
+                                                      weights=v.astype(np.float32)))
+                   for dest, (rb, fr, t, w, v) in plan.items()]
+        if targets:  # every new owner at once
             before = self.ep.sent.bytes.get("handoff", 0)
-            self.ep.request_many([(robot_key(dest, "ho"), dest, fields)], MsgType.POSTINGS,
-                                 max(1.0, 4 * self.timeout_s), retries=self.max_retries)
+            self.ep.request_many(targets, MsgType.POSTINGS, max(1.0, 4 * self.timeout_s), retries=self.max_retries)
             self.handoff_bytes += self.ep.sent.bytes.get("handoff", 0) - before
-            sent += len(rb)
-        return sent
+        return sum(len(p[0]) for p in plan.values())
 
     def _on_postings(self, m: Message):
         n = self.services.on_postings((m["robots"], m["frames"], m["times"], m["words"],
@@ -220,10 +220,11 @@ class GraphCollector:
                     missing.add(r)
                 for m in msgs:
                     (self._on_odometry if m.type == MsgType.ODOMETRY else self._on_closures)(m)
-        self._on_odometry_local()
+        self.add_local()
         return sorted(missing)
 
-    def _on_odometry_local(self) -> None:
+    def add_local(self) -> None:
+        """This robot's own odometry and closures, as they are now."""
         f = self.node.odometry_fields()
         with self.lock:
             d = self.odom.setdefault(self.node.robot, {})

@@ -141,19 +141,16 @@ class RobotProcess:
 
     # ----------------------------------------------------------------- VO or the persisted map
     def _load_map(self) -> bool:
-        from mrslam.vo.keyframe import MapStore
+        from mrslam.vo.run import finished_map
 
-        meta = self.dir / "vo.json"
-        if not meta.is_file():
+        got = finished_map(self.dir)
+        if got is None:
             return False
-        d = json.loads(meta.read_text())
-        if not d.get("done"):
-            return False
-        store = MapStore(self.dir / "map")
-        for kf in store:
+        d, kfs = got
+        for kf in kfs:
             self.node.add_keyframe(kf, kf.t - self.t0)
             self.status(ev="kf", kf=kf.index, frame=kf.frame, dt=kf.t - self.t0)
-        self.status(ev="vo_done", frames=d["frames"], tracked=d["tracked"], keyframes=len(store), vo_s=0.0,
+        self.status(ev="vo_done", frames=d["frames"], tracked=d["tracked"], keyframes=len(kfs), vo_s=0.0,
                     loaded=True, events=d.get("events", []))
         return True
 

@@ -121,6 +121,7 @@ class StandaloneRobot:
         self.alive: set[int] = set()
         self.closure_seen: dict[tuple, float] = {}  # closure -> when this robot first heard of it
         self.alignments: list[dict] = []
+        self.aligned_closures: set[tuple] = set()  # closures some alignment already used
         self.queries: list[dict] = []
         self.merged_ate: dict | None = None
         self.jobs: queue.Queue = queue.Queue()
@@ -154,7 +155,7 @@ class StandaloneRobot:
                     self.node.gone.add(r)
             else:
                 return
-            if self.started:  # a member that said it was leaving: no re-replication of its words
+            if self.started and self.node.ownership is not None:  # (a leaver's words are not re-replicated)
                 self.membership_jobs.put((sorted(self.alive), not (not alive and r in self.leaving)))
 
     def _on_status(self, m) -> None:
@@ -244,17 +245,15 @@ class StandaloneRobot:
     def _load_map(self) -> dict | None:
         """A restart on the ``out`` of a previous life whose VO finished: its keyframes, loaded instead of
         redone, are published and add-queried again (the shards keep no posting twice). None: no such map."""
-        from mrslam.vo.keyframe import MapStore
+        from mrslam.vo.run import finished_map
 
         d = self.out / f"robot_{self.robot}"
-        try:
-            info = json.loads((d / "vo.json").read_text())
-        except (OSError, ValueError):
+        got = finished_map(d)
+        if got is None:
             return None
-        if not info.get("done"):
-            return None
+        info, kfs = got
         t0 = float(self.seq.times_all[self.frames[0]])
-        for kf in MapStore(d / "map"):
+        for kf in kfs:
             self.node.add_keyframe(kf, kf.t - t0)
             self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
             self.jobs.put(kf.index)
@@ -271,19 +270,17 @@ class StandaloneRobot:
                 live = sorted(self.alive - {self.robot})
             self.graph.sync(live, self.cfg.net.verify_timeout_s)
         else:
-            self.graph._on_odometry_local()
+            self.graph.add_local()
         t_begin = self._now()
         fields, res = self.graph.align()
         t_done = self._now()
-        used = [(c.robot_a, c.kf_a, c.robot_b, c.kf_b) for c in (self.graph.closures[k] for k in sorted(
-            self.graph.closures))]
-        with self.lock:
-            new = [k for k in used if k in self.closure_seen and not any(k in a["closures_set"]
-                                                                        for a in self.alignments[-1:])]
-            lat = [t_done - self.closure_seen[k] for k in new]
+        used = set(self.graph.closures)
+        with self.lock:  # latency: from a closure first heard to the first alignment that used it
+            new = [k for k in used - self.aligned_closures if k in self.closure_seen]
+            self.aligned_closures |= used
             self.alignments.append({"t": t_done, "s": t_done - t_begin, "closures": len(used),
-                                    "closures_set": set(used), "new_closures": len(new),
-                                    "latency_s": lat})
+                                    "new_closures": len(new), "latency_s": [t_done - self.closure_seen[k]
+                                                                            for k in new]})
         self._write(fields, res)
         return fields
 
@@ -331,7 +328,7 @@ class StandaloneRobot:
         with self.lock:
             qs = list(self.queries)
             events = list(self.events)
-            al = [{k: v for k, v in a.items() if k != "closures_set"} for a in self.alignments]
+            al = list(self.alignments)
         nq = max(1, len(qs))
         by_type = {t: sum(q["bytes"].get(t, 0) for q in qs) / nq for t in (*MESSAGE_TYPES, "replication")}
         lat = [x for a in al for x in a["latency_s"]]

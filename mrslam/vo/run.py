@@ -15,6 +15,7 @@ A VO folder holds::
 from __future__ import annotations
 
 import io
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -184,6 +185,19 @@ def make_vo(seq, cfg: Config, robot: int, on_kf, mono: bool | None = None):
     c = seq.calib
     msg = "no right camera: monocular VO (scale unknown)" if auto else None
     return MonoVO(c.K, c.width, c.height, cfg.vo, robot=robot, on_keyframe=on_kf), True, msg
+
+
+def finished_map(out: str | Path) -> tuple[dict, list[Keyframe]] | None:
+    """A robot folder's map when its VO finished (vo.json says done): (vo.json's dict, its keyframes); else
+    None (no map, or an unfinished one, which :func:`run_vo` redoes)."""
+    out = Path(out)
+    try:
+        info = json.loads((out / "vo.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not info.get("done"):
+        return None
+    return info, list(MapStore(out / "map"))
 
 
 def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=None,
