@@ -45,6 +45,8 @@ def main() -> None:
     ap.add_argument("--kill", metavar="R@S", help="SIGKILL robot R S seconds after the start")
     ap.add_argument("--late", metavar="R@S", help="start robot R S seconds after the others (a late join)")
     ap.add_argument("--tag", default="", help="appended to the output's name")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="configuration for every robot, e.g. net.drop_rate=0.1 net.delay_ms=50 (injected faults)")
     ap.add_argument("--out")
     args = ap.parse_args()
     cfg = Config()
@@ -72,7 +74,7 @@ def main() -> None:
                args.kitti, "--sequence", args.sequence, "--frames", f"{a}:{b}", "--vocabulary", args.vocabulary,
                "--fleet", "bench", "--secret", str(secret), "--listen", f"127.0.0.1:{ports[r]}", "--fast",
                "--linger", str(args.linger), "--out", str(out / f"r{r}"), "--replicas", str(args.replicas),
-               "--startup-timeout", "10" if late else "60"]
+               "--startup-timeout", "10" if late else "60", *[x for kv in args.set for x in ("--set", kv)]]
         up = order[: order.index(r)]
         if up:
             cmd += ["--connect", ",".join(f"127.0.0.1:{ports[x]}" for x in up)]
@@ -108,7 +110,7 @@ def main() -> None:
     spread = max(np.abs(merged[i][:, [3, 7, 11]] - merged[0][:, [3, 7, 11]]).max() for i in same) if merged[0].size \
         else float("nan")
     lat = [x for rep in reps for a in rep["alignments"] for x in a["latency_s"]]
-    res = {"robots": len(parts), "parts": parts, "replicas": args.replicas, "kill": args.kill, "late": args.late,
+    res = {"robots": len(parts), "parts": parts, "set": args.set, "replicas": args.replicas, "kill": args.kill, "late": args.late,
            "handoff": [rep["handoff"] for rep in reps], "wall_s": wall, "add_queries": nq,
            "bytes_per_add_query": {**by_type, "total": sum(by_type.values())},
            "relative_recall_vs_centralized": recall, "reference_matches": len(matches_of(ref, kf_time)),

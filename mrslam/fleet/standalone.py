@@ -52,7 +52,7 @@ from mrslam.io.rundir import write_queries
 from mrslam.keyframes import selection_params, verification_params
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
-from mrslam.net.transport import Endpoint, TlsFiles
+from mrslam.net.transport import Endpoint, Faults, TlsFiles
 from mrslam.vo.keyframe import Keyframe
 
 
@@ -108,7 +108,8 @@ class StandaloneRobot:
         tls = TlsFiles.of(opts.tls, self.robot) if opts.tls else None
         self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
                            set(range(self.n)), auth_file=opts.secret, host=host, tls=tls,
-                           adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s)
+                           adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s,
+                           faults=Faults(net.drop_rate, net.delay_ms, seed=self.robot))
         self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,

@@ -30,6 +30,7 @@ MAGIC = b"MRSL"
 VERSION = 3  # 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off)
 HEADER = struct.Struct("<4sBBHIHHII")
 BROADCAST = 0xFFFF
+OBSERVER = 0xFFF2  # the sender id of tools that only ask (mrslam fleet status)
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mrslam.net.codec import Message, MsgType, message_size
+from mrslam.net.codec import OBSERVER, Message, MsgType, message_size
 from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector
@@ -29,6 +29,7 @@ from place_recognition.verification import SCALE_FACTOR, FrameFeatures
 
 SERVER_ID = SERVER  # the centralized scheme's server, as a wire sender id
 RUNNER_ID = 0xFFF1  # the fleet runner
+OBSERVER_ID = OBSERVER  # mrslam fleet status
 REASON_MAX = 200  # bytes of a verification response's reason that travel
 
 

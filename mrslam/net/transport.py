@@ -20,6 +20,7 @@ counts) what fails to decode or belongs to another fleet.
 
 from __future__ import annotations
 
+import heapq
 import json
 import random
 import socket
@@ -32,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mrslam.errors import MrslamError
-from mrslam.net.codec import BROADCAST, ByteCounter, Message, MsgType, WireError, decode, encode, fleet_id
+from mrslam.net.certs import cert_name
+from mrslam.net.codec import BROADCAST, OBSERVER, ByteCounter, Message, MsgType, WireError, decode, encode, fleet_id
 
 
 class NetError(MrslamError):
@@ -65,11 +67,13 @@ class TlsFiles:
     key: str
 
     @classmethod
-    def of(cls, directory, robot: int) -> TlsFiles:
+    def of(cls, directory, robot: int | str) -> TlsFiles:
+        """Robot ``robot``'s files in the fleet's TLS directory (``"observer"``: the observer's)."""
         from pathlib import Path
 
         d = Path(directory)
-        out = cls(str(d / "ca.pem"), str(d / f"robot_{robot}.cert.pem"), str(d / f"robot_{robot}.key.pem"))
+        stem = f"robot_{robot}" if isinstance(robot, int) else str(robot)
+        out = cls(str(d / "ca.pem"), str(d / f"{stem}.cert.pem"), str(d / f"{stem}.key.pem"))
         for f in (out.ca, out.cert, out.key):
             if not Path(f).is_file():
                 raise NetError(f"{f}: TLS file not found (make the fleet's with: mrslam fleet certs {d} --robots N)")
@@ -77,14 +81,16 @@ class TlsFiles:
 
 
 def session_config(listen_port: int | None, connect_ports: list, auth_file: str | None = None,
-                   host: str = "127.0.0.1", tls: TlsFiles | None = None) -> str:
+                   host: str = "127.0.0.1", tls: TlsFiles | None = None, fleet: str = "",
+                   members: set[int] | None = None, client: bool = False) -> str:
     """The zenoh JSON5 configuration: peer, explicit endpoints, no scouting; with ``auth_file`` (a zenoh
     user:password dictionary, the fleet's secret) links are authenticated, so that only fleet members can
     connect, publish or query; with ``tls`` every link is TLS with mutual certificates of the fleet's CA
-    (encrypted, and a peer without such a certificate cannot connect)."""
+    (encrypted, and a peer without such a certificate cannot connect) and, given the fleet's ``members``,
+    zenoh's access control binds each robot's identity to its certificate (:func:`identity_acl`)."""
     proto = "tls" if tls else "tcp"
     cfg: dict = {
-        "mode": "peer",
+        "mode": "client" if client else "peer",  # a client (a tool) reaches the fleet through its peer
         "listen": {"endpoints": [f"{proto}/{host}:{listen_port}"] if listen_port else []},
         "connect": {"endpoints": [_endpoint(p, proto) for p in connect_ports]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
@@ -100,7 +106,41 @@ def session_config(listen_port: int | None, connect_ports: list, auth_file: str 
                                      "verify_name_on_connect": False}}
     if transport:
         cfg["transport"] = transport
+    if client:
+        cfg["listen"] = {"endpoints": []}
+    if tls and members is not None:
+        cfg["access_control"] = identity_acl(fleet, sorted(members))
     return json.dumps(cfg)
+
+
+#: what only the owner of a key may do there: publish, serve queries, be alive under its name
+OWNER_ONLY = ["put", "delete", "declare_queryable", "liveliness_token"]
+#: what every member may do anywhere in its fleet: listen, ask, answer what it was asked
+READER = ["declare_subscriber", "query", "reply", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def identity_acl(fleet: str, members: list[int]) -> dict:
+    """zenoh access control binding each robot to its certificate: the peer whose certificate names robot r
+    (``mrslam-robot-<r>``) may publish, serve and declare liveliness only under ``robot/<r>/`` and
+    ``alive/robot_<r>`` of this fleet; the observer (``mrslam-observer``) may only listen and query; anything
+    else is denied (a key with wildcards is not included in a robot's own keys, so it is denied too).
+    Enforced on what each robot receives (ingress): a member holding the fleet's credentials still cannot
+    speak as another robot."""
+    fk = f"mrslam/{fleet}"
+    rules = [{"id": "send", "permission": "allow", "flows": ["egress"], "messages": [*OWNER_ONLY, *READER],
+              "key_exprs": ["**"]},
+             {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": READER,
+              "key_exprs": [f"{fk}/**"]}]
+    subjects = [{"id": cert_name("observer"), "cert_common_names": [cert_name("observer")]}]
+    policies = [{"rules": ["send", "read"], "subjects": [cert_name("observer")]}]
+    for r in members:
+        who = cert_name(r)
+        rules.append({"id": f"own-{r}", "permission": "allow", "flows": ["ingress"], "messages": OWNER_ONLY,
+                      "key_exprs": [f"{fk}/robot/{r}/**", f"{fk}/alive/robot_{r}"]})
+        subjects.append({"id": who, "cert_common_names": [who]})
+        policies.append({"rules": ["send", "read", f"own-{r}"], "subjects": [who]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def _endpoint(p, proto: str = "tcp") -> str:
@@ -134,20 +174,29 @@ def write_auth(path) -> None:
 
 
 def open_session(listen_port: int | None, connect_ports: list = (), auth_file: str | None = None,
-                 host: str = "127.0.0.1", tls: TlsFiles | None = None):
+                 host: str = "127.0.0.1", tls: TlsFiles | None = None, fleet: str = "",
+                 members: set[int] | None = None, client: bool = False):
     import zenoh
 
     if listen_port is not None and port_in_use(listen_port, host):
         raise NetError(f"tcp/{host}:{listen_port} is already in use; choose another port")
     try:
         return zenoh.open(zenoh.Config.from_json5(session_config(listen_port, list(connect_ports), auth_file, host,
-                                                                 tls)))
+                                                                 tls, fleet, members, client)))
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError and others
         raise NetError(f"cannot open a zenoh session on tcp/{host}:{listen_port}: {e}") from None
 
 
 def key(fleet: str, *parts: object) -> str:
     return "/".join(["mrslam", fleet, *[str(p) for p in parts]])
+
+
+def key_robot(k: str) -> int | None:
+    """The robot r of a key ``mrslam/<fleet>/robot/<r>/...``, None for other keys."""
+    parts = k.split("/")
+    if len(parts) >= 4 and parts[2] == "robot" and parts[3].isdigit():
+        return int(parts[3])
+    return None
 
 
 @dataclass
@@ -179,8 +228,37 @@ class Faults:
             return self._rng.random() < self.drop_rate
 
     def wait(self) -> None:
+        """Hold the caller ``delay_ms`` (a query's outgoing link: its sender waits for the answer anyway)."""
         if self.delay_ms > 0:
             time.sleep(self.delay_ms / 1e3)
+
+    def later(self, send: Callable[[], None]) -> None:
+        """Send ``delay_ms`` from now without holding the caller (a reply, a publication): as on a real link,
+        messages in flight overlap instead of queueing behind each other's delay. In order of sending."""
+        if self.delay_ms <= 0:
+            send()
+            return
+        with self._lock:
+            if not hasattr(self, "_due"):
+                self._due: list = []
+                self._ready = threading.Condition(self._lock)
+                self._n = 0
+                threading.Thread(target=self._sender, daemon=True, name="mrslam-link-delay").start()
+            self._n += 1
+            heapq.heappush(self._due, (time.monotonic() + self.delay_ms / 1e3, self._n, send))
+            self._ready.notify()
+
+    def _sender(self) -> None:
+        while True:
+            with self._lock:
+                while not self._due or self._due[0][0] > time.monotonic():
+                    self._ready.wait(self._due[0][0] - time.monotonic() if self._due else None)
+                _t, _n, send = heapq.heappop(self._due)
+            try:
+                send()
+            except Exception:  # noqa: BLE001 - a session closed while the message was in flight: it is lost
+                pass
+            del send  # (a delayed reply's query ends when its last reference goes)
 
 
 #: the robots' data traffic, where faults are injected; CONTROL and the ALIGNMENT the backend robot hands to
@@ -221,13 +299,13 @@ class Endpoint:
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
                  auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None,
-                 adaptive_timeouts: bool = False, min_timeout_s: float = 0.05):
+                 adaptive_timeouts: bool = False, min_timeout_s: float = 0.05, client: bool = False):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
         # adaptive: a query's first attempt waits srtt + 4 rttvar of its type (measured), its last the full
         # timeout, so a lost message costs about a round trip instead of the fixed timeout
         self.adaptive, self.min_timeout_s = adaptive_timeouts, min_timeout_s
         self.rtt: dict[MsgType, RttEstimator] = {}
-        self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls)
+        self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls, fleet, members, client)
         self.sent, self.received = ByteCounter(), ByteCounter()
         self.max_bytes = max_bytes
         self.members = members
@@ -265,14 +343,21 @@ class Endpoint:
             return True
         return False
 
-    def _decode(self, data: bytes) -> Message | None:
+    def _decode(self, data: bytes, key_expr=None) -> Message | None:
+        """Decode one received message; ``key_expr``: the key it came on. A message under ``robot/<r>/``
+        whose sender is not r is rejected ("sender is not the key's robot"): with TLS, zenoh's access
+        control lets only robot r's certificate publish or answer there, so the sender id is bound too."""
         try:
             m = decode(data, self.fid, self.max_bytes)
         except WireError as e:
             self.received.reject(e.reason)
             return None
-        if self.members is not None and m.sender not in self.members:
-            self.received.reject("unknown sender")
+        if self.members is not None and m.sender not in self.members and m.sender != OBSERVER:
+            self.received.reject("unknown sender")  # (the observer's only messages that count are queries:
+            return None  # anything it published would fail the sender binding below)
+        owner = key_robot(str(key_expr)) if key_expr is not None else None
+        if owner is not None and m.sender != owner:
+            self.received.reject("sender is not the key's robot")
             return None
         self.received.add(m.type, m.nbytes)
         return m
@@ -282,13 +367,15 @@ class Endpoint:
         data = self._encode(mtype, BROADCAST, **fields)
         if self._lost(mtype):
             return
+        k = key(self.fleet, *topic.split("/"))
         if mtype in FAULTY:
-            self.faults.wait()
-        self.session.put(key(self.fleet, *topic.split("/")), data)
+            self.faults.later(lambda: self.session.put(k, data))
+        else:
+            self.session.put(k, data)
 
     def subscribe(self, topic: str, handler: Callable[[Message], None]) -> None:
         def cb(sample) -> None:
-            m = self._decode(sample.payload.to_bytes())
+            m = self._decode(sample.payload.to_bytes(), sample.key_expr)
             if m is not None:
                 handler(m)
 
@@ -332,13 +419,22 @@ class Endpoint:
                 out = (MsgType.ERROR, dict(reason=np.frombuffer(reason.encode("utf-8")[:500], np.uint8)))
             if out is None:
                 return
+            replies, delayed = [], False
             for mtype, fields in (out if isinstance(out, list) else [out]):
                 data = self._encode(mtype, m.sender, **fields)
-                if self._lost(mtype):
-                    continue
-                if mtype in FAULTY:
-                    self.faults.wait()
-                query.reply(k, data)
+                if not self._lost(mtype):
+                    replies.append(data)
+                    delayed |= mtype in FAULTY
+
+            def send() -> None:
+                for data in replies:
+                    query.reply(k, data)
+                query.drop()  # the query's end: its asker stops waiting for more replies
+
+            if delayed:
+                self.faults.later(send)
+            else:
+                send()
 
         self._keep.append(self.session.declare_queryable(k, cb))
 
@@ -387,7 +483,7 @@ class Endpoint:
                     continue
                 for r in replies:
                     if r.ok is not None:
-                        m = self._decode(r.ok.payload.to_bytes())
+                        m = self._decode(r.ok.payload.to_bytes(), r.ok.key_expr)
                         if m is not None:
                             if not out[i]:
                                 est.sample(time.monotonic() - t_send)

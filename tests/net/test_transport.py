@@ -236,3 +236,89 @@ def test_adaptive_timeouts_make_a_lost_query_cost_a_round_trip(adaptive):
     finally:
         cli.close()
         srv.close()
+
+
+def test_injected_delay_overlaps_like_a_link_instead_of_queueing():
+    """A server with 100 ms of injected delay answers 8 robots' queries at once: each reply leaves 100 ms
+    after its request was served, in flight together (as on a real link), so the last answer comes after
+    about one delay, not after eight of them queued behind each other."""
+    import threading
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, Faults
+
+    p0 = free_port()
+    srv = Endpoint("a", 1, p0, [], faults=Faults(delay_ms=100.0))
+    srv.serve("robot/1/closure", lambda m: (MsgType.CLOSURE, _closure_fields()))
+    clis = [Endpoint("a", 10 + i, free_port(), [p0]) for i in range(8)]
+    got: list = [None] * len(clis)
+    try:
+        time.sleep(1.0)
+
+        def ask(i: int) -> None:
+            got[i] = clis[i].request_many([("robot/1/closure", 1, _closure_fields())], MsgType.CLOSURE, 3.0)[0]
+
+        t = time.monotonic()
+        ths = [threading.Thread(target=ask, args=(i,)) for i in range(len(clis))]
+        for th in ths:
+            th.start()
+        for th in ths:
+            th.join()
+        took = time.monotonic() - t
+        assert all(g and g[0].type == MsgType.CLOSURE for g in got)
+        assert 0.1 <= took < 0.45, took  # queued, the eighth would wait 0.8 s
+    finally:
+        for c in clis:
+            c.close()
+        srv.close()
+
+
+def test_a_member_cannot_forge_another_robots_closure_or_answers(tmp_path):
+    """With TLS each robot's identity is its certificate: robot 1 (a member, with the fleet's credentials)
+    publishes a closure under robot 2's key and declares robot 2's verification queryable; robot 0's access
+    control drops both (zenoh ACL on the certificate's common name). A closure under its own key but claiming
+    robot 2 as sender is rejected by the sender binding. Robot 1's own closure and robot 2's real answers
+    arrive, and the observer may query but not publish."""
+    import time
+
+    from mrslam.net.certs import make_fleet_certs
+    from mrslam.net.codec import OBSERVER, MsgType, encode
+    from mrslam.net.transport import Endpoint, TlsFiles, key
+
+    make_fleet_certs(tmp_path / "fleet", 3)
+    tls = [TlsFiles.of(tmp_path / "fleet", r) for r in range(3)]
+    p0 = free_port()
+    r0 = Endpoint("f", 0, p0, [], members={0, 1, 2}, tls=tls[0])
+    got = []
+    r0.subscribe("robot/*/closure", got.append)
+    p2 = free_port()
+    r2 = Endpoint("f", 2, p2, [f"127.0.0.1:{p0}"], members={0, 1, 2}, tls=tls[2])
+    r2.serve("robot/2/vq", lambda m: (MsgType.CONTROL, dict(text="robot 2")))
+    r1 = Endpoint("f", 1, free_port(), [f"127.0.0.1:{p0}", f"127.0.0.1:{p2}"], members={0, 1, 2}, tls=tls[1])
+    obs = Endpoint("f", OBSERVER, None, [f"127.0.0.1:{p0}"], members={0, 1, 2},
+                   tls=TlsFiles.of(tmp_path / "fleet", "observer"), client=True)  # through robot 0 only
+    forged = encode(MsgType.CLOSURE, r1.fid, 2, 0xFFFF, 1, **_closure_fields())
+    for k in (key("f", "robot", 2, "vq"), key("f", "robot", "*", "vq"), key("f", "**")):  # wildcards too
+        r1.session.declare_queryable(k, lambda q: q.reply(str(q.key_expr),
+                                                          encode(MsgType.CONTROL, r1.fid, 2, 0, 1, text="forged")))
+    try:
+        time.sleep(1.5)
+        r1.session.put(key("f", "robot", 2, "closure"), forged)  # as robot 2, under robot 2's key
+        r1.session.put(key("f", "robot", 1, "closure"), forged)  # under its own key, claiming robot 2
+        r1.session.put(key("f", "robot", "*", "closure"), forged)  # under a wildcard
+        obs.publish("robot/0/closure", MsgType.CLOSURE, **_closure_fields())  # the observer, as robot 0
+        r1.publish("robot/1/closure", MsgType.CLOSURE, **_closure_fields())  # its own
+        r2.publish("robot/2/closure", MsgType.CLOSURE, **_closure_fields())  # the real robot 2
+        deadline = time.monotonic() + 3
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert sorted(m.sender for m in got) == [1, 2], [m.sender for m in got]
+        assert r0.received.rejected == {"sender is not the key's robot": 1}
+        for asker in (r0, obs):
+            replies = asker.request("robot/2/vq", 2, MsgType.CONTROL, 2.0, text="?")
+            assert [m.text() for m in replies] == ["robot 2"]
+    finally:
+        for ep in (obs, r1, r2, r0):
+            ep.close()
