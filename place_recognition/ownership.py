@@ -63,3 +63,19 @@ class Ownership:
     def __call__(self, words, _n: int = 0) -> np.ndarray:
         """As a :data:`place_recognition.dii.Owner`: the primary owners (``n`` is ignored)."""
         return self.primary(words)
+
+
+def transitional_owners(settled: Ownership, current: Ownership, words) -> np.ndarray:
+    """Owners of ``words`` while a hand-off from the ``settled`` membership to the ``current`` one is under
+    way: (W, r + 1), column 0 the word's scoring owner, the others insert-only holders (-1: none).
+
+    Until every member has handed its postings on, a word's postings are still where the settled membership
+    put them: its scoring owner is its settled primary among the current members (a dead one's words fall to
+    the next settled holder, which has the copies); the current owners hold new postings from now on, so they
+    get insert-only copies (not the scoring owner twice)."""
+    T = current.owners(words)
+    alive = np.intersect1d(settled.members, current.members)
+    S = settled.with_members(alive) if len(alive) else current
+    P = S.owners(words)[:, 0]
+    T = np.where(T == P[:, None], -1, T)
+    return np.concatenate([P[:, None], T], axis=1)

@@ -364,6 +364,8 @@ class SchemeEngine:
             return
         targets = []
         for r in np.unique(O[:, 1:]).tolist():
+            if r < 0:  # (no holder: transitional_owners)
+                continue
             m = np.any(O[:, 1:] == r, axis=1)
             pq = PartialQuery(self.robot, frame, t, r, bow.words[m], bow.weights[m], True, 0.0,
                               None if counts is None else np.asarray(counts)[m], norm, top_k=0)

@@ -62,6 +62,17 @@ def test_bad_config_is_one_line(tmp_path):
     assert not np.any([p.exists() for p in (tmp_path / "d",)])
 
 
+def test_fleet_status_of_an_unreachable_fleet_is_one_line(tmp_path):
+    from mrslam.net.transport import free_port
+
+    assert run_cli("fleet", "secret", str(tmp_path / "s")).returncode == 0
+    port = free_port()  # nobody listens there
+    r = run_cli("fleet", "status", "--fleet", "f", "--secret", str(tmp_path / "s"), "--connect",
+                f"127.0.0.1:{port}", "--timeout", "1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+    assert f"127.0.0.1:{port}" in r.stderr and "reachable" in r.stderr
+
+
 def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root):
     import json
 

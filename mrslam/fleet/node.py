@@ -26,7 +26,7 @@ from mrslam.net.rpc import WireTransport, serve
 from mrslam.net.transport import Endpoint
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
-from place_recognition.ownership import HRW, Ownership
+from place_recognition.ownership import HRW, Ownership, transitional_owners
 from place_recognition.schemes import VQ, CentralServices, QueryResult, RobotServices, SchemeEngine, Selection
 from place_recognition.verification import VerificationParams
 
@@ -56,7 +56,8 @@ class RobotNode:
         self.services = RobotServices(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
                                       lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, top_k=top_k,
                                       selection=selection, check_owner=self.ownership is None)
-        owners = None if self.ownership is None else (lambda w: self.ownership.owners(w))
+        self.settled = self.ownership  # the membership whose hand-offs are complete (queries go by it)
+        owners = None if self.ownership is None else self._owners
         self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
                                                                    verify_timeout_s, retries), self.services,
                                    top_k=top_k, owners=owners)
@@ -70,6 +71,27 @@ class RobotNode:
         return self.engine.gone
 
     # ----------------------------------------------------------------- a replicated DII's membership
+    def _owners(self, words) -> np.ndarray:
+        own, settled = self.ownership, self.settled
+        return own.owners(words) if settled is own else transitional_owners(settled, own, words)
+
+    def join(self, live) -> None:
+        """This robot starts among the ``live`` members (itself included): until the others have handed it
+        its words' postings (:meth:`settle`), its queries go to the members as they were without it."""
+        if self.ownership is None:
+            return
+        self.ownership = self.ownership.with_members(live)
+        others = [r for r in live if r != self.robot]
+        self.settled = self.ownership.with_members(others) if others else self.ownership
+
+    def settle(self) -> None:
+        """Every live member has handed its postings on: queries go by the current owners alone."""
+        self.settled = self.ownership
+
+    @property
+    def members(self) -> list[int]:
+        return [] if self.ownership is None else self.ownership.members.tolist()
+
     def set_members(self, live, handoff: bool = True) -> int:
         """The live members changed: the words' owners move (rendezvous hashing) and this robot hands the
         postings it is the first surviving holder of on to their new owners (not when ``handoff`` is False: a

@@ -21,7 +21,10 @@ paper's scheme); a member whose liveliness token vanishes is skipped from then o
 are lost with it. With ``replicas`` >= 2, words are owned by rendezvous hashing over the LIVE members, each
 by ``replicas`` of them (the primary scores, the others hold copies): when a member dies or joins late, the
 words' owners move and each word's first surviving holder hands its postings on to its new owners
-(:meth:`mrslam.fleet.node.RobotNode.set_members`), so no posting is lost while a replica lives. Outputs in
+(:meth:`mrslam.fleet.node.RobotNode.set_members`), so no posting is lost while a replica lives. Until every
+member has said its hand-off to the new members is done ("handed-off" on its status key, repeated every
+``align_every_s``; at most ``handoff_settle_s``), queries are scored by the words' previous holders and the new
+owners get insert-only copies (:func:`place_recognition.ownership.transitional_owners`). Outputs in
 ``out``::
 
     OUT/robot_<r>/            this robot's keyframe map (map/), frames.npz, vo.json
@@ -76,6 +79,7 @@ class RobotOptions:
     mono: bool | None = None
     tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
     replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
+    handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
 
 
 class StandaloneRobot:
@@ -130,8 +134,15 @@ class StandaloneRobot:
         self.lock = threading.Lock()
         self.started = False
         self.leaving: set[int] = set()  # members that announced a graceful departure
+        # the hand-off: members -> who said its postings went to them; this robot's own applied members
+        self.handed: dict[tuple, set[int]] = {}
+        self.applied: tuple = ()
+        self.changed_at = 0.0
         self.ep.subscribe(ALL_CLOSURES, self._on_closures)
         self.ep.subscribe(ALL_STATUS, self._on_status)
+        self.ep.serve(robot_key(self.robot, "info"), self._on_info)
+        self.vo_state = "starting"
+        self.last_alignment: dict | None = None
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
 
@@ -160,9 +171,49 @@ class StandaloneRobot:
                 self.membership_jobs.put((sorted(self.alive), not (not alive and r in self.leaving)))
 
     def _on_status(self, m) -> None:
-        if m.text() == "leaving":
+        text = m.text()
+        if text == "leaving":
             with self.lock:
                 self.leaving.add(int(m.sender))
+        elif text.startswith("handed-off "):  # "handed-off 0,1,3": its hand-off to those members is done
+            members = tuple(int(x) for x in text.split()[1].split(","))
+            with self.lock:
+                self.handed[members] = self.handed.get(members, set()) | {int(m.sender)}
+            self._settle()
+
+    def _on_info(self, _m):
+        """``robot/<r>/info`` (mrslam fleet status): this robot's state now, as JSON text."""
+        with self.lock:
+            info = {"robot": self.robot, "t": self._now(), "vo": self.vo_state, "keyframes": len(self.node.keyframes),
+                    "add_queries": len(self.queries), "closures_found": len(self.node.closures),
+                    "closures_heard": len(self.closure_seen), "members": sorted(self.alive),
+                    "replicas": self.opts.replicas, "settled": self.node.settled is self.node.ownership,
+                    "alignment": self.last_alignment}
+        return MsgType.CONTROL, dict(text=json.dumps(info))
+
+    def _announce(self) -> None:
+        """Say (again: publications are not kept) that this robot's hand-off to the current members is done."""
+        with self.lock:
+            members = self.applied
+        if members:
+            self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL,
+                            text="handed-off " + ",".join(str(r) for r in members))
+
+    def _settle(self, force: bool = False) -> None:
+        """Queries go by the current owners once every current member handed its postings on to them (or
+        ``handoff_settle_s`` after the change, whatever the silent members held)."""
+        node = self.node
+        if node.ownership is None or node.settled is node.ownership:
+            return
+        cur = tuple(node.members)
+        with self.lock:
+            done = set(self.handed.get(cur, set())) | ({self.robot} if self.applied == cur else set())
+            late = self._now() - self.changed_at > self.opts.handoff_settle_s
+        if done >= set(cur) or force or late:
+            node.settle()
+            with self.lock:
+                self.events.append({"t": self._now(), "robot": self.robot, "event": "settled", "members": list(cur),
+                                    "waited_for": sorted(set(cur) - done)})
 
     def _membership(self) -> None:
         """Apply membership changes in order (not in zenoh's callback): owners move, postings are handed off."""
@@ -171,6 +222,8 @@ class StandaloneRobot:
             if job is None:
                 return
             live, handoff = job
+            with self.lock:
+                self.changed_at = self._now()
             try:
                 n = self.node.set_members(live, handoff)
             except Exception as e:  # noqa: BLE001 - a failed hand-off must not end the robot
@@ -178,8 +231,11 @@ class StandaloneRobot:
                 continue
             with self.lock:
                 self.handed_off += n
+                self.applied = tuple(self.node.members)
                 self.events.append({"t": self._now(), "robot": self.robot, "event": "members",
                                     "members": list(live), "postings_handed_off": n})
+            self._announce()
+            self._settle()
 
     def _on_closures(self, m) -> None:
         t = self._now()
@@ -282,6 +338,10 @@ class StandaloneRobot:
             self.alignments.append({"t": t_done, "s": t_done - t_begin, "closures": len(used),
                                     "new_closures": len(new), "latency_s": [t_done - self.closure_seen[k]
                                                                             for k in new]})
+        comps = [sorted({r for r, _s in comp}) for comp in res.components]
+        with self.lock:
+            self.last_alignment = {"t": t_done, "components": comps,
+                                   "accepted": sum(1 for c in res.closures if c.status == "accepted")}
         self._write(fields, res)
         return fields
 
@@ -352,7 +412,11 @@ class StandaloneRobot:
         with self.lock:
             self.started = True
             live = sorted(self.alive)
-        self.node.set_members(live)  # (nothing indexed yet: no hand-off)
+        self.node.join(live)  # (nothing indexed yet: no hand-off; the others hand theirs to this robot)
+        with self.lock:
+            self.applied = tuple(self.node.members)
+        self._announce()
+        self._settle()
         # a late joiner: what the fleet mapped before it came (publications are not kept)
         self.graph.sync([r for r in live if r != self.robot], self.cfg.net.verify_timeout_s)
         members = threading.Thread(target=self._membership, daemon=True)
@@ -364,7 +428,9 @@ class StandaloneRobot:
         worker.start()
         ticker = threading.Thread(target=self._tick, daemon=True)
         ticker.start()
+        self.vo_state = "mapping"
         vo = self._load_map() or self._run_vo()
+        self.vo_state = "lingering"
         self.jobs.put(None)
         worker.join()
         self.log(f"robot {self.robot}: {vo['frames']} frames, {vo['keyframes']} keyframes, "
@@ -380,6 +446,8 @@ class StandaloneRobot:
 
     def _tick(self) -> None:
         while not self.stop.wait(self.opts.align_every_s):
+            self._announce()
+            self._settle()
             try:
                 self.align_and_write()
             except Exception as e:  # noqa: BLE001 - a failed intermediate alignment must not end the robot

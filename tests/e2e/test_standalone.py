@@ -38,6 +38,20 @@ def test_three_standalone_robots_map_and_align_without_a_runner(world, tmp_path)
     ports = [free_port() for _ in range(3)]
     procs = [_robot(world, tmp_path, r, ports, secret, extra=("--fast", "--linger", "3", "--tls", str(certs)))
              for r in range(3)]
+    # mrslam fleet status, through robot 2's endpoint only, with the observer's certificate, while they map
+    st, deadline = None, time.monotonic() + 60
+    while time.monotonic() < deadline and all(p.poll() is None for p in procs):
+        got = subprocess.run([sys.executable, "-m", "mrslam", "fleet", "status", "--fleet", "standalone-test",
+                              "--secret", str(secret), "--connect", f"127.0.0.1:{ports[2]}", "--tls", str(certs),
+                              "--json"], capture_output=True, text=True)
+        if got.returncode == 0:
+            st = json.loads(got.stdout)
+            if st["members"] == [0, 1, 2] and [d["robot"] for d in st["robots"]] == [0, 1, 2] and \
+                    all(d["keyframes"] > 0 for d in st["robots"]):
+                break
+        time.sleep(0.5)
+    assert st is not None and st["members"] == [0, 1, 2] and [d["robot"] for d in st["robots"]] == [0, 1, 2], st
+    assert all(d["vo"] in ("mapping", "lingering") and d["keyframes"] > 0 for d in st["robots"]), st
     outs = [p.communicate(timeout=240)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], outs
     reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(3)]
@@ -97,6 +111,9 @@ def test_replicated_index_survives_a_sigkilled_robot(world, tmp_path):
         assert rep["replicas"] == 2
         assert any(e["event"] == "died" and e["robot"] == 2 for e in rep["membership"])
         assert any(e["event"] == "members" and e["members"] == [0, 1] for e in rep["membership"])
+        # queries went back to the new owners alone once both survivors had said their hand-off was done
+        assert any(e["event"] == "settled" and e["members"] == [0, 1] and e["waited_for"] == []
+                   for e in rep["membership"]), rep["membership"]
         assert rep["bytes_per_add_query"]["replication"] > 0
         assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1]
     # the words robot 2 held were handed on by their surviving holders

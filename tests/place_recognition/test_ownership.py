@@ -97,3 +97,58 @@ def test_without_replicas_a_dead_robot_takes_its_postings_with_it():
     full = {(r.robot, r.frame): r.best for r in ref}
     # the scores of the later revisits lost the dead robot's words' contributions
     assert any(best[2] < full[(rob, fr)][2] - 1e-9 for rob, fr, best in rs)
+
+
+def test_until_the_hand_off_completes_queries_go_to_the_previous_owners():
+    """Robot 5 joins a fleet of 0..4 (replicas 2) and revisits robot 0's places before any posting was handed
+    to it. Routed by the new owners alone, the words it now owns score nothing (its shard is empty): the
+    revisit scores drop. Routed by transitional_owners (the settled holders score, the new owners get
+    insert-only copies), the scores are those of a fleet without the join; after the hand-off and settling,
+    the new owners alone give them too, and no shard holds a posting twice."""
+    from place_recognition.ownership import transitional_owners
+    from place_recognition.schemes import InProcessFleet
+
+    n = 6
+    words = np.arange(20000)
+    old, new = Ownership(range(5), 2), Ownership(range(6), 2)
+    O = transitional_owners(old, new, words)
+    P = old.owners(words)[:, 0]
+    assert np.array_equal(O[:, 0], P)  # every member of the old fleet is alive: its primaries score
+    for row in O:
+        held = row[row >= 0]
+        assert len(held) == len(set(held.tolist()))  # nobody twice
+    assert all(set(N.tolist()) <= set(row.tolist()) for N, row in zip(new.owners(words), O, strict=True))
+    dead = transitional_owners(old, Ownership([0, 1, 3, 4, 5], 2), words)
+    assert not np.isin(dead[:, 0], [2]).any()  # a dead settled primary's words score at its copy's holder
+
+    def run(route: str) -> list[float]:
+        rng = np.random.default_rng(0)
+        frame = _world(rng)
+        fleet = InProcessFleet(n, "dii", verify=_same_place, replicas=2)
+        fleet.ownership = old
+        for step in range(3):  # robots 0..4 map
+            for r in range(5):
+                fleet.add_keyframe(r, step, float(step), frame(r * 6 + step), _tagged(r * 6 + step))
+        if route != "none":
+            fleet.ownership = new
+        if route == "transitional":
+            for e in fleet.engines:
+                e.owners = lambda w: transitional_owners(old, new, w)
+        scores = [fleet.add_keyframe(5, 10 + s, 10.0 + s, frame(s), _tagged(s)).best[2] for s in range(3)]
+        if route == "transitional":  # the hand-off, then settled: the new owners alone
+            for r in range(5):
+                for dest, postings in fleet.services[r].handoff(old, new).items():
+                    fleet.services[dest].on_postings(postings)
+            for e in fleet.engines:
+                e.owners = lambda w: new.owners(w)
+        scores += [fleet.add_keyframe(5, 20 + s, 20.0 + s, frame(s), _tagged(s)).best[2] for s in range(3)]
+        if route == "transitional":
+            for r in range(n):
+                rb, fr, _t, w, _v = fleet.services[r].shard.index.postings(np.arange(20000))
+                keys = list(zip(rb.tolist(), fr.tolist(), w.tolist(), strict=True))
+                assert len(keys) == len(set(keys)), r
+        return scores
+
+    ref, naive, trans = run("none"), run("new"), run("transitional")
+    assert all(a < b - 1e-9 for a, b in zip(naive[:3], ref[:3], strict=True)), (naive, ref)
+    assert np.allclose(trans, ref), (trans, ref)
