@@ -91,29 +91,30 @@ class IncrementalPoseGraph:
                 return "accepted"
             self.pending[pair].append(c)
             return "pending"
-        if a in self.W and b in self.W:
+        if a in self.W and b in self.W and self.accepted[pair]:
             acc = self.accepted[pair]
-            if acc and 2 * int(self.g._consistency_matrix([c, *acc])[0, 1:].sum()) < len(acc):
+            if 2 * int(self.g._consistency_matrix([c, *acc])[0, 1:].sum()) < len(acc):
                 self.rejected[c.id] = "pcm: inconsistent"
                 return "rejected: pcm: inconsistent"
             acc.append(c)
             self._insert_closures([c])
             return "accepted"
+        if a in self.W and b in self.W:  # two placed chains, nothing accepted between them yet: as batch PCM,
+            self.pending[pair].append(c)  # their first closures need min_support consistent ones
+            support = self._supported(pair)
+            if support is None:
+                return "pending"
+            self.accepted[pair].extend(support)
+            self._insert_closures(support)
+            return "accepted" if c in support else f"rejected: {self.rejected.get(c.id, 'pcm')}"
         if a not in self.W and b not in self.W:
             self.pending[pair].append(c)
             return "pending"
         self.pending[pair].append(c)
-        cl = self.pending[pair]
-        ok = self.g._consistency_matrix(cl)
-        adj = {x.id: {cl[j].id for j in np.flatnonzero(ok[i])} for i, x in enumerate(cl)}
-        keep = max_clique(adj)
-        if len(keep) < self.g.min_support:
+        support = self._supported(pair)
+        if support is None:
             return "pending"
-        support = [x for x in cl if x.id in keep]
-        for x in cl:
-            if x.id not in keep:
-                self.rejected[x.id] = "pcm: inconsistent"
-        del self.pending[pair]
+        keep = {x.id for x in support}
         placed, new = (a, b) if a in self.W else (b, a)
         first = support[0]
         if self.g.chain_of(first.robot_a, first.kf_a) == placed:
@@ -127,6 +128,21 @@ class IncrementalPoseGraph:
         return "accepted" if c.id in keep else f"rejected: {self.rejected.get(c.id, 'pcm')}"
 
     # ----------------------------------------------------------------- internals
+    def _supported(self, pair) -> list[Closure] | None:
+        """The largest mutually consistent set of a chain pair's pending closures once it has ``min_support``
+        of them (they leave pending, the others are rejected), else None."""
+        cl = self.pending[pair]
+        ok = self.g._consistency_matrix(cl)
+        adj = {x.id: {cl[j].id for j in np.flatnonzero(ok[i])} for i, x in enumerate(cl)}
+        keep = max_clique(adj)
+        if len(keep) < self.g.min_support:
+            return None
+        for x in cl:
+            if x.id not in keep:
+                self.rejected[x.id] = "pcm: inconsistent"
+        del self.pending[pair]
+        return [x for x in cl if x.id in keep]
+
     def _place(self, chain: tuple[int, int], W: np.ndarray, closures: list[Closure]) -> None:
         r, s = chain
         self.W[chain] = W

@@ -94,3 +94,78 @@ def sim3_poses(res: GraphResult, r: int) -> np.ndarray:
     out = P.copy()
     out[:, :3, :3] *= np.asarray(res.scales[r])[:, None, None]
     return out
+
+
+class OnlineAligner:
+    """The fleet's alignment kept up to date as odometry and closures arrive: iSAM2
+    (:class:`backend.incremental.IncrementalPoseGraph`: a chain joins the world once ``min_support``
+    PCM-consistent closures tie it in, later closures must agree with the accepted ones, Huber-robust).
+    :meth:`update` feeds what is new since the last call and returns the same ``(closures used, GraphResult)``
+    as :func:`align_graph`, the world re-expressed in the frame of the lowest robot placed in it. Stereo (SE(3))
+    fleets only; the batch :func:`align_graph` stays the reference for final results."""
+
+    def __init__(self, backend_cfg):
+        self.b = backend_cfg
+        self.g = None
+        self.last: dict[int, int] = {}  # robot -> its last keyframe in the graph (keyframes go in order)
+        self.fed: dict[tuple, str] = {}  # closure key -> its status
+        self.order: list = []  # the closures fed, in order
+
+    def update(self, odom: dict[int, dict[int, tuple]], closures: list[Closure]) -> tuple[list, GraphResult]:
+        import time
+
+        from backend.incremental import IncrementalPoseGraph
+
+        t0 = time.perf_counter()
+        b = self.b
+        if self.g is None:
+            self.g = IncrementalPoseGraph(odom_sigma_t=b.odometry_sigma_t, odom_sigma_r_deg=b.odometry_sigma_r_deg)
+        for r in sorted(odom):  # the lowest robot first: the first chain is iSAM2's root
+            for k in sorted(odom[r]):
+                if r in self.last and k <= self.last[r]:
+                    continue
+                if r in self.last and k != self.last[r] + 1:
+                    break  # a keyframe still missing (its publication lost): wait for it, in order
+                _f, seg, _t, T = odom[r][k]
+                self.g.add_keyframe(r, k, T, seg)
+                self.last[r] = k
+        use_info = b.closure_information == "verification"
+        for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
+            ck = (c.robot_a, c.kf_a, c.robot_b, c.kf_b)
+            if ck in self.fed or c.kf_a > self.last.get(c.robot_a, -1) or c.kf_b > self.last.get(c.robot_b, -1):
+                continue
+            info = usable_information(c.information) if use_info else None
+            self.fed[ck] = self.g.add_closure(Closure(c.robot_a, c.kf_a, c.robot_b, c.kf_b, c.T_ab, info,
+                                                      id=len(self.order), inliers=c.inliers))
+            self.order.append(c)
+        return self.order, self._result(odom, time.perf_counter() - t0)
+
+    def _result(self, odom, took: float) -> GraphResult:
+        from backend.graph import ClosureReport
+
+        g = self.g
+        W = g.T_world_odom()
+        placed = sorted(W)
+        G = np.linalg.inv(W[placed[0]]) if placed else np.eye(4)  # the lowest placed robot's frame
+        poses, T_wo = {}, {}
+        for r in sorted(odom):
+            if r not in g.g.chains:
+                continue
+            ch = g.g.chains[r]
+            if any((r, int(s)) in W for s in np.unique(ch["segments"])):
+                fr, P = g.poses(r)
+                poses[r] = (fr, G @ P)
+            else:
+                poses[r] = (ch["frames"].copy(), ch["poses"].copy())
+            for s in np.unique(ch["segments"]):
+                T_wo[(r, int(s))] = G @ W[(r, int(s))] if (r, int(s)) in W else np.eye(4)
+        others = [[c] for c in sorted(T_wo) if c not in W]
+        accepted = {x.id for cl in g.accepted.values() for x in cl}
+        reports = []
+        for i, c in enumerate(self.order):  # (a closure fed as pending may have been accepted since)
+            ok = i in accepted or self.fed[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] == "accepted"
+            reason = "" if ok else g.rejected.get(i, "pending: waiting for support")
+            reports.append(ClosureReport(i, c.robot_a, c.kf_a, c.robot_b, c.kf_b, "accepted" if ok else "rejected",
+                                         reason))
+        return GraphResult(poses, T_wo, [placed, *others] if placed else others, reports, 0, float("nan"),
+                           float("nan"), took)

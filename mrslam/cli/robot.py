@@ -34,6 +34,9 @@ def add(sub, common) -> None:
                          "die or join (default 1)")
     ro.add_argument("--tls", metavar="DIR", help="every link over TLS with the fleet's certificates (mrslam fleet "
                     "certs): ca.pem, robot_<id>.cert.pem, robot_<id>.key.pem")
+    ro.add_argument("--alignment", choices=("online", "batch"), default="online",
+                    help="while mapping: online (iSAM2, fed what is new; stereo fleets) or batch (PCM + GNC over "
+                         "everything, every --align-every); the final alignment is always batch")
     ro.add_argument("--out", required=True, metavar="DIR")
     ro.set_defaults(func=robot)
 
@@ -52,7 +55,8 @@ def robot(args: argparse.Namespace) -> int:
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
-                        mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas)
+                        mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas,
+                        online=args.alignment == "online")
     rb = StandaloneRobot(opts, cfg)
 
     def on_term(_sig, _frm) -> None:

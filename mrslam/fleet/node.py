@@ -211,6 +211,7 @@ class GraphCollector:
         self.odom: dict[int, dict[int, tuple[int, int, float, np.ndarray]]] = {}
         self.closures: dict[tuple, Closure] = {}
         self.mono: set[int] = set()  # monocular robots (their chains' scale is free)
+        self.online = None  # the incremental alignment (align(online=True)), made on first use
         self.lock = threading.Lock()
         node.ep.subscribe(ALL_ODOMETRY, self._on_odometry)
         node.ep.subscribe(ALL_CLOSURES, self._on_closures)
@@ -256,13 +257,21 @@ class GraphCollector:
                 d[int(k)] = (int(fr), int(s), float(t), T)
             self.closures.update(self.node.closures)
 
-    def align(self) -> tuple[dict, object]:
-        from mrslam.alignment import align_graph, sim3_poses
+    def align(self, online: bool = False) -> tuple[dict, object]:
+        """The fleet's alignment now: batch (PCM + GNC over everything heard), or, with ``online`` in a stereo
+        fleet, the incremental one (iSAM2, fed only what is new since the last call)."""
+        from mrslam.alignment import OnlineAligner, align_graph, sim3_poses
 
         with self.lock:
             odom = {r: dict(d) for r, d in self.odom.items()}
             closures = sorted(self.closures.values(), key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a))
-        usable, res = align_graph(odom, closures, self.cfg.backend, self.mono)
+            mono = set(self.mono)
+        if online and not mono:
+            if self.online is None:
+                self.online = OnlineAligner(self.cfg.backend)
+            usable, res = self.online.update(odom, closures)
+        else:
+            usable, res = align_graph(odom, closures, self.cfg.backend, mono)
         robots = sorted(odom)
         kr, ki, P = [], [], []
         for r in robots:

@@ -9,11 +9,12 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    ``startup_timeout_s``);
 2. runs VO on its frames at the camera's rate (``rate_hz``; 0 = as fast as it can), add-querying each
    keyframe as it is made (a worker thread: the VO does not wait for the network);
-3. aligns the fleet from the odometry and closures it heard (the batch back end, PCM + GNC) every
-   ``align_every_s`` seconds and rewrites its outputs atomically;
+3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
+   outputs atomically: incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
+   stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC);
    (a restart on the ``out`` of a previous life whose VO finished reloads that map instead);
 4. keeps serving ``linger_s`` seconds after its last add-query (others still query its shard), then aligns
-   once more after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
+   once more, with the batch back end, after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
    it the same way, with complete outputs.
 
 Membership: with ``replicas`` = 1, the fixed fleet of ``robots`` ids, word w owned by robot w mod n (the
@@ -80,6 +81,7 @@ class RobotOptions:
     tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
     replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
     handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
+    online: bool = True  # while mapping: the incremental alignment (iSAM2; stereo fleets); at exit: batch
 
 
 class StandaloneRobot:
@@ -329,7 +331,7 @@ class StandaloneRobot:
         else:
             self.graph.add_local()
         t_begin = self._now()
-        fields, res = self.graph.align()
+        fields, res = self.graph.align(online=not sync and self.opts.online)
         t_done = self._now()
         used = set(self.graph.closures)
         with self.lock:  # latency: from a closure first heard to the first alignment that used it

@@ -93,3 +93,53 @@ def test_a_monocular_root_is_exported_in_the_stereo_robots_metres():
         G = gt[[odom[r][int(k)][0] for k in fr], :3, 3]
         _R, _t, s = umeyama(P[:, :3, 3], G, with_scale=True)
         assert abs(s - 1.0) < 0.01, (r, s)
+
+
+def test_online_alignment_follows_the_batch_one_as_the_fleet_maps():
+    """Three stereo robots on one circle, fed as they map (robot 1's keyframes before robot 0 has any, a
+    closure before its keyframe arrived, a wrong closure): the incremental alignment (iSAM2 + PCM) places
+    each robot once two consistent closures tie it in, rejects the wrong one, and ends in robot 0's frame
+    within 5 cm of the batch alignment of the same graph."""
+    from mrslam.alignment import OnlineAligner, align_graph
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    gt = circle(90, r=40.0)
+    spans = {0: range(0, 40), 1: range(30, 70), 2: range(60, 90)}
+    W = {0: pose((0.0, 0.3, 0.0), (2, 0, 1)), 1: pose((0.1, 1.0, 0.0), (8, 0, -4)), 2: pose((0, -2.0, 0.1), (-5, 1, 9))}
+    odo = {r: {k: np.linalg.inv(W[r]) @ gt[i] for k, i in enumerate(spans[r])} for r in spans}
+    for r in odo:  # odometry noise: a small drift per step
+        for k in range(1, len(odo[r])):
+            N = np.eye(4)
+            N[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.001).as_matrix()
+            N[:3, 3] = rng.normal(size=3) * 0.01
+            odo[r][k] = odo[r][k - 1] @ (np.linalg.inv(np.linalg.inv(W[r]) @ gt[spans[r][k - 1]]) @
+                                         np.linalg.inv(W[r]) @ gt[spans[r][k]]) @ N
+
+    def closure(ra, ia, rb, ib):
+        ka, kb = spans[ra].index(ia), spans[rb].index(ib)
+        return Closure(ra, ka, rb, kb, np.linalg.inv(gt[ia]) @ gt[ib], None, inliers=100)
+
+    good = [closure(0, i, 1, i + 1) for i in range(31, 39, 2)] + [closure(1, i, 2, i + 1) for i in range(61, 69, 2)]
+    bad = Closure(0, 35, 2, 5, pose((1.0, -2.0, 0.5), (12, -5, 3)), None, inliers=60)
+    cfg = Config().backend
+    al = OnlineAligner(cfg)
+    heard: dict[int, dict] = {}
+    steps = [(1, 0, 20), (0, 0, 20), (2, 0, 10), (1, 20, 40), (0, 20, 40), (2, 10, 30)]
+    early = closure(1, 66, 2, 67)  # heard once robot 2 has keyframe 7, before robot 1 has its 36: it waits
+    for r, a, b in steps:
+        heard.setdefault(r, {}).update({k: (k, 0, float(k), odo[r][k]) for k in range(a, b)})
+        cl = [c for c in [*good, bad] if c.kf_a in heard.get(c.robot_a, {}) and c.kf_b in heard.get(c.robot_b, {})]
+        if 7 in heard.get(2, {}):
+            cl.append(early)
+        usable, res = al.update(heard, cl)
+    assert res.aligned(0) and res.aligned(1) and res.aligned(2)
+    st = {(c.robot_a, c.kf_a, c.robot_b, c.kf_b): rep.status for c, rep in zip(usable, res.closures, strict=True)}
+    assert st[(0, 35, 2, 5)] == "rejected" and sum(v == "accepted" for v in st.values()) == len(good) + 1
+    _u, ref = align_graph(heard, [*good, bad, early], cfg)
+    for r in (0, 1, 2):
+        fr, P = res.poses[r]
+        fr_ref, P_ref = ref.poses[r]
+        assert list(fr) == list(fr_ref)
+        assert np.abs(P[:, :3, 3] - P_ref[:, :3, 3]).max() < 0.05, r
+    assert np.allclose(res.poses[0][1][0], odo[0][0], atol=0.05)  # the world is robot 0's frame
