@@ -1,6 +1,6 @@
 """A fleet without a runner (issue 16): N ``mrslam robot`` processes over the protocol's trial parts, ``--fast``.
 
-Each robot is its own process with its own endpoint (loopback ports here), connecting to the lower ids; they
+Each robot is its own process (mrslam.fleet.local, as `mrslam run --live`), with its own loopback endpoint; they
 find each other, map, add-query as they go and each aligns the fleet itself. Then, in the same run, the
 centralized scheme is replayed on the maps the robots wrote (the reference of relative recall), and the
 robots' own alignments are compared with each other and with ground truth. Prints: wall time, bytes per
@@ -8,17 +8,14 @@ add-query by message type, closures, relative recall against centralized, the me
 robot aligned them, how far the robots' alignments disagree, and the alignment latency.
 
     python benchmarks/bench_standalone.py --kitti ROOT --sequence 00 --vocabulary V [--robots 10] [--trial 0]
-        [--out DIR]
+        [--replicas R] [--kill R@S] [--late R@S] [--set net.drop_rate=0.1 ...] [--alignment online|batch] [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +24,8 @@ from _common import save
 from mrslam.config import Config
 from mrslam.eval.matches import matches_of, relative_recall
 from mrslam.fleet.launcher import RunOptions, choose_parts
+from mrslam.fleet.local import LocalFleet, run_local_fleet
 from mrslam.io import KittiSequence
-from mrslam.net.transport import free_port, write_auth
 from mrslam.replay import replay
 from mrslam.vo.keyframe import MapStore
 
@@ -45,6 +42,7 @@ def main() -> None:
     ap.add_argument("--kill", metavar="R@S", help="SIGKILL robot R S seconds after the start")
     ap.add_argument("--late", metavar="R@S", help="start robot R S seconds after the others (a late join)")
     ap.add_argument("--tag", default="", help="appended to the output's name")
+    ap.add_argument("--alignment", choices=("online", "batch"), default="online")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="configuration for every robot, e.g. net.drop_rate=0.1 net.delay_ms=50 (injected faults)")
     ap.add_argument("--out")
@@ -56,44 +54,16 @@ def main() -> None:
     tmp = tempfile.TemporaryDirectory()
     out = Path(args.out or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
-    secret = out / "secret"
-    write_auth(secret)
-    ports = [free_port() for _ in parts]
     kill = tuple(int(x) if i == 0 else float(x) for i, x in enumerate(args.kill.split("@"))) if args.kill else None
     late = tuple(int(x) if i == 0 else float(x) for i, x in enumerate(args.late.split("@"))) if args.late else None
-    t0 = time.perf_counter()
-    procs: dict[int, subprocess.Popen] = {}
-    order = [r for r in range(len(parts)) if not late or r != late[0]] + ([late[0]] if late else [])
-    killed = False
-    for r in order:
-        a, b = parts[r]
-        if late and r == late[0]:
-            while time.perf_counter() - t0 < late[1]:
-                time.sleep(0.2)
-        cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(parts)), "--kitti",
-               args.kitti, "--sequence", args.sequence, "--frames", f"{a}:{b}", "--vocabulary", args.vocabulary,
-               "--fleet", "bench", "--secret", str(secret), "--listen", f"127.0.0.1:{ports[r]}", "--fast",
-               "--linger", str(args.linger), "--out", str(out / f"r{r}"), "--replicas", str(args.replicas),
-               "--startup-timeout", "10" if late else "60", *[x for kv in args.set for x in ("--set", kv)]]
-        up = order[: order.index(r)]
-        if up:
-            cmd += ["--connect", ",".join(f"127.0.0.1:{ports[x]}" for x in up)]
-        procs[r] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    while kill and not killed:
-        if time.perf_counter() - t0 >= kill[1]:
-            procs[kill[0]].kill()
-            killed = True
-        time.sleep(0.1)
-    logs = {r: p.communicate()[0] for r, p in procs.items()}
-    wall = time.perf_counter() - t0
-    dead = {kill[0]} if kill else set()
-    bad = [r for r, p in procs.items() if p.returncode != 0 and r not in dead]
-    if bad:
-        raise SystemExit(f"robots {bad} failed:\n" + "\n".join(logs[r] for r in bad))
+    fl = run_local_fleet(LocalFleet(args.kitti, args.sequence, parts, args.vocabulary, str(out), fleet="bench",
+                                    linger_s=args.linger, replicas=args.replicas, sets=args.set, late=late,
+                                    kill=kill, alignment=args.alignment), log=lambda *_: None)
+    wall, dead = fl["wall_s"], set(fl["killed"])
     alive = [r for r in range(len(parts)) if r not in dead]
-    reps = [json.loads((out / f"r{r}" / "report.json").read_text()) for r in alive]
-    queries = [json.loads(x) for r in alive for x in (out / f"r{r}" / "queries.jsonl").read_text().splitlines()]
-    maps = {r: list(MapStore(out / f"r{r}" / f"robot_{r}" / "map")) for r in range(len(parts))}
+    reps = [json.loads((out / f"robot_{r}" / "report.json").read_text()) for r in alive]
+    queries = [json.loads(x) for r in alive for x in (out / f"robot_{r}" / "queries.jsonl").read_text().splitlines()]
+    maps = {r: list(MapStore(out / f"robot_{r}" / f"robot_{r}" / "map")) for r in range(len(parts))}
     kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
     t_first = {r: float(seq.times_all[parts[r][0]]) for r in maps}
     _fleet, ref, _t = replay(maps, t_first, "centralized", cfg, seq.calib.K, seq.calib.fx * seq.calib.baseline)
@@ -104,13 +74,14 @@ def main() -> None:
     nq = len(queries)
     by_type = {t: sum(q["bytes"].get(t, 0) for q in queries) / max(1, nq) for t in reps[0]["bytes_per_add_query"]
                if t != "total"}
-    merged = [np.loadtxt(out / f"r{r}" / "merged.kitti.txt").reshape(-1, 12) for r in alive]
-    frames = [(out / f"r{r}" / "merged.frames.txt").read_text().split("\n") for r in alive]
+    merged = [np.loadtxt(out / f"robot_{r}" / "merged.kitti.txt").reshape(-1, 12) for r in alive]
+    frames = [(out / f"robot_{r}" / "merged.frames.txt").read_text().split("\n") for r in alive]
     same = [i for i in range(len(alive)) if frames[i] == frames[0]]
     spread = max(np.abs(merged[i][:, [3, 7, 11]] - merged[0][:, [3, 7, 11]]).max() for i in same) if merged[0].size \
         else float("nan")
     lat = [x for rep in reps for a in rep["alignments"] for x in a["latency_s"]]
-    res = {"robots": len(parts), "parts": parts, "set": args.set, "replicas": args.replicas, "kill": args.kill, "late": args.late,
+    res = {"robots": len(parts), "parts": parts, "set": args.set, "alignment": args.alignment,
+           "replicas": args.replicas, "kill": args.kill, "late": args.late,
            "handoff": [rep["handoff"] for rep in reps], "wall_s": wall, "add_queries": nq,
            "bytes_per_add_query": {**by_type, "total": sum(by_type.values())},
            "relative_recall_vs_centralized": recall, "reference_matches": len(matches_of(ref, kf_time)),

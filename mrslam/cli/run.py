@@ -36,6 +36,14 @@ def add(sub, common) -> None:
                     help="fault injection: SIGKILL a robot when the fleet has processed this fraction of its frames")
     rn.add_argument("--drop-rate", type=float, help="fault injection: probability that a data message is lost")
     rn.add_argument("--delay", type=float, metavar="MS", help="fault injection: delay of every data message")
+    rn.add_argument("--live", action="store_true",
+                    help="standalone robots (the mrslam robot code path: nothing orders their add-queries, each "
+                         "aligns the fleet itself, online) instead of the runner's deterministic replay")
+    rn.add_argument("--replicas", type=int, default=1, metavar="R", help="with --live: words on R live members")
+    rn.add_argument("--rate", type=float, metavar="HZ",
+                    help="with --live: frames per second of each robot (default: as fast as the VO can)")
+    rn.add_argument("--linger", type=float, default=15.0, metavar="S",
+                    help="with --live: each robot serves this long after its last add-query (default 15)")
     rn.add_argument("--out", required=True, metavar="RUNDIR")
     rn.set_defaults(func=run)
 
@@ -80,6 +88,39 @@ def run(args: argparse.Namespace) -> int:
         cfg.net.drop_rate = args.drop_rate
     if args.delay is not None:
         cfg.net.delay_ms = args.delay
+    if args.live:
+        return _live(args, opts, cfg)
     report = run_fleet(opts, cfg)
     print_run(report, Path(args.out))
     return 130 if report.get("interrupted") else 0
+
+
+def _live(args: argparse.Namespace, opts, cfg) -> int:
+    """mrslam run --live: the parts of the run, one standalone robot each (:mod:`mrslam.fleet.local`)."""
+    from mrslam.errors import FleetError
+    from mrslam.fleet.launcher import choose_parts
+    from mrslam.fleet.local import LocalFleet, run_local_fleet
+    from mrslam.io import KittiSequence
+    from mrslam.vocab import default_vocabulary
+
+    for flag, used in (("--compare", opts.compare), ("--realtime", opts.realtime), ("--ports", opts.ports),
+                       ("--resume", opts.resume), ("--kill", opts.kill), ("--mono", opts.mono)):
+        if used:
+            raise FleetError(f"{flag} is an option of the runner's replay, not of --live")
+    if opts.scheme != "dii":
+        raise FleetError(f"--live runs the DII (standalone robots); --scheme {opts.scheme} needs the runner")
+    seq = KittiSequence.open(opts.root, opts.sequence)
+    parts = choose_parts(seq, cfg, opts)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    voc = Path(opts.vocabulary) if opts.vocabulary else default_vocabulary(seq, cfg, out.parent, print)
+    sets = [*args.set, f"net.drop_rate={cfg.net.drop_rate}", f"net.delay_ms={cfg.net.delay_ms}"]
+    rep = run_local_fleet(LocalFleet(opts.root, opts.sequence, parts, str(voc), str(out), replicas=args.replicas,
+                                     rate_hz=args.rate if args.rate is not None else 0.0, sets=sets,
+                                     mono_robots=opts.mono_robots, config=args.config or "",
+                                     linger_s=args.linger))
+    r0 = rep["per_robot"][rep["merged_from_robot"]]
+    print(f"{rep['robots']} standalone robots in {rep['wall_s']:.0f} s: robot {rep['merged_from_robot']} aligned "
+          f"{r0['aligned_robots']} with {r0['closures']['accepted']} accepted closures "
+          f"({r0['bytes_per_add_query']['total'] / 1e3:.1f} kB per add-query); outputs in {out}")
+    return 0

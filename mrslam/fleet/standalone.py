@@ -11,11 +11,12 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    keyframe as it is made (a worker thread: the VO does not wait for the network);
 3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
    outputs atomically: incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
-   stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC);
+   stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC); every
+   ``sync_every_s`` it first fetches the live members' graphs (what lost publications missed);
    (a restart on the ``out`` of a previous life whose VO finished reloads that map instead);
 4. keeps serving ``linger_s`` seconds after its last add-query (others still query its shard), then aligns
-   once more, with the batch back end, after fetching every live member's graph, writes its outputs and exits. SIGTERM or Ctrl-C end
-   it the same way, with complete outputs.
+   once more, with the batch back end, after fetching every live member's graph, writes its outputs and
+   exits. SIGTERM or Ctrl-C end it the same way, with complete outputs.
 
 Membership: with ``replicas`` = 1, the fixed fleet of ``robots`` ids, word w owned by robot w mod n (the
 paper's scheme); a member whose liveliness token vanishes is skipped from then on and its shard's postings
@@ -82,6 +83,7 @@ class RobotOptions:
     replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
     handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
     online: bool = True  # while mapping: the incremental alignment (iSAM2; stereo fleets); at exit: batch
+    sync_every_s: float = 10.0  # fetch the live members' graphs this often (publications lost on the way)
 
 
 class StandaloneRobot:
@@ -140,6 +142,7 @@ class StandaloneRobot:
         self.handed: dict[tuple, set[int]] = {}
         self.applied: tuple = ()
         self.changed_at = 0.0
+        self.last_sync = 0.0
         self.ep.subscribe(ALL_CLOSURES, self._on_closures)
         self.ep.subscribe(ALL_STATUS, self._on_status)
         self.ep.serve(robot_key(self.robot, "info"), self._on_info)
@@ -323,15 +326,18 @@ class StandaloneRobot:
         return info
 
     # ----------------------------------------------------------------- alignment and outputs
-    def align_and_write(self, sync: bool = False) -> dict:
+    def align_and_write(self, sync: bool = False, final: bool = False) -> dict:
+        """Align the fleet and rewrite the outputs. ``sync``: first fetch every live member's odometry and
+        closures (what lost publications missed); ``final``: with the batch back end (else online when set)."""
         if sync:
             with self.lock:
                 live = sorted(self.alive - {self.robot})
             self.graph.sync(live, self.cfg.net.verify_timeout_s)
+            self.last_sync = self._now()
         else:
             self.graph.add_local()
         t_begin = self._now()
-        fields, res = self.graph.align(online=not sync and self.opts.online)
+        fields, res = self.graph.align(online=not final and self.opts.online)
         t_done = self._now()
         used = set(self.graph.closures)
         with self.lock:  # latency: from a closure first heard to the first alignment that used it
@@ -443,7 +449,7 @@ class StandaloneRobot:
         self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL, text="leaving")
         self.membership_jobs.put(None)
         members.join(timeout=30)
-        fields = self.align_and_write(sync=True)
+        fields = self.align_and_write(sync=True, final=True)
         return json.loads((self.out / "report.json").read_text()) | {"vo": vo, "aligned": fields["aligned"]}
 
     def _tick(self) -> None:
@@ -451,7 +457,7 @@ class StandaloneRobot:
             self._announce()
             self._settle()
             try:
-                self.align_and_write()
+                self.align_and_write(sync=self._now() - self.last_sync >= self.opts.sync_every_s)
             except Exception as e:  # noqa: BLE001 - a failed intermediate alignment must not end the robot
                 self.log(f"robot {self.robot}: alignment failed: {type(e).__name__}: {e}")
 

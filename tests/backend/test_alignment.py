@@ -100,8 +100,9 @@ def test_online_alignment_follows_the_batch_one_as_the_fleet_maps():
     closure before its keyframe arrived, a wrong closure): the incremental alignment (iSAM2 + PCM) places
     each robot once two consistent closures tie it in, rejects the wrong one, and ends in robot 0's frame
     within 5 cm of the batch alignment of the same graph."""
-    from mrslam.alignment import OnlineAligner, align_graph
     from scipy.spatial.transform import Rotation
+
+    from mrslam.alignment import OnlineAligner, align_graph
 
     rng = np.random.default_rng(1)
     gt = circle(90, r=40.0)

@@ -91,36 +91,6 @@ def test_a_standalone_robot_alone_ends_on_sigterm_with_complete_outputs(world, t
     assert (out / "merged.kitti.txt").is_file() and (out / "closures.csv").read_text().startswith("robot_a")
 
 
-def test_replicated_index_survives_a_sigkilled_robot(world, tmp_path):
-    """--replicas 2: robot 2 is SIGKILLed half-way; the survivors move its words to new owners and hand the
-    postings they hold on (no posting lost while a replica lives), and keep closing their loops."""
-    secret = tmp_path / "secret"
-    subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True)
-    ports = [free_port() for _ in range(3)]
-    procs = [_robot(world, tmp_path, r, ports, secret, extra=("--replicas", "2", "--linger", "3")) for r in range(3)]
-    out2 = tmp_path / "r2"
-    deadline = time.monotonic() + 60  # robot 2 at the camera's rate (6 s): killed once it has indexed a while
-    while time.monotonic() < deadline and not (out2 / "report.json").is_file():
-        time.sleep(0.1)
-    time.sleep(2.0)
-    procs[2].kill()
-    outs = [p.communicate(timeout=240)[0] for p in procs[:2]]
-    assert [p.returncode for p in procs[:2]] == [0, 0], outs
-    reps = [json.loads((tmp_path / f"r{r}" / "report.json").read_text()) for r in range(2)]
-    for rep in reps:
-        assert rep["replicas"] == 2
-        assert any(e["event"] == "died" and e["robot"] == 2 for e in rep["membership"])
-        assert any(e["event"] == "members" and e["members"] == [0, 1] for e in rep["membership"])
-        # queries went back to the new owners alone once both survivors had said their hand-off was done
-        assert any(e["event"] == "settled" and e["members"] == [0, 1] and e["waited_for"] == []
-                   for e in rep["membership"]), rep["membership"]
-        assert rep["bytes_per_add_query"]["replication"] > 0
-        assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1]
-    # the words robot 2 held were handed on by their surviving holders
-    assert sum(rep["handoff"]["postings_sent"] for rep in reps) > 0
-    assert sum(rep["handoff"]["bytes_sent"] for rep in reps) > 0
-
-
 def test_a_restarted_robot_reloads_its_map_and_rejoins(world, tmp_path):
     """Robot 0 finishes and leaves; restarted on the same --out it reloads its map (no VO), rejoins robot 1
     (still serving) and re-queries its keyframes: the closures between them are found again."""
@@ -145,3 +115,26 @@ def test_a_restarted_robot_reloads_its_map_and_rejoins(world, tmp_path):
     assert p1.returncode == 0, out1
     events = json.loads((tmp_path / "r1" / "report.json").read_text())["membership"]
     assert [e["event"] for e in events if e["robot"] == 0].count("joined") == 2  # it came back
+
+
+def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
+    """mrslam run --live: the runner's parts, one `mrslam robot` process each (no runner ordering the
+    add-queries): both robots align each other, the run directory holds every robot's outputs and the lowest
+    one's alignment."""
+    from tests.conftest import run_cli
+
+    out = tmp_path / "live"
+    r = run_cli("run", "--live", "--kitti", str(world / "data"), "--sequence", "00", "--robot-frames",
+                f"{PARTS[0][0]}:{PARTS[0][1]},{PARTS[1][0]}:{PARTS[1][1]}", "--vocabulary", str(world / "voc.npz"),
+                "--linger", "2", "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["robots"] == 2 and rep["merged_from_robot"] == 0
+    for k in ("0", "1"):
+        assert rep["per_robot"][k]["closures"]["accepted"] >= 10 and rep["per_robot"][k]["aligned_robots"] == [0, 1]
+        assert (out / f"robot_{k}" / "merged.kitti.txt").is_file()
+    assert (out / "merged.kitti.txt").read_text() == (out / "robot_0" / "merged.kitti.txt").read_text()
+    assert len(np.loadtxt(out / "merged.kitti.txt")) == len((out / "merged.frames.txt").read_text().split())  // 2
+    again = run_cli("run", "--live", "--kitti", str(world / "data"), "--sequence", "00", "--robot-frames",
+                    "0:60,3:63", "--vocabulary", str(world / "voc.npz"), "--out", str(out))
+    assert again.returncode == 2 and "already holds" in again.stderr

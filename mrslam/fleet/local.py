@@ -1,0 +1,126 @@
+"""``mrslam run --live``: a fleet of standalone robots on one machine, the ``mrslam robot`` code path.
+
+Each robot is its own ``mrslam robot`` process (:mod:`mrslam.fleet.standalone`) with its own loopback endpoint
+and part of the sequence, connecting to the others; nothing orders their add-queries (the runner's replay
+stays for the paper's protocol: ``mrslam run`` without ``--live``). This module starts them, optionally kills
+one or starts one late (fault injection), waits for them and collects their outputs into the run directory::
+
+    RUNDIR/fleet.secret           the run's fleet secret
+    RUNDIR/robot_<r>/             robot r's own outputs (its map, report.json, queries.jsonl, its alignment)
+    RUNDIR/robot_<r>.log          its log
+    RUNDIR/merged.kitti.txt       the alignment of the lowest surviving robot (every robot keeps its own)
+    RUNDIR/merged.frames.txt, closures.csv   the same robot's
+    RUNDIR/report.json            the fleet: parts, wall time, each robot's figures
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mrslam.errors import FleetError
+from mrslam.io.atomic import write_json_atomic
+from mrslam.net.transport import free_port, write_auth
+
+
+@dataclass
+class LocalFleet:
+    root: str
+    sequence: str
+    parts: list[tuple[int, int]]
+    vocabulary: str
+    out: str
+    fleet: str = "local"
+    rate_hz: float | None = 0.0  # 0: --fast; None: the camera's rate
+    linger_s: float = 15.0
+    replicas: int = 1
+    sets: list[str] = field(default_factory=list)  # KEY=VALUE configuration for every robot
+    mono_robots: list[int] = field(default_factory=list)
+    late: tuple[int, float] | None = None  # (robot, seconds): start it that late
+    kill: tuple[int, float] | None = None  # (robot, seconds): SIGKILL it then
+    alignment: str = "online"
+    config: str = ""  # a configuration file every robot reads
+
+
+def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int]) -> list[str]:
+    a, b = f.parts[r]
+    cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(f.parts)), "--kitti", f.root,
+           "--sequence", f.sequence, "--frames", f"{a}:{b}", "--vocabulary", f.vocabulary, "--fleet", f.fleet,
+           "--secret", str(secret), "--listen", f"127.0.0.1:{ports[r]}", "--linger", str(f.linger_s),
+           "--out", str(Path(f.out) / f"robot_{r}"), "--replicas", str(f.replicas), "--alignment", f.alignment,
+           "--startup-timeout", "10" if f.late else "60", *[x for kv in f.sets for x in ("--set", kv)]]
+    cmd += ["--fast"] if f.rate_hz == 0 else ([] if f.rate_hz is None else ["--rate", str(f.rate_hz)])
+    if r in f.mono_robots:
+        cmd.append("--mono")
+    if f.config:
+        cmd += ["--config", f.config]
+    if up:
+        cmd += ["--connect", ",".join(f"127.0.0.1:{ports[x]}" for x in up)]
+    return cmd
+
+
+def run_local_fleet(f: LocalFleet, log=print) -> dict:
+    """Start the fleet, wait for it, collect its outputs; returns ``RUNDIR/report.json``'s content."""
+    out = Path(f.out)
+    if any(out.glob("robot_*/report.json")):
+        raise FleetError(f"{out} already holds a fleet's outputs; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(f.parts)
+    for what, x in (("late", f.late), ("kill", f.kill)):
+        if x is not None and not 0 <= x[0] < n:
+            raise FleetError(f"{what} robot {x[0]}: there is no such robot (robots 0..{n - 1})")
+    secret = out / "fleet.secret"
+    write_auth(secret)
+    ports = [free_port() for _ in range(n)]
+    order = [r for r in range(n) if not f.late or r != f.late[0]] + ([f.late[0]] if f.late else [])
+    t0 = time.perf_counter()
+    procs: dict[int, subprocess.Popen] = {}
+    logs = {r: open(out / f"robot_{r}.log", "w") for r in range(n)}  # noqa: SIM115 - closed below
+    killed = False
+    try:
+        for i, r in enumerate(order):
+            if f.late and r == f.late[0]:
+                while time.perf_counter() - t0 < f.late[1]:
+                    time.sleep(0.1)
+            procs[r] = subprocess.Popen(_command(f, r, ports, secret, order[:i]), stdout=logs[r],
+                                        stderr=subprocess.STDOUT)
+        log(f"{n} robots started (ports {ports[0]}..): logs in {out}/robot_<r>.log")
+        while any(p.poll() is None for p in procs.values()):
+            if f.kill and not killed and time.perf_counter() - t0 >= f.kill[1]:
+                procs[f.kill[0]].kill()
+                killed = True
+                log(f"robot {f.kill[0]} killed at {time.perf_counter() - t0:.0f} s")
+            time.sleep(0.1)
+    except BaseException:
+        for p in procs.values():
+            p.kill()
+        raise
+    finally:
+        for fh in logs.values():
+            fh.close()
+    wall = time.perf_counter() - t0
+    dead = {f.kill[0]} if killed else set()
+    bad = [r for r, p in procs.items() if p.returncode != 0 and r not in dead]
+    if bad:
+        tail = (out / f"robot_{bad[0]}.log").read_text().strip().splitlines()[-3:]
+        raise FleetError(f"robots {bad} failed (robot {bad[0]}: {' | '.join(tail)}); see {out}/robot_<r>.log")
+    alive = [r for r in range(n) if r not in dead]
+    reps = {r: json.loads((out / f"robot_{r}" / "report.json").read_text()) for r in alive}
+    first = out / f"robot_{alive[0]}"
+    for name in ("merged.kitti.txt", "merged.frames.txt", "closures.csv"):
+        tmp = out / f".{name}.tmp"
+        shutil.copyfile(first / name, tmp)
+        tmp.replace(out / name)
+    report = {"fleet": f.fleet, "robots": n, "parts": f.parts, "replicas": f.replicas, "wall_s": wall,
+              "killed": sorted(dead), "late": f.late, "merged_from_robot": alive[0],
+              "per_robot": {r: {k: rep.get(k) for k in ("add_queries", "bytes_per_add_query", "closures",
+                                                          "aligned_robots", "ate_merged_keyframes",
+                                                          "alignment_latency_s_median", "handoff")}
+                            for r, rep in reps.items()}}
+    write_json_atomic(out / "report.json", report)
+    return report
