@@ -155,6 +155,9 @@ class Shard:
     def __init__(self, robot: int, n: int, owner: Owner = owner_mod, check_owner: bool = True):
         self.robot, self.n, self.owner, self.check_owner = robot, n, owner, check_owner
         self.index = InvertedIndex()
+        # robots known dead: their frames (kept by replicas) are not candidates any more, so a minimal
+        # response names the best frame of a robot that can still answer a verification
+        self.gone: set[int] = set()
 
     def _check(self, pq: PartialQuery) -> None:
         if pq.target != self.robot:
@@ -176,6 +179,8 @@ class Shard:
             s = self.partial_scores(pq)
             if len(s):
                 s[~self.index.mask(exclusion)] = -np.inf
+                if self.gone:
+                    s[np.isin(self.index.robots[: len(s)], list(self.gone))] = -np.inf
             top = self.index.top(s, top_k)
         else:  # a replica's copy: insert only
             self._check(pq)

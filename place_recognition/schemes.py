@@ -320,7 +320,9 @@ class SchemeEngine:
                 res.timeouts.append(dest)
             else:
                 responses.append(g)
-        agg = aggregate(responses)
+        # the best candidate whose robot is still up: a dead robot's keyframes (their postings live on in
+        # replicas) cannot be verified, so its full query goes to the next candidate
+        agg = [c for c in aggregate(responses) if c[0] not in self.gone]
         return agg[0] if agg else None
 
     def _destinations(self, frame: int, t: float, bow: BowVector, ref: float, counts, norm: float,
@@ -500,6 +502,9 @@ class InProcessFleet:
         self.services.pop(robot, None)
         for e in self.engines:
             e.gone.add(robot)
+        for sv in self.services.values():
+            if getattr(sv, "shard", None) is not None:
+                sv.shard.gone.add(robot)
         if self.ownership is None:
             return 0
         old = self.ownership

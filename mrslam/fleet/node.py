@@ -62,6 +62,8 @@ class RobotNode:
                                                                    verify_timeout_s, retries), self.services,
                                    top_k=top_k, owners=owners)
         self.timeout_s = timeout_s
+        if self.services.shard is not None:  # its shard names no dead robot's frame as a candidate
+            self.services.shard.gone = self.engine.gone
         serve(endpoint, self.services, voc.weights)
         endpoint.serve(robot_key(robot, "graph"), self._on_graph)
         endpoint.serve(robot_key(robot, "ho"), self._on_postings)

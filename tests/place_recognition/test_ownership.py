@@ -152,3 +152,20 @@ def test_until_the_hand_off_completes_queries_go_to_the_previous_owners():
     ref, naive, trans = run("none"), run("new"), run("transitional")
     assert all(a < b - 1e-9 for a, b in zip(naive[:3], ref[:3], strict=True)), (naive, ref)
     assert np.allclose(trans, ref), (trans, ref)
+
+
+def test_a_verification_whose_candidates_robot_is_gone_goes_to_the_next_candidate():
+    """Robots 0 and 1 both map place 7 (robot 0's views closer to the revisit's); robot 0 dies; robot 2's
+    revisit finds robot 0's frame best by the replicas' postings, but its full query goes to robot 1's."""
+    from place_recognition.schemes import InProcessFleet
+
+    rng = np.random.default_rng(5)
+    frame = _world(rng)
+    fleet = InProcessFleet(3, "dii", verify=_same_place, replicas=2)
+    q = frame(7)
+    fleet.add_keyframe(0, 0, 0.0, q, _tagged(7))  # robot 0: the revisit's own words, the best candidate
+    fleet.add_keyframe(1, 0, 0.0, frame(7), _tagged(7))
+    fleet.add_keyframe(2, 0, 0.0, frame(30), _tagged(30))
+    fleet.kill(0)
+    res = fleet.add_keyframe(2, 1, 10.0, q, _tagged(7))
+    assert res.best[0] == 1 and res.contacted == [1] and res.matches == [(1, 0)]
