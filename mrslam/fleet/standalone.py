@@ -58,6 +58,7 @@ from mrslam.keyframes import selection_params, verification_params
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults, TlsFiles
+from mrslam.progress import ProgressBar
 from mrslam.vo.keyframe import Keyframe
 
 
@@ -287,6 +288,7 @@ class StandaloneRobot:
             dts = np.diff(self.seq.times_all[self.frames])
             rate = 1.0 / float(np.median(dts)) if len(dts) and np.median(dts) > 0 else 0.0
         wall0 = time.monotonic()
+        bar = ProgressBar(f"robot {self.robot}: VO", len(self.frames), "frames")
 
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)
@@ -294,6 +296,7 @@ class StandaloneRobot:
             self.jobs.put(kf.index)
 
         def on_frame(i: int, _f: int, msg: str | None) -> None:
+            bar.update(i + 1)
             if msg:
                 self.log(f"robot {self.robot}: {msg}")
             if rate > 0:  # at the camera's pace: frame i is due i / rate seconds after the first
@@ -301,8 +304,11 @@ class StandaloneRobot:
                 if wait > 0:
                     self.stop.wait(wait)
 
-        return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
-                      on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono)
+        try:
+            return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
+                          on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono)
+        finally:
+            bar.close()
 
     def _load_map(self) -> dict | None:
         """A restart on the ``out`` of a previous life whose VO finished: its keyframes, loaded instead of
