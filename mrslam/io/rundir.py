@@ -93,7 +93,7 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
         d = out if s == opts.scheme else out / "compare" / s
         write_queries(d / "queries.jsonl", run.add_results)
         write_closures(d / "closures.csv", rr.rows[s])
-    _plots(out, robots, rr.trajectories, rr.accepted, rr.poses_net, rr.per_scheme, rr.aligned)
+    _plots(out, robots, rr.trajectories, rr.accepted, rr.poses_net, rr.per_scheme, rr.aligned, gt)
     _ply(out, robots, rr.poses_net, rr.aligned)
     write_json_atomic(out / "report.json", rr.report)
     return rr.report
@@ -105,29 +105,83 @@ def _savefig(fig, path: Path) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
-def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, aligned) -> None:
+def robot_colours(n: int) -> list:
+    """n clearly distinct colours (robots 0/1, 2/3 ... no longer near-identical): tab10's for up to 10
+    robots, else evenly spaced hues alternating in lightness, so neighbours differ at n = 20 and beyond."""
+    import colorsys
+
+    import matplotlib
+
+    if n <= 10:
+        return [matplotlib.colormaps["tab10"](i) for i in range(n)]
+    return [(*colorsys.hls_to_rgb((i * 0.618034) % 1.0, 0.38 if i % 2 else 0.55, 0.85), 1.0) for i in range(n)]
+
+
+def _gt_in_world(robots, traj, gt, aligned) -> np.ndarray | None:
+    """The ground truth of the aligned robots' frames, rigidly fitted (Umeyama) to where they were aligned."""
+    from backend.align import umeyama
+
+    if gt is None:
+        return None
+    F, P = [], []
+    for r, (fr, T) in traj.items():
+        if aligned.get(r):
+            F.append(fr)
+            P.append(T[:, :3, 3])
+    if not F:
+        return None
+    F, P = np.concatenate(F), np.concatenate(P)
+    ok = F < len(gt.poses)
+    if ok.sum() < 3:
+        return None
+    G = gt.poses[F[ok], :3, 3]
+    R, t, _s = umeyama(G, P[ok])
+    o = np.argsort(F[ok])
+    W = (G @ R.T + t)[o]
+    gap = np.flatnonzero(np.diff(F[ok][o]) > 1) + 1  # no line across frames nobody aligned
+    return np.insert(W, gap, np.nan, axis=0)
+
+
+def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, aligned, gt=None) -> None:
+    """trajectories.png: left, each robot in its own odometry frame (before alignment); right, the
+    alignment, the ground truth grey and dashed beneath it, accepted closures as black lines, robots that
+    could not be aligned dotted and marked; one distinct colour per robot. bytes_per_query.png."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     (out / "plots").mkdir(exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 7))
-    cmap = plt.get_cmap("tab20")
-    for r, (_fr, P) in traj.items():
-        ok = aligned.get(r, False)
-        ax.plot(P[:, 0, 3], P[:, 2, 3], "-" if ok else ":", color=cmap(r % 20), lw=1.2 if ok else 0.8,
-                label=f"robot {r}" if ok else f"robot {r} (not aligned: own frame)")
+    ids = sorted(set(traj) | set(robots))
+    col = dict(zip(ids, robot_colours(max(len(ids), 1)), strict=False))
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(14, 7))
+    for r in ids:
+        P = robots.get(r, {}).get("poses")
+        if P is not None and len(P):
+            ax0.plot(P[:, 0, 3], P[:, 2, 3], "-", color=col[r], lw=1.0, label=f"robot {r}")
+            ax0.plot(P[0, 0, 3], P[0, 2, 3], "o", color=col[r], ms=4)
+    ax0.set_title("before: each robot in its own odometry frame")
+    G = _gt_in_world(robots, traj, gt, aligned)
+    if G is not None:
+        ax1.plot(G[:, 0], G[:, 2], "--", color="0.6", lw=1.0, label="ground truth", zorder=1)
     for c in closures:
         pa, pb = poses_net.get(c.robot_a, {}).get(c.kf_a), poses_net.get(c.robot_b, {}).get(c.kf_b)
         if pa is not None and pb is not None:
-            ax.plot([pa[0, 3], pb[0, 3]], [pa[2, 3], pb[2, 3]], "k-", lw=0.5, alpha=0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
-    ax.set_title(f"aligned trajectories ({len(closures)} accepted closures)")
-    if traj:
-        ax.legend(fontsize=7, loc="best")
+            ax1.plot([pa[0, 3], pb[0, 3]], [pa[2, 3], pb[2, 3]], "k-", lw=0.7, alpha=0.6, zorder=3)
+    for r, (_fr, P) in sorted(traj.items()):
+        ok = aligned.get(r, False)
+        ax1.plot(P[:, 0, 3], P[:, 2, 3], "-" if ok else ":", color=col[r], lw=1.4 if ok else 1.0, zorder=2,
+                 label=f"robot {r}" if ok else f"robot {r} NOT ALIGNED (own frame)")
+        if not ok:
+            ax1.plot(P[-1, 0, 3], P[-1, 2, 3], "x", color=col[r], ms=8, mew=2)
+    n_al = sum(1 for r in traj if aligned.get(r))
+    ax1.set_title(f"after: {n_al}/{len(traj)} robots aligned, {len(closures)} accepted closures")
+    for ax in (ax0, ax1):
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("z [m]")
+        if ax.lines:
+            ax.legend(fontsize=7 if len(ids) <= 10 else 6, loc="best", ncol=1 if len(ids) <= 10 else 2)
     _savefig(fig, out / "plots" / "trajectories.png")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -146,9 +200,7 @@ def _plots(out: Path, robots, traj, closures, poses_net, per_scheme, aligned) ->
 
 def _ply(out: Path, robots, poses_net, aligned) -> None:
     pts, cols = [], []
-    palette = np.array([[0.12, 0.47, 0.71], [1.0, 0.5, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16],
-                        [0.58, 0.4, 0.74], [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.5, 0.5, 0.5],
-                        [0.74, 0.74, 0.13], [0.09, 0.75, 0.81]])
+    palette = np.array([c[:3] for c in robot_colours(max(len(robots), 1))])  # the plots' colours
     for r, rob in robots.items():
         if not aligned.get(r):
             continue
