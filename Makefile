@@ -7,8 +7,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # libusb-1.0-0: open3d's import; libegl1 + libgl1-mesa-dri: offscreen OpenGL (EGL, llvmpipe)
-# for the synthetic-world renderer; iproute2: network-namespace failure tests.
-SYSTEM_PACKAGES := python3-venv libusb-1.0-0 libegl1 libgl1-mesa-dri libgomp1 iproute2
+# for the synthetic-world renderer; iproute2: network-namespace failure tests; chromium: the test that
+# renders report.html in a real browser (optional for users: report.html opens in any browser).
+SYSTEM_PACKAGES := python3-venv libusb-1.0-0 libegl1 libgl1-mesa-dri libgomp1 iproute2 chromium
 
 .PHONY: install system demo test lint clean
 

@@ -33,6 +33,7 @@ from backend.keys import robot_char
 from mrslam.eval.report import CLOSURE_COLUMNS, MESSAGE_TYPES, RunReport, compute_report
 from mrslam.io import Trajectory, write_kitti, write_tum
 from mrslam.io.atomic import atomic_open, write_bytes_atomic, write_json_atomic
+from mrslam.io.html import write_report_html
 from mrslam.vo.keyframe import MapStore
 
 
@@ -96,6 +97,7 @@ def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> di
     _plots(out, robots, rr.trajectories, rr.accepted, rr.poses_net, rr.per_scheme, rr.aligned, gt)
     _ply(out, robots, rr.poses_net, rr.aligned)
     write_json_atomic(out / "report.json", rr.report)
+    write_report_html(out, rr.report, rr.rows[opts.scheme])
     return rr.report
 
 

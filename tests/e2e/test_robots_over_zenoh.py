@@ -79,8 +79,10 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert ev["trajectories"]["merged"]["ate_se3_m"] < 0.5
     # the run directory is complete and consistent
     for f in ("config.toml", "report.json", "robot_a.kitti.txt", "robot_b.tum.txt", "plots/trajectories.png",
-              "plots/bytes_per_query.png", "map.ply", "groundtruth.kitti.txt"):
+              "plots/bytes_per_query.png", "map.ply", "groundtruth.kitti.txt", "report.html"):
         assert (out / f).is_file(), f
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 2 and "0 - 1" in page  # plots inline, closures by pair
     assert json.loads((out / "report.json").read_text())["scheme"] == "dii"
     assert len(read_kitti(out / "groundtruth.kitti.txt").poses) == len(frames)
 

@@ -1,0 +1,106 @@
+"""``RUNDIR/report.html``: one self-contained page per run (plots inline as data URIs, no script, no network)."""
+
+from __future__ import annotations
+
+import base64
+import html
+from collections import Counter
+from pathlib import Path
+
+from mrslam.io.atomic import write_text_atomic
+
+_STYLE = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
+h1{font-size:1.5em}h2{font-size:1.15em;margin-top:1.6em;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:right}
+th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}img{max-width:100%;border:1px solid #ddd}
+.warn{background:#fff3cd;padding:.5em;border:1px solid #e0c36a}.ok{color:#176b2c}.bad{color:#a00}"""
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 1000 else f"{v:.0f}"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
+    return "" if v is None else str(v)
+
+
+def _table(rows: list[list], head: list[str]) -> str:
+    h = "".join(f"<th>{html.escape(str(x))}</th>" for x in head)
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(x))}</td>" for x in r) + "</tr>" for r in rows)
+    return f"<table><tr>{h}</tr>{b}</table>"
+
+
+def _image(path: Path, alt: str) -> str:
+    if not path.is_file():
+        return f"<p>({html.escape(alt)}: not written)</p>"
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
+    """The page of a run directory ``out`` from its report (``report.json``'s content) and closure rows."""
+    out = Path(out)
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>mrslam run {html.escape(out.name)}"
+             f"</title><style>{_STYLE}</style></head><body>",
+             f"<h1>mrslam run: sequence {html.escape(str(rep.get('sequence')))}, {rep.get('robots')} robots, "
+             f"scheme {html.escape(str(rep.get('scheme')))}</h1>"]
+    if rep.get("interrupted"):
+        parts.append("<p class='warn'>This run was interrupted: its results are partial.</p>")
+    summary = [["robots", rep.get("robots")], ["parts (frames)", rep.get("parts")], ["frames", rep.get("frames")],
+               ["keyframes", rep.get("keyframes")], ["trial / seed", f"{rep.get('trial')} / {rep.get('seed')}"],
+               ["wall time [s]", rep.get("wall_s")], ["fleet frames/s", rep.get("fleet_fps")],
+               ["monocular robots", rep.get("monocular_robots") or "none"]]
+    parts += ["<h2>Summary</h2>", _table(summary, ["", "value"])]
+    schemes = rep.get("schemes", {})
+    types = sorted({t for s in schemes.values() for t in s.get("bytes_per_query", {}) if t != "total"})
+    if schemes:
+        parts += ["<h2>Bytes per add-query, by message type [kB]</h2>",
+                  _table([[s, *[v["bytes_per_query"].get(t, 0) / 1e3 for t in types],
+                           v["bytes_per_query"].get("total", 0) / 1e3, v.get("verified_matches")]
+                          for s, v in schemes.items()], ["scheme", *types, "total", "verified matches"])]
+    if "relative_recall" in rep:
+        parts += ["<h2>Against the centralized reference</h2>",
+                  _table([["relative recall", rep["relative_recall"]],
+                          ["relative precision", rep.get("relative_precision")],
+                          ["reference matches", rep.get("reference_matches")]], ["", "value"])]
+    cl = rep.get("closures", {})
+    pairs = Counter(tuple(sorted((r["query_robot"], r["candidate_robot"]))) for r in rows
+                    if r.get("status") == "accepted")
+    parts += ["<h2>Closures</h2>",
+              _table([[k, v] for k, v in cl.items() if not isinstance(v, (dict, list))], ["", "count"])]
+    if pairs:
+        parts.append(_table([[f"{a} - {b}", n] for (a, b), n in sorted(pairs.items())],
+                            ["robot pair", "accepted closures"]))
+    acc = rep.get("accuracy") or {}
+    if acc:
+        flat = [[k, v] for k, v in acc.items() if isinstance(v, (int, float))]
+        flat += [[f"{k}: {k2}", v2] for k, v in acc.items() if isinstance(v, dict)
+                 for k2, v2 in v.items() if isinstance(v2, (int, float))]
+        parts += ["<h2>Accuracy (ATE against ground truth, before and after alignment)</h2>",
+                  _table(flat, ["", "value"])]
+    parts += ["<h2>Trajectories</h2>", _image(out / "plots" / "trajectories.png", "trajectories"),
+              "<h2>Data per add-query</h2>", _image(out / "plots" / "bytes_per_query.png", "bytes per add-query")]
+    vo = rep.get("vo") or {}
+    keys = ["frames", "keyframes", "fps", "ate_rmse_m", "t_rel_pct", "tracking_losses"]
+    if vo:
+        parts += ["<h2>Visual odometry per robot</h2>",
+                  _table([[r, *[(v or {}).get(k) for k in keys]]
+                          for r, v in sorted(vo.items(), key=lambda x: int(x[0]))], ["robot", *keys])]
+    f = rep.get("faults") or {}
+    parts += ["<h2>Faults</h2>",
+              _table([["killed", f.get("killed")], ["dead robots", rep.get("dead_robots")],
+                      ["drop rate", f.get("drop_rate")], ["delay [ms]", f.get("delay_ms")],
+                      ["retries", f.get("retries")], ["queries affected", f.get("queries_affected")],
+                      ["query timeouts", rep.get("query_timeouts")], ["handler errors", f.get("handler_errors")]],
+                     ["", "value"])]
+    warns = rep.get("warnings") or []
+    parts.append("<h2>Warnings</h2>" + ("".join(f"<p class='warn'>{html.escape(str(w))}</p>" for w in warns)
+                                        if warns else "<p class='ok'>none</p>"))
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report_html(out: Path, rep: dict, rows: list[dict] = ()) -> Path:
+    p = Path(out) / "report.html"
+    write_text_atomic(p, report_html(out, rep, rows))
+    return p
