@@ -10,10 +10,10 @@ import argparse
 import sys
 
 from mrslam import __version__
-from mrslam.cli import bench, dataset, demo, evaluate, fleet, optimize, robot, run, simulate, verify, vo, vocab
+from mrslam.cli import bench, dataset, demo, evaluate, export, fleet, optimize, robot, run, simulate, verify, vo, vocab
 from mrslam.errors import USER_ERRORS
 
-COMMANDS = (dataset, vocab, vo, simulate, verify, optimize, run, robot, fleet, evaluate, bench, demo)
+COMMANDS = (dataset, vocab, vo, simulate, verify, optimize, run, robot, fleet, evaluate, export, bench, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

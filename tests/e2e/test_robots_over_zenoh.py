@@ -83,6 +83,30 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
         assert (out / f).is_file(), f
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 2 and "0 - 1" in page  # plots inline, closures by pair
+    # mrslam export --rosbag2: read back with the same library
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.conftest import run_cli
+
+    r = run_cli("export", str(out), "--rosbag2", str(tmp_path / "bag"))
+    assert r.returncode == 0, r.stderr
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    got: dict = {}
+    with Reader(tmp_path / "bag") as bag:
+        assert (tmp_path / "bag" / "bag.mcap").is_file()
+        for conn, _t, raw in bag.messages():
+            got.setdefault(conn.topic, []).append(ts.deserialize_cdr(raw, conn.msgtype))
+    tracked = {r: len(np.loadtxt(out / f"robot_{c}.frames.txt")) for r, c in enumerate("abc")}
+    for r in range(3):
+        assert len(got[f"/robot_{r}/pose"]) == tracked[r] and len(got[f"/robot_{r}/path"][0].poses) == tracked[r]
+        assert len(got[f"/robot_{r}/keyframe/image/compressed"]) == len(list((out / "robots" / f"robot_{r}" /
+                                                                               "map").glob("kf_*.npz")))
+    p0 = got["/robot_0/pose"][5].pose.position
+    assert np.allclose([p0.x, p0.y, p0.z], read_kitti(out / "robot_a.kitti.txt").poses[5][:3, 3], atol=1e-9)
+    with (out / "closures.csv").open() as fh:
+        accepted = sum(1 for row in csv.DictReader(fh) if row["status"] == "accepted")
+    assert accepted > 0 and sum(1 for m in got["/closures"][0].markers if m.ns == "accepted") == accepted
     assert json.loads((out / "report.json").read_text())["scheme"] == "dii"
     assert len(read_kitti(out / "groundtruth.kitti.txt").poses) == len(frames)
 
