@@ -73,6 +73,12 @@ def test_fleet_status_of_an_unreachable_fleet_is_one_line(tmp_path):
     assert f"127.0.0.1:{port}" in r.stderr and "reachable" in r.stderr
 
 
+def test_export_of_a_directory_that_is_not_a_run_is_one_line(tmp_path):
+    r = run_cli("export", str(tmp_path), "--rosbag2", str(tmp_path / "bag"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not a finished run directory" in r.stderr
+    assert not (tmp_path / "bag").exists()
+
+
 def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root):
     import json
 

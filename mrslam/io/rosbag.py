@@ -86,8 +86,10 @@ def export_rosbag2(run, out, storage: str = "mcap") -> dict:
         return Pose(position=Point(x=float(M[0, 3]), y=float(M[1, 3]), z=float(M[2, 3])),
                     orientation=Quat(x=x, y=y, z=z, w=w))
 
-    tmp = out.with_name(f".{out.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    stage = out.with_name(f".{out.name}.tmp")  # written there under its final name, then moved in place
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    tmp = stage / out.name
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     counts: dict[str, int] = {}
     seq = None
@@ -156,4 +158,5 @@ def export_rosbag2(run, out, storage: str = "mcap") -> dict:
         put(w.add_connection("/closures", MarkerArray.__msgtype__, typestore=ts), t_end,
             MarkerArray(markers=markers))
     tmp.rename(out)
+    stage.rmdir()
     return counts
