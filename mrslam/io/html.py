@@ -46,7 +46,8 @@ def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
              f"scheme {html.escape(str(rep.get('scheme')))}</h1>"]
     if rep.get("interrupted"):
         parts.append("<p class='warn'>This run was interrupted: its results are partial.</p>")
-    summary = [["robots", rep.get("robots")], ["parts (frames)", rep.get("parts")], ["frames", rep.get("frames")],
+    spans = ", ".join(f"{a}:{b}" for a, b in rep.get("parts") or [])
+    summary = [["robots", rep.get("robots")], ["parts (frames)", spans], ["frames", rep.get("frames")],
                ["keyframes", rep.get("keyframes")], ["trial / seed", f"{rep.get('trial')} / {rep.get('seed')}"],
                ["wall time [s]", rep.get("wall_s")], ["fleet frames/s", rep.get("fleet_fps")],
                ["monocular robots", rep.get("monocular_robots") or "none"]]
