@@ -77,6 +77,10 @@ def main() -> None:
     merged = [np.loadtxt(out / f"robot_{r}" / "merged.kitti.txt").reshape(-1, 12) for r in alive]
     frames = [(out / f"robot_{r}" / "merged.frames.txt").read_text().split("\n") for r in alive]
     same = [i for i in range(len(alive)) if frames[i] == frames[0]]
+    # every survivor against the first on the keyframes both aligned (one that left earlier has fewer)
+    first = dict(zip(frames[0], merged[0][:, [3, 7, 11]], strict=False))
+    common = [max((np.abs(p - first[f]).max() for f, p in zip(frames[i], merged[i][:, [3, 7, 11]], strict=False)
+                   if f in first), default=0.0) for i in range(len(alive))]
     spread = max(np.abs(merged[i][:, [3, 7, 11]] - merged[0][:, [3, 7, 11]]).max() for i in same) if merged[0].size \
         else float("nan")
     lat = [x for rep in reps for a in rep["alignments"] for x in a["latency_s"]]
@@ -89,6 +93,7 @@ def main() -> None:
            "aligned_robots": reps[0]["aligned_robots"],
            "ate_merged_keyframes": [rep["ate_merged_keyframes"] for rep in reps],
            "robots_agreeing_on_the_aligned_set": len(same), "alignment_spread_m": spread,
+           "alignment_spread_common_keyframes_m": float(max(common)) if common else None,
            "alignment_latency_s_median": float(np.median(lat)) if lat else None}
     ho = res["handoff"]
     print(f"replicas {args.replicas}, kill {args.kill}, late {args.late}; hand-off postings sent "
@@ -98,7 +103,8 @@ def main() -> None:
           f"{recall:.3f} ({res['reference_matches']} reference matches)")
     print(f"closures accepted per robot {res['closures_accepted']}; aligned {res['aligned_robots']}; merged "
           f"keyframes ATE (robot 0's alignment) {reps[0]['ate_merged_keyframes']}; {len(same)}/{len(parts)} robots "
-          f"align the same set, positions within {spread:.3f} m of the first survivor's; alignment latency median "
+          f"align the same set, positions within {spread:.3f} m of the first survivor's (every survivor, on the "
+          f"keyframes both aligned: {max(common) if common else float('nan'):.3f} m); alignment latency median "
           f"{res['alignment_latency_s_median']}")
     save("standalone" + (f"_{args.tag}" if args.tag else ""), res)
     tmp.cleanup()
