@@ -76,7 +76,7 @@ class ProgressBar:
     def close(self) -> None:
         if self.p is not None:
             self.p.stop()
-        elif self.plain and self.done:
+        elif self.plain and self.done and (not self.total or self.done >= self.total):  # (not after an error)
             print(self.line() + f", done in {_clock(time.monotonic() - self.t0)}", file=self.stream, flush=True)
 
 
