@@ -54,9 +54,102 @@ def _robots(run: Path) -> dict[int, dict]:
     return out
 
 
+class _Bag:
+    """The bag being written: its typestore's message classes and the writer (one method per topic group)."""
+
+    def __init__(self, w, ts):
+        self.w, self.ts, self.T = w, ts, ts.types
+        self.counts: dict[str, int] = {}
+
+    def connection(self, topic: str, msgtype: str):
+        return self.w.add_connection(topic, msgtype, typestore=self.ts)
+
+    def put(self, conn, t: float, msg) -> None:
+        self.w.write(conn, int(round(t * 1e9)), self.ts.serialize_cdr(msg, msg.__msgtype__))
+        self.counts[conn.topic] = self.counts.get(conn.topic, 0) + 1
+
+    def header(self, t: float, frame_id: str):
+        T = self.T
+        stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t - int(t)) * 1e9)) % 1_000_000_000)
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def point(self, p):
+        return self.T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+    def pose(self, M):
+        x, y, z, w = _quat(M[:3, :3])
+        return self.T["geometry_msgs/msg/Pose"](position=self.point(M[:3, 3]),
+                                                orientation=self.T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
+
+    def trajectory(self, r: int, d: dict) -> None:
+        """/robot_<r>/pose at every tracked frame, /robot_<r>/path once at its last."""
+        PoseStamped, Path_ = self.T["geometry_msgs/msg/PoseStamped"], self.T["nav_msgs/msg/Path"]
+        frame_id = "world" if d["aligned"] else f"robot_{r}/odom"
+        cp = self.connection(f"/robot_{r}/pose", PoseStamped.__msgtype__)
+        stamped = []
+        for t, M in zip(d["times"], d["poses"], strict=True):
+            stamped.append(PoseStamped(header=self.header(float(t), frame_id), pose=self.pose(M)))
+            self.put(cp, float(t), stamped[-1])
+        t_last = float(d["times"][-1]) if len(d["times"]) else 0.0
+        self.put(self.connection(f"/robot_{r}/path", Path_.__msgtype__), t_last,
+                 Path_(header=self.header(t_last, frame_id), poses=stamped))
+
+    def images(self, r: int, d: dict, seq, kdir: Path) -> None:
+        """/robot_<r>/keyframe/image/compressed: each keyframe's left image, JPEG, at most 640 px wide."""
+        import cv2
+
+        from mrslam.vo.keyframe import MapStore
+
+        Image = self.T["sensor_msgs/msg/CompressedImage"]
+        ci = self.connection(f"/robot_{r}/keyframe/image/compressed", Image.__msgtype__)
+        times = dict(zip(d["frames"].tolist(), d["times"].tolist(), strict=True))
+        for kf in MapStore(kdir):
+            img = seq.read(int(kf.frame)).left
+            if img.shape[1] > 640:
+                img = cv2.resize(img, (640, int(img.shape[0] * 640 / img.shape[1])), interpolation=cv2.INTER_AREA)
+            _ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+            t = times.get(int(kf.frame), float(kf.t))
+            self.put(ci, t, Image(header=self.header(t, f"robot_{r}/camera"), format="jpeg",
+                                  data=np.frombuffer(jpg.tobytes(), np.uint8)))
+
+    def closures(self, rows: list[dict], where: dict, t_end: float) -> None:
+        """/closures: a MarkerArray of lines between the two frames, accepted green, rejected by the back end red."""
+        T = self.T
+        Marker, Image = T["visualization_msgs/msg/Marker"], T["sensor_msgs/msg/CompressedImage"]
+        markers = []
+        for i, row in enumerate(rows):
+            a = where.get((int(row["query_robot"]), int(row["query_frame"])))
+            b = where.get((int(row["candidate_robot"]), int(row["candidate_frame"])))
+            if row["status"] not in ("accepted", "rejected-backend") or a is None or b is None:
+                continue
+            ok = row["status"] == "accepted"
+            markers.append(Marker(
+                header=self.header(t_end, "world"), ns="accepted" if ok else "rejected", id=i,
+                type=Marker.LINE_LIST, action=Marker.ADD, pose=self.pose(np.eye(4)),
+                scale=T["geometry_msgs/msg/Vector3"](x=0.3, y=0.0, z=0.0),
+                color=T["std_msgs/msg/ColorRGBA"](r=0.0 if ok else 0.9, g=0.8 if ok else 0.1, b=0.1, a=1.0),
+                lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False,
+                points=[self.point(a), self.point(b)], colors=[], texture_resource="",
+                texture=Image(header=self.header(0.0, ""), format="", data=np.zeros(0, np.uint8)),
+                uv_coordinates=[], text="", mesh_resource="",
+                mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
+                mesh_use_embedded_materials=False))
+        MarkerArray = T["visualization_msgs/msg/MarkerArray"]
+        self.put(self.connection("/closures", MarkerArray.__msgtype__), t_end, MarkerArray(markers=markers))
+
+
+def _sequence(rep: dict):
+    """The run's dataset, for the keyframe images; None where it is not on this machine."""
+    from mrslam.io import KittiSequence
+
+    try:
+        return KittiSequence.open(rep["root"], rep["sequence"])
+    except Exception:  # noqa: BLE001 - images are optional
+        return None
+
+
 def export_rosbag2(run, out, storage: str = "mcap") -> dict:
     """Write the run directory ``run`` as a ROS 2 bag ``out`` (a new directory); returns message counts."""
-    import cv2
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -69,94 +162,27 @@ def export_rosbag2(run, out, storage: str = "mcap") -> dict:
     robots = _robots(run)
     if not robots:
         raise ExportError(f"{run}: no robot trajectory (robot_<c>.kitti.txt) to export")
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    Point, Quat, Pose = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Pose"]
-    PoseStamped, Path_ = T["geometry_msgs/msg/PoseStamped"], T["nav_msgs/msg/Path"]
-    Image, Marker, MarkerArray = (T["sensor_msgs/msg/CompressedImage"], T["visualization_msgs/msg/Marker"],
-                                  T["visualization_msgs/msg/MarkerArray"])
-    Vec, Color, Dur = T["geometry_msgs/msg/Vector3"], T["std_msgs/msg/ColorRGBA"], T["builtin_interfaces/msg/Duration"]
-
-    def stamp(t: float):
-        return Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)) % 1_000_000_000)
-
-    def pose(M):
-        x, y, z, w = _quat(M[:3, :3])
-        return Pose(position=Point(x=float(M[0, 3]), y=float(M[1, 3]), z=float(M[2, 3])),
-                    orientation=Quat(x=x, y=y, z=z, w=w))
-
+    seq = _sequence(rep)
     stage = out.with_name(f".{out.name}.tmp")  # written there under its final name, then moved in place
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
     tmp = stage / out.name
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    counts: dict[str, int] = {}
-    seq = None
-    try:
-        from mrslam.io import KittiSequence
-
-        seq = KittiSequence.open(rep["root"], rep["sequence"])
-    except Exception:  # noqa: BLE001 - images are optional: the dataset may not be on this machine
-        seq = None
     with Writer(tmp, version=9, storage_plugin=plugin) as w:
-        def put(conn, t: float, msg) -> None:
-            w.write(conn, int(round(t * 1e9)), ts.serialize_cdr(msg, msg.__msgtype__))
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
-
+        bag = _Bag(w, get_typestore(Stores.ROS2_HUMBLE))
         where: dict[tuple[int, int], np.ndarray] = {}
-        t_end = 0.0
         for r, d in robots.items():
-            frame_id = "world" if d["aligned"] else f"robot_{r}/odom"
-            cp = w.add_connection(f"/robot_{r}/pose", PoseStamped.__msgtype__, typestore=ts)
-            stamped = []
-            for f, t, M in zip(d["frames"], d["times"], d["poses"], strict=True):
-                ps = PoseStamped(header=Header(stamp=stamp(float(t)), frame_id=frame_id), pose=pose(M))
-                put(cp, float(t), ps)
-                stamped.append(ps)
-                where[(r, int(f))] = M[:3, 3]
-            t_last = float(d["times"][-1]) if len(d["times"]) else 0.0
-            t_end = max(t_end, t_last)
-            put(w.add_connection(f"/robot_{r}/path", Path_.__msgtype__, typestore=ts), t_last,
-                Path_(header=Header(stamp=stamp(t_last), frame_id=frame_id), poses=stamped))
+            bag.trajectory(r, d)
+            where.update({(r, int(f)): M[:3, 3] for f, M in zip(d["frames"], d["poses"], strict=True)})
             kdir = run / "robots" / f"robot_{r}" / "map"
             if seq is not None and kdir.is_dir():
-                from mrslam.vo.keyframe import MapStore
-
-                ci = w.add_connection(f"/robot_{r}/keyframe/image/compressed", Image.__msgtype__, typestore=ts)
-                times = dict(zip(d["frames"].tolist(), d["times"].tolist(), strict=True))
-                for kf in MapStore(kdir):
-                    img = seq.read(int(kf.frame)).left
-                    if img.shape[1] > 640:
-                        img = cv2.resize(img, (640, int(img.shape[0] * 640 / img.shape[1])),
-                                         interpolation=cv2.INTER_AREA)
-                    ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
-                    t = times.get(int(kf.frame), float(kf.t))
-                    put(ci, t, Image(header=Header(stamp=stamp(t), frame_id=f"robot_{r}/camera"), format="jpeg",
-                                     data=np.frombuffer(jpg.tobytes(), np.uint8)))
-        markers = []
-        cl = run / "closures.csv"
-        rows = list(csv.DictReader(cl.open())) if cl.is_file() else []
-        for i, row in enumerate(rows):
-            if row["status"] not in ("accepted", "rejected-backend"):
-                continue
-            a = where.get((int(row["query_robot"]), int(row["query_frame"])))
-            b = where.get((int(row["candidate_robot"]), int(row["candidate_frame"])))
-            if a is None or b is None:
-                continue
-            ok = row["status"] == "accepted"
-            markers.append(Marker(
-                header=Header(stamp=stamp(t_end), frame_id="world"), ns="accepted" if ok else "rejected", id=i,
-                type=Marker.LINE_LIST, action=Marker.ADD, pose=pose(np.eye(4)), scale=Vec(x=0.3, y=0.0, z=0.0),
-                color=Color(r=0.0 if ok else 0.9, g=0.8 if ok else 0.1, b=0.1, a=1.0), lifetime=Dur(sec=0, nanosec=0),
-                frame_locked=False, points=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in (a, b)],
-                colors=[], texture_resource="", texture=Image(header=Header(stamp=stamp(0.0), frame_id=""),
-                                                               format="", data=np.zeros(0, np.uint8)),
-                uv_coordinates=[], text="", mesh_resource="",
-                mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
-                mesh_use_embedded_materials=False))
-        put(w.add_connection("/closures", MarkerArray.__msgtype__, typestore=ts), t_end,
-            MarkerArray(markers=markers))
+                bag.images(r, d, seq, kdir)
+        rows: list[dict] = []
+        if (run / "closures.csv").is_file():
+            with (run / "closures.csv").open() as fh:
+                rows = list(csv.DictReader(fh))
+        t_end = max((float(d["times"][-1]) for d in robots.values() if len(d["times"])), default=0.0)
+        bag.closures(rows, where, t_end)
     tmp.rename(out)
     stage.rmdir()
-    return counts
+    return bag.counts
