@@ -48,6 +48,11 @@ class PlaceRecognitionConfig:
     # a robot's own keyframes are candidates too (its own loops), outside this many seconds of the query
     intra_robot: bool = True
     intra_exclusion_s: float = field(default=20.0, metadata=_range(0.0, 1e6))
+    # the full (verification) query's payload: "full" = every feature with its descriptor and the 3-D points
+    # of those with depth (the paper's Table II); "lean" = at most full_query_features features with depth,
+    # spread over the image, depths as float16 (0 = every feature with depth)
+    full_query: str = field(default="lean", metadata=_range(choices=("full", "lean")))
+    full_query_features: int = field(default=600, metadata=_range(0, 100000))
 
 
 @dataclass

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mrslam.net.messages import Payload
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.schemes import Selection
@@ -54,6 +55,12 @@ def verification_params(cfg) -> VerificationParams:
                               fix_scale=v.stereo_fix_scale,
                               max_scale_deviation=v.max_scale_deviation, max_sigma_t_m=v.max_sigma_t_m,
                               max_sigma_r_deg=v.max_sigma_r_deg)
+
+
+def payload_of(cfg) -> Payload:
+    """The configuration's full-query payload."""
+    pr = cfg.place_recognition
+    return Payload(pr.full_query, pr.full_query_features)
 
 
 def selection_params(cfg) -> Selection:

@@ -10,13 +10,22 @@ queries' features exactly as a receiving robot rebuilds them, and counts every m
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
 
 from mrslam.config import Config
-from mrslam.keyframes import features_of, keyframe_bow, selection_params, stereo_fb, verification_params, verify_pair
-from mrslam.net.messages import SERVER_ID, WireSizes, full_query_of
+from mrslam.keyframes import (
+    features_of,
+    keyframe_bow,
+    payload_of,
+    selection_params,
+    stereo_fb,
+    verification_params,
+    verify_pair,
+)
+from mrslam.net.messages import SERVER_ID, Payload, WireSizes, full_query_of
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.schemes import (
     CentralServices,
@@ -25,17 +34,50 @@ from place_recognition.schemes import (
     RobotServices,
     SchemeEngine,
 )
-from place_recognition.verification import VerificationResult
+from place_recognition.verification import FrameFeatures, VerificationResult
+
+
+def _digest(f: FrameFeatures) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for a in (f.keypoints, f.octaves, f.descriptors, f.points):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr(f.fb).encode())
+    return h.digest()
+
+
+class VerificationCache:
+    """Verifications already made, by the exact features of both frames: a sweep (the protocol's trials and
+    schemes) meets the same pair of keyframes again and again, and the verification is deterministic. A hit
+    returns the first run's result, its time included (the time is the verification's, not the lookup's)."""
+
+    def __init__(self, max_entries: int = 400_000):
+        self.entries: dict[tuple, tuple[VerificationResult, float]] = {}
+        self.max_entries, self.hits, self.misses = max_entries, 0, 0
+
+    def verify(self, cand: FrameFeatures, query: FrameFeatures, run) -> tuple[VerificationResult, float]:
+        k = (_digest(cand), _digest(query))
+        got = self.entries.get(k)
+        if got is not None:
+            self.hits += 1
+            return got
+        self.misses += 1
+        t = time.perf_counter()
+        res = run(cand, query)
+        got = (res, time.perf_counter() - t)
+        if len(self.entries) < self.max_entries:
+            self.entries[k] = got
+        return got
 
 
 class _Replay:
     """Robots' services and engines over the loopback; ``timing`` collects each verification's time."""
 
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str, cfg: Config, K: np.ndarray, fb: float,
-                 verify_candidates: bool, top_k: int | None, compact: bool):
+                 verify_candidates: bool, top_k: int | None, payload: Payload,
+                 cache: VerificationCache | None = None):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
-        self.fb, self.compact = fb, compact
+        self.fb, self.payload, self.K = fb, payload, K
         self.results: list[QueryResult] = []
         self.timing = {"t_rgv": [], "verifications": 0}
         params = verification_params(cfg)
@@ -44,9 +86,13 @@ class _Replay:
         def check(cand, query) -> VerificationResult:
             if not verify_candidates:
                 return VerificationResult(False, "not verified")
-            t = time.perf_counter()
-            res = verify_pair(cand, query, K, params)
-            self.timing["t_rgv"].append(time.perf_counter() - t)
+            if cache is not None:
+                res, dt = cache.verify(cand, query, lambda a, b: verify_pair(a, b, K, params))
+            else:
+                t = time.perf_counter()
+                res = verify_pair(cand, query, K, params)
+                dt = time.perf_counter() - t
+            self.timing["t_rgv"].append(dt)
             self.timing["verifications"] += 1
             return res
 
@@ -56,7 +102,7 @@ class _Replay:
                              selection=sel) for i, r in enumerate(self.robots)}
         if scheme == "centralized":
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
-        self.transport = LoopbackTransport(self.services, WireSizes(compact))
+        self.transport = LoopbackTransport(self.services, WireSizes())
         self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k)
                         for i, r in enumerate(self.robots)}
 
@@ -65,7 +111,7 @@ class _Replay:
         bow = keyframe_bow(kf)
         return self.engines[r].add_query(ki, dt, bow, lambda ref: full_query_of(
             i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
-            self.compact))
+            self.payload, self.K, kf.extra.get("words")))
 
     def memory_per_robot(self) -> list[int]:
         if SERVER_ID in self.services:
@@ -91,13 +137,15 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,
-           fb: float, verify_candidates: bool = True, top_k: int | None = None, compact: bool = False):
+           fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
+           cache: VerificationCache | None = None):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
-    ``maps``: robot -> its keyframes. Returns (the replay: its services, memory and timers; add-query
-    records in the runtime's format; verification timings).
+    ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
+    ``cache``: verifications to reuse (one parameter set per cache). Returns (the replay: its services, memory
+    and timers; add-query records in the runtime's format; verification timings).
     """
-    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, compact)
+    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

@@ -62,6 +62,25 @@ def l1_score(a: BowVector, b: BowVector) -> float:
     return float(1.0 - 0.5 * np.abs(va - vb).sum())
 
 
+def subset_bow(bow: BowVector, words: np.ndarray, sel: np.ndarray) -> BowVector:
+    """The TF-IDF vector of a subset ``sel`` of an image's features (``words``: each feature's word; ``bow``:
+    the whole image's vector, which holds each word's idf up to a common factor), L1-normalised, without
+    the vocabulary: equal to :func:`bow_from_words` of the subset's words."""
+    words = np.asarray(words, np.int64)
+    u, c = np.unique(words, return_counts=True)
+    pos = np.searchsorted(u, bow.words)
+    if len(bow.words) and (pos.max() >= len(u) or np.any(u[pos] != bow.words)):
+        raise ValueError("subset_bow: the vector has words the features do not")
+    idf_rel = bow.weights / c[pos]  # (the vector's words are those with idf > 0)
+    us, cs = np.unique(words[np.asarray(sel, np.int64)], return_counts=True)
+    j = np.searchsorted(bow.words, us)
+    keep = (j < len(bow.words)) & (bow.words[np.minimum(j, max(len(bow.words) - 1, 0))] == us) if len(bow.words) \
+        else np.zeros(len(us), bool)
+    w = cs[keep] * idf_rel[j[keep]]
+    total = w.sum()
+    return BowVector(us[keep], w / total if total > 0 else w)
+
+
 def sum_score(a: BowVector, b: BowVector) -> float:
     """Eq. 3: 0.5 * sum over common words of (|a_w| + |b_w| - |a_w - b_w|)."""
     common, ia, ib = np.intersect1d(a.words, b.words, assume_unique=True, return_indices=True)

@@ -19,6 +19,7 @@ Only inter-robot matches are sought (a robot's own frames are excluded).
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import defaultdict
@@ -82,6 +83,9 @@ class FullQuery:
     ref_score: float
     features: FrameFeatures
     bow: BowVector | None = None  # known in process; a receiver over the wire derives it from the descriptors
+    # a subset of the keyframe's features (mrslam's lean payload): its BoW vector is the subset's, and so is
+    # the reference score the querier sends with it (scores at the receiver are the subset's too)
+    lean: bool = False
 
 
 @dataclass
@@ -281,7 +285,7 @@ class CentralServices(RobotServices):
     def on_full(self, fq: FullQuery) -> VerificationReply:
         self.served[VQ] += 1
         bow = self._bow(fq)
-        fq = FullQuery(fq.robot, fq.frame, fq.t, fq.ref_score, fq.features, bow)
+        fq = FullQuery(fq.robot, fq.frame, fq.t, fq.ref_score, fq.features, bow, fq.lean)
         with self.lock:
             out = self._select_and_verify(self.index, fq, lambda c: self.store[(c.robot, c.frame)])
             if self.index.slot(fq.robot, fq.frame) is None:
@@ -395,6 +399,8 @@ class SchemeEngine:
         dests = self._destinations(frame, t, bow, ref, counts, norm, res)
         if dests:
             fq = full_query(ref)
+            if fq.lean and fq.bow is not None and self.prev_bow is not None:
+                fq = dataclasses.replace(fq, ref_score=sum_score(fq.bow, self.prev_bow))
             res.contacted = [d for d in dests if d != self.robot]
             t_full = time.perf_counter()
             remote = self.transport.request_many(VQ, [(d, fq) for d in res.contacted], res)

@@ -36,8 +36,14 @@ def test_demo_maps_a_generated_city_with_four_robots(tmp_path):
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref_t, est_t))
     assert abs(ape.get_statistic(metrics.StatisticsType.rmse) - ev["trajectories"]["merged"]["ate_se3_m"]) < 1e-6
-    again = run_cli("demo", "--out", str(tmp_path / "demo"))  # cached: the second run renders nothing
-    assert again.returncode == 0 and "0 rendered, 570 cached" in again.stdout
+    assert "570 rendered, 0 cached" in r.stdout
+    # a second demo renders nothing: its render call finds every frame of this one (the fleet is not rerun)
+    from mrslam.sim.route import grid_route
+    from mrslam.sim.simulate import simulate
+
+    again = simulate(grid_route(blocks=2, legs=8, seed=4), tmp_path / "demo" / "data", "00", seed=0, workers=2,
+                     replace_stale=True)
+    assert again["frames_rendered"] == 0 and again["frames_skipped"] == 570
 
 
 def test_dataset_split_command(tmp_path):

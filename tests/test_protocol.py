@@ -21,17 +21,18 @@ def test_protocol_small(tmp_path):
     cfg.revisits.min_gap_frames = 0  # on 120 frames: neighbouring parts share their boundary
     logs = []
     s = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
-                     variants=("dii_k2", "dii_compact"), log=logs.append)
+                     variants=("dii_k2", "dii_lean"), log=logs.append)
     assert sorted(p.name for p in (tmp_path / "p" / "trials").iterdir()) == ["n02_t00.json", "n02_t01.json"]
     sch = s["schemes"]
-    assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_compact"}
+    assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_lean"}
     t = json.loads((tmp_path / "p" / "trials" / "n02_t00.json").read_text())
     full = t["schemes"]["query_all"]["bytes_per_query"]["verification_query"]
     # n = 2: query_all sends the full query to the one other robot; dii adds its partial queries
     assert full > 20_000 and t["schemes"]["dii"]["bytes_per_query"]["partial_query"] > 0
-    # a compact full query (features with depth, float16 landmarks) is smaller than the full one
-    assert t["schemes"]["dii_compact"]["bytes_per_query"]["verification_query"] < \
-        t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
+    # the lean full query (at most 600 features with depth, float16 depths) is under a third of the paper's
+    lean = t["schemes"]["dii_lean"]["bytes_per_query"]["verification_query"]
+    assert lean < t["schemes"]["dii"]["bytes_per_query"]["verification_query"] / 3
+    assert sch["dii_lean"]["2"]["relative_recall_mean"] >= 0.75
     # the trials share revisits: the centralized reference verifies matches, dii finds most of them, the
     # centralized run is its own reference, and query_all (never verified) has no recall at all
     assert t["schemes"]["centralized"]["matches"] > 0
@@ -40,12 +41,12 @@ def test_protocol_small(tmp_path):
     assert t["schemes"]["query_all"]["relative_recall"] is None
     assert sch["query_all"]["2"]["relative_recall_mean"] is None
     for f in ("protocol.json", "report.md", "fig1_bytes_per_query.png", "fig7_relative_recall.png",
-              "fig8_subroutine_times.png", "fig_memory_per_robot.png"):
+              "fig8_subroutine_times.png", "fig9_estimated_time.png", "fig_memory_per_robot.png"):
         assert (tmp_path / "p" / f).is_file(), f
     assert "paper" in (tmp_path / "p" / "report.md").read_text()
     # resumable: a rerun finds the finished trials and runs nothing
     logs.clear()
     s2 = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
-                      variants=("dii_k2", "dii_compact"), log=logs.append)
+                      variants=("dii_k2", "dii_lean"), log=logs.append)
     assert any("2 finished trials found, 0 to run" in m for m in logs)
     assert s2["schemes"]["dii"] == s["schemes"]["dii"]

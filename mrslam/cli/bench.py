@@ -19,7 +19,8 @@ def add(sub, common) -> None:
     bp.add_argument("--trials", type=int, default=10)
     bp.add_argument("--seed", type=int, default=0)
     bp.add_argument("--schemes", default="dii,centralized,query_all,query_all_gv1")
-    bp.add_argument("--variants", help="beyond the paper: dii_k2,dii_k4,dii_compact,centralized_compact")
+    bp.add_argument("--variants", help="beyond the paper: SCHEME_k<K> (top-K partial responses), SCHEME_lean[<N>] "
+                    "(the lean full query, at most N features), e.g. dii_k2,dii_lean,dii_lean400,centralized_lean")
     bp.add_argument("--vocabulary", metavar="FILE")
     bp.add_argument("--mono", action="store_true", help="monocular VO on every part (the paper's setting)")
     bp.add_argument("--workers", type=int, default=2, help="processes (default 2)")
@@ -29,7 +30,7 @@ def add(sub, common) -> None:
 
 def protocol(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
-    from mrslam.eval.protocol import SCHEMES, VARIANTS, parse_counts, run_protocol
+    from mrslam.eval.protocol import SCHEMES, parse_counts, run_protocol, variant_options
 
     if not args.kitti or args.sequence is None:
         raise DatasetError("mrslam bench protocol needs --kitti ROOT and --sequence SEQ")
@@ -40,8 +41,10 @@ def protocol(args: argparse.Namespace) -> int:
         if x not in SCHEMES:
             raise DatasetError(f"--schemes: unknown scheme {x!r} (one of {', '.join(SCHEMES)})")
     for x in variants:
-        if x not in VARIANTS:
-            raise DatasetError(f"--variants: unknown variant {x!r} (one of {', '.join(VARIANTS)})")
+        try:
+            variant_options(x, cfg)
+        except ValueError as e:
+            raise DatasetError(f"--variants: {e}") from None
     try:
         robots = parse_counts(args.robots)
     except ValueError:

@@ -23,9 +23,26 @@ from mrslam.errors import FleetError
 from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 SCHEMES = ("dii", "centralized", "query_all", "query_all_gv1")
-#: beyond the paper: top-k partial responses and a compact full query (features with depth, float16 points)
-VARIANTS = {"dii_k2": {"top_k": 2}, "dii_k4": {"top_k": 4}, "dii_compact": {"compact": True},
-            "centralized_compact": {"compact": True, "scheme": "centralized"}}
+#: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
+#: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>] (the lean full query of at most N features with
+#: depth, N = 0: all of them; no N: the configured count), e.g. dii_k2, dii_lean, dii_lean400, centralized_lean
+VARIANT_EXAMPLES = ("dii_k2", "dii_k4", "dii_lean", "dii_lean0", "dii_lean400", "dii_lean800", "centralized_lean")
+
+
+def variant_options(name: str, cfg: Config) -> dict:
+    """The replay options of a variant name (:data:`VARIANT_EXAMPLES`); ValueError for an unknown one."""
+    import re
+
+    from mrslam.net.messages import FULL, Payload
+
+    m = re.fullmatch(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\d*))", name)
+    if not m:
+        raise ValueError(f"unknown variant {name!r} (SCHEME_k<K> or SCHEME_lean[<N>], e.g. "
+                         f"{', '.join(VARIANT_EXAMPLES)})")
+    if m.group(3):
+        return {"scheme": m.group(1), "top_k": int(m.group(3)), "payload": FULL}
+    n = int(m.group(4)) if m.group(4) else cfg.place_recognition.full_query_features
+    return {"scheme": m.group(1), "payload": Payload("lean", n)}
 #: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
 PAPER = {
     "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",
@@ -51,6 +68,9 @@ def _vo_part(args) -> dict:
                   fresh=False, mono=mono)
 
 
+_CACHE = None  # a trial worker's verifications (mrslam.replay.VerificationCache), shared by its trials
+
+
 def _trial(args) -> dict:
     import dataclasses
 
@@ -63,13 +83,18 @@ def _trial(args) -> dict:
         align_records,
         bytes_summary,
         closure_angle_bins,
+        closure_errors,
         closure_scale_errors,
         correct_matches,
         metric_units,
     )
     from mrslam.io import KittiSequence
-    from mrslam.replay import replay
+    from mrslam.replay import VerificationCache, replay
     from mrslam.vo.keyframe import MapStore
+
+    global _CACHE
+    if _CACHE is None:
+        _CACHE = VerificationCache()
 
     cv2.setNumThreads(1)
     cfg = load_config(cfg_toml, [])
@@ -80,14 +105,20 @@ def _trial(args) -> dict:
     kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
     kf_frame = {(r, k.index): int(k.frame) for r, ks in maps.items() for k in ks}
     units = metric_units(maps, seq.gt)  # monocular robots' metres per unit (evaluation only)
-    res: dict = {"n": n, "trial": trial, "parts": list(chosen), "keyframes": len(kf_time), "schemes": {}}
-    runs = [(s, {"scheme": s}) for s in schemes] + [(v, {"scheme": "dii", **VARIANTS[v]}) for v in variants]
+    res: dict = {"n": n, "trial": trial, "parts": list(chosen), "keyframes": len(kf_time), "schemes": {},
+                 # the querier's BoW (t_lp, measured by the VO's keyframe hook)
+                 "t_lp_ms": 1e3 * float(np.mean([float(k.extra.get("t_bow", 0.0)) for ks in maps.values()
+                                                 for k in ks]))}
+    from mrslam.net.messages import FULL
+
+    h0, m0 = _CACHE.hits, _CACHE.misses
+    runs = [(s, {"scheme": s, "payload": FULL}) for s in schemes] + [(v, variant_options(v, cfg)) for v in variants]
     matches = {}
     for name, o in runs:
         t = time.perf_counter()
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
-                                     compact=o.get("compact", False))
+                                     payload=o["payload"], cache=_CACHE)
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
@@ -101,7 +132,10 @@ def _trial(args) -> dict:
                                 "memory_mean_bytes": float(np.mean(mem)), "t_rgv_mean_ms":
                                 1e3 * float(np.mean(timing["t_rgv"])) if timing["t_rgv"] else None,
                                 "verifications": timing["verifications"], "replay_s": time.perf_counter() - t,
+                                "t_lp_ms": res["t_lp_ms"],
+                                "verifications_per_query": timing["verifications"] / max(1, len(recs)),
                                 "backend": backend, "by_viewpoint_angle": closure_angle_bins(maps, recs, seq.gt, units),
+                                "closure_errors": closure_errors(maps, recs, seq.gt, units),
                                 **timing_of(fleet)}
         if units:  # monocular robots: each accepted Sim(3) closure's scale against ground truth
             res["schemes"][name]["closure_scale_error"] = closure_scale_errors(maps, recs, seq.gt)
@@ -113,6 +147,7 @@ def _trial(args) -> dict:
             ok = name in verified
             res["schemes"][name]["relative_recall"] = relative_recall(m_all, ref_all, w) if ok else None
             res["schemes"][name]["relative_recall_correct"] = relative_recall(m_all, ref_ok, w) if ok else None
+    res["verification_cache"] = {"hits": _CACHE.hits - h0, "misses": _CACHE.misses - m0}
     write_json_atomic(out_file, res)
     return res
 
@@ -283,6 +318,16 @@ def _backend_summary(vs: list[dict]) -> dict:
     return out
 
 
+def _error_summary(vs: list[dict]) -> dict:
+    """Accepted verifications of all trials pooled: their median error against ground truth (m, deg)."""
+    m = [e for v in vs for e in v.get("closure_errors", {}).get("m", [])]
+    d = [e for v in vs for e in v.get("closure_errors", {}).get("deg", [])]
+    if not m:
+        return {}
+    return {"accepted_verifications": len(m), "closure_error_median_m": float(np.median(m)),
+            "closure_error_median_deg": float(np.median(d))}
+
+
 def _median_of(xs) -> float | None:
     v = [x for x in xs if x is not None]
     return float(np.median(v)) if v else None
@@ -314,8 +359,10 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                 "memory_per_robot_mb": float(np.mean([v["memory_mean_bytes"] for v in vs])) / 1e6,
                 "t_rgv_ms": float(np.mean([v["t_rgv_mean_ms"] for v in vs if v["t_rgv_mean_ms"]]))
                 if any(v["t_rgv_mean_ms"] for v in vs) else None,
-                **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms")},
+                **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms", "t_lp_ms",
+                                                                              "verifications_per_query")},
                 "backend": _backend_summary(vs),
+                **_error_summary(vs),
             }
             bins = [v["by_viewpoint_angle"] for v in vs if v.get("by_viewpoint_angle")]
             if bins:  # verifications by viewpoint angle, summed over the trials
@@ -335,6 +382,24 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
         out["query_all_over_dii"] = {n: out["schemes"]["query_all"][n]["bytes_per_query"] /
                                      out["schemes"]["dii"][n]["bytes_per_query"] for n in out["schemes"]["dii"]}
     return out
+
+
+BANDWIDTH_MB_S = 1.0  # Fig. 9's link
+
+
+def estimated_time_ms(name: str, row: dict, n: int, bandwidth_mb_s: float = BANDWIDTH_MB_S) -> float | None:
+    """One add-query's time from its measured subroutines, along its critical path: the querier's BoW
+    (t_lp), the partial lookups on the n shards in parallel (t_ld summed over shards / n), candidate selection
+    and verification at the receiver (t_rcs + verifications x t_rgv), and the add-query's bytes over one link
+    at ``bandwidth_mb_s`` (our model: sequential steps summed). None for what was not verified (query_all is
+    replayed without verifying)."""
+    if row.get("t_rgv_ms") is None or name == "query_all":
+        return None
+    t_ld = (row.get("t_ld_ms") or 0.0) / max(1, n) if name.startswith("dii") else 0.0
+    per_ver = row.get("t_rgv_ms") or 0.0
+    ver = row.get("verifications_per_query", 1.0)
+    return (row.get("t_lp_ms") or 0.0) + t_ld + (row.get("t_rcs_ms") or 0.0) + ver * per_ver \
+        + row["bytes_per_query"] / (bandwidth_mb_s * 1e3)
 
 
 def _png(fig, path: Path) -> None:
@@ -395,6 +460,18 @@ def figures(out: Path, s: dict) -> None:
     _png(fig, out / "fig8_subroutine_times.png")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 4))
+    for name in sch:
+        ns = [int(n) for n in sch[name] if estimated_time_ms(name, sch[name][n], int(n)) is not None]
+        if ns:
+            ax.plot(ns, [estimated_time_ms(name, sch[name][str(n)], n) for n in ns],
+                    "o-" if name in SCHEMES else "x--", label=name)
+    ax.set_xlabel("robots n")
+    ax.set_ylabel("ms per add-query")
+    ax.set_title(f"Fig. 9: estimated execution time per add-query (link {BANDWIDTH_MB_S:g} MB/s)")
+    ax.legend(fontsize=7)
+    _png(fig, out / "fig9_estimated_time.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
     for name in ("dii", "query_all"):
         if name in sch:
             ns = [int(n) for n in sch[name]]
@@ -405,6 +482,56 @@ def figures(out: Path, s: dict) -> None:
     ax.legend(fontsize=7)
     _png(fig, out / "fig_memory_per_robot.png")
     plt.close(fig)
+
+
+def tradeoff(s: dict) -> list[dict]:
+    """One row per scheme or variant: bytes per add-query at each n, relative recall mean and min over every
+    trial of every n, accepted verifications' median error (all trials pooled), mean verification time, and
+    the back end's wrong acceptances (verification weighting)."""
+    rows = []
+    for name, per_n in s["schemes"].items():
+        rec = [(v["relative_recall_mean"], v["relative_recall_min"]) for v in per_n.values()
+               if v.get("relative_recall_mean") is not None]
+        tr = [v["trials"] for v in per_n.values() if v.get("relative_recall_mean") is not None]
+        errs = [(v["closure_error_median_m"], v["closure_error_median_deg"], v["accepted_verifications"])
+                for v in per_n.values() if v.get("accepted_verifications")]
+        w = sum(e[2] for e in errs)
+        t = [v["t_rgv_ms"] for v in per_n.values() if v.get("t_rgv_ms")]
+        wrong = [v["backend"]["verification"]["accepted_wrong"] for v in per_n.values()
+                 if v.get("backend", {}).get("verification")]
+        rows.append({"scheme": name, "bytes_per_query": {n: v["bytes_per_query"] for n, v in per_n.items()},
+                     "relative_recall_mean": float(np.average([r[0] for r in rec], weights=tr)) if rec else None,
+                     "relative_recall_min": float(min(r[1] for r in rec)) if rec else None,
+                     # (the median of the per-n medians, weighted by the closures behind each)
+                     "closure_error_m": float(np.average([e[0] for e in errs], weights=[e[2] for e in errs]))
+                     if w else None,
+                     "closure_error_deg": float(np.average([e[1] for e in errs], weights=[e[2] for e in errs]))
+                     if w else None,
+                     "t_rgv_ms": float(np.mean(t)) if t else None,
+                     "backend_wrong": int(sum(wrong)) if wrong else None})
+    return rows
+
+
+def tradeoff_md(s: dict) -> list[str]:
+    ns = [str(n) for n in s["robots"]]
+    show = [n for n in ("2", "5", "10", "20", "50", "100") if n in ns] or ns
+    lines = ["", "## Every scheme and variant: bytes, recall, closure accuracy, verification time", "",
+             "Bytes per add-query (all message types at the wire); relative recall against the full-payload "
+             "centralized run, mean over every trial (min of any trial); closure error = median error against "
+             "ground truth of the accepted verifications (per n, weighted by their number); wrong = accepted by "
+             "the back end but over 1 m or 5 deg.", "",
+             "| scheme | " + " | ".join(f"n={n} kB" for n in show) + " | recall mean (min) | closure error | "
+             "t_rgv ms | wrong |", "|---|" + "---|" * len(show) + "---|---|---|---|"]
+    for r in tradeoff(s):
+        b = " | ".join(f"{r['bytes_per_query'][n] / 1e3:.1f}" if n in r["bytes_per_query"] else "-" for n in show)
+        rec = (f"{r['relative_recall_mean']:.3f} ({r['relative_recall_min']:.3f})"
+               if r["relative_recall_mean"] is not None else "-")
+        err = (f"{100 * r['closure_error_m']:.1f} cm {r['closure_error_deg']:.2f} deg"
+               if r["closure_error_m"] is not None else "-")
+        t = f"{r['t_rgv_ms']:.1f}" if r["t_rgv_ms"] else "-"
+        lines.append(f"| {r['scheme']} | {b} | {rec} | {err} | {t} | "
+                     f"{r['backend_wrong'] if r['backend_wrong'] is not None else '-'} |")
+    return lines
 
 
 def report_md(out: Path, s: dict) -> None:
@@ -461,6 +588,7 @@ def report_md(out: Path, s: dict) -> None:
         for n, x, e in scale:
             lines.append(f"| {n} | {x} | {e['closures']} | {100 * e['median_abs']:.1f} % | "
                          f"{100 * e['p90_abs']:.1f} % | {100 * e['within_5pct']:.0f} % | {100 * e['max_abs']:.1f} % |")
+    lines += tradeoff_md(s)
     lines += ["", "## The paper's published figures beside ours", ""]
     for k, v in PAPER.items():
         lines.append(f"- {k}: {v}")
@@ -468,5 +596,5 @@ def report_md(out: Path, s: dict) -> None:
         lines.append("- measured query_all / dii bytes: " + ", ".join(
             f"n={n}: {v:.1f}x" for n, v in s["query_all_over_dii"].items()))
     lines += ["", "Figures: fig1_bytes_per_query.png, fig7_relative_recall.png, fig8_subroutine_times.png, "
-              "fig_memory_per_robot.png"]
+              "fig9_estimated_time.png, fig_memory_per_robot.png"]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")

@@ -198,6 +198,21 @@ def closure_angle_bins(maps: dict[int, list], records: list[dict], gt, units: di
     return out
 
 
+def closure_errors(maps: dict[int, list], records: list[dict], gt, units: dict | None = None) -> dict:
+    """Every accepted verification's error against ground truth: translation (m) and rotation (deg) lists."""
+    units = units or {}
+    kf = {(r, k.index): k for r, ks in maps.items() for k in ks}
+    et, er = [], []
+    for a in records:
+        for v in a["verifications"]:
+            if v["accepted"]:
+                ka, kb = kf[(v["cand_robot"], v["cand_kf"])], kf[(a["robot"], a["kf"])]
+                e = gt_error(np.asarray(v["T_ab"]), gt, ka.frame, kb.frame, units.get(v["cand_robot"], 1.0))
+                et.append(round(float(e[0]), 5))
+                er.append(round(float(e[1]), 4))
+    return {"m": et, "deg": er}
+
+
 def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt, units: dict | None = None
                  ) -> tuple[list[dict], list[Closure]]:
     """One row per verification (accepted or not); the verified closures for the back end. ``units``:

@@ -21,7 +21,7 @@ import numpy as np
 from backend.graph import Closure, PoseGraph
 from mrslam.keyframes import features_of, is_mono, keyframe_bow, stereo_fb, verify_pair
 from mrslam.net.codec import Message, MsgType
-from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, bow_counts, full_query_of, robot_key
+from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, FULL, Payload, bow_counts, full_query_of, robot_key
 from mrslam.net.rpc import WireTransport, serve
 from mrslam.net.transport import Endpoint
 from mrslam.vo.keyframe import Keyframe
@@ -42,8 +42,9 @@ class RobotNode:
     def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
                  scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
                  params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1,
-                 selection: Selection | None = None, replicas: int | None = None):
+                 selection: Selection | None = None, replicas: int | None = None, payload: Payload = FULL):
         self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
+        self.payload = payload
         self.voc, self.fb, self.max_retries = voc, fb, retries
         self.params = params or VerificationParams()
         self.keyframes: dict[int, Keyframe] = {}
@@ -64,7 +65,7 @@ class RobotNode:
         self.timeout_s = timeout_s
         if self.services.shard is not None:  # its shard names no dead robot's frame as a candidate
             self.services.shard.gone = self.engine.gone
-        serve(endpoint, self.services, voc.weights)
+        serve(endpoint, self.services, voc.weights, K=self.K)
         endpoint.serve(robot_key(robot, "graph"), self._on_graph)
         endpoint.serve(robot_key(robot, "ho"), self._on_postings)
 
@@ -167,7 +168,8 @@ class RobotNode:
         counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
         res = self.engine.add_query(
             kf.index, dt, bow, lambda ref: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints, kf.octaves,
-                                                         kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb)),
+                                                         kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
+                                                         self.payload, self.K, kf.extra.get("words")),
             counts, norm)
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
@@ -187,7 +189,7 @@ class CentralNode:
         self.ep, self.K, self.voc = endpoint, np.asarray(K, np.float64), voc
         self.params = params or VerificationParams()
         self.services = CentralServices(lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, selection)
-        serve(endpoint, self.services, voc.weights, kinds=(VQ,))
+        serve(endpoint, self.services, voc.weights, kinds=(VQ,), K=self.K)
 
     def bow_of(self, descriptors: np.ndarray) -> BowVector:
         words = self.voc.quantize(descriptors) if len(descriptors) else np.zeros(0, np.int64)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.fleet.node import CentralNode, GraphCollector, RobotNode
-from mrslam.keyframes import selection_params, verification_params
+from mrslam.keyframes import payload_of, selection_params, verification_params
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import RUNNER_ID, SERVER_ID, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults
@@ -64,7 +64,7 @@ class RobotProcess:
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(self.cfg))
+                              selection=selection_params(self.cfg), payload=payload_of(self.cfg))
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)
         self.ep.watch_alive(self._on_alive)

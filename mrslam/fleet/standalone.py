@@ -54,7 +54,7 @@ import numpy as np
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.io.atomic import write_json_atomic, write_text_atomic
 from mrslam.io.rundir import write_queries
-from mrslam.keyframes import selection_params, verification_params
+from mrslam.keyframes import payload_of, selection_params, verification_params
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults, TlsFiles
@@ -122,7 +122,8 @@ class StandaloneRobot:
         self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None)
+                              selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None,
+                              payload=payload_of(cfg))
         self.graph = GraphCollector(self.node, cfg)
         self.membership_jobs: queue.Queue = queue.Queue()  # live-member sets to apply (replicated DII)
         self.handed_off = 0

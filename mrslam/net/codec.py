@@ -27,7 +27,9 @@ import numpy as np
 from mrslam.errors import MrslamError
 
 MAGIC = b"MRSL"
-VERSION = 3  # 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off)
+# 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off); 4: the full queries'
+# keypoints in fixed point, lean full queries (float16 depths)
+VERSION = 4
 HEADER = struct.Struct("<4sBBHIHHII")
 BROADCAST = 0xFFFF
 OBSERVER = 0xFFF2  # the sender id of tools that only ask (mrslam fleet status)
@@ -66,12 +68,14 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
     MsgType.PARTIAL_RESPONSE: (
         ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()),
         ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("scores", "<f8", 1, ())),
-    # the full query: features (keypoint, octave, descriptor) of which the first len(points) have stereo
-    # depth; the receiver derives the BoW vector (the fleet shares the vocabulary) and the depth std (from fb)
+    # the full query: features (keypoint in 1/kp_scale px, octave, descriptor) of which the first len(points)
+    # have stereo depth (full), or all with one depth each (lean: the receiver back-projects them); the
+    # receiver derives the BoW vector (the fleet shares the vocabulary) and the depth std (from fb)
     MsgType.VERIFICATION_QUERY: (
         ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("t", "<f8", 0, ()),
-        ("ref_score", "<f8", 0, ()), ("fb", "<f8", 0, ()), ("keypoints", "<f4", 2, (2,)), ("octaves", "u1", 1, ()),
-        ("descriptors", "u1", 2, (32,)), ("points", "<f4", 2, (3,))),
+        ("ref_score", "<f8", 0, ()), ("fb", "<f8", 0, ()), ("kp_scale", "u1", 0, ()),
+        ("keypoints", "<u2", 2, (2,)), ("octaves", "u1", 1, ()), ("descriptors", "u1", 2, (32,)),
+        ("points", "<f4", 2, (3,)), ("depths", "<f2", 1, ())),
     MsgType.VERIFICATION_RESPONSE: (
         ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("cand_robot", "<u2", 0, ()),
         ("cand_kf", "<u4", 0, ()), ("accepted", "u1", 0, ()), ("T_ab", "<f8", 2, (4,)),

@@ -17,12 +17,14 @@ Key expressions, under ``mrslam/<fleet>/`` (other tools, e.g. ROS 2 over rmw_zen
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from mrslam.net.codec import OBSERVER, Message, MsgType, message_size
 from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
-from place_recognition.bow import BowVector
+from place_recognition.bow import BowVector, subset_bow
 from place_recognition.dii import PartialQuery, PartialResponse
 from place_recognition.schemes import LQ, PQ, SERVER, VQ, FullQuery, MessageSizes, VerificationReply
 from place_recognition.verification import SCALE_FACTOR, FrameFeatures
@@ -58,19 +60,98 @@ def member_id(name: str) -> int | None:
 
 
 # ----------------------------------------------------------------------------- the full query
+#: The full query's payloads. ``full``: every feature (keypoint, octave, descriptor) and the 3-D points of those
+#: with depth (the paper's Table II). ``lean``: only features with depth, at most ``features`` of them spread
+#: over the image (0 = all), each point as its depth in float16 (the receiver back-projects the keypoint
+#: through its camera: the fleet shares one camera model, as the verification assumes).
+PAYLOADS = ("full", "lean")
+KP_SCALE_MAX = 16  # keypoints travel as uint16 in 1/16 px (images up to 4095 px wide; coarser beyond)
+F16_MAX = 65000.0
+LEAN_GRID = (8, 4)  # lean subset: cells over the keypoints' extent, filled round-robin
+
+
+@dataclass(frozen=True)
+class Payload:
+    kind: str = "lean"
+    features: int = 600
+
+    def __post_init__(self):
+        if self.kind not in PAYLOADS:
+            raise ValueError(f"full query payload must be one of {PAYLOADS}, got {self.kind!r}")
+
+
+FULL = Payload("full", 0)
+
+
+def kp_scale(kp: np.ndarray) -> int:
+    """The fixed-point scale of a full query's keypoints: the finest power of two up to 16 that fits uint16."""
+    top = float(np.max(kp)) if len(kp) else 0.0
+    s = KP_SCALE_MAX
+    while s > 1 and top * s > 65535:
+        s //= 2
+    return s
+
+
+def quantized_keypoints(kp: np.ndarray, scale: int) -> np.ndarray:
+    """Keypoints as they travel: uint16 in 1/scale px."""
+    return np.clip(np.rint(np.asarray(kp, np.float64) * scale), 0, 65535).astype(np.uint16)
+
+
+def lean_subset(kp: np.ndarray, octaves: np.ndarray, z: np.ndarray, n: int) -> np.ndarray:
+    """Indices (ascending) of the features a lean query sends: those with a depth float16 holds, all of them
+    when they are at most ``n`` (or ``n`` = 0), else ``n`` spread over a grid of the keypoints' extent:
+    round-robin over the cells, each cell's features finest octave first, then nearest (the most precise
+    depth)."""
+    ok = np.flatnonzero(np.isfinite(z) & (z > 0) & (z < F16_MAX))
+    if n <= 0 or len(ok) <= n:
+        return ok
+    gx, gy = LEAN_GRID
+    x, y = kp[ok, 0].astype(np.float64), kp[ok, 1].astype(np.float64)
+    cx = np.minimum(((x - x.min()) / (np.ptp(x) + 1e-9) * gx).astype(np.int64), gx - 1)
+    cy = np.minimum(((y - y.min()) / (np.ptp(y) + 1e-9) * gy).astype(np.int64), gy - 1)
+    cell = cy * gx + cx
+    order = np.lexsort((z[ok], np.asarray(octaves)[ok], cell))
+    sc = cell[order]
+    rank = np.arange(len(order)) - np.searchsorted(sc, sc)  # position within its cell
+    return np.sort(ok[order[np.lexsort((sc, rank))][:n]])
+
+
+def backproject(kp: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 camera points of keypoints at depths z."""
+    K = np.asarray(K, np.float64)
+    z = np.asarray(z, np.float64)
+    x = (kp[:, 0] - K[0, 2]) * z / K[0, 0]
+    y = (kp[:, 1] - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], 1).astype(np.float32)
+
+
 def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octaves, descriptors, points_cam,
-                  fb: float, bow: BowVector | None = None, compact: bool = False) -> FullQuery:
-    """A keyframe's full query, with the features exactly as its receiver rebuilds them: those with stereo
-    depth first (only their 3D points travel), each depth's std from the disparity model. ``compact``: only
-    the features with depth, landmarks rounded to float16 (a payload variant of the protocol)."""
+                  fb: float, bow: BowVector | None = None, payload: Payload = FULL, K=None,
+                  words=None) -> FullQuery:
+    """A keyframe's full query, with the features exactly as its receiver rebuilds them (keypoints in
+    1/16 px). ``full``: features with depth first (only their 3-D points travel), each depth's std from the
+    disparity model. ``lean`` (:class:`Payload`): the :func:`lean_subset`, back-projected through ``K`` from
+    float16 depths; with ``bow`` and ``words`` (each feature's vocabulary word) it carries the subset's BoW
+    vector, which is what the receiver derives from the descriptors it gets."""
     pc = np.asarray(points_cam)
+    kp0 = np.asarray(keypoints)
+    s = kp_scale(kp0)
+    if payload.kind == "lean":
+        if K is None:
+            raise ValueError("a lean full query needs the camera matrix")
+        sel = lean_subset(kp0, np.asarray(octaves), pc[:, 2] if len(pc) else np.zeros(0), payload.features)
+        kp = quantized_keypoints(kp0[sel], s).astype(np.float32) / s
+        z = pc[sel, 2].astype(np.float16).astype(np.float32)
+        feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
+                                     backproject(kp, z, K), fb)
+        sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
+        return FullQuery(robot, frame, t, ref, feats, sub, lean=True)
     has = np.isfinite(pc[:, 2]) if len(pc) else np.zeros(0, bool)
     order = np.argsort(~has, kind="stable")
     m = int(has.sum())
-    kp, octv, desc = np.asarray(keypoints)[order], np.asarray(octaves)[order], np.asarray(descriptors)[order]
+    kp = quantized_keypoints(kp0[order], s).astype(np.float32) / s
+    octv, desc = np.asarray(octaves)[order], np.asarray(descriptors)[order]
     pts = pc[order[:m]].astype(np.float32)
-    if compact:
-        kp, octv, desc, pts = kp[:m], octv[:m], desc[:m], pts.astype(np.float16).astype(np.float32)
     return FullQuery(robot, frame, t, ref, features_from_arrays(kp, octv, desc, pts, fb), bow)
 
 
@@ -100,14 +181,33 @@ def _depth_count(f: FrameFeatures) -> int:
 def full_query_fields(fq: FullQuery) -> dict:
     f = fq.features
     m = _depth_count(f)
+    s = kp_scale(f.keypoints)
+    pts, z = (np.zeros((0, 3), np.float32), f.points[:, 2]) if fq.lean else (f.points[:m], np.zeros(0))
     return dict(query_robot=fq.robot, query_kf=fq.frame, t=fq.t, ref_score=fq.ref_score, fb=f.fb or 0.0,
-                keypoints=f.keypoints, octaves=f.octaves.astype(np.uint8), descriptors=f.descriptors,
-                points=f.points[:m])
+                kp_scale=s, keypoints=quantized_keypoints(f.keypoints, s), octaves=f.octaves.astype(np.uint8),
+                descriptors=f.descriptors, points=pts, depths=z)
 
 
-def full_query_from(m: Message) -> FullQuery:
-    feats = features_from_arrays(m["keypoints"], m["octaves"], m["descriptors"], m["points"], m.scalar("fb"))
-    return FullQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), m.scalar("ref_score"), feats)
+def full_query_from(m: Message, K=None) -> FullQuery:
+    """The full query of a wire message; a lean one (depths instead of points) needs the receiver's camera
+    ``K``."""
+    s = m.scalar("kp_scale")
+    if s < 1:
+        raise ValueError("full query: keypoint scale 0")
+    kp = m["keypoints"].astype(np.float32) / s
+    z = m["depths"].astype(np.float32)
+    lean = len(z) > 0
+    if lean:
+        if K is None:
+            raise ValueError("a lean full query (depths, not points) and no camera to back-project it")
+        if len(z) != len(kp):
+            raise ValueError(f"lean full query: {len(z)} depths for {len(kp)} keypoints")
+        pts = backproject(kp, z, K)
+    else:
+        pts = m["points"]
+    feats = features_from_arrays(kp, m["octaves"], m["descriptors"], pts, m.scalar("fb"))
+    return FullQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), m.scalar("ref_score"), feats,
+                     lean=lean)
 
 
 # ----------------------------------------------------------------------------- partial queries
@@ -175,11 +275,7 @@ def reply_from(m: Message) -> VerificationReply:
 
 # ----------------------------------------------------------------------------- sizes, for the loopback
 class WireSizes(MessageSizes):
-    """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay. ``compact``:
-    the compact full query's landmarks travel as float16 (6 B fewer per landmark)."""
-
-    def __init__(self, compact: bool = False):
-        self.compact = compact
+    """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay."""
 
     def partial_query(self, pq) -> int:
         w = len(pq.words)
@@ -190,10 +286,10 @@ class WireSizes(MessageSizes):
         return message_size(MsgType.PARTIAL_RESPONSE, robots=(k,), frames=(k,), scores=(k,))
 
     def full_query(self, fq: FullQuery) -> int:
-        n, m = len(fq.features.keypoints), _depth_count(fq.features)
-        size = message_size(MsgType.VERIFICATION_QUERY, keypoints=(n, 2), octaves=(n,), descriptors=(n, 32),
-                            points=(m, 3))
-        return size - 6 * m if self.compact else size
+        n = len(fq.features.keypoints)
+        m, k = (0, n) if fq.lean else (_depth_count(fq.features), 0)
+        return message_size(MsgType.VERIFICATION_QUERY, keypoints=(n, 2), octaves=(n,), descriptors=(n, 32),
+                            points=(m, 3), depths=(k,))
 
     def verification_response(self, reply: VerificationReply) -> int:
         return message_size(MsgType.VERIFICATION_RESPONSE, T_ab=(4, 4), information=(6, 6),

@@ -69,8 +69,9 @@ class WireTransport:
         return out
 
 
-def serve(endpoint: Endpoint, services: RobotServices, idf: np.ndarray, kinds=(PQ, LQ, VQ)) -> None:
-    """Answer the engine's requests addressed to ``services.robot`` on its keys."""
+def serve(endpoint: Endpoint, services: RobotServices, idf: np.ndarray, kinds=(PQ, LQ, VQ), K=None) -> None:
+    """Answer the engine's requests addressed to ``services.robot`` on its keys (``K``: the camera that lean
+    full queries are back-projected through)."""
     me = services.robot
 
     def on_partial(m: Message, local: bool):
@@ -82,7 +83,7 @@ def serve(endpoint: Endpoint, services: RobotServices, idf: np.ndarray, kinds=(P
         return MsgType.PARTIAL_RESPONSE, partial_response_fields(r)
 
     def on_full(m: Message):
-        v = services.on_full(full_query_from(m))
+        v = services.on_full(full_query_from(m, K))
         return MsgType.VERIFICATION_RESPONSE, reply_fields(m, v, me)
 
     handlers = {PQ: lambda m: on_partial(m, False), LQ: lambda m: on_partial(m, True), VQ: on_full}

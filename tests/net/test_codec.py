@@ -21,8 +21,8 @@ def test_roundtrip_and_exact_size():
     assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
     assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_kf") == 40
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
-               fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
-               points=np.ones((7, 3)))
+               fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
+               descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
     back = decode(v, FLEET)
     assert back["descriptors"].shape == (10, 32) and back["descriptors"].dtype == np.uint8
     c = encode(MsgType.CONTROL, FLEET, 0, 0xFFFF, 2, text='{"cmd": "stop"}')
@@ -102,10 +102,10 @@ def test_message_size_is_the_encoded_length():
 
     assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
-               fb=386.0, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
-               points=np.ones((7, 3)))
+               fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
+               descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
     assert message_size(MsgType.VERIFICATION_QUERY, keypoints=(10, 2), octaves=(10,), descriptors=(10, 32),
-                        points=(7, 3)) == len(v)
+                        points=(7, 3), depths=(0,)) == len(v)
     with pytest.raises(ValueError):
         message_size(MsgType.PARTIAL_QUERY, words=(3, 1), counts=(3,))
 

@@ -1,0 +1,89 @@
+"""The full query's payloads as they travel: the paper's full one and mrslam's lean one."""
+
+import numpy as np
+import pytest
+
+from mrslam.net.codec import MsgType, decode, encode
+from mrslam.net.messages import (
+    FULL,
+    LEAN_GRID,
+    Payload,
+    WireSizes,
+    full_query_fields,
+    full_query_from,
+    full_query_of,
+    lean_subset,
+)
+from place_recognition.bow import bow_from_words
+
+K = np.array([[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1]])
+
+
+def _frame(n=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    kp = rng.uniform([0, 0], [1241, 376], (n, 2)).astype(np.float32)
+    z = rng.uniform(2, 60, n)
+    z[rng.random(n) < 0.3] = np.nan
+    pts = np.stack([(kp[:, 0] - K[0, 2]) * z / K[0, 0], (kp[:, 1] - K[1, 2]) * z / K[1, 1], z], 1).astype(np.float32)
+    octv = rng.integers(0, 8, n).astype(np.int8)
+    desc = rng.integers(0, 256, (n, 32)).astype(np.uint8)
+    idf = rng.uniform(0.5, 3, 5000)
+    words = rng.integers(0, 5000, n)
+    return kp, octv, desc, pts, words, idf
+
+
+def _wire(fq, K_rx=K):
+    data = encode(MsgType.VERIFICATION_QUERY, 1, 0, 1, 0, **full_query_fields(fq))
+    return data, full_query_from(decode(data, 1), K_rx)
+
+
+def test_the_lean_query_is_what_the_receiver_rebuilds_and_under_a_third_of_the_full_one():
+    kp, octv, desc, pts, words, idf = _frame()
+    bow = bow_from_words(words, idf)
+    full = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600), K, words)
+    for fq in (full, lean):
+        data, back = _wire(fq)
+        assert len(data) == WireSizes().full_query(fq)  # the replay's sizes are the wire's
+        f, g = fq.features, back.features
+        assert np.array_equal(f.keypoints, g.keypoints) and np.array_equal(f.descriptors, g.descriptors)
+        assert np.array_equal(f.points, g.points, equal_nan=True)  # the sender models the receiver exactly
+        assert np.allclose(f.depth_sigma, g.depth_sigma, equal_nan=True) and back.lean == fq.lean
+    f = lean.features
+    assert len(f.keypoints) == 600 and np.isfinite(f.points).all()
+    # float16 depth and 1/16 px keypoints: the back-projected points within 0.05 % of the sender's
+    src = {tuple(np.round(k * 16).astype(int)): p for k, p in zip(kp, pts, strict=True)}
+    rel = [np.linalg.norm(p - src[tuple(np.round(k * 16).astype(int))]) / np.linalg.norm(p)
+           for k, p in zip(f.keypoints, f.points, strict=True)]
+    assert max(rel) < 5e-4
+    # the subset's BoW vector, as the receiver derives it from the descriptors it gets
+    sel = lean_subset(kp, octv, pts[:, 2], 600)
+    ref = bow_from_words(words[sel], idf)
+    assert np.array_equal(lean.bow.words, ref.words) and np.allclose(lean.bow.weights, ref.weights)
+    assert WireSizes().full_query(lean) < WireSizes().full_query(full) / 3
+
+
+def test_the_lean_subset_is_spread_over_the_image_and_only_has_depth():
+    kp, octv, _desc, pts, _w, _idf = _frame()
+    z = pts[:, 2]
+    sel = lean_subset(kp, octv, z, 320)
+    assert len(sel) == 320 and np.isfinite(z[sel]).all() and np.all(np.diff(sel) > 0)
+    gx, gy = LEAN_GRID
+    cell = (np.minimum((kp[sel, 0] / 1241 * gx).astype(int), gx - 1) + gx *
+            np.minimum((kp[sel, 1] / 376 * gy).astype(int), gy - 1))
+    counts = np.bincount(cell, minlength=gx * gy)
+    assert counts.min() >= 8 and counts.max() <= 12  # 320 over 32 cells, round-robin
+    # every feature with depth when there are fewer than asked, or with 0
+    assert np.array_equal(lean_subset(kp, octv, z, 0), np.flatnonzero(np.isfinite(z)))
+    assert np.array_equal(lean_subset(kp, octv, z, 5000), np.flatnonzero(np.isfinite(z)))
+
+
+def test_a_lean_query_needs_the_receivers_camera():
+    kp, octv, desc, pts, words, idf = _frame(50)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, Payload("lean", 20), K, words)
+    with pytest.raises(ValueError, match="camera"):
+        _wire(lean, None)
+    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL), None)
+    assert len(back.features.keypoints) == 50
+    with pytest.raises(ValueError, match="payload"):
+        Payload("tiny", 10)
