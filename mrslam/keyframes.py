@@ -63,6 +63,15 @@ def payload_of(cfg) -> Payload:
     return Payload(pr.full_query, pr.full_query_features)
 
 
+def as_received(f: FrameFeatures, K: np.ndarray, payload: Payload) -> FrameFeatures:
+    """A query keyframe's features as the receiver of its full query rebuilds them under ``payload`` (the
+    lean subset, float16 depths, 1/16 px keypoints): what the candidate's robot verifies against."""
+    from mrslam.net.messages import full_query_of
+
+    return full_query_of(0, 0, 0.0, 0.0, f.keypoints, f.octaves, f.descriptors, f.points, f.fb or 0.0,
+                         payload=payload, K=K).features
+
+
 def selection_params(cfg) -> Selection:
     """The configuration's candidate selection (at the receiver of a full query)."""
     pr = cfg.place_recognition
