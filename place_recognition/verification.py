@@ -53,6 +53,9 @@ class FrameFeatures:
     nodes: np.ndarray | None = None  # (N,) vocabulary node per descriptor, optional
     depth_sigma: np.ndarray | None = None  # (N,) std of each point's depth (m); None = exact depth
     fb: float | None = None  # stereo constant fx * baseline (px m): disparity = fb / z; None = not stereo
+    # a selection of the image's features (a lean full query): descriptors are matched from it into the other
+    # frame, whose complete set makes the ratio test meaningful (into a subset, its second neighbour is far)
+    subset: bool = False
 
 
 @dataclass
@@ -579,7 +582,11 @@ def _candidate_pairs(a: FrameFeatures, b: FrameFeatures, p: VerificationParams, 
     db_ok = np.flatnonzero(np.isfinite(b.points).all(1))
     na = None if a.nodes is None else a.nodes[da_ok]
     nb = None if b.nodes is None else b.nodes[db_ok]
-    m = match_descriptors(a.descriptors[da_ok], b.descriptors[db_ok], p.ratio, p.max_hamming, p.mutual, na, nb)
+    if b.subset and not a.subset:
+        m = match_descriptors(b.descriptors[db_ok], a.descriptors[da_ok], p.ratio, p.max_hamming, p.mutual, nb, na)
+        m = m[:, ::-1]
+    else:
+        m = match_descriptors(a.descriptors[da_ok], b.descriptors[db_ok], p.ratio, p.max_hamming, p.mutual, na, nb)
     return np.stack([da_ok[m[:, 0]], db_ok[m[:, 1]]], 1) if len(m) else np.zeros((0, 2), np.int64)
 
 

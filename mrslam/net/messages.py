@@ -143,7 +143,7 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
         kp = quantized_keypoints(kp0[sel], s).astype(np.float32) / s
         z = pc[sel, 2].astype(np.float16).astype(np.float32)
         feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
-                                     backproject(kp, z, K), fb)
+                                     backproject(kp, z, K), fb, subset=True)
         sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
         return FullQuery(robot, frame, t, ref, feats, sub, lean=True)
     has = np.isfinite(pc[:, 2]) if len(pc) else np.zeros(0, bool)
@@ -156,7 +156,7 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
 
 
 def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
-                         fb: float) -> FrameFeatures:
+                         fb: float, subset: bool = False) -> FrameFeatures:
     """The features a receiver rebuilds from a full query: NaN points past the ones with depth, each
     depth's std from the disparity model (sigma_Z = Z^2 sigma_d / (f b)), or, from a monocular sender
     (fb = 0), the mono map's model (a share of the depth)."""
@@ -171,7 +171,7 @@ def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts
         sig[:k] = MONO_DEPTH_SIGMA_REL * np.abs(pts3[:, 2])
     pts[:k][~(pts3[:, 2] > 0)] = np.nan  # (the codec admits no NaN; a sender never puts z <= 0 here)
     return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig,
-                         fb=float(fb) if fb > 0 else None)
+                         fb=float(fb) if fb > 0 else None, subset=subset)
 
 
 def _depth_count(f: FrameFeatures) -> int:
@@ -205,7 +205,7 @@ def full_query_from(m: Message, K=None) -> FullQuery:
         pts = backproject(kp, z, K)
     else:
         pts = m["points"]
-    feats = features_from_arrays(kp, m["octaves"], m["descriptors"], pts, m.scalar("fb"))
+    feats = features_from_arrays(kp, m["octaves"], m["descriptors"], pts, m.scalar("fb"), subset=lean)
     return FullQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), m.scalar("ref_score"), feats,
                      lean=lean)
 

@@ -21,7 +21,7 @@ def revisits():
     from mrslam.io import EurocSequence
     from mrslam.io.euroc import interpolate
     from mrslam.io.trajectory import read_tum
-    from mrslam.keyframes import frame_features, verification_params
+    from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
     from place_recognition.verification import verify
 
     d = need_data("euroc", "V1_01_sparse")
@@ -37,14 +37,29 @@ def revisits():
              if line.strip() and not line.startswith("#")]
     cfg = Config()
     feats = {i: frame_features(seq, i, cfg) for i in sorted({x for p in pairs for x in p})}
-    res = {p: verify(feats[p[0]], feats[p[1]], seq.calib.K, verification_params(cfg)) for p in pairs}
-    return seq, refs, feats, res
+    # the query side as the candidate's robot receives it: the default (lean) full query
+    sent = {i: as_received(f, seq.calib.K, payload_of(cfg)) for i, f in feats.items()}
+    assert cfg.place_recognition.full_query == "lean"
+    res = {p: verify(feats[p[0]], sent[p[1]], seq.calib.K, verification_params(cfg)) for p in pairs}
+    return seq, refs, feats, sent, res
 
 
-def test_the_images_support_evos_ground_truth_not_the_body_files(revisits):
+@pytest.fixture(scope="module")
+def full_payload(revisits):
+    """The same pairs with every feature (the epipolar test below wants many matches per pair)."""
+    from mrslam.config import Config
+    from mrslam.keyframes import verification_params
+    from place_recognition.verification import verify
+
+    seq, _refs, feats, _sent, res = revisits
+    return {p: verify(feats[p[0]], feats[p[1]], seq.calib.K, verification_params(Config())) for p in res}
+
+
+def test_the_images_support_evos_ground_truth_not_the_body_files(revisits, full_payload):
     from mrslam.metrics import sampson_distances
 
-    seq, refs, feats, res = revisits
+    seq, refs, feats, _sent, _res = revisits
+    res = full_payload
     med = {"body": [], "evo": [], "ours": []}
     for (i, j), r in res.items():
         if not r.accepted or r.inliers < 150:  # many matches: an epipolar test that can tell poses apart
@@ -60,12 +75,13 @@ def test_the_images_support_evos_ground_truth_not_the_body_files(revisits):
     assert np.median(med["body"]) > 3.0, np.median(med["body"])
 
 
-def test_accepted_real_revisits_against_the_supported_ground_truth(revisits):
-    """Most of the 54 listed pairs accepted; the accepted ones a few cm from evo's ground truth, and the
-    verification's information predicting that error (measured / predicted translation sigma near 1)."""
+def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, full_payload):
+    """With the default (lean) full query: most of the 54 listed pairs accepted, nearly as many as with
+    every feature; the accepted ones a few cm from evo's ground truth, and the verification's information
+    predicting that error (measured / predicted translation sigma near 1)."""
     from mrslam.metrics import rotation_angle_deg
 
-    seq, refs, feats, res = revisits
+    seq, refs, _feats, _sent, res = revisits
     P = refs["evo"]
     et, er, z = [], [], []
     for (i, j), r in res.items():
@@ -77,5 +93,6 @@ def test_accepted_real_revisits_against_the_supported_ground_truth(revisits):
         cov = np.linalg.inv(r.information)
         z.append(et[-1] / np.sqrt(np.trace(cov[3:6, 3:6])))
     assert len(et) >= 0.6 * len(res), (len(et), len(res))
+    assert len(et) >= 0.85 * sum(r.accepted for r in full_payload.values())
     assert np.median(et) < 0.04 and np.median(er) < 1.0, (np.median(et), np.median(er))
     assert 0.5 < np.median(z) < 2.0, np.median(z)

@@ -107,10 +107,15 @@ def test_real_kitti_pair_agrees_with_independent_pnp(kitti_root):
     (The ground truth of these frames disagrees with vision by about 1 m; see the issue note.)"""
     from mrslam.io import KittiSequence
 
+    from mrslam.config import Config
+    from mrslam.keyframes import as_received, payload_of
+
     seq = KittiSequence.open(kitti_root, "00")
     a, b = _real(seq, 0), _real(seq, 10)
     r = verify(a, b, seq.calib.K)
     assert r.accepted and r.inliers >= 30
+    lean = verify(a, as_received(b, seq.calib.K, payload_of(Config())), seq.calib.K)  # the default full query
+    assert lean.accepted and np.linalg.norm(lean.T_ab[:3, 3] - r.T_ab[:3, 3]) < 0.1
     pairs = match_descriptors(a.descriptors, b.descriptors, 0.9, 80)
     ok = np.isfinite(b.points[pairs[:, 1]]).all(1)
     obj, img = b.points[pairs[ok, 1]].astype(float), a.keypoints[pairs[ok, 0]].astype(float)
@@ -246,15 +251,15 @@ def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
     LO-RANSAC refit (scale 0.906 from a far-point-only inlier set)."""
     from mrslam.config import Config
     from mrslam.io import KittiSequence
-    from mrslam.keyframes import frame_features
+    from mrslam.keyframes import as_received, frame_features, payload_of
 
     seq = KittiSequence.open(kitti_root, "00")
     orb = _kitti_poses(kitti_root / "estimates" / "00_orbslam.txt")
     cfg = Config()
     f0 = frame_features(seq, 0, cfg)
     et, er = [], []
-    for j in range(1, 7):
-        r = verify(f0, frame_features(seq, j, cfg), seq.calib.K)
+    for j in range(1, 7):  # frame j as the query, as frame 0's robot receives it (the default lean payload)
+        r = verify(f0, as_received(frame_features(seq, j, cfg), seq.calib.K, payload_of(cfg)), seq.calib.K)
         assert r.accepted, (j, r.reason)
         E = np.linalg.inv(np.linalg.inv(orb[0]) @ orb[j]) @ r.T_ab
         et.append(np.linalg.norm(E[:3, 3]))
