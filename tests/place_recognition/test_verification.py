@@ -105,9 +105,8 @@ def test_real_kitti_pair_agrees_with_independent_pnp(kitti_root):
     """Frames 0 and 10 verify, and agree with OpenCV's PnP RANSAC on the same stereo points.
 
     (The ground truth of these frames disagrees with vision by about 1 m; see the issue note.)"""
-    from mrslam.io import KittiSequence
-
     from mrslam.config import Config
+    from mrslam.io import KittiSequence
     from mrslam.keyframes import as_received, payload_of
 
     seq = KittiSequence.open(kitti_root, "00")
