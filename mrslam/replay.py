@@ -41,7 +41,7 @@ def _digest(f: FrameFeatures) -> bytes:
     h = hashlib.blake2b(digest_size=16)
     for a in (f.keypoints, f.octaves, f.descriptors, f.points):
         h.update(np.ascontiguousarray(a).tobytes())
-    h.update(repr(f.fb).encode())
+    h.update(repr((f.fb, f.subset)).encode())
     return h.digest()
 
 
@@ -50,9 +50,10 @@ class VerificationCache:
     schemes) meets the same pair of keyframes again and again, and the verification is deterministic. A hit
     returns the first run's result, its time included (the time is the verification's, not the lookup's)."""
 
-    def __init__(self, max_entries: int = 400_000):
-        self.entries: dict[tuple, tuple[VerificationResult, float]] = {}
-        self.max_entries, self.hits, self.misses = max_entries, 0, 0
+    def __init__(self, max_entries: int = 400_000, entries=None):
+        # (a dict, or a multiprocessing manager's dict shared by processes)
+        self.entries = {} if entries is None else entries
+        self.max_entries, self.hits, self.misses, self.full = max_entries, 0, 0, False
 
     def verify(self, cand: FrameFeatures, query: FrameFeatures, run) -> tuple[VerificationResult, float]:
         k = (_digest(cand), _digest(query))
@@ -64,7 +65,9 @@ class VerificationCache:
         t = time.perf_counter()
         res = run(cand, query)
         got = (res, time.perf_counter() - t)
-        if len(self.entries) < self.max_entries:
+        if isinstance(self.entries, dict) or self.misses % 1000 == 1:  # (a shared dict's size: now and then)
+            self.full = len(self.entries) >= self.max_entries
+        if not self.full:
             self.entries[k] = got
         return got
 

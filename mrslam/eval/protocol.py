@@ -68,13 +68,23 @@ def _vo_part(args) -> dict:
                   fresh=False, mono=mono)
 
 
-_CACHE = None  # a trial worker's verifications (mrslam.replay.VerificationCache), shared by its trials
+_CACHE = None  # a trial worker's view of the run's verifications (mrslam.replay.VerificationCache)
+
+
+def _init_worker(shared) -> None:
+    """A trial worker: its cache's entries are the run's shared ones (a manager's dict: every worker's
+    verifications serve every other's)."""
+    global _CACHE
+    from mrslam.replay import VerificationCache
+
+    _CACHE = VerificationCache(entries=shared)
 
 
 def _trial(args) -> dict:
     import dataclasses
 
     (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
+    global _CACHE
     import cv2
 
     from mrslam.config import load_config
@@ -92,7 +102,6 @@ def _trial(args) -> dict:
     from mrslam.replay import VerificationCache, replay
     from mrslam.vo.keyframe import MapStore
 
-    global _CACHE
     if _CACHE is None:
         _CACHE = VerificationCache()
 
@@ -281,7 +290,7 @@ def _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, ro
     if jobs:
         bar = ProgressBar("trials", len(jobs))
         jobs.sort(key=lambda j: -j[6])  # the big ones first: better packing on the workers
-        with ctx.Pool(workers) as pool:
+        with ctx.Manager() as manager, ctx.Pool(workers, _init_worker, (manager.dict(),)) as pool:
             for k, res in enumerate(pool.imap_unordered(_trial, jobs), 1):
                 done.append(res)
                 bar.update(k, len(jobs))
