@@ -26,6 +26,7 @@ from mrslam.eval.matches import matches_of, relative_recall
 from mrslam.fleet.launcher import RunOptions, choose_parts
 from mrslam.fleet.local import LocalFleet, run_local_fleet
 from mrslam.io import KittiSequence
+from mrslam.net.messages import FULL
 from mrslam.replay import replay
 from mrslam.vo.keyframe import MapStore
 
@@ -66,7 +67,8 @@ def main() -> None:
     maps = {r: list(MapStore(out / f"robot_{r}" / f"robot_{r}" / "map")) for r in range(len(parts))}
     kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
     t_first = {r: float(seq.times_all[parts[r][0]]) for r in maps}
-    _fleet, ref, _t = replay(maps, t_first, "centralized", cfg, seq.calib.K, seq.calib.fx * seq.calib.baseline)
+    _fleet, ref, _t = replay(maps, t_first, "centralized", cfg, seq.calib.K, seq.calib.fx * seq.calib.baseline,
+                             payload=FULL)  # the reference: the paper's full payload
     # the reference: centralized on every map the robots wrote (a killed robot's, as far as it got), and the
     # survivors' queries only (a dead robot's own queries are gone with it)
     ref = [q for q in ref if q["robot"] not in dead]

@@ -86,6 +86,8 @@ class FullQuery:
     # a subset of the keyframe's features (mrslam's lean payload): its BoW vector is the subset's, and so is
     # the reference score the querier sends with it (scores at the receiver are the subset's too)
     lean: bool = False
+    # the querier's complete query (every feature), for what it verifies itself: its own frames
+    complete: FullQuery | None = None
 
 
 @dataclass
@@ -406,7 +408,8 @@ class SchemeEngine:
             remote = self.transport.request_many(VQ, [(d, fq) for d in res.contacted], res)
             res.times["t_full"] = time.perf_counter() - t_full
             it = iter(remote)  # its own keyframes (intra-robot candidates) it verifies itself: nothing sent
-            got = [self.own.on_full(fq) if d == self.robot else next(it) for d in dests]
+            mine = fq.complete if fq.complete is not None else fq
+            got = [self.own.on_full(mine) if d == self.robot else next(it) for d in dests]
             for d, v in zip(dests, got, strict=True):
                 if v is None:
                     res.timeouts.append(int(d))

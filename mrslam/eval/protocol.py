@@ -220,7 +220,10 @@ def run_protocol(root: str, sequence: str, out: str | Path, cfg: Config, parts: 
                    variants, out / "trials", log, t_start)
     summary = summarise(done, robots)
     summary.update(sequence=sequence, root=str(root), parts=parts, trials=trials, seed=seed, mono=mono,
-                   wall_s=time.perf_counter() - t_start, paper=PAPER)
+                   wall_s=time.perf_counter() - t_start, paper=PAPER,
+                   # worker time of every trial's replays (copied trials not counted), resumed runs included
+                   replay_worker_s=float(sum(v["replay_s"] for r in done if "same_parts_as_trial" not in r
+                                             for v in r["schemes"].values())))
     write_json_atomic(out / "protocol.json", summary)
     figures(out, summary)
     report_md(out, summary)
@@ -448,7 +451,9 @@ def figures(out: Path, s: dict) -> None:
         m = [sch[name][str(n)]["relative_recall_mean"] for n in ns]
         lo = [sch[name][str(n)]["relative_recall_min"] for n in ns]
         hi = [sch[name][str(n)]["relative_recall_max"] for n in ns]
-        ax.errorbar(ns, m, yerr=[np.subtract(m, lo), np.subtract(hi, m)], capsize=3, marker="o", label=name)
+        # (clipped: a mean over equal values may round a hair past them)
+        ax.errorbar(ns, m, yerr=np.clip([np.subtract(m, lo), np.subtract(hi, m)], 0, None), capsize=3, marker="o",
+                    label=name)
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("robots n")
     ax.set_ylabel("relative recall vs centralized")
@@ -548,7 +553,9 @@ def report_md(out: Path, s: dict) -> None:
     vo = "monocular" if s.get("mono") else "stereo"
     lines = [f"# Protocol on synthetic KITTI {s['sequence']}, {vo} robots: {s['parts']} parts, {s['trials']} trials, "
              f"n in {s['robots']}", "",
-             f"Wall time {s['wall_s'] / 60:.1f} min. Bytes are the wire's exact message sizes; relative recall is "
+             f"Wall time {s['wall_s'] / 60:.1f} min (this invocation; finished trials are read back); the "
+             f"trials' replays took {s.get('replay_worker_s', 0) / 60:.1f} min of worker time. Bytes are the "
+             "wire's exact message sizes; relative recall is "
              "against centralized (all its verified matches; in brackets only the ones right by ground truth).", "",
              "| n | " + " | ".join(f"{x} kB/query" for x in sch) + " | dii recall mean (min) | dii memory MB/robot |",
              "|---|" + "---|" * len(sch) + "---|---|"]

@@ -120,11 +120,12 @@ def evaluate_run(run_dir, reference=None) -> dict:
         ref_q, ref_src = _read_queries(reference), str(reference)
         ref_time = _times(_maps(ref_spec, len(parts)))  # the reference's own keyframes (a robot may be dead here)
     else:
+        from mrslam.net.messages import FULL
         from mrslam.replay import replay
 
         t0 = {r: float(seq.times_all[a]) for r, (a, _b) in enumerate(parts)}
         c = seq.calib
-        _f, ref_q, _t = replay(maps, t0, "centralized", cfg, c.K, c.fx * c.baseline)
+        _f, ref_q, _t = replay(maps, t0, "centralized", cfg, c.K, c.fx * c.baseline, payload=FULL)
         ref_src, ref_time = "centralized, replayed from the run's keyframes", kf_time
     ref = matches_of(ref_q, ref_time)
     dead = set(_dead_robots(run))

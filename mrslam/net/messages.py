@@ -145,7 +145,8 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
         feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
                                      backproject(kp, z, K), fb, subset=True)
         sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
-        return FullQuery(robot, frame, t, ref, feats, sub, lean=True)
+        complete = full_query_of(robot, frame, t, ref, keypoints, octaves, descriptors, points_cam, fb, bow)
+        return FullQuery(robot, frame, t, ref, feats, sub, lean=True, complete=complete)
     has = np.isfinite(pc[:, 2]) if len(pc) else np.zeros(0, bool)
     order = np.argsort(~has, kind="stable")
     m = int(has.sum())

@@ -61,6 +61,9 @@ def test_the_lean_query_is_what_the_receiver_rebuilds_and_under_a_third_of_the_f
     ref = bow_from_words(words[sel], idf)
     assert np.array_equal(lean.bow.words, ref.words) and np.allclose(lean.bow.weights, ref.weights)
     assert WireSizes().full_query(lean) < WireSizes().full_query(full) / 3
+    # what the querier verifies itself (its own frames) uses every feature, as the full query has them
+    assert lean.complete is not None and np.array_equal(lean.complete.features.points, full.features.points,
+                                                        equal_nan=True)
 
 
 def test_the_lean_subset_is_spread_over_the_image_and_only_has_depth():
