@@ -27,3 +27,24 @@ def test_rpe_of_a_trajectory_with_a_known_per_frame_error():
     assert r["pairs"] == n - 1 and abs(r["t_rmse_m"] - 0.1) < 1e-9 and r["r_rmse_deg"] < 1e-6
     # frames that are not consecutive are not paired
     assert rpe(np.array([0, 2, 4]), est[:3], gt[:3])["pairs"] == 0
+
+
+def test_accuracy_of_a_run_stopped_after_two_keyframes_has_no_ate_instead_of_a_crash():
+    """A Ctrl-C right after the robots came up: 2 keyframes aligned, nothing to fit an ATE on (found when a
+    slow machine interrupted the e2e run before its third add-query)."""
+    from types import SimpleNamespace
+
+    from mrslam.eval.report import accuracy
+
+    poses = np.tile(np.eye(4), (10, 1, 1))
+    poses[:, 0, 3] = np.arange(10.0)
+    gt = SimpleNamespace(poses=poses)
+    kfs = [SimpleNamespace(index=i, frame=i, T_odom_cam=poses[i]) for i in range(2)]
+    robots = {0: {"keyframes": kfs}}
+    acc = accuracy(robots, {0: {0: poses[0], 1: poses[1]}}, {0: True}, {0: (np.arange(2), poses[:2])},
+                   (np.arange(2), poses[:2]), gt)
+    assert acc["robots_aligned"] == [0] and "ate_keyframes_aligned_m" not in acc and acc["ate_per_robot_m"] == {}
+    kfs = [SimpleNamespace(index=i, frame=i, T_odom_cam=poses[i]) for i in range(4)]
+    acc = accuracy({0: {"keyframes": kfs}}, {0: {i: poses[i] for i in range(4)}}, {0: True},
+                   {0: (np.arange(4), poses[:4])}, (np.arange(4), poses[:4]), gt)
+    assert acc["ate_keyframes_aligned_m"] < 1e-9 and acc["ate_merged_frames_m"] < 1e-9

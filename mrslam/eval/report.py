@@ -305,7 +305,8 @@ def trajectories(robots: dict[int, dict], poses_net, aligned) -> tuple[dict, tup
 
 
 def accuracy(robots: dict[int, dict], poses_net, aligned, traj, merged, gt) -> dict:
-    """ATE of the keyframes (aligned and odometry only), of the merged frames and per robot."""
+    """ATE of the keyframes (aligned and odometry only), of the merged frames and per robot; each only where
+    there are at least 3 positions to align (a run interrupted at its start may have fewer)."""
     if gt is None:
         return {}
     al = [r for r in robots if aligned.get(r) and r in poses_net and robots[r]["keyframes"]]
@@ -318,9 +319,10 @@ def accuracy(robots: dict[int, dict], poses_net, aligned, traj, merged, gt) -> d
             E.append(np.array([poses_net[r][k.index][:3, 3] for k in kfs]))
             O.append(np.array([k.T_odom_cam[:3, 3] for k in kfs]))
         G = np.concatenate(G)
-        acc.update(ate_keyframes_aligned_m=ate(G, np.concatenate(E)), ate_keyframes_odometry_only_m=ate(
-            G, np.concatenate(O)), ate_keyframes_aligned_sim3_m=ate(G, np.concatenate(E), with_scale=True))
-        if merged is not None:
+        if len(G) >= 3:
+            acc.update(ate_keyframes_aligned_m=ate(G, np.concatenate(E)), ate_keyframes_odometry_only_m=ate(
+                G, np.concatenate(O)), ate_keyframes_aligned_sim3_m=ate(G, np.concatenate(E), with_scale=True))
+        if merged is not None and len(merged[0]) >= 3:
             acc["ate_merged_frames_m"] = ate(gt.poses[merged[0], :3, 3], merged[1][:, :3, 3])
     acc["ate_per_robot_m"] = {str(r): ate(gt.poses[fr, :3, 3], P[:, :3, 3]) for r, (fr, P) in traj.items()
                               if len(fr) >= 3}
