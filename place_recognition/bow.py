@@ -73,9 +73,10 @@ def subset_bow(bow: BowVector, words: np.ndarray, sel: np.ndarray) -> BowVector:
         raise ValueError("subset_bow: the vector has words the features do not")
     idf_rel = bow.weights / c[pos]  # (the vector's words are those with idf > 0)
     us, cs = np.unique(words[np.asarray(sel, np.int64)], return_counts=True)
-    j = np.searchsorted(bow.words, us)
-    keep = (j < len(bow.words)) & (bow.words[np.minimum(j, max(len(bow.words) - 1, 0))] == us) if len(bow.words) \
-        else np.zeros(len(us), bool)
+    if not len(bow.words):
+        return BowVector(np.zeros(0, np.int64), np.zeros(0))
+    j = np.minimum(np.searchsorted(bow.words, us), len(bow.words) - 1)
+    keep = bow.words[j] == us  # (words of idf 0 are in no vector)
     w = cs[keep] * idf_rel[j[keep]]
     total = w.sum()
     return BowVector(us[keep], w / total if total > 0 else w)

@@ -414,6 +414,18 @@ def estimated_time_ms(name: str, row: dict, n: int, bandwidth_mb_s: float = BAND
         + row["bytes_per_query"] / (bandwidth_mb_s * 1e3)
 
 
+def _finish(fig, ax, ylabel: str, title: str, path: Path) -> None:
+    """A figure's common end: axes labelled against n, legend, written as PNG, closed."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel("robots n")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    _png(fig, path)
+    plt.close(fig)
+
+
 def _png(fig, path: Path) -> None:
     import io
 
@@ -435,12 +447,8 @@ def figures(out: Path, s: dict) -> None:
         ax.plot(ns, [sch[name][str(n)]["bytes_per_query"] for n in ns], "o-" if name in SCHEMES else "x--",
                 label=name)
     ax.set_yscale("log")
-    ax.set_xlabel("robots n")
-    ax.set_ylabel("bytes per add-query")
-    ax.set_title(f"Fig. 1: data per query, KITTI {s['sequence']} (synthetic)")
-    ax.legend(fontsize=7)
-    _png(fig, out / "fig1_bytes_per_query.png")
-    plt.close(fig)
+    _finish(fig, ax, "bytes per add-query", f"Fig. 1: data per query, KITTI {s['sequence']} (synthetic)",
+            out / "fig1_bytes_per_query.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in sch:
         if name == "centralized" or name == "query_all":
@@ -455,47 +463,30 @@ def figures(out: Path, s: dict) -> None:
         ax.errorbar(ns, m, yerr=np.clip([np.subtract(m, lo), np.subtract(hi, m)], 0, None), capsize=3, marker="o",
                     label=name)
     ax.set_ylim(0, 1.05)
-    ax.set_xlabel("robots n")
-    ax.set_ylabel("relative recall vs centralized")
-    ax.set_title("Fig. 7: relative recall (mean, min, max over trials)")
-    ax.legend(fontsize=7)
-    _png(fig, out / "fig7_relative_recall.png")
-    plt.close(fig)
+    _finish(fig, ax, "relative recall vs centralized", "Fig. 7: relative recall (mean, min, max over trials)",
+            out / "fig7_relative_recall.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     if "dii" in sch:
         ns = [int(n) for n in sch["dii"]]
         for k, lab in (("t_ld_ms", "t_ld: DII lookup, summed over shards"), ("t_rcs_ms", "t_rcs: candidate selection"),
                        ("t_rgv_ms", "t_rgv: geometric verification")):
             ax.plot(ns, [sch["dii"][str(n)][k] or 0 for n in ns], "o-", label=lab)
-    ax.set_xlabel("robots n")
-    ax.set_ylabel("ms per add-query (dii)")
-    ax.set_title("Fig. 8: subroutine times")
-    ax.legend(fontsize=7)
-    _png(fig, out / "fig8_subroutine_times.png")
-    plt.close(fig)
+    _finish(fig, ax, "ms per add-query (dii)", "Fig. 8: subroutine times", out / "fig8_subroutine_times.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in sch:
         ns = [int(n) for n in sch[name] if estimated_time_ms(name, sch[name][n], int(n)) is not None]
         if ns:
             ax.plot(ns, [estimated_time_ms(name, sch[name][str(n)], n) for n in ns],
                     "o-" if name in SCHEMES else "x--", label=name)
-    ax.set_xlabel("robots n")
-    ax.set_ylabel("ms per add-query")
-    ax.set_title(f"Fig. 9: estimated execution time per add-query (link {BANDWIDTH_MB_S:g} MB/s)")
-    ax.legend(fontsize=7)
-    _png(fig, out / "fig9_estimated_time.png")
-    plt.close(fig)
+    _finish(fig, ax, "ms per add-query",
+            f"Fig. 9: estimated execution time per add-query (link {BANDWIDTH_MB_S:g} MB/s)",
+            out / "fig9_estimated_time.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in ("dii", "query_all"):
         if name in sch:
             ns = [int(n) for n in sch[name]]
             ax.plot(ns, [sch[name][str(n)]["memory_per_robot_mb"] for n in ns], "o-", label=name)
-    ax.set_xlabel("robots n")
-    ax.set_ylabel("index memory per robot (MB)")
-    ax.set_title("DII memory per robot")
-    ax.legend(fontsize=7)
-    _png(fig, out / "fig_memory_per_robot.png")
-    plt.close(fig)
+    _finish(fig, ax, "index memory per robot (MB)", "DII memory per robot", out / "fig_memory_per_robot.png")
 
 
 def tradeoff(s: dict) -> list[dict]:
