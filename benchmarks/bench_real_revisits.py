@@ -16,9 +16,11 @@ accepted pair's inlier correspondences under each reference's relative pose (a r
 the matches on their epipolar lines, whatever the depth). Prints, per reference, overall and per
 optical-axis angle bin: accepted, within 5 cm and 1.5 deg, wrong (over 0.3 m or 3 deg), error
 percentiles, the measured error over the predicted sigma (the information matrix); then unrelated places
-(pairs > 3 m or > 90 deg apart), which must be rejected.
+(pairs > 3 m or > 90 deg apart), which must be rejected, and how many listed pairs share a view at all
+(:func:`view_overlap`). The query side goes through the configured full-query payload (the lean one by
+default) as the candidate's robot receives it; ``--full``: every feature.
 
-    .venv/bin/python benchmarks/bench_real_revisits.py [--verbose] [--set SECTION.KEY=VALUE ...] [--tag T]
+    .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--set SECTION.KEY=VALUE ...] [--tag T]
 """
 
 from __future__ import annotations
@@ -35,13 +37,14 @@ from mrslam.config import load_config
 from mrslam.io import EurocSequence
 from mrslam.io.euroc import interpolate
 from mrslam.io.trajectory import read_tum
-from mrslam.keyframes import frame_features, verification_params
+from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
 from mrslam.metrics import rotation_angle_deg, sampson_distances
 from place_recognition.verification import verify
 
 OK_M, OK_DEG = 0.05, 1.5
 WRONG_M, WRONG_DEG = 0.3, 3.0
 BINS = [(0, 10), (10, 20), (20, 30), (30, 45)]
+MIN_OVERLAP = 0.10  # below it a pair shares (almost) no view: unverifiable
 
 
 def read_pairs(path: Path) -> list[tuple[int, int, float, float, float]]:
@@ -81,23 +84,45 @@ def offset_between(a, b) -> np.ndarray:
     return out
 
 
-def evaluate(seq, feats: dict, pairs, params, refs: dict) -> list[dict]:
+def view_overlap(seq, feats: dict, poses: dict, i: int, j: int) -> float:
+    """How much of the scene the two frames share, by ground truth and stereo depth alone (no matching): of
+    each frame's points with depth, the share that lands inside the other's image in front of it; the
+    smaller of the two (occlusions ignored: an upper bound)."""
+    K = seq.calib.K
+    shares = []
+    for x, y in ((i, j), (j, i)):
+        G = np.linalg.inv(poses[y]) @ poses[x]
+        P = feats[x].points[np.isfinite(feats[x].points).all(1)].astype(np.float64)
+        Q = P @ G[:3, :3].T + G[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * Q[:, 0] / Q[:, 2] + K[0, 2]
+            v = K[1, 1] * Q[:, 1] / Q[:, 2] + K[1, 2]
+        inside = (Q[:, 2] > 0.2) & (u >= 0) & (u < seq.calib.width) & (v >= 0) & (v < seq.calib.height)
+        shares.append(float(inside.mean()) if len(P) else 0.0)
+    return min(shares)
+
+
+def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = None) -> list[dict]:
+    """Every pair verified as the candidate's robot does: frame i's own features against frame j's as its
+    full query arrives (``sent``, the configured payload; None: every feature)."""
     rows = []
+    sent = sent or feats
     for i, j, dist, rot, axis in pairs:
-        r = verify(feats[i], feats[j], seq.calib.K, params)
+        r = verify(feats[i], sent[j], seq.calib.K, params)
         st, sr = predicted_sigma(r.information) if r.accepted else (float("nan"), float("nan"))
         row = {"pair": [i, j], "distance_m": dist, "rotation_deg": rot, "axis_deg": axis,
                "accepted": r.accepted, "reason": r.reason, "matches": r.matches, "inliers": r.inliers,
-               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s}
+               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s,
+               "overlap": view_overlap(seq, feats, refs["evo"], i, j)}
         for name, poses in refs.items():
             G = np.linalg.inv(poses[i]) @ poses[j]
             E = np.linalg.inv(G) @ r.T_ab
             row[name] = {"err_m": float(np.linalg.norm(E[:3, 3])), "err_deg": rotation_angle_deg(E[:3, :3])}
             if r.accepted:
-                xa, xb = feats[i].keypoints[r.pairs[:, 0]], feats[j].keypoints[r.pairs[:, 1]]
+                xa, xb = feats[i].keypoints[r.pairs[:, 0]], sent[j].keypoints[r.pairs[:, 1]]
                 row[name]["sampson_px"] = float(np.median(sampson_distances(G, seq.calib.K, xa, xb)))
         if r.accepted:
-            xa, xb = feats[i].keypoints[r.pairs[:, 0]], feats[j].keypoints[r.pairs[:, 1]]
+            xa, xb = feats[i].keypoints[r.pairs[:, 0]], sent[j].keypoints[r.pairs[:, 1]]
             row["sampson_px"] = float(np.median(sampson_distances(r.T_ab, seq.calib.K, xa, xb)))
         rows.append(row)
     return rows
@@ -159,6 +184,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--verbose", action="store_true", help="one line per pair")
+    ap.add_argument("--full", action="store_true",
+                    help="the query side with every feature (default: as the configured full query sends it)")
     ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
     args = ap.parse_args()
     data = Path(os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
@@ -174,19 +201,25 @@ def main() -> None:
     D = offset_between(body, evo)
     refs = {"body": reference_poses(seq, body, seq.frame_ids), "evo": reference_poses(seq, evo, seq.frame_ids),
             "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
-    rows = evaluate(seq, feats, pairs, params, refs)
+    sent = None if args.full else {i: as_received(f, seq.calib.K, payload_of(cfg)) for i, f in feats.items()}
+    rows = evaluate(seq, feats, pairs, params, refs, sent)
     res = {}
     for ref in refs:
         res[ref] = {"all": table(rows, ref)}
         for lo, hi in BINS:
             res[ref][f"axis_{lo}_{hi}"] = table([r for r in rows if lo <= r["axis_deg"] < hi], ref)
-    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs)
+    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs, sent)
     res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far)}
-    print(f"EuRoC V1_01 sparse, real images: features {t_feat:.1f} s for {len(feats)} frames; verification "
+    shared = [r for r in rows if r["overlap"] >= MIN_OVERLAP]
+    res["sharing_a_view"] = {"pairs": len(shared), "accepted": sum(r["accepted"] for r in shared),
+                             "no_view": [r["pair"] for r in rows if r["overlap"] < MIN_OVERLAP]}
+    print(f"EuRoC V1_01 sparse, real images, query side {'every feature' if args.full else payload_of(cfg)}: "
+          f"features {t_feat:.1f} s for {len(feats)} frames; verification "
           f"median {1e3 * np.median([r['time_s'] for r in rows]):.1f} ms")
     if args.verbose:
         for r in rows:
-            print(f"  {r['pair'][0]:2d}/{r['pair'][1]:2d} {r['axis_deg']:5.1f} deg {r['distance_m']:.2f} m: "
+            print(f"  {r['pair'][0]:2d}/{r['pair'][1]:2d} {r['axis_deg']:5.1f} deg {r['distance_m']:.2f} m "
+                  f"overlap {r['overlap']:.2f}: "
                   + (f"accepted {r['inliers']:3d}/{r['matches']:3d} (Sampson {r['sampson_px']:.2f} px), err body "
                      f"{100 * r['body']['err_m']:6.1f} cm {r['body']['err_deg']:5.2f} deg "
                      f"({r['body']['sampson_px']:.1f} px), "
@@ -201,7 +234,13 @@ def main() -> None:
         for k, t in res[ref].items():
             print(line(k, t))
     print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted")
+    sv = res["sharing_a_view"]
+    print(f"pairs sharing a view (>= {100 * MIN_OVERLAP:.0f} % of either frame's points inside the other's image by "
+          f"ground truth): {sv['pairs']}, {sv['accepted']} accepted ({100 * sv['accepted'] / max(1, sv['pairs']):.0f} "
+          f"%); no shared view: {' '.join(f'{a}/{b}' for a, b in sv['no_view'])}")
     save("real_revisits" + (f"_{args.tag}" if args.tag else ""), {"config_overrides": args.set, "table": res,
+                                                                  "query_payload": "every feature" if args.full
+                                                                  else str(payload_of(cfg)),
                                                                   "rows": rows,
                            "verification_median_ms": 1e3 * float(np.median([r["time_s"] for r in rows]))})
 

@@ -8,7 +8,7 @@ prints, per angle, how many pairs were accepted, how many of those are within 5 
 1.5 deg of the ground truth, and the error percentiles; then the real EuRoC micro pairs
 with the widest baseline.
 
-    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 12] [--seeds 1,2] [--out DIR]
+    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 12] [--seeds 1,2] [--out DIR] [--set S.K=V] [--tag T]
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, save
 
-from mrslam.config import Config
+from mrslam.config import load_config
 from mrslam.io import EurocSequence
-from mrslam.keyframes import frame_features
+from mrslam.keyframes import frame_features, verification_params
 from mrslam.metrics import rotation_angle_deg
 from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
 from place_recognition.verification import verify
@@ -34,7 +34,7 @@ ANGLES = [0.0, 10.0, 20.0, 30.0, 40.0]
 def pair_error(seq, cfg, i: int, j: int):
     gt = seq.groundtruth(np.array([i, j]))
     G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
-    r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K)
+    r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K, verification_params(cfg))
     E = np.linalg.inv(G) @ r.T_ab
     return r, float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3]), rotation_angle_deg(G[:3, :3]), \
         float(np.linalg.norm(G[:3, 3]))
@@ -44,11 +44,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=12, help="pairs per angle and seed (2 seeds: 24 per angle)")
     ap.add_argument("--seeds", default="1,2")
-    ap.add_argument("--out", help="keep the rendered ASL folders here")
+    ap.add_argument("--out", help="keep the rendered ASL folders here (and reuse them)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/viewpoint_TAG.json)")
     args = ap.parse_args()
     data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
     cam_dir = Path(data) / "euroc" / "V1_01_micro"
-    cfg = Config()
+    cfg = load_config(None, args.set)
     tmp = tempfile.TemporaryDirectory()
     base = Path(args.out or tmp.name)
     rows: dict[float, list] = {a: [] for a in ANGLES}
@@ -61,19 +63,22 @@ def main() -> None:
             r, et, er, ga, gd = pair_error(seq, cfg, *p["frames"])
             rows[p["angle_deg"]].append({"accepted": r.accepted, "reason": r.reason, "inliers": r.inliers,
                                          "err_t_m": et, "err_r_deg": er, "gt_angle_deg": ga, "gt_dist_m": gd})
-    print("viewpoint  pairs  accepted  within 5cm+1.5deg  median err (accepted)   max err (accepted)   gt distance")
+    print("viewpoint  pairs  accepted  within 5cm+1.5deg  wrong  median err (accepted)   max err (accepted)   "
+          "gt distance")
     summary = {}
     for a, rs in rows.items():
         acc = [r for r in rs if r["accepted"]]
         good = [r for r in acc if r["err_t_m"] < 0.05 and r["err_r_deg"] < 1.5]
+        wrong = [r for r in acc if r["err_t_m"] > 0.3 or r["err_r_deg"] > 3.0]
         et = [r["err_t_m"] for r in acc]
         er = [r["err_r_deg"] for r in acc]
         med = f"{np.median(et) * 100:5.1f} cm {np.median(er):4.2f} deg" if acc else "-"
         mx = f"{np.max(et) * 100:5.1f} cm {np.max(er):4.2f} deg" if acc else "-"
         dist = np.median([r["gt_dist_m"] for r in rs])
-        print(f"{a:6.0f} deg  {len(rs):5d}  {len(acc):8d}  {len(good):17d}  {med:>22}  {mx:>20}  {dist:8.2f} m")
+        print(f"{a:6.0f} deg  {len(rs):5d}  {len(acc):8d}  {len(good):17d}  {len(wrong):5d}  {med:>22}  {mx:>20}  "
+              f"{dist:8.2f} m")
         summary[f"{a:.0f}"] = {"pairs": len(rs), "accepted": len(acc), "within_5cm_1.5deg": len(good),
-                               "rows": rs}
+                               "wrong": len(wrong), "rows": rs}
     # the real frames: the widest-baseline pairs the 95 EuRoC micro frames offer
     seq = EurocSequence.open(cam_dir)
     gt = seq.groundtruth()
@@ -87,7 +92,8 @@ def main() -> None:
               f"{'accepted' if r.accepted else r.reason}, {r.inliers} inliers, error {et * 100:.2f} cm {er:.3f} deg")
         real[name] = {"frames": [i, j], "gt_angle_deg": ga, "gt_dist_m": gd, "accepted": r.accepted,
                       "err_t_m": et, "err_r_deg": er}
-    save("viewpoint", {"angles": summary, "real_euroc_micro": real})
+    save("viewpoint" + (f"_{args.tag}" if args.tag else ""),
+         {"config_overrides": args.set, "angles": summary, "real_euroc_micro": real})
     tmp.cleanup()
 
 

@@ -22,8 +22,9 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    similarity minimising the reprojection errors in both images with the map
    points fixed (ORB-SLAM's Sim3 optimisation), at least ``min_inliers_sim3``
    inliers, and J^T J of those residuals as the information.
-4. A pose whose information predicts more than ``max_sigma_t_m`` /
-   ``max_sigma_r_deg`` (1 sigma) is rejected as poorly constrained.
+4. A pose whose information predicts an error (1 sigma, the square root of the covariance's trace) over
+   ``max_sigma_t_m`` (metric, both frames stereo; ``max_sigma_t_sim3`` in Sim(3)) or ``max_sigma_r_deg``
+   is rejected as poorly constrained.
 
 ``T_ab`` maps points from frame b's camera into frame a's: x_a = T_ab x_b.
 Rejections carry a reason and never raise on degenerate data.
@@ -97,10 +98,14 @@ class VerificationParams:
     max_iterations: int = 300
     batch: int = 64
     min_spread_m: float = 0.05  # inlier points must span more than this in 2 directions
-    max_sigma_t_m: float = 0.5  # reject estimates whose translation std exceeds this
+    # reject estimates whose predicted error (sqrt of the covariance's trace, 1 sigma) exceeds these: metric
+    # SE(3) (both sides stereo: within a closure's 5 cm tolerance), Sim(3) in frame a's units
+    max_sigma_t_m: float = 0.05
+    max_sigma_t_sim3: float = 0.5
     max_sigma_r_deg: float = 2.0
     seed: int = 0
-    ba_max_points: int = 120  # the final stereo bundle adjustment uses at most this many inliers
+    ba_max_points: int = 600  # the final stereo bundle adjustment uses at most this many inliers
+    ba_iterations: int = 10
 
 
 def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
@@ -338,18 +343,41 @@ def _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b):
     return za, zb, Rba, -Rba @ T_ab[:3, 3]
 
 
-def _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber):
+def _stereo_whitening(s: np.ndarray, sd: np.ndarray | None) -> np.ndarray:
+    """(N, 3, 3) maps from a stereo residual (u_l, u_r, v) to whitened (u_l / s, disparity / sd, v / s).
+
+    ``s``: the keypoint's std (px, its octave's scale); ``sd``: its disparity's std (px). The left
+    keypoint moves with the viewpoint (ORB's detector is repeatable to about its octave's scale) while
+    the disparity, matched along one rectified row, is known several times better: two independent
+    sigmas on u_l and u_r would count a stereo depth as a fifth of what it is worth, and let a
+    rotation about a far plane trade against a translation. ``sd`` None: u_r as uncertain as u_l,
+    independently (the disparity's std is then sqrt(2) s)."""
+    s = np.asarray(s, np.float64)
+    L = np.zeros((len(s), 3, 3))
+    L[:, 0, 0] = L[:, 2, 2] = 1.0 / s
+    if sd is None:
+        L[:, 1, 1] = 1.0 / s
+    else:
+        sd = np.asarray(sd, np.float64)
+        L[:, 1, 0], L[:, 1, 1] = 1.0 / sd, -1.0 / sd
+    return L
+
+
+def _ba_normal_equations(X, Rba, tba, za, zb, La, Lb, fb_a, fb_b, K, huber):
     """Huber-weighted normal equations of the two-view stereo BA: pose block (6x6), pose-point blocks
-    (N, 6, 3), point blocks (N, 3, 3) and the gradients; pose = left perturbation (dtheta, dt) of T_ba."""
+    (N, 6, 3), point blocks (N, 3, 3) and the gradients; pose = left perturbation (dtheta, dt) of T_ba.
+    ``La``/``Lb``: each observation's whitening (:func:`_stereo_whitening`)."""
     Pbx = X @ Rba.T + tba
     ua, Ja = _stereo_project(X, K, fb_a)
     ub, Jb = _stereo_project(Pbx, K, fb_b)
-    ra, rb = ua - za, ub - zb
+    ra = (La @ (ua - za)[:, :, None])[:, :, 0]  # whitened residuals
+    rb = (Lb @ (ub - zb)[:, :, None])[:, :, 0]
     # Huber weights per observation (on the whitened 3-vector's norm)
-    ha = np.minimum(1.0, huber / np.maximum(np.linalg.norm(ra, axis=1) / sa, 1e-12)) / sa**2
-    hb = np.minimum(1.0, huber / np.maximum(np.linalg.norm(rb, axis=1) / sb, 1e-12)) / sb**2
-    JbX = Jb @ Rba  # d ub / d X
-    Jbx = np.concatenate([-Jb @ _skew(Pbx), Jb], 2)  # d ub / d (dtheta, dt)
+    ha = np.minimum(1.0, huber / np.maximum(np.linalg.norm(ra, axis=1), 1e-12))
+    hb = np.minimum(1.0, huber / np.maximum(np.linalg.norm(rb, axis=1), 1e-12))
+    Ja = La @ Ja
+    JbX = Lb @ Jb @ Rba  # d ub / d X
+    Jbx = Lb @ np.concatenate([-Jb @ _skew(Pbx), Jb], 2)  # d ub / d (dtheta, dt)
     JbxT = np.transpose(Jbx, (0, 2, 1)) * hb[:, None, None]  # (N, 6, 3), weighted
     JaT = np.transpose(Ja, (0, 2, 1)) * ha[:, None, None]
     JbXT = np.transpose(JbX, (0, 2, 1)) * hb[:, None, None]
@@ -361,14 +389,17 @@ def _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber):
     return Hxx, Hxl, Hll, gx, gl
 
 
-def stereo_pose_information(T_ab, Pa, ka, sa, fb_a, Pb, kb, sb, fb_b, K, huber: float = math.inf) -> np.ndarray:
+def stereo_pose_information(T_ab, Pa, ka, sa, fb_a, Pb, kb, sb, fb_b, K, huber: float = math.inf,
+                            da: np.ndarray | None = None, db: np.ndarray | None = None) -> np.ndarray:
     """Information (6x6, (rotation, translation)) of T_ab from both frames' stereo observations, the
     3-D points marginalised out (Schur complement): unlike J^T J with the points held fixed, it counts
     each point's depth uncertainty. A right perturbation T_ab Exp(xi) is the left perturbation -xi of T_ba,
     so the pose block needs no change of coordinates. Unweighted by default (the inputs are inliers):
-    Huber weights evaluated at the single-frame points, not at the BA's, would understate it ~2x."""
+    Huber weights evaluated at the single-frame points, not at the BA's, would understate it ~2x.
+    ``da``/``db``: disparity stds (px), as in :func:`stereo_two_view_ba`."""
     za, zb, Rba, tba = _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b)
-    Hxx, Hxl, Hll, _gx, _gl = _ba_normal_equations(Pa.astype(np.float64), Rba, tba, za, zb, sa, sb, fb_a, fb_b,
+    La, Lb = _stereo_whitening(sa, da), _stereo_whitening(sb, db)
+    Hxx, Hxl, Hll, _gx, _gl = _ba_normal_equations(Pa.astype(np.float64), Rba, tba, za, zb, La, Lb, fb_a, fb_b,
                                                    K, huber)
     try:
         W = Hxl @ np.linalg.inv(Hll + 1e-9 * np.eye(3))
@@ -380,24 +411,27 @@ def stereo_pose_information(T_ab, Pa, ka, sa, fb_a, Pb, kb, sb, fb_b, K, huber: 
 
 def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.ndarray, fb_a: float,
                        Pb: np.ndarray, kb: np.ndarray, sb: np.ndarray, fb_b: float, K: np.ndarray,
-                       iterations: int = 3, huber: float = 1.345, rel_tol: float = 1e-3) -> np.ndarray:
+                       iterations: int = 3, huber: float = 1.345, rel_tol: float = 1e-3,
+                       da: np.ndarray | None = None, db: np.ndarray | None = None) -> np.ndarray:
     """Two-view stereo bundle adjustment: the pose T_ab and one 3-D point per correspondence.
 
     Each correspondence n is a point X_n (in a's frame) seen by a's rectified stereo pair at
     (u_l, u_r, v) = (ka_n, ka_n.x - fb_a / za_n) and by b's at b's; residuals are whitened by
-    the keypoint's octave scale (sa, sb px) and Huber-weighted. Levenberg-Marquardt on the pose
+    the keypoint's octave scale (sa, sb px) and the disparity's std (da, db px; None: u_r as noisy
+    as u_l, independently) and Huber-weighted. Levenberg-Marquardt on the pose
     with the points eliminated by the Schur complement (3x3 blocks), vectorised over points.
     Frame a is fixed. Returns the refined T_ab (SE(3)); the input if nothing improves.
     """
     X = Pa.astype(np.float64).copy()
     za, zb, Rba, tba = _stereo_setup(T_ab, Pa, ka, fb_a, Pb, kb, fb_b)
+    La, Lb = _stereo_whitening(sa, da), _stereo_whitening(sb, db)
 
     def cost(X, Rba, tba):
         Pbx = X @ Rba.T + tba
         if np.any(X[:, 2] <= 1e-6) or np.any(Pbx[:, 2] <= 1e-6):
             return np.inf
-        ea = np.linalg.norm(_stereo_project(X, K, fb_a)[0] - za, axis=1) / sa
-        eb = np.linalg.norm(_stereo_project(Pbx, K, fb_b)[0] - zb, axis=1) / sb
+        ea = np.linalg.norm((La @ (_stereo_project(X, K, fb_a)[0] - za)[:, :, None])[:, :, 0], axis=1)
+        eb = np.linalg.norm((Lb @ (_stereo_project(Pbx, K, fb_b)[0] - zb)[:, :, None])[:, :, 0], axis=1)
         e = np.concatenate([ea, eb])
         return float(np.where(e <= huber, 0.5 * e**2, huber * (e - 0.5 * huber)).sum())
 
@@ -406,7 +440,7 @@ def stereo_two_view_ba(T_ab: np.ndarray, Pa: np.ndarray, ka: np.ndarray, sa: np.
     if not math.isfinite(c0):
         return T_ab
     for _ in range(iterations):
-        Hxx, Hxl, Hll, gx, gl = _ba_normal_equations(X, Rba, tba, za, zb, sa, sb, fb_a, fb_b, K, huber)
+        Hxx, Hxl, Hll, gx, gl = _ba_normal_equations(X, Rba, tba, za, zb, La, Lb, fb_a, fb_b, K, huber)
         improved = False
         for _try in range(5):
             Hll_d = Hll + lam * (Hll * np.eye(3)) + 1e-9 * np.eye(3)
@@ -454,12 +488,27 @@ def _refit(Pa, Pb, ka, mask, pairs, a, b, K, fix_scale: bool):
     return cv2.Rodrigues(rvec)[0][None], tvec.reshape(1, 3), s, True
 
 
-def _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, fb_a, fb_b, K, max_points: int) -> np.ndarray:
+def _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, da, db, fb_a, fb_b, K, max_points: int,
+                   iterations: int) -> np.ndarray:
     """The two-view stereo bundle adjustment on (at most ``max_points`` of) the inliers in ``mask``."""
     sel = np.flatnonzero(mask)
     if len(sel) > max_points:  # evenly over depth: near points fix the translation, far ones the rotation
         sel = sel[np.argsort(Pa[sel, 2], kind="stable")][np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
-    return stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], fb_a, Pb[sel], kb[sel], sb[sel], fb_b, K)
+    return stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], fb_a, Pb[sel], kb[sel], sb[sel], fb_b, K,
+                              iterations=iterations, da=None if da is None else da[sel],
+                              db=None if db is None else db[sel])
+
+
+def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
+    """The disparity std (px) of each correspondence's point in a and in b, from its depth std:
+    sigma_d = sigma_z f b / z^2; (None, None) when a frame carries no depth stds."""
+    if a.depth_sigma is None or b.depth_sigma is None or not (a.fb and b.fb):
+        return None, None
+    za = a.points[pairs[:, 0], 2].astype(np.float64)
+    zb = b.points[pairs[:, 1], 2].astype(np.float64)
+    da = a.depth_sigma[pairs[:, 0]].astype(np.float64) * a.fb / za**2
+    db = b.depth_sigma[pairs[:, 1]].astype(np.float64) * b.fb / zb**2
+    return np.maximum(da, 1e-3), np.maximum(db, 1e-3)
 
 
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
@@ -557,7 +606,7 @@ def _sim3_finish(T, mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K, round
     return T, mask
 
 
-def _precision_reason(info: np.ndarray, p: VerificationParams) -> str:
+def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> str:
     """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds), or ''."""
     try:
         cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
@@ -565,10 +614,11 @@ def _precision_reason(info: np.ndarray, p: VerificationParams) -> str:
         cov = None
     if cov is None or not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
         return "degenerate geometry (singular estimate)"
-    sig_r = math.degrees(math.sqrt(max(np.diag(cov)[:3])))
-    sig_t = math.sqrt(max(np.diag(cov)[3:6]))
-    if sig_r > p.max_sigma_r_deg or sig_t > p.max_sigma_t_m:
-        return f"degenerate geometry (poorly constrained: sigma {sig_t:.2f} m, {sig_r:.2f} deg)"
+    # the expected norm of the error (sqrt of the trace), what a tolerance in metres / degrees bounds
+    sig_r = math.degrees(math.sqrt(float(np.trace(cov[:3, :3]))))
+    sig_t = math.sqrt(float(np.trace(cov[3:6, 3:6])))
+    if sig_r > p.max_sigma_r_deg or sig_t > (p.max_sigma_t_m if metric else p.max_sigma_t_sim3):
+        return f"degenerate geometry (poorly constrained: sigma {sig_t:.3f} m, {sig_r:.2f} deg)"
     return ""
 
 
@@ -642,13 +692,16 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         return reject("degenerate geometry (inlier points nearly collinear)", matches=M, inliers=n_in, iterations=it)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = s[0] * R[0], t[0]  # (s = 1 in stereo mode: the last refit is already PnP-refined)
+    da = db = None
     if p.fix_scale:
         scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
         if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
             return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
                           iterations=it)
         if a.fb and b.fb:
-            T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, a.fb, b.fb, K, p.ba_max_points)
+            da, db = _disparity_sigmas(a, b, pairs)
+            T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, da, db, a.fb, b.fb, K, p.ba_max_points,
+                               p.ba_iterations)
         scale = 1.0
     else:  # Sim(3): refined on the reprojection errors, the inliers re-gated once and refined again
         T, best_mask = _sim3_finish(T, best_mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K)
@@ -656,11 +709,13 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     if p.fix_scale and a.fb and b.fb:
         info = stereo_pose_information(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb, Pb[best_mask],
-                                       kb[best_mask], sb[best_mask], b.fb, K)
+                                       kb[best_mask], sb[best_mask], b.fb, K,
+                                       da=None if da is None else da[best_mask],
+                                       db=None if db is None else db[best_mask])
     else:
         info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
                             sb[best_mask], K, with_scale=not p.fix_scale)
-    why = _precision_reason(info, p)
+    why = _precision_reason(info, p, metric=bool(p.fix_scale and a.fb and b.fb))
     if why:
         return reject(why, matches=M, inliers=n_in, iterations=it)
     ratio = n_in / M

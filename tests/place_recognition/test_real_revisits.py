@@ -75,24 +75,49 @@ def test_the_images_support_evos_ground_truth_not_the_body_files(revisits, full_
     assert np.median(med["body"]) > 3.0, np.median(med["body"])
 
 
-def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, full_payload):
-    """With the default (lean) full query: most of the 54 listed pairs accepted, nearly as many as with
-    every feature; the accepted ones a few cm from evo's ground truth, and the verification's information
-    predicting that error (measured / predicted translation sigma near 1)."""
+def _errors(refs, res):
     from mrslam.metrics import rotation_angle_deg
 
-    seq, refs, _feats, _sent, res = revisits
     P = refs["evo"]
-    et, er, z = [], [], []
+    out = {}
     for (i, j), r in res.items():
-        if not r.accepted:
-            continue
-        E = np.linalg.inv(np.linalg.inv(P[i]) @ P[j]) @ r.T_ab
-        et.append(float(np.linalg.norm(E[:3, 3])))
-        er.append(rotation_angle_deg(E[:3, :3]))
-        cov = np.linalg.inv(r.information)
-        z.append(et[-1] / np.sqrt(np.trace(cov[3:6, 3:6])))
-    assert len(et) >= 0.6 * len(res), (len(et), len(res))
-    assert len(et) >= 0.85 * sum(r.accepted for r in full_payload.values())
-    assert np.median(et) < 0.04 and np.median(er) < 1.0, (np.median(et), np.median(er))
-    assert 0.5 < np.median(z) < 2.0, np.median(z)
+        if r.accepted:
+            E = np.linalg.inv(np.linalg.inv(P[i]) @ P[j]) @ r.T_ab
+            cov = np.linalg.inv(r.information)
+            out[(i, j)] = (float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3]),
+                           float(np.sqrt(np.trace(cov[3:6, 3:6]))))
+    return out
+
+
+def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, full_payload):
+    """Right when it says yes, with the default (lean) full query and the default precision gate: of the 54
+    listed pairs, over half accepted, at least 90 % of those within 5 cm and 1.5 deg of evo's ground truth,
+    none off by more than 0.3 m or 3 deg, and the verification's information predicting the error (measured /
+    predicted sigma near 1). With every feature, at least 60 % accepted at the same precision."""
+    _seq, refs, _feats, _sent, res = revisits
+    for name, results, share in (("lean", res, 0.55), ("full", full_payload, 0.6)):
+        e = _errors(refs, results)
+        within = [k for k, (t, r, _s) in e.items() if t < 0.05 and r < 1.5]
+        wrong = [k for k, (t, r, _s) in e.items() if t > 0.3 or r > 3.0]
+        assert len(e) >= share * len(results), (name, len(e), len(results))
+        assert len(within) >= 0.9 * len(e), (name, len(within), len(e))
+        assert not wrong, (name, wrong)
+        z = np.median([t / s for t, _r, s in e.values()])
+        assert 0.5 < z < 2.0, (name, z)
+
+
+def test_unrelated_real_places_are_rejected(revisits):
+    """Frames more than 3 m apart or looking more than 90 deg apart (by ground truth) are not the same place."""
+    from mrslam.config import Config
+    from mrslam.keyframes import verification_params
+    from place_recognition.verification import verify
+
+    seq, refs, feats, sent, _res = revisits
+    P = refs["evo"]
+    ids = sorted(feats)
+    far = [(a, b) for a in ids for b in ids if a < b
+           and (np.linalg.norm(P[a][:3, 3] - P[b][:3, 3]) > 3.0 or P[a][:3, 2] @ P[b][:3, 2] < 0.0)]
+    assert len(far) > 100
+    params = verification_params(Config())
+    accepted = [(a, b) for a, b in far[::4] if verify(feats[a], sent[b], seq.calib.K, params).accepted]
+    assert not accepted, accepted

@@ -230,6 +230,47 @@ def test_stereo_ba_beats_the_3d_fit_under_disparity_noise():
     assert np.mean(e_ba) < 0.5 * np.mean(e_fit), (np.mean(e_ba), np.mean(e_fit))
 
 
+def test_stereo_ba_weighs_a_disparity_known_better_than_the_keypoint():
+    """A wall 4.5-5.5 m away seen from 1 m apart through an 11 cm baseline (EuRoC's), keypoints repeatable to 1 px
+    across the views but disparities matched to 0.25 px along their rows: told the disparity's std, the
+    bundle adjustment is closer to the truth (mean squared error about half) than with u_l and u_r as
+    independent 1 px measurements, which under-weigh the depth that tells a rotation about the wall from a
+    translation; and its information predicts that error."""
+    from place_recognition.verification import stereo_pose_information, stereo_two_view_ba
+
+    rng = np.random.default_rng(21)
+    Ke = np.array([[436.0, 0, 364.0], [0, 436.0, 256.0], [0, 0, 1.0]])  # EuRoC's rectified camera
+    fb = Ke[0, 0] * 0.11
+    R = cv2.Rodrigues(np.array([0.0, 0.17, 0.0]))[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [1.0, 0.0, 0.1]
+    n = 150
+    Xa = np.c_[rng.uniform(-3, 3, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4.5, 5.5, n)]
+    Xb = (Xa - T[:3, 3]) @ R
+
+    def observe(X):
+        k = (X @ Ke.T)[:, :2] / X[:, 2:] + rng.normal(0, 1.0, (len(X), 2))
+        z = fb / (fb / X[:, 2] + rng.normal(0, 0.25, len(X)))
+        return k, np.c_[(k - Ke[:2, 2]) / Ke[0, 0] * z[:, None], z]
+
+    s, sd = np.ones(n), np.full(n, 0.25)
+    e_old, e_new, pred = [], [], []
+    for _ in range(20):
+        ka, Pa = observe(Xa)
+        kb, Pb = observe(Xb)
+        T_old = stereo_two_view_ba(T, Pa, ka, s, fb, Pb, kb, s, fb, Ke, iterations=15, rel_tol=1e-9)
+        T_new = stereo_two_view_ba(T, Pa, ka, s, fb, Pb, kb, s, fb, Ke, iterations=15, rel_tol=1e-9, da=sd, db=sd)
+        e_old.append(float(np.sum((T_old[:3, 3] - T[:3, 3]) ** 2)))
+        E = np.linalg.inv(T) @ T_new
+        e_new.append(float(E[:3, 3] @ E[:3, 3]))
+        C = np.linalg.inv(stereo_pose_information(T_new, Pa, ka, s, fb, Pb, kb, s, fb, Ke, da=sd, db=sd))
+        pred.append(float(np.trace(C[3:, 3:])))
+    print(f"RMS translation error: u_l/u_r model {np.sqrt(np.mean(e_old)):.3f} m, disparity model "
+          f"{np.sqrt(np.mean(e_new)):.3f} m, predicted {np.sqrt(np.mean(pred)):.3f} m")
+    assert np.mean(e_new) < 0.7 * np.mean(e_old), (np.mean(e_new), np.mean(e_old))
+    assert 0.5 < np.mean(e_new) / np.mean(pred) < 2.0, np.mean(e_new) / np.mean(pred)
+
+
 # ----------------------------------------------------------------------------- real data against references
 def _kitti_poses(path, n=11):
     from mrslam.io import read_kitti
@@ -243,27 +284,32 @@ def _rot_deg(R):
     return rotation_angle_deg(R)
 
 
-def test_real_kitti_pairs_agree_with_the_published_orbslam_estimate(kitti_root):
-    """Frames 0/1 .. 0/6 of real KITTI 00 (0.9-5 m apart) against the published ORB-SLAM trajectory
-    of the same frames (../shared/data/kitti/estimates; the ground truth of these first frames is
-    contradicted by both published estimates, see the VO tests). 0/2 was rejected before the
-    LO-RANSAC refit (scale 0.906 from a far-point-only inlier set)."""
+def test_real_kitti_pairs_agree_with_the_published_estimates(kitti_root):
+    """Frames 0/1 .. 0/6 of real KITTI 00 (0.7-4.3 m apart) against the published ORB-SLAM and S-PTAM
+    trajectories of the same frames (../shared/data/kitti/estimates; the ground truth of these first frames is
+    contradicted by both, see the VO tests). The two disagree with each other by 4-14 cm here, mostly in
+    scale (4.29 against 4.43 m at 0/6): each verified translation lies within 3 cm of the segment between
+    theirs, its rotation within 0.2 deg of ORB-SLAM's. 0/2 was rejected before the LO-RANSAC refit (scale
+    0.906 from a far-point-only inlier set)."""
     from mrslam.config import Config
     from mrslam.io import KittiSequence
     from mrslam.keyframes import as_received, frame_features, payload_of
 
     seq = KittiSequence.open(kitti_root, "00")
     orb = _kitti_poses(kitti_root / "estimates" / "00_orbslam.txt")
+    spt = _kitti_poses(kitti_root / "estimates" / "00_sptam.txt")
     cfg = Config()
     f0 = frame_features(seq, 0, cfg)
-    et, er = [], []
+    seg, er = [], []
     for j in range(1, 7):  # frame j as the query, as frame 0's robot receives it (the default lean payload)
         r = verify(f0, as_received(frame_features(seq, j, cfg), seq.calib.K, payload_of(cfg)), seq.calib.K)
         assert r.accepted, (j, r.reason)
-        E = np.linalg.inv(np.linalg.inv(orb[0]) @ orb[j]) @ r.T_ab
-        et.append(np.linalg.norm(E[:3, 3]))
-        er.append(_rot_deg(E))
-    assert max(et) < 0.05 and np.median(et) < 0.03, et
+        ta = (np.linalg.inv(orb[0]) @ orb[j])[:3, 3]
+        tb = (np.linalg.inv(spt[0]) @ spt[j])[:3, 3]
+        lam = np.clip((r.T_ab[:3, 3] - ta) @ (tb - ta) / ((tb - ta) @ (tb - ta)), 0.0, 1.0)
+        seg.append(float(np.linalg.norm(r.T_ab[:3, 3] - (ta + lam * (tb - ta)))))
+        er.append(_rot_deg(np.linalg.inv(np.linalg.inv(orb[0]) @ orb[j]) @ r.T_ab))
+    assert max(seg) < 0.03, seg
     assert max(er) < 0.2, er
 
 
