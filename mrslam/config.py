@@ -67,7 +67,7 @@ class VerificationConfig:
     max_scale_deviation: float = field(default=0.05, metadata=_range(0.0, 10.0))
     # reject a pose the verification's own information says is poorly constrained: its predicted error (1 sigma,
     # the square root of the covariance's trace) of the translation, m, when both frames are stereo (on the
-    # real EuRoC revisits the measured error tracks it: 0.05 keeps 30 of 31 accepted within 5 cm); of a Sim(3)
+    # real EuRoC revisits the measured error tracks it: all 31 accepted with 0.05 are within 5 cm); of a Sim(3)
     # closure (a monocular side) in the candidate's map units; of the rotation, deg
     max_sigma_t_m: float = field(default=0.05, metadata=_range(1e-6, 1e6))
     max_sigma_t_sim3: float = field(default=0.5, metadata=_range(1e-6, 1e6))

@@ -105,7 +105,7 @@ class VerificationParams:
     max_sigma_r_deg: float = 2.0
     seed: int = 0
     ba_max_points: int = 600  # the final stereo bundle adjustment uses at most this many inliers
-    ba_iterations: int = 10
+    ba_iterations: int = 4
 
 
 def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
