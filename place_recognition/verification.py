@@ -511,6 +511,17 @@ def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
     return np.maximum(da, 1e-3), np.maximum(db, 1e-3)
 
 
+def _stereo_finish(T, mask, pairs, arrays, a: FrameFeatures, b: FrameFeatures, K, p: VerificationParams):
+    """Both frames stereo: the two-view BA on the inliers in ``mask``, each disparity weighed by its own std,
+    and the information of the adjusted pose (its Schur complement). Returns (T, information)."""
+    Pa, Pb, ka, kb, sa, sb = arrays
+    da, db = _disparity_sigmas(a, b, pairs)
+    T = _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, da, db, a.fb, b.fb, K, p.ba_max_points, p.ba_iterations)
+    info = stereo_pose_information(T, Pa[mask], ka[mask], sa[mask], a.fb, Pb[mask], kb[mask], sb[mask], b.fb, K,
+                                   da=None if da is None else da[mask], db=None if db is None else db[mask])
+    return T, info
+
+
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
     """Inverse variance of each correspondence's 3-D difference along depth (ones without depth stds)."""
     if a.depth_sigma is None or b.depth_sigma is None:
@@ -692,30 +703,23 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         return reject("degenerate geometry (inlier points nearly collinear)", matches=M, inliers=n_in, iterations=it)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = s[0] * R[0], t[0]  # (s = 1 in stereo mode: the last refit is already PnP-refined)
-    da = db = None
+    metric = bool(p.fix_scale and a.fb and b.fb)  # both stereo: SE(3), the stereo BA and its information
     if p.fix_scale:
         scale = _symmetric_scale(Pa[best_mask], Pb[best_mask], a, b, pairs[best_mask])
         if not math.isfinite(scale) or abs(scale - 1.0) > p.max_scale_deviation:
             return reject(f"scale {scale:.3f} far from 1 in stereo mode", matches=M, inliers=n_in, scale=scale,
                           iterations=it)
-        if a.fb and b.fb:
-            da, db = _disparity_sigmas(a, b, pairs)
-            T = _stereo_refine(T, best_mask, Pa, Pb, ka, kb, sa, sb, da, db, a.fb, b.fb, K, p.ba_max_points,
-                               p.ba_iterations)
         scale = 1.0
+        if metric:
+            T, info = _stereo_finish(T, best_mask, pairs, (Pa, Pb, ka, kb, sa, sb), a, b, K, p)
     else:  # Sim(3): refined on the reprojection errors, the inliers re-gated once and refined again
         T, best_mask = _sim3_finish(T, best_mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K)
         n_in = int(best_mask.sum())
         scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    if p.fix_scale and a.fb and b.fb:
-        info = stereo_pose_information(T, Pa[best_mask], ka[best_mask], sa[best_mask], a.fb, Pb[best_mask],
-                                       kb[best_mask], sb[best_mask], b.fb, K,
-                                       da=None if da is None else da[best_mask],
-                                       db=None if db is None else db[best_mask])
-    else:
+    if not metric:
         info = _information(T, Pa[best_mask], Pb[best_mask], ka[best_mask], kb[best_mask], sa[best_mask],
                             sb[best_mask], K, with_scale=not p.fix_scale)
-    why = _precision_reason(info, p, metric=bool(p.fix_scale and a.fb and b.fb))
+    why = _precision_reason(info, p, metric)
     if why:
         return reject(why, matches=M, inliers=n_in, iterations=it)
     ratio = n_in / M
