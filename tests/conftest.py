@@ -64,7 +64,7 @@ def make_kitti(root: Path, n: int = 4, seq: str = "00", size=(64, 48), poses: bo
     return root
 
 
-def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    """Run the real `mrslam` entry point in a subprocess."""
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the real `mrslam` entry point in a subprocess (``timeout``: a guard against a hang, seconds)."""
     return subprocess.run([sys.executable, "-m", "mrslam", *args], capture_output=True, text=True,
-                          cwd=cwd or ROOT, timeout=300)
+                          cwd=cwd or ROOT, timeout=timeout)

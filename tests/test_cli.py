@@ -9,7 +9,7 @@ def test_demo_maps_a_generated_city_with_four_robots(tmp_path):
     verification over zenoh), alignment."""
     import json
 
-    r = run_cli("demo", "--out", str(tmp_path / "demo"))
+    r = run_cli("demo", "--out", str(tmp_path / "demo"), timeout=900)  # about 4 min alone on 2 cores
     assert r.returncode == 0, r.stderr
     run = tmp_path / "demo" / "run"
     rep = json.loads((run / "report.json").read_text())
