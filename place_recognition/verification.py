@@ -349,8 +349,9 @@ def _stereo_whitening(s: np.ndarray, sd: np.ndarray | None) -> np.ndarray:
     ``s``: the keypoint's std (px, its octave's scale); ``sd``: its disparity's std (px). The left
     keypoint moves with the viewpoint (ORB's detector is repeatable to about its octave's scale) while
     the disparity, matched along one rectified row, is known several times better: two independent
-    sigmas on u_l and u_r would count a stereo depth as a fifth of what it is worth, and let a
-    rotation about a far plane trade against a translation. ``sd`` None: u_r as uncertain as u_l,
+    sigmas s on u_l and u_r (a disparity variance of 2 s^2) would count a stereo depth with the features'
+    0.5 s disparity std as an eighth of what it is worth, and let a rotation about a far plane trade
+    against a translation. ``sd`` None: u_r as uncertain as u_l,
     independently (the disparity's std is then sqrt(2) s)."""
     s = np.asarray(s, np.float64)
     L = np.zeros((len(s), 3, 3))
@@ -488,21 +489,10 @@ def _refit(Pa, Pb, ka, mask, pairs, a, b, K, fix_scale: bool):
     return cv2.Rodrigues(rvec)[0][None], tvec.reshape(1, 3), s, True
 
 
-def _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, da, db, fb_a, fb_b, K, max_points: int,
-                   iterations: int) -> np.ndarray:
-    """The two-view stereo bundle adjustment on (at most ``max_points`` of) the inliers in ``mask``."""
-    sel = np.flatnonzero(mask)
-    if len(sel) > max_points:  # evenly over depth: near points fix the translation, far ones the rotation
-        sel = sel[np.argsort(Pa[sel, 2], kind="stable")][np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
-    return stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], fb_a, Pb[sel], kb[sel], sb[sel], fb_b, K,
-                              iterations=iterations, da=None if da is None else da[sel],
-                              db=None if db is None else db[sel])
-
-
 def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
     """The disparity std (px) of each correspondence's point in a and in b, from its depth std:
     sigma_d = sigma_z f b / z^2; (None, None) when a frame carries no depth stds."""
-    if a.depth_sigma is None or b.depth_sigma is None or not (a.fb and b.fb):
+    if a.depth_sigma is None or b.depth_sigma is None:
         return None, None
     za = a.points[pairs[:, 0], 2].astype(np.float64)
     zb = b.points[pairs[:, 1], 2].astype(np.float64)
@@ -512,14 +502,18 @@ def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
 
 
 def _stereo_finish(T, mask, pairs, arrays, a: FrameFeatures, b: FrameFeatures, K, p: VerificationParams):
-    """Both frames stereo: the two-view BA on the inliers in ``mask``, each disparity weighed by its own std,
-    and the information of the adjusted pose (its Schur complement). Returns (T, information)."""
-    Pa, Pb, ka, kb, sa, sb = arrays
-    da, db = _disparity_sigmas(a, b, pairs)
-    T = _stereo_refine(T, mask, Pa, Pb, ka, kb, sa, sb, da, db, a.fb, b.fb, K, p.ba_max_points, p.ba_iterations)
-    info = stereo_pose_information(T, Pa[mask], ka[mask], sa[mask], a.fb, Pb[mask], kb[mask], sb[mask], b.fb, K,
-                                   da=None if da is None else da[mask], db=None if db is None else db[mask])
-    return T, info
+    """Both frames stereo: the two-view BA on (at most ``p.ba_max_points`` of) the inliers in ``mask``, each
+    disparity weighed by its own std, and the information of the adjusted pose over every inlier (its Schur
+    complement). Returns (T, information)."""
+    Pa, Pb, ka, kb, sa, sb = (x[mask] for x in arrays)
+    da, db = _disparity_sigmas(a, b, pairs[mask])
+    sel = np.arange(len(Pa))
+    if len(sel) > p.ba_max_points:  # evenly over depth: near points fix the translation, far ones the rotation
+        sel = np.argsort(Pa[:, 2], kind="stable")[np.linspace(0, len(sel) - 1, p.ba_max_points).round().astype(int)]
+    T = stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], a.fb, Pb[sel], kb[sel], sb[sel], b.fb, K,
+                           iterations=p.ba_iterations, da=None if da is None else da[sel],
+                           db=None if db is None else db[sel])
+    return T, stereo_pose_information(T, Pa, ka, sa, a.fb, Pb, kb, sb, b.fb, K, da=da, db=db)
 
 
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
