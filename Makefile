@@ -1,6 +1,6 @@
 # mrslam: the README's two commands are `make demo` and `make test`.
 # Each installs everything first: Debian system packages (needs root or sudo),
-# a virtual environment in .venv, and the project into it.
+# a virtual environment in .venv, and the project into it (with the dev and viz extras).
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -25,7 +25,7 @@ system: $(VENV)/.system-stamp
 $(VENV)/.install-stamp: $(VENV)/.system-stamp pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q -e '.[dev,viz]'
 	@touch $@
 
 install: $(VENV)/.install-stamp

@@ -10,10 +10,25 @@ import argparse
 import sys
 
 from mrslam import __version__
-from mrslam.cli import bench, dataset, demo, evaluate, export, fleet, optimize, robot, run, simulate, verify, vo, vocab
+from mrslam.cli import (
+    bench,
+    dataset,
+    demo,
+    evaluate,
+    export,
+    fleet,
+    optimize,
+    robot,
+    run,
+    simulate,
+    verify,
+    view,
+    vo,
+    vocab,
+)
 from mrslam.errors import USER_ERRORS
 
-COMMANDS = (dataset, vocab, vo, simulate, verify, optimize, run, robot, fleet, evaluate, export, bench, demo)
+COMMANDS = (dataset, vocab, vo, simulate, verify, optimize, run, robot, fleet, evaluate, export, view, bench, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

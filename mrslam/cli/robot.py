@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mrslam.cli._common import add_dataset_args, frame_range
+from mrslam.cli._common import add_dataset_args, add_view_args, frame_range
 from mrslam.errors import DatasetError
 
 
@@ -37,6 +37,7 @@ def add(sub, common) -> None:
     ro.add_argument("--alignment", choices=("online", "batch"), default="online",
                     help="while mapping: online (iSAM2, fed what is new; stereo fleets) or batch (PCM + GNC over "
                          "everything, every --align-every); the final alignment is always batch")
+    add_view_args(ro)
     ro.add_argument("--out", required=True, metavar="DIR")
     ro.set_defaults(func=robot)
 
@@ -56,7 +57,7 @@ def robot(args: argparse.Namespace) -> int:
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
                         mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas,
-                        online=args.alignment == "online")
+                        online=args.alignment == "online", view=args.view, record=args.record or "")
     rb = StandaloneRobot(opts, cfg)
 
     def on_term(_sig, _frm) -> None:

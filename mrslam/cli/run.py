@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mrslam.cli._common import add_dataset_args, frame_range, print_run
+from mrslam.cli._common import add_dataset_args, add_view_args, frame_range, print_run
 from mrslam.errors import DatasetError
 
 
@@ -44,6 +44,7 @@ def add(sub, common) -> None:
                     help="with --live: frames per second of each robot (default: as fast as the VO can)")
     rn.add_argument("--linger", type=float, default=15.0, metavar="S",
                     help="with --live: each robot serves this long after its last add-query (default 15)")
+    add_view_args(rn)
     rn.add_argument("--out", required=True, metavar="RUNDIR")
     rn.set_defaults(func=run)
 
@@ -73,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     if opts.robot_frames:
         opts.robots = len(opts.robot_frames)
     opts.resume = args.resume
+    opts.view, opts.record = args.view, args.record or ""
     opts.mono = True if args.mono else None
     try:
         opts.mono_robots = [int(x) for x in (args.mono_robots or "").split(",") if x]
@@ -109,6 +111,8 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
             raise FleetError(f"{flag} is an option of the runner's replay, not of --live")
     if opts.scheme != "dii":
         raise FleetError(f"--live runs the DII (standalone robots); --scheme {opts.scheme} needs the runner")
+    if opts.record:
+        raise FleetError("--record is the runner's: with --live each robot records RUNDIR/robot_<r>/run.rrd")
     seq = KittiSequence.open(opts.root, opts.sequence)
     parts = choose_parts(seq, cfg, opts)
     out = Path(opts.out)
@@ -118,7 +122,7 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     rep = run_local_fleet(LocalFleet(opts.root, opts.sequence, parts, str(voc), str(out), replicas=args.replicas,
                                      rate_hz=args.rate if args.rate is not None else 0.0, sets=sets,
                                      mono_robots=opts.mono_robots, config=args.config or "",
-                                     linger_s=args.linger))
+                                     linger_s=args.linger, view=opts.view))
     r0 = rep["per_robot"][rep["merged_from_robot"]]
     print(f"{rep['robots']} standalone robots in {rep['wall_s']:.0f} s: robot {rep['merged_from_robot']} aligned "
           f"{r0['aligned_robots']} with {r0['closures']['accepted']} accepted closures "

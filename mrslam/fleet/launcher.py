@@ -65,6 +65,8 @@ class RunOptions:
     authenticate: bool = True  # zenoh user/password links with a fresh per-run secret: outsiders cannot join
     mono: bool | None = None  # monocular VO on every robot (None: when the sequence has no right camera)
     mono_robots: list[int] = field(default_factory=list)  # a mixed fleet: monocular VO on these robots only
+    view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
+    record: str = ""  # also save the live view's stream to this .rrd (RUN/run.rrd is written anyway)
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -111,6 +113,17 @@ class Fleet:
         self.events: queue.Queue = queue.Queue()
         self.alignment: Message | None = None
         self.ep: Endpoint | None = None
+        self.feed = None  # the live view's feed (mrslam.fleet.viewfeed), or None
+
+    def show(self, r: int, ev: dict) -> None:
+        """Pass a status event to the live view; a view that fails is dropped, never the run."""
+        if self.feed is None:
+            return
+        try:
+            self.feed.on_event(r, ev)
+        except Exception as e:  # noqa: BLE001
+            self.feed = None
+            print(f"warning: the live view stopped: {type(e).__name__}: {e}", flush=True)
 
     # ----------------------------------------------------------------- start / stop
     def launch(self) -> None:
@@ -244,9 +257,11 @@ def _pump(fleet: Fleet, sched: ReplayScheduler, log) -> None:
     try:
         r, ev = fleet.events.get(timeout=0.05)
         sched.on_event(r, ev)
+        fleet.show(r, ev)
         while True:
             r, ev = fleet.events.get_nowait()
             sched.on_event(r, ev)
+            fleet.show(r, ev)
     except queue.Empty:
         pass
     for r, s in sched.st.items():
@@ -286,6 +301,7 @@ def _align(fleet: Fleet, sched: ReplayScheduler) -> dict | None:
             summary = ev
         else:
             sched.on_event(r, ev)
+            fleet.show(r, ev)
     t_end = min(deadline, time.monotonic() + 2.0)
     while fleet.alignment is None and summary is not None and time.monotonic() < t_end:
         time.sleep(0.05)  # (the two come on different keys: the alignment may land just after)
@@ -304,6 +320,8 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
     killed: list[dict] = []
     for r in fleet.procs:
         fleet.control(r, 2.0, cmd="start")
+    if fleet.feed is not None:
+        fleet.feed.start()
     try:
         while not sched.finished:
             _pump(fleet, sched, log)
@@ -368,7 +386,6 @@ def _print_flush(msg: str) -> None:
 def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     """``mrslam run``: the whole run; returns the report (also written to ``OUT/report.json``)."""
     from mrslam.io import KittiSequence
-    from mrslam.progress import ProgressBar
 
     seq = KittiSequence.open(opts.root, opts.sequence)
     out = Path(opts.out)
@@ -397,33 +414,58 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     map_root = out / "robots"
     runs: dict[str, SchemeRun] = {}
     t_all = time.perf_counter()
-    for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
-        spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet)
-        sdir = out if i == 0 else out / "compare" / scheme
-        sdir.mkdir(parents=True, exist_ok=True)
-        fleet = Fleet(spec, sdir, opts)
-        bar = ProgressBar(f"{scheme}: VO + add-queries", 1) if not opts.quiet else ProgressBar("", None)
-        try:
-            fleet.launch()
-            fleet.wait_ready(opts.startup_timeout_s)
-            if not opts.quiet:
-                log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {len(parts)} robot processes up "
-                    f"(ports {spec['ports']})")
-            runs[scheme] = _drive(fleet, opts, opts.realtime, log, bar)
-        except NetError as e:
-            raise FleetError(str(e)) from None
-        finally:
-            fleet.shutdown()
-        if not opts.quiet:
-            r = runs[scheme]
-            log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {len(r.add_results)} add-queries, "
-                f"{sum(len([v for v in a['verifications'] if v['accepted']]) for a in r.add_results)} verified "
-                f"matches in {r.wall_s:.1f} s")
-        if runs[scheme].interrupted:
-            break
-    from mrslam.io.rundir import write_run
+    feed = None
+    try:
+        for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
+            spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet)
+            if i == 0:
+                feed = _open_feed(spec["fleet"], len(parts), seq, out, opts)
+            if not _run_scheme(opts, spec, out, i, runs, feed, t_all, log):
+                break
+        from mrslam.io.rundir import write_run
 
-    return write_run(out, seq, cfg, opts, parts, runs, time.perf_counter() - t_all)
+        return write_run(out, seq, cfg, opts, parts, runs, time.perf_counter() - t_all, feed)
+    finally:
+        if feed is not None:
+            feed.view.close()
+
+
+def _open_feed(name: str, n: int, seq, out: Path, opts: RunOptions):
+    """The live view of the primary scheme (RUN/run.rrd whenever rerun is installed), or None."""
+    from mrslam.fleet.viewfeed import RunViewFeed
+    from mrslam.viz import open_view
+
+    view = open_view(name, n, out, opts.record or None, opts.view)
+    return RunViewFeed(view, seq, out / "robots") if view is not None else None
+
+
+def _run_scheme(opts: RunOptions, spec: dict, out: Path, i: int, runs: dict, feed, t_all: float, log) -> bool:
+    """One scheme's fleet from start to shutdown, into ``runs``; False when the run was interrupted."""
+    from mrslam.progress import ProgressBar
+
+    scheme = spec["scheme"]
+    sdir = out if i == 0 else out / "compare" / scheme
+    sdir.mkdir(parents=True, exist_ok=True)
+    fleet = Fleet(spec, sdir, opts)
+    fleet.feed = feed if i == 0 else None
+    bar = ProgressBar(f"{scheme}: VO + add-queries", 1) if not opts.quiet else ProgressBar("", None)
+    try:
+        fleet.launch()
+        fleet.wait_ready(opts.startup_timeout_s)
+        if not opts.quiet:
+            log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {spec['robots']} robot processes up "
+                f"(ports {spec['ports']})")
+        runs[scheme] = _drive(fleet, opts, opts.realtime, log, bar)
+    except NetError as e:
+        raise FleetError(str(e)) from None
+    finally:
+        fleet.shutdown()
+    if not opts.quiet:
+        r = runs[scheme]
+        log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {len(r.add_results)} add-queries, "
+            f"{sum(len([v for v in a['verifications'] if v['accepted']]) for a in r.add_results)} verified "
+            f"matches in {r.wall_s:.1f} s")
+    return not runs[scheme].interrupted
 
 
 def install_sigterm() -> None:

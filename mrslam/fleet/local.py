@@ -45,6 +45,7 @@ class LocalFleet:
     kill: tuple[int, float] | None = None  # (robot, seconds): SIGKILL it then
     alignment: str = "online"
     config: str = ""  # a configuration file every robot reads
+    view: str | None = None  # the live view: "spawn" (one viewer for the fleet) or a viewer's URL
 
 
 def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int]) -> list[str]:
@@ -61,6 +62,8 @@ def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int
         cmd += ["--config", f.config]
     if up:
         cmd += ["--connect", ",".join(f"127.0.0.1:{ports[x]}" for x in up)]
+    if f.view:
+        cmd += ["--view", f.view]
     return cmd
 
 
@@ -76,6 +79,10 @@ def run_local_fleet(f: LocalFleet, log=print) -> dict:
             raise FleetError(f"{what} robot {x[0]}: there is no such robot (robots 0..{n - 1})")
     secret = out / "fleet.secret"
     write_auth(secret)
+    if f.view == "spawn":  # one viewer for the whole fleet, every robot streams to it
+        from mrslam.viz import spawn_viewer
+
+        f.view = spawn_viewer()
     ports = [free_port() for _ in range(n)]
     order = [r for r in range(n) if not f.late or r != f.late[0]] + ([f.late[0]] if f.late else [])
     t0 = time.perf_counter()

@@ -85,6 +85,8 @@ class RobotOptions:
     handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
     online: bool = True  # while mapping: the incremental alignment (iSAM2; stereo fleets); at exit: batch
     sync_every_s: float = 10.0  # fetch the live members' graphs this often (publications lost on the way)
+    view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
+    record: str = ""  # also save the live view's stream here (OUT/run.rrd is written anyway with the extra)
 
 
 class StandaloneRobot:
@@ -152,6 +154,21 @@ class StandaloneRobot:
         self.last_alignment: dict | None = None
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
+        from mrslam.viz import open_view
+
+        self.view = open_view(opts.fleet, self.n, self.out, opts.record or None, opts.view, member=self.robot)
+        self.view_t0 = 0.0  # the VO's first frame's time: the view's data clock
+
+    def _show(self, what: str, *args, data_s: float | None = None) -> None:
+        """Call the live view (its method ``what``) on this robot's clock; a view that fails is dropped."""
+        if self.view is None:
+            return
+        try:
+            self.view.time(self._now(), data_s)
+            getattr(self.view, what)(*args)
+        except Exception as e:  # noqa: BLE001 - the view must never stop the robot
+            self.view = None
+            self.log(f"robot {self.robot}: the live view stopped: {type(e).__name__}: {e}")
 
     # ----------------------------------------------------------------- membership and the wire
     def _now(self) -> float:
@@ -273,6 +290,7 @@ class StandaloneRobot:
                 return
             kf = self.node.keyframes[job]
             res = self.node.add_query(kf, self.node.dts[job])
+            self._show("add_query", self.robot, res.to_dict(), data_s=self.node.dts[job])
             t = self._now()
             with self.lock:
                 for v in res.verifications:
@@ -295,6 +313,12 @@ class StandaloneRobot:
             self.node.add_keyframe(kf, kf.t - t0)
             self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
             self.jobs.put(kf.index)
+            if self.view is not None:
+                import cv2
+
+                img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
+                self._show("keyframe", self.robot, kf.index, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K,
+                           data_s=kf.t - t0)
 
         def on_frame(i: int, _f: int, msg: str | None) -> None:
             bar.update(i + 1)
@@ -358,7 +382,29 @@ class StandaloneRobot:
             self.last_alignment = {"t": t_done, "components": comps,
                                    "accepted": sum(1 for c in res.closures if c.status == "accepted")}
         self._write(fields, res)
+        if self.view is not None:
+            self._show_alignment(fields, res)
         return fields
+
+    def _show_alignment(self, fields: dict, res) -> None:
+        """The live view of an alignment: this robot moved to the back end's poses when it is aligned, the
+        closures it found with the back end's verdicts."""
+        kr, ki, P = np.asarray(fields["kf_robot"], int), np.asarray(fields["kf_index"], int), fields["poses"]
+        me = self.robot
+        T = {}
+        if me in fields["robots"] and fields["aligned"][fields["robots"].index(me)]:
+            sel = kr == me
+            T = {me: self.view.optimised(me, {int(k): p for k, p in zip(ki[sel], P[sel], strict=True)})}
+        for r, k, p in zip(kr, ki, P, strict=True):
+            if r != me:
+                self.view.place(int(r), int(k), p[:3, 3])
+        verdict = {"accepted": [], "rejected": []}
+        for i, rep in enumerate(res.closures):
+            c = (fields["cl_robot_a"][i], fields["cl_kf_a"][i], fields["cl_robot_b"][i], fields["cl_kf_b"][i])
+            if int(c[2]) == me and int(c[0]) != me:  # found by this robot's add-queries (it is the query side)
+                verdict["accepted" if rep.status == "accepted" else "rejected"].append(c)
+        self._show("alignment", {r: t for r, t in T.items() if t is not None}, verdict["accepted"],
+                   verdict["rejected"], int(sum(fields["aligned"])))
 
     def _write(self, fields: dict, res) -> None:
         from backend.keys import robot_char
@@ -470,6 +516,9 @@ class StandaloneRobot:
 
     def close(self) -> None:
         self.ep.close()
+        if self.view is not None:
+            self.view.close()
+            self.view = None
 
 
 def _host_port(s: str, flag: str) -> tuple[str, int]:

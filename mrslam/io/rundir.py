@@ -16,6 +16,7 @@
     RUN/plots/trajectories.png   top view coloured by robot, closure lines
     RUN/plots/bytes_per_query.png
     RUN/map.ply                  merged landmark map (open3d), coloured by robot
+    RUN/run.rrd                  the live view's recording (mrslam.viz; written by the runner, not here)
     RUN/compare/<scheme>/        the same queries under another scheme (``--compare``)
     RUN/logs/                    each process's log
 """
@@ -84,10 +85,13 @@ def write_closures(path: Path, rows: list[dict]) -> None:
             w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
-def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float) -> dict:
-    """Compute the run's report from its maps on disk and the fleet's results, then write every artefact."""
+def write_run(out: Path, seq, cfg, opts, parts, runs: dict, wall_s: float, feed=None) -> dict:
+    """Compute the run's report from its maps on disk and the fleet's results, then write every artefact
+    (``feed``: the live view's, :class:`mrslam.fleet.viewfeed.RunViewFeed`, shown the back end's result)."""
     robots = {r: load_robot(out / "robots", r) for r in range(len(parts))}
     rr = compute_report(robots, seq, cfg, opts, parts, runs, wall_s)
+    if feed is not None:
+        feed.final(rr, opts.scheme)
     gt = getattr(seq, "gt", None)
     write_trajectories(out, rr, seq.times_all, gt)
     for s, run in runs.items():

@@ -109,6 +109,40 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert accepted > 0 and sum(1 for m in got["/closures"][0].markers if m.ns == "accepted") == accepted
     assert json.loads((out / "report.json").read_text())["scheme"] == "dii"
     assert len(read_kitti(out / "groundtruth.kitti.txt").poses) == len(frames)
+    _check_recording(out, rep, maps, accepted)
+
+
+def _check_recording(out, rep, maps, accepted):
+    """RUN/run.rrd, the live view's stream (the viz extra), read back with rerun's own reader: its entities
+    and counts agree with the run's report and files."""
+    import os
+
+    import pytest
+
+    from mrslam import viz
+
+    if not viz.available():
+        if os.environ.get("CI"):
+            pytest.fail("CI installs the viz extra (rerun): run.rrd must be written")
+        pytest.skip("rerun (the viz extra) is not installed: no run.rrd to check")
+    assert not (out / "run.rrd.part").exists()
+    rows = viz.summary(out / "run.rrd")
+    aligned = set(rep["accuracy"]["robots_aligned"])
+    for r in range(3):
+        n = len(maps[r])
+        # one trajectory and camera row per keyframe as it came, the trajectory once more with the back end's
+        # poses when the robot was aligned; the images: one per keyframe (and the static pinhole)
+        assert rows[f"/world/robot_{r}/trajectory"] == n + (r in aligned), (r, n, rows)
+        assert rows[f"/world/robot_{r}/camera"] == n
+        assert rows[f"/world/robot_{r}/camera/image"] == n + 1
+        assert sum(1 for p in rows if p.startswith(f"/world/robot_{r}/landmarks/kf_")) == n
+    assert rows["/stats/bytes/total"] == rep["queries"]  # one per add-query of the primary scheme
+    assert rows["/stats/bytes/partial_query"] == rep["queries"]
+    strips = viz.last_row(out / "run.rrd", "/world/closures/accepted", "LineStrips3D:strips")
+    inter = rep["closures"]["accepted"] - rep["closures"]["intra_robot"]["accepted"]
+    assert strips is not None and len(strips) == inter > 0 and inter <= accepted
+    got = viz.last_row(out / "run.rrd", "/stats/alignment/aligned_robots", "Scalars:scalars")
+    assert got == [float(len(aligned))]
 
 
 def test_ctrl_c_stops_the_fleet_and_keeps_what_was_done(world, tmp_path):

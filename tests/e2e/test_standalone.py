@@ -117,6 +117,61 @@ def test_a_restarted_robot_reloads_its_map_and_rejoins(world, tmp_path):
     assert [e["event"] for e in events if e["robot"] == 0].count("joined") == 2  # it came back
 
 
+def _viewer_stand_in(tmp_path):
+    """rerun's CLI as a headless viewer (``--save``: it writes what it receives), on a free loopback port, its
+    analytics off (a config in tmp_path); None without the viz extra (a failure on CI, which installs it)."""
+    import os
+
+    import pytest
+
+    from mrslam import viz
+
+    if not viz.available():
+        if os.environ.get("CI"):
+            pytest.fail("CI installs the viz extra (rerun)")
+        return None
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path / "cfg"),
+           "XDG_DATA_HOME": str(tmp_path / "data")}
+    exe = viz.rerun_executable()
+    subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, check=True)
+    port = free_port()
+    p = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port), "--save", str(tmp_path / "viewer.rrd")],
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    from mrslam.net.transport import port_in_use
+
+    deadline = time.monotonic() + 30
+    while not port_in_use(port) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return p, f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def _check_live_recordings(out, received):
+    """Each standalone robot's RUNDIR/robot_<r>/run.rrd holds its own entities, counted against its map and
+    closures; the viewer got both robots' streams in one recording."""
+    import csv
+    import warnings
+
+    from mrslam import viz
+    from mrslam.vo.keyframe import MapStore
+
+    with warnings.catch_warnings():  # the stand-in was stopped by SIGINT: its file has no footer (rerun warns)
+        warnings.simplefilter("ignore")
+        both = viz.summary(received)
+    for r in (0, 1):
+        own = viz.summary(out / f"robot_{r}" / "run.rrd")
+        n = len(MapStore(out / f"robot_{r}" / f"robot_{r}" / "map"))
+        assert own[f"/world/robot_{r}/camera"] == n and own[f"/world/robot_{r}/camera/image"] == n + 1
+        assert not any(p.startswith(f"/world/robot_{1 - r}") for p in own)  # a member logs only itself
+        with open(out / f"robot_{r}" / "closures.csv") as fh:
+            mine = [c for c in csv.DictReader(fh) if c["status"] == "accepted" and int(c["robot_b"]) == r
+                    and int(c["robot_a"]) != r]
+        strips = viz.last_row(out / f"robot_{r}" / "run.rrd", f"/world/closures/robot_{r}/accepted",
+                              "LineStrips3D:strips")
+        assert mine and len(strips) == len(mine), (r, len(mine))
+        for p in (f"/world/robot_{r}/trajectory", f"/world/robot_{r}/camera", f"/stats/robot_{r}/bytes/total"):
+            assert both.get(p) == own[p], p  # the viewer received exactly what the robot recorded
+
+
 def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
     """mrslam run --live: the runner's parts, one `mrslam robot` process each (no runner ordering the
     add-queries): both robots align each other, the run directory holds every robot's outputs and the lowest
@@ -124,10 +179,19 @@ def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
     from tests.conftest import run_cli
 
     out = tmp_path / "live"
-    r = run_cli("run", "--live", "--kitti", str(world / "data"), "--sequence", "00", "--robot-frames",
-                f"{PARTS[0][0]}:{PARTS[0][1]},{PARTS[1][0]}:{PARTS[1][1]}", "--vocabulary", str(world / "voc.npz"),
-                "--linger", "2", "--out", str(out))
+    viewer = _viewer_stand_in(tmp_path)  # with the viz extra: a headless rerun server saving what it receives
+    view = ["--view", viewer[1]] if viewer else []
+    try:
+        r = run_cli("run", "--live", "--kitti", str(world / "data"), "--sequence", "00", "--robot-frames",
+                    f"{PARTS[0][0]}:{PARTS[0][1]},{PARTS[1][0]}:{PARTS[1][1]}", "--vocabulary",
+                    str(world / "voc.npz"), "--linger", "2", "--out", str(out), *view)
+    finally:
+        if viewer:
+            viewer[0].send_signal(signal.SIGINT)
+            viewer[0].wait(timeout=30)
     assert r.returncode == 0, r.stdout + r.stderr
+    if viewer:
+        _check_live_recordings(out, tmp_path / "viewer.rrd")
     rep = json.loads((out / "report.json").read_text())
     assert rep["robots"] == 2 and rep["merged_from_robot"] == 0
     for k in ("0", "1"):

@@ -1,0 +1,73 @@
+"""What ``mrslam run`` shows in its live view (:mod:`mrslam.viz`): the runner's events, as they come.
+
+The runner hears each robot's status events (:mod:`mrslam.fleet.process`): a keyframe is on disk when its
+``kf`` event comes, so the feed reads it back (pose, landmarks) with its left image from the dataset; an
+``add`` event is an add-query's result (bytes, verified closures). At the end the run's report gives the
+back end's poses and verdicts (:meth:`RunViewFeed.final`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from mrslam.vo.keyframe import MapStore
+
+
+class RunViewFeed:
+    def __init__(self, view, seq, map_root: Path, t0: float | None = None):
+        self.view, self.seq, self.map_root = view, seq, Path(map_root)
+        self.t0 = time.perf_counter() if t0 is None else t0
+        self.dt: dict[tuple[int, int], float] = {}  # (robot, kf) -> data time, for the add-queries' clock
+
+    def start(self) -> None:
+        """The robots were told to start: the run's clock begins."""
+        self.t0 = time.perf_counter()
+
+    def _clock(self, data_s: float | None = None) -> None:
+        self.view.time(time.perf_counter() - self.t0, data_s)
+
+    def on_event(self, r: int, ev: dict) -> None:
+        kind = ev.get("ev")
+        if kind == "kf":
+            self._keyframe(r, int(ev["kf"]), float(ev["dt"]))
+        elif kind == "add":
+            self._clock(self.dt.get((r, int(ev["kf"]))))
+            self.view.add_query(r, ev)
+        elif kind in ("warning", "error"):
+            self._clock()
+            self.view.warning(ev.get("msg", ""))
+
+    def _keyframe(self, r: int, k: int, dt: float) -> None:
+        import cv2
+
+        self.dt[(r, k)] = dt
+        store = MapStore(self.map_root / f"robot_{r}" / "map")
+        try:
+            kf = store.load(k)
+        except Exception:  # noqa: BLE001 - the view must never stop a run (a keyframe not yet readable)
+            return
+        left, _right = self.seq.image_paths(int(kf.frame))
+        img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
+        self._clock(dt)
+        self.view.keyframe(r, k, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K)
+
+    def final(self, rr, scheme: str) -> None:
+        """The run's report (:class:`mrslam.eval.report.RunReport`): each aligned robot moved to the back
+        end's poses, the closures it accepted and rejected."""
+        self._clock()
+        T = {}
+        for r, ok in rr.aligned.items():
+            if ok and r in rr.poses_net:
+                fit = self.view.optimised(r, rr.poses_net[r])
+                if fit is not None:
+                    T[r] = fit
+        rows = [x for x in rr.rows.get(scheme, []) if int(x["query_robot"]) != int(x["candidate_robot"])]
+
+        def key(x):
+            return (int(x["candidate_robot"]), int(x["candidate_keyframe"]), int(x["query_robot"]),
+                    int(x["query_keyframe"]))
+
+        self.view.alignment(T, accepted=[key(x) for x in rows if x["status"] == "accepted"],
+                            rejected=[key(x) for x in rows if x["status"] == "rejected-backend"])
+
