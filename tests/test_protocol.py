@@ -44,6 +44,11 @@ def test_protocol_small(tmp_path):
               "fig8_subroutine_times.png", "fig9_estimated_time.png", "fig_memory_per_robot.png"):
         assert (tmp_path / "p" / f).is_file(), f
     assert "paper" in (tmp_path / "p" / "report.md").read_text()
+    # report.html: the same tables as HTML, every figure inline, nothing fetched
+    page = (tmp_path / "p" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 5 and "<script" not in page and "src=\"http" not in page
+    kb = f"{sch['dii']['2']['bytes_per_query'] / 1e3:.1f}"
+    assert page.count("<table>") >= 2 and f"<td>{kb}</td>" in page, kb
     # resumable: a rerun finds the finished trials and runs nothing
     logs.clear()
     s2 = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,

@@ -605,3 +605,6 @@ def report_md(out: Path, s: dict) -> None:
     lines += ["", "Figures: fig1_bytes_per_query.png, fig7_relative_recall.png, fig8_subroutine_times.png, "
               "fig9_estimated_time.png, fig_memory_per_robot.png"]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    from mrslam.io.html import protocol_html
+
+    write_text_atomic(out / "report.html", protocol_html(out, "\n".join(lines) + "\n"))

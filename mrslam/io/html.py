@@ -101,6 +101,25 @@ def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
     return "\n".join(parts)
 
 
+PROTOCOL_FIGURES = (("fig1_bytes_per_query.png", "Fig. 1: bytes per add-query"),
+                    ("fig7_relative_recall.png", "Fig. 7: relative recall"),
+                    ("fig8_subroutine_times.png", "Fig. 8: subroutine times"),
+                    ("fig9_estimated_time.png", "Fig. 9: estimated overall time"),
+                    ("fig_memory_per_robot.png", "index memory per robot"))
+
+
+def protocol_html(out: Path, report_md: str) -> str:
+    """The page of a ``mrslam bench protocol`` directory: its report.md (tables, the paper's figures beside
+    ours) rendered by Python-Markdown, then every figure inline."""
+    import markdown
+
+    out = Path(out)
+    body = markdown.markdown(report_md, extensions=["tables"], output_format="html")
+    figs = "".join(f"<h2>{html.escape(title)}</h2>{_image(out / name, title)}" for name, title in PROTOCOL_FIGURES)
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>mrslam protocol {html.escape(out.name)}"
+            f"</title><style>{_STYLE}</style></head><body>\n{body}\n<h1>Figures</h1>{figs}</body></html>")
+
+
 def write_report_html(out: Path, rep: dict, rows: list[dict] = ()) -> Path:
     p = Path(out) / "report.html"
     write_text_atomic(p, report_html(out, rep, rows))
