@@ -96,6 +96,8 @@ class FleetView:
         self.placed: dict[tuple[int, int], np.ndarray] = {}  # other robots' keyframes, world positions
         self.colours = _colours(robots)
         self.rec = rr.RecordingStream("mrslam", recording_id=recording_id)
+        if viewer == "spawn":  # first: a viewer that cannot start leaves nothing behind
+            viewer = spawn_viewer()
         self.files = [(Path(p), Path(p).with_name(Path(p).name + ".part")) for p in rrd]
         sinks = []
         for final, part in self.files:
@@ -105,8 +107,6 @@ class FleetView:
             except OSError as e:
                 raise ViewError(f"{final}: cannot write the recording ({e.strerror})") from None
             sinks.append(rr.FileSink(str(part)))
-        if viewer == "spawn":
-            viewer = spawn_viewer()
         if viewer:
             sinks.append(rr.GrpcSink(viewer))
         self.rec.set_sinks(*sinks)
@@ -272,6 +272,8 @@ class FleetView:
         """Flush and end the stream; the recordings get their final names. Returns their paths."""
         try:
             self.rec.flush()
+        except RuntimeError as e:  # a viewer that went away (or never answered): the files still hold it all
+            print(f"warning: the live view: {e}", flush=True)
         finally:
             self.rec.disconnect()
         done = []
@@ -282,10 +284,35 @@ class FleetView:
         return done
 
 
-def spawn_viewer(port: int = DEFAULT_PORT) -> str:
-    """Start rerun's viewer on this machine (or reuse the one already on ``port``); its gRPC URL."""
-    rr = _rerun()
-    rr.spawn(port=port, connect=False)
+def spawn_viewer(port: int = DEFAULT_PORT, wait_s: float = 15.0) -> str:
+    """Start rerun's viewer on this machine, listening on 127.0.0.1:``port`` (or reuse the one already
+    there); its gRPC URL."""
+    import socket
+    import subprocess
+    import tempfile
+    import time
+
+    def listening() -> bool:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        except OSError:
+            return False
+        return True
+
+    if listening():
+        return f"rerun+http://127.0.0.1:{port}/proxy"
+    err = tempfile.TemporaryFile()
+    p = subprocess.Popen([rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)],
+                         stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    deadline = time.monotonic() + wait_s
+    while not listening():
+        if p.poll() is not None or time.monotonic() > deadline:
+            err.seek(0)
+            last = [x for x in err.read().decode(errors="replace").splitlines() if x.strip()][-1:]
+            raise ViewError(f"rerun's viewer did not come up on 127.0.0.1:{port} ({(last or ['no output'])[0][-160:]}"
+                            "); without a display, stream to a viewer elsewhere with --view URL, or open the "
+                            "run's run.rrd later with mrslam view RUNDIR")
+        time.sleep(0.1)
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 

@@ -108,3 +108,19 @@ def test_asking_for_the_view_without_the_extra_is_a_clear_error(monkeypatch, tmp
 
         monkeypatch.setattr(builtins, "__import__", no_rerun)
         viz.open_view("t", 2, tmp_path, str(tmp_path / "x.rrd"), None)
+
+
+def test_a_viewer_that_cannot_start_is_a_clear_error(monkeypatch, tmp_path):
+    """--view spawns rerun's viewer: without a display it exits, and the error says what to do instead."""
+    _need_rerun()
+    import subprocess
+
+    from mrslam.net.transport import free_port
+
+    for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(k, raising=False)
+    for k, d in (("HOME", ""), ("XDG_CONFIG_HOME", "cfg"), ("XDG_DATA_HOME", "data")):
+        monkeypatch.setenv(k, str(tmp_path / d))
+    subprocess.run([viz.rerun_executable(), "analytics", "disable"], capture_output=True, check=True)
+    with pytest.raises(viz.ViewError, match="did not come up.*--view URL"):
+        viz.spawn_viewer(port=free_port(), wait_s=20.0)
