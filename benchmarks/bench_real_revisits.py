@@ -39,6 +39,7 @@ from mrslam.io.euroc import interpolate
 from mrslam.io.trajectory import read_tum
 from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
 from mrslam.metrics import rotation_angle_deg, sampson_distances
+from mrslam.net.messages import FULL
 from place_recognition.verification import verify
 
 OK_M, OK_DEG = 0.05, 1.5
@@ -102,27 +103,37 @@ def view_overlap(seq, feats: dict, poses: dict, i: int, j: int) -> float:
     return min(shares)
 
 
-def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = None) -> list[dict]:
+def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = None, full: dict | None = None,
+             second_round: int = 0) -> list[dict]:
     """Every pair verified as the candidate's robot does: frame i's own features against frame j's as its
-    full query arrives (``sent``, the configured payload; None: every feature)."""
+    full query arrives (``sent``, the configured payload; None: every feature); a lean rejection with at least
+    ``second_round`` inliers is verified again on ``full`` (the complete query as received: the fleet's
+    progressive full query, :func:`place_recognition.schemes.second_round_due`)."""
+    from place_recognition.schemes import second_round_due
+
     rows = []
     sent = sent or feats
     for i, j, dist, rot, axis in pairs:
-        r = verify(feats[i], sent[j], seq.calib.K, params)
+        q = sent[j]
+        r = verify(feats[i], q, seq.calib.K, params)
+        again = full is not None and second_round_due(r.accepted, r.inliers, second_round)
+        if again:
+            q = full[j]
+            r = verify(feats[i], q, seq.calib.K, params)
         st, sr = predicted_sigma(r.information) if r.accepted else (float("nan"), float("nan"))
         row = {"pair": [i, j], "distance_m": dist, "rotation_deg": rot, "axis_deg": axis,
                "accepted": r.accepted, "reason": r.reason, "matches": r.matches, "inliers": r.inliers,
-               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s,
+               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s, "second_round": bool(again),
                "overlap": view_overlap(seq, feats, refs["evo"], i, j)}
         for name, poses in refs.items():
             G = np.linalg.inv(poses[i]) @ poses[j]
             E = np.linalg.inv(G) @ r.T_ab
             row[name] = {"err_m": float(np.linalg.norm(E[:3, 3])), "err_deg": rotation_angle_deg(E[:3, :3])}
             if r.accepted:
-                xa, xb = feats[i].keypoints[r.pairs[:, 0]], sent[j].keypoints[r.pairs[:, 1]]
+                xa, xb = feats[i].keypoints[r.pairs[:, 0]], q.keypoints[r.pairs[:, 1]]
                 row[name]["sampson_px"] = float(np.median(sampson_distances(G, seq.calib.K, xa, xb)))
         if r.accepted:
-            xa, xb = feats[i].keypoints[r.pairs[:, 0]], sent[j].keypoints[r.pairs[:, 1]]
+            xa, xb = feats[i].keypoints[r.pairs[:, 0]], q.keypoints[r.pairs[:, 1]]
             row["sampson_px"] = float(np.median(sampson_distances(r.T_ab, seq.calib.K, xa, xb)))
         rows.append(row)
     return rows
@@ -201,15 +212,19 @@ def main() -> None:
     D = offset_between(body, evo)
     refs = {"body": reference_poses(seq, body, seq.frame_ids), "evo": reference_poses(seq, evo, seq.frame_ids),
             "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
-    sent = None if args.full else {i: as_received(f, seq.calib.K, payload_of(cfg)) for i, f in feats.items()}
-    rows = evaluate(seq, feats, pairs, params, refs, sent)
+    pay = payload_of(cfg)
+    sent = None if args.full else {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
+    full = None if args.full else {i: as_received(f, seq.calib.K, FULL) for i, f in feats.items()}
+    rows = evaluate(seq, feats, pairs, params, refs, sent, full, pay.second_round)
     res = {}
     for ref in refs:
         res[ref] = {"all": table(rows, ref)}
         for lo, hi in BINS:
             res[ref][f"axis_{lo}_{hi}"] = table([r for r in rows if lo <= r["axis_deg"] < hi], ref)
-    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs, sent)
-    res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far)}
+    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs, sent, full, pay.second_round)
+    res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far),
+                        "second_rounds": sum(r["second_round"] for r in far)}
+    res["second_rounds"] = sum(r["second_round"] for r in rows)
     shared = [r for r in rows if r["overlap"] >= MIN_OVERLAP]
     res["sharing_a_view"] = {"pairs": len(shared), "accepted": sum(r["accepted"] for r in shared),
                              "no_view": [r["pair"] for r in rows if r["overlap"] < MIN_OVERLAP]}
@@ -233,7 +248,9 @@ def main() -> None:
         print(f"against {ref}:")
         for k, t in res[ref].items():
             print(line(k, t))
-    print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted")
+    print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted "
+          f"({res['unrelated']['second_rounds']} second rounds); second rounds on the listed pairs: "
+          f"{res['second_rounds']} (the complete query after a lean rejection with >= {pay.second_round} inliers)")
     sv = res["sharing_a_view"]
     print(f"pairs sharing a view (>= {100 * MIN_OVERLAP:.0f} % of either frame's points inside the other's image by "
           f"ground truth): {sv['pairs']}, {sv['accepted']} accepted ({100 * sv['accepted'] / max(1, sv['pairs']):.0f} "

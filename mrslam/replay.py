@@ -106,7 +106,8 @@ class _Replay:
         if scheme == "centralized":
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
         self.transport = LoopbackTransport(self.services, WireSizes())
-        self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k)
+        self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k,
+                                        second_round_min_inliers=payload.second_round)
                         for i, r in enumerate(self.robots)}
 
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:

@@ -133,6 +133,7 @@ class QueryResult:
     unreachable: list[int] = field(default_factory=list)  # robots known gone, not queried
     retries: int = 0
     times: dict[str, float] = field(default_factory=dict)
+    second_round: list[int] = field(default_factory=list)  # robots the complete query went to after a lean one
 
     @property
     def total_bytes(self) -> int:
@@ -151,7 +152,8 @@ class QueryResult:
         return {"robot": self.robot, "kf": self.frame, "best": list(self.best) if self.best else None,
                 "verifications": [v.to_dict() for v in self.verifications], "timeouts": self.timeouts,
                 "errors": self.errors, "unreachable": self.unreachable, "retries": self.retries,
-                "bytes": dict(self.bytes), "messages": dict(self.messages), "times": self.times}
+                "bytes": dict(self.bytes), "messages": dict(self.messages), "times": self.times,
+                "second_round": self.second_round}
 
 
 class Transport(Protocol):
@@ -299,13 +301,20 @@ class CentralServices(RobotServices):
         return int(self.index.memory_bytes())
 
 
+def second_round_due(accepted: bool, inliers: int, min_inliers: int) -> bool:
+    """Whether a verification of a lean full query calls for the complete one (the progressive full query):
+    rejected, yet with at least ``min_inliers`` inliers (0: never)."""
+    return bool(min_inliers) and not accepted and inliers >= min_inliers
+
+
 # ----------------------------------------------------------------------------- the querying side
 class SchemeEngine:
     """Robot ``robot``'s add-queries under one scheme, through ``transport``; ``own`` is its own services
     (its shard answers its own partial query locally, its index of own frames gets each new keyframe)."""
 
     def __init__(self, robot: int, n: int, scheme: str, transport: Transport, own: RobotServices,
-                 owner: Owner = owner_mod, top_k: int = 1, owners: Callable[[np.ndarray], np.ndarray] | None = None):
+                 owner: Owner = owner_mod, top_k: int = 1, owners: Callable[[np.ndarray], np.ndarray] | None = None,
+                 second_round_min_inliers: int = 0):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
@@ -316,6 +325,9 @@ class SchemeEngine:
         self.owners = owners
         self.prev_bow: BowVector | None = None
         self.gone: set[int] = set()  # robots whose liveliness vanished: not queried any more
+        # a lean full query the receiver rejected with at least this many inliers goes again to the same
+        # robot with every feature (the complete query): a progressive full query (0: never)
+        self.second_round_min_inliers = second_round_min_inliers
 
     def _partial_round(self, kind: str, targets: list[tuple[int, PartialQuery]], responses: list, res: QueryResult):
         t = time.perf_counter()
@@ -410,6 +422,7 @@ class SchemeEngine:
             it = iter(remote)  # its own keyframes (intra-robot candidates) it verifies itself: nothing sent
             mine = fq.complete if fq.complete is not None else fq
             got = [self.own.on_full(mine) if d == self.robot else next(it) for d in dests]
+            got = self._second_round(fq, dests, got, res)
             for d, v in zip(dests, got, strict=True):
                 if v is None:
                     res.timeouts.append(int(d))
@@ -422,6 +435,27 @@ class SchemeEngine:
         self.prev_bow = bow
         res.times["t_total"] = time.perf_counter() - t_start
         return res
+
+    def _second_round(self, fq: FullQuery, dests: list[int], got: list, res: QueryResult) -> list:
+        """The progressive full query: the lean query's remote rejections with at least
+        ``second_round_min_inliers`` inliers (a place seen, too few of its features sent) are asked again with
+        the complete query; its reply replaces the first (its bytes count as full-query bytes too)."""
+        m = self.second_round_min_inliers
+        if not m or not fq.lean or fq.complete is None:
+            return got
+        again = [i for i, (d, v) in enumerate(zip(dests, got, strict=True))
+                 if d != self.robot and v is not None and v.candidate and second_round_due(v.accepted, v.inliers, m)]
+        if not again:
+            return got
+        t0 = time.perf_counter()
+        replies = self.transport.request_many(VQ, [(dests[i], fq.complete) for i in again], res)
+        res.times["t_full"] = res.times.get("t_full", 0.0) + time.perf_counter() - t0
+        res.second_round = [int(dests[i]) for i in again]
+        out = list(got)
+        for i, v in zip(again, replies, strict=True):
+            if v is not None:  # (the time of both rounds)
+                out[i] = dataclasses.replace(v, t_cs=v.t_cs + got[i].t_cs, t_gv=v.t_gv + got[i].t_gv)
+        return out
 
 
 # ----------------------------------------------------------------------------- in one process

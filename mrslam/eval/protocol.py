@@ -42,7 +42,7 @@ def variant_options(name: str, cfg: Config) -> dict:
     if m.group(3):
         return {"scheme": m.group(1), "top_k": int(m.group(3)), "payload": FULL}
     n = int(m.group(4)) if m.group(4) else cfg.place_recognition.full_query_features
-    return {"scheme": m.group(1), "payload": Payload("lean", n)}
+    return {"scheme": m.group(1), "payload": Payload("lean", n, cfg.place_recognition.second_round_min_inliers)}
 #: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
 PAPER = {
     "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",

@@ -61,7 +61,7 @@ class RobotNode:
         owners = None if self.ownership is None else self._owners
         self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
                                                                    verify_timeout_s, retries), self.services,
-                                   top_k=top_k, owners=owners)
+                                   top_k=top_k, owners=owners, second_round_min_inliers=payload.second_round)
         self.timeout_s = timeout_s
         if self.services.shard is not None:  # its shard names no dead robot's frame as a candidate
             self.services.shard.gone = self.engine.gone

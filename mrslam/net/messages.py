@@ -74,6 +74,9 @@ LEAN_GRID = (8, 4)  # lean subset: cells over the keypoints' extent, filled roun
 class Payload:
     kind: str = "lean"
     features: int = 600
+    # the progressive full query (lean only): a rejection with at least this many inliers is asked again
+    # with every feature (0: never); see place_recognition.schemes.SchemeEngine
+    second_round: int = 0
 
     def __post_init__(self):
         if self.kind not in PAYLOADS:

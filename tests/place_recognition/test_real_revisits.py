@@ -22,6 +22,8 @@ def revisits():
     from mrslam.io.euroc import interpolate
     from mrslam.io.trajectory import read_tum
     from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
+    from mrslam.net.messages import FULL
+    from place_recognition.schemes import second_round_due
     from place_recognition.verification import verify
 
     d = need_data("euroc", "V1_01_sparse")
@@ -37,11 +39,23 @@ def revisits():
              if line.strip() and not line.startswith("#")]
     cfg = Config()
     feats = {i: frame_features(seq, i, cfg) for i in sorted({x for p in pairs for x in p})}
-    # the query side as the candidate's robot receives it: the default (lean) full query
-    sent = {i: as_received(f, seq.calib.K, payload_of(cfg)) for i, f in feats.items()}
-    assert cfg.place_recognition.full_query == "lean"
-    res = {p: verify(feats[p[0]], sent[p[1]], seq.calib.K, verification_params(cfg)) for p in pairs}
-    return seq, refs, feats, sent, res
+    # the query side as the candidate's robot receives it: the default (lean) full query, and the complete one
+    # after a lean rejection with enough inliers (the fleet's progressive full query)
+    pay = payload_of(cfg)
+    assert pay.kind == "lean" and pay.second_round > 0
+    lean = {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
+    full = {i: as_received(f, seq.calib.K, FULL) for i, f in feats.items()}
+    params = verification_params(cfg)
+
+    def as_fleet(a: int, b: int):
+        r = verify(feats[a], lean[b], seq.calib.K, params)
+        if second_round_due(r.accepted, r.inliers, pay.second_round):
+            r = verify(feats[a], full[b], seq.calib.K, params)
+            r.second_round = True
+        return r
+
+    res = {p: as_fleet(*p) for p in pairs}
+    return seq, refs, feats, as_fleet, res
 
 
 @pytest.fixture(scope="module")
@@ -90,12 +104,14 @@ def _errors(refs, res):
 
 
 def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, full_payload):
-    """Right when it says yes, with the default (lean) full query and the default precision gate: of the 54
-    listed pairs, over half accepted, at least 90 % of those within 5 cm and 1.5 deg of evo's ground truth,
-    none off by more than 0.3 m or 3 deg, and the verification's information predicting the error (measured /
-    predicted sigma near 1). With every feature, at least 60 % accepted at the same precision."""
-    _seq, refs, _feats, _sent, res = revisits
-    for name, results, share in (("lean", res, 0.55), ("full", full_payload, 0.6)):
+    """Right when it says yes, with the default (progressive lean) full query and the default precision gate:
+    of the 54 listed pairs, at least 60 % accepted, at least 90 % of those within 5 cm and 1.5 deg of evo's
+    ground truth, none off by more than 0.3 m or 3 deg, and the verification's information predicting the
+    error (measured / predicted sigma near 1). With every feature, at least 60 % at the same precision."""
+    _seq, refs, _feats, _fleet, res = revisits
+    second = [p for p, r in res.items() if getattr(r, "second_round", False)]
+    assert second and len(second) < len(res) / 2, second  # the complete query only after some rejections
+    for name, results, share in (("lean", res, 0.6), ("full", full_payload, 0.6)):
         e = _errors(refs, results)
         within = [k for k, (t, r, _s) in e.items() if t < 0.05 and r < 1.5]
         wrong = [k for k, (t, r, _s) in e.items() if t > 0.3 or r > 3.0]
@@ -107,17 +123,13 @@ def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, ful
 
 
 def test_unrelated_real_places_are_rejected(revisits):
-    """Frames more than 3 m apart or looking more than 90 deg apart (by ground truth) are not the same place."""
-    from mrslam.config import Config
-    from mrslam.keyframes import verification_params
-    from place_recognition.verification import verify
-
-    seq, refs, feats, sent, _res = revisits
+    """Frames more than 3 m apart or looking more than 90 deg apart (by ground truth) are not the same place,
+    the progressive full query's second round included."""
+    _seq, refs, feats, as_fleet, _res = revisits
     P = refs["evo"]
     ids = sorted(feats)
     far = [(a, b) for a in ids for b in ids if a < b
            and (np.linalg.norm(P[a][:3, 3] - P[b][:3, 3]) > 3.0 or P[a][:3, 2] @ P[b][:3, 2] < 0.0)]
     assert len(far) > 100
-    params = verification_params(Config())
-    accepted = [(a, b) for a, b in far[::4] if verify(feats[a], sent[b], seq.calib.K, params).accepted]
+    accepted = [(a, b) for a, b in far[::4] if as_fleet(a, b).accepted]
     assert not accepted, accepted

@@ -99,3 +99,36 @@ def test_a_robot_closes_its_own_loop_outside_the_window(scheme):
         assert near.matches == []
         if scheme == "dii" and intra:  # its own keyframe verified where it lives: no full query sent
             assert again.contacted == [] and again.bytes["verification_query"] == 0
+
+
+def test_the_progressive_full_query_asks_again_with_every_feature_after_a_near_miss():
+    """A lean full query (a subset of the features) the receiver rejects with at least
+    second_round_min_inliers inliers goes to the same robot again with the complete query; its reply counts,
+    and so do its bytes. A clear miss (fewer inliers) and an acceptance are not asked again."""
+    from place_recognition.schemes import FullQuery, LoopbackTransport, RobotServices, SchemeEngine
+
+    rng = np.random.default_rng(3)
+    frame = _world(rng)
+    full = _tagged(7)
+    lean = FrameFeatures(full.keypoints[:600], full.octaves[:600], full.descriptors[:600], full.points[:600],
+                         subset=True)
+
+    def verify(cand, query):  # the subset sees the place with too few inliers, the complete set accepts it
+        if cand.keypoints[0, 0] != query.keypoints[0, 0]:
+            return VerificationResult(False, "elsewhere", inliers=4)
+        return VerificationResult(not query.subset, "seen", inliers=14 if query.subset else 60)
+
+    feats = {0: _tagged(7)}
+    for m, again, accepted in ((10, [0], True), (15, [], False), (0, [], False)):
+        services = {r: RobotServices(r, 2, lambda f: feats[f], verify) for r in (0, 1)}
+        transport = LoopbackTransport(services)
+        engines = {r: SchemeEngine(r, 2, "dii", transport, services[r], second_round_min_inliers=m) for r in (0, 1)}
+        b0, b1 = frame(0), frame(0)  # robot 1 revisits robot 0's place
+        engines[0].add_query(0, 0.0, b0, lambda ref, b0=b0: FullQuery(0, 0, 0.0, ref, feats[0], b0))
+        res = engines[1].add_query(0, 100.0, b1, lambda ref, b1=b1: FullQuery(
+            1, 0, 100.0, ref, lean, b1, lean=True, complete=FullQuery(1, 0, 100.0, ref, full, b1)))
+        assert res.second_round == again, m
+        assert [v.accepted for v in res.verifications] == [accepted], m
+        assert res.messages["verification_query"] == 1 + len(again), m
+        if again:
+            assert res.verifications[0].inliers == 60
