@@ -26,7 +26,8 @@ SCHEMES = ("dii", "centralized", "query_all", "query_all_gv1")
 #: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
 #: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>] (the lean full query of at most N features with
 #: depth, N = 0: all of them; no N: the configured count), e.g. dii_k2, dii_lean, dii_lean400, centralized_lean
-VARIANT_EXAMPLES = ("dii_k2", "dii_k4", "dii_lean", "dii_lean0", "dii_lean400", "dii_lean800", "centralized_lean")
+VARIANT_EXAMPLES = ("dii_k2", "dii_k4", "dii_lean", "dii_lean0", "dii_lean400", "dii_lean800", "dii_lean_r0",
+                    "centralized_lean")
 
 
 def variant_options(name: str, cfg: Config) -> dict:
@@ -35,14 +36,16 @@ def variant_options(name: str, cfg: Config) -> dict:
 
     from mrslam.net.messages import FULL, Payload
 
-    m = re.fullmatch(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\d*))", name)
+    m = re.fullmatch(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\d*)(?:_r(\d+))?)", name)
     if not m:
-        raise ValueError(f"unknown variant {name!r} (SCHEME_k<K> or SCHEME_lean[<N>], e.g. "
+        raise ValueError(f"unknown variant {name!r} (SCHEME_k<K> or SCHEME_lean[<N>][_r<M>], e.g. "
                          f"{', '.join(VARIANT_EXAMPLES)})")
     if m.group(3):
         return {"scheme": m.group(1), "top_k": int(m.group(3)), "payload": FULL}
-    n = int(m.group(4)) if m.group(4) else cfg.place_recognition.full_query_features
-    return {"scheme": m.group(1), "payload": Payload("lean", n, cfg.place_recognition.second_round_min_inliers)}
+    pr = cfg.place_recognition
+    n = int(m.group(4)) if m.group(4) else pr.full_query_features
+    second = int(m.group(5)) if m.group(5) is not None else pr.second_round_min_inliers
+    return {"scheme": m.group(1), "payload": Payload("lean", n, second)}
 #: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
 PAPER = {
     "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",
