@@ -11,7 +11,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from mrslam.vo.keyframe import MapStore
+from mrslam.errors import MrslamError
+from mrslam.vo.keyframe import Keyframe, keyframe_path
 
 
 class RunViewFeed:
@@ -42,10 +43,10 @@ class RunViewFeed:
         import cv2
 
         self.dt[(r, k)] = dt
-        store = MapStore(self.map_root / f"robot_{r}" / "map")
+        path = keyframe_path(self.map_root / f"robot_{r}" / "map", k)
         try:
-            kf = store.load(k)
-        except Exception:  # noqa: BLE001 - the view must never stop a run (a keyframe not yet readable)
+            kf = Keyframe.from_bytes(path.read_bytes(), str(path))
+        except (OSError, MrslamError):  # the view must never stop a run (a keyframe not readable)
             return
         left, _right = self.seq.image_paths(int(kf.frame))
         img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)

@@ -70,6 +70,11 @@ class Keyframe:
             np.array_equal(self.extra[k], other.extra[k]) for k in self.extra)
 
 
+def keyframe_path(folder: str | Path, index: int) -> Path:
+    """Where a map folder keeps keyframe ``index``."""
+    return Path(folder) / f"kf_{index:06d}.npz"
+
+
 class MapStore:
     """A robot's keyframe map on disk."""
 
@@ -90,7 +95,7 @@ class MapStore:
         return len(self.entries)
 
     def path(self, index: int) -> Path:
-        return self.folder / f"kf_{index:06d}.npz"
+        return keyframe_path(self.folder, index)
 
     def append(self, kf: Keyframe) -> None:
         if kf.index != len(self.entries):
