@@ -39,7 +39,6 @@ from mrslam.io.euroc import interpolate
 from mrslam.io.trajectory import read_tum
 from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
 from mrslam.metrics import rotation_angle_deg, sampson_distances
-from mrslam.net.messages import FULL
 from place_recognition.verification import verify
 
 OK_M, OK_DEG = 0.05, 1.5
@@ -107,7 +106,7 @@ def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = No
              second_round: int = 0) -> list[dict]:
     """Every pair verified as the candidate's robot does: frame i's own features against frame j's as its
     full query arrives (``sent``, the configured payload; None: every feature); a lean rejection with at least
-    ``second_round`` inliers is verified again on ``full`` (the complete query as received: the fleet's
+    ``second_round`` inliers is verified again on ``full`` (the second round's query as received: the fleet's
     progressive full query, :func:`place_recognition.schemes.second_round_due`)."""
     from place_recognition.schemes import second_round_due
 
@@ -214,7 +213,7 @@ def main() -> None:
             "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
     pay = payload_of(cfg)
     sent = None if args.full else {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
-    full = None if args.full else {i: as_received(f, seq.calib.K, FULL) for i, f in feats.items()}
+    full = None if args.full else {i: as_received(f, seq.calib.K, pay.second) for i, f in feats.items()}
     rows = evaluate(seq, feats, pairs, params, refs, sent, full, pay.second_round)
     res = {}
     for ref in refs:

@@ -60,8 +60,9 @@ def verification_params(cfg) -> VerificationParams:
 def payload_of(cfg) -> Payload:
     """The configuration's full-query payload."""
     pr = cfg.place_recognition
-    return Payload(pr.full_query, pr.full_query_features,
-                   pr.second_round_min_inliers if pr.full_query == "lean" else 0)
+    lean = pr.full_query == "lean"
+    return Payload(pr.full_query, pr.full_query_features, pr.second_round_min_inliers if lean else 0,
+                   pr.second_round_features if lean else 0)
 
 
 def as_received(f: FrameFeatures, K: np.ndarray, payload: Payload) -> FrameFeatures:

@@ -88,6 +88,8 @@ class FullQuery:
     lean: bool = False
     # the querier's complete query (every feature), for what it verifies itself: its own frames
     complete: FullQuery | None = None
+    # the progressive query's second round, when it is not the complete query (a larger lean subset)
+    second: FullQuery | None = None
 
 
 @dataclass
@@ -439,7 +441,8 @@ class SchemeEngine:
     def _second_round(self, fq: FullQuery, dests: list[int], got: list, res: QueryResult) -> list:
         """The progressive full query: the lean query's remote rejections with at least
         ``second_round_min_inliers`` inliers (a place seen, too few of its features sent) are asked again with
-        the complete query; its reply replaces the first (its bytes count as full-query bytes too)."""
+        ``fq.second`` (a larger subset; else the complete query); its reply replaces the first (its bytes
+        count as full-query bytes too)."""
         m = self.second_round_min_inliers
         if not m or not fq.lean or fq.complete is None:
             return got
@@ -447,8 +450,11 @@ class SchemeEngine:
                  if d != self.robot and v is not None and v.candidate and second_round_due(v.accepted, v.inliers, m)]
         if not again:
             return got
+        q2 = fq.second if fq.second is not None else fq.complete
+        if q2.lean and q2.bow is not None and self.prev_bow is not None:  # (its own subset's reference score)
+            q2 = dataclasses.replace(q2, ref_score=sum_score(q2.bow, self.prev_bow))
         t0 = time.perf_counter()
-        replies = self.transport.request_many(VQ, [(dests[i], fq.complete) for i in again], res)
+        replies = self.transport.request_many(VQ, [(dests[i], q2) for i in again], res)
         res.times["t_full"] = res.times.get("t_full", 0.0) + time.perf_counter() - t0
         res.second_round = [int(dests[i]) for i in again]
         out = list(got)

@@ -45,7 +45,7 @@ def variant_options(name: str, cfg: Config) -> dict:
     pr = cfg.place_recognition
     n = int(m.group(4)) if m.group(4) else pr.full_query_features
     second = int(m.group(5)) if m.group(5) is not None else pr.second_round_min_inliers
-    return {"scheme": m.group(1), "payload": Payload("lean", n, second)}
+    return {"scheme": m.group(1), "payload": Payload("lean", n, second, pr.second_round_features)}
 #: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
 PAPER = {
     "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",

@@ -17,6 +17,7 @@ Key expressions, under ``mrslam/<fleet>/`` (other tools, e.g. ROS 2 over rmw_zen
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,8 +76,15 @@ class Payload:
     kind: str = "lean"
     features: int = 600
     # the progressive full query (lean only): a rejection with at least this many inliers is asked again
-    # with every feature (0: never); see place_recognition.schemes.SchemeEngine
+    # (0: never; see place_recognition.schemes.SchemeEngine) with a lean query of ``second_features`` features
+    # (0: the complete query, the paper's payload)
     second_round: int = 0
+    second_features: int = 0
+
+    @property
+    def second(self) -> Payload:
+        """The payload of the progressive query's second round."""
+        return Payload("lean", self.second_features) if self.second_features else FULL
 
     def __post_init__(self):
         if self.kind not in PAYLOADS:
@@ -142,14 +150,18 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
     if payload.kind == "lean":
         if K is None:
             raise ValueError("a lean full query needs the camera matrix")
-        sel = lean_subset(kp0, np.asarray(octaves), pc[:, 2] if len(pc) else np.zeros(0), payload.features)
-        kp = quantized_keypoints(kp0[sel], s).astype(np.float32) / s
-        z = pc[sel, 2].astype(np.float16).astype(np.float32)
-        feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
-                                     backproject(kp, z, K), fb, subset=True)
-        sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
+        def lean(n: int) -> FullQuery:
+            sel = lean_subset(kp0, np.asarray(octaves), pc[:, 2] if len(pc) else np.zeros(0), n)
+            kp = quantized_keypoints(kp0[sel], s).astype(np.float32) / s
+            z = pc[sel, 2].astype(np.float16).astype(np.float32)
+            feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
+                                         backproject(kp, z, K), fb, subset=True)
+            sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
+            return FullQuery(robot, frame, t, ref, feats, sub, lean=True)
+
         complete = full_query_of(robot, frame, t, ref, keypoints, octaves, descriptors, points_cam, fb, bow)
-        return FullQuery(robot, frame, t, ref, feats, sub, lean=True, complete=complete)
+        second = lean(payload.second_features) if payload.second_round and payload.second_features else None
+        return dataclasses.replace(lean(payload.features), complete=complete, second=second)
     has = np.isfinite(pc[:, 2]) if len(pc) else np.zeros(0, bool)
     order = np.argsort(~has, kind="stable")
     m = int(has.sum())

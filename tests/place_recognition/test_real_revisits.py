@@ -22,7 +22,6 @@ def revisits():
     from mrslam.io.euroc import interpolate
     from mrslam.io.trajectory import read_tum
     from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
-    from mrslam.net.messages import FULL
     from place_recognition.schemes import second_round_due
     from place_recognition.verification import verify
 
@@ -39,12 +38,12 @@ def revisits():
              if line.strip() and not line.startswith("#")]
     cfg = Config()
     feats = {i: frame_features(seq, i, cfg) for i in sorted({x for p in pairs for x in p})}
-    # the query side as the candidate's robot receives it: the default (lean) full query, and the complete one
-    # after a lean rejection with enough inliers (the fleet's progressive full query)
+    # the query side as the candidate's robot receives it: the default (lean) full query, and the second
+    # round's larger one after a lean rejection with enough inliers (the fleet's progressive full query)
     pay = payload_of(cfg)
     assert pay.kind == "lean" and pay.second_round > 0
     lean = {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
-    full = {i: as_received(f, seq.calib.K, FULL) for i, f in feats.items()}
+    full = {i: as_received(f, seq.calib.K, pay.second) for i, f in feats.items()}
     params = verification_params(cfg)
 
     def as_fleet(a: int, b: int):
