@@ -249,7 +249,7 @@ def main() -> None:
             print(line(k, t))
     print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted "
           f"({res['unrelated']['second_rounds']} second rounds); second rounds on the listed pairs: "
-          f"{res['second_rounds']} (the complete query after a lean rejection with >= {pay.second_round} inliers)")
+          f"{res['second_rounds']} ({pay.second} after a lean rejection with >= {pay.second_round} inliers)")
     sv = res["sharing_a_view"]
     print(f"pairs sharing a view (>= {100 * MIN_OVERLAP:.0f} % of either frame's points inside the other's image by "
           f"ground truth): {sv['pairs']}, {sv['accepted']} accepted ({100 * sv['accepted'] / max(1, sv['pairs']):.0f} "
