@@ -124,3 +124,15 @@ def test_a_viewer_that_cannot_start_is_a_clear_error(monkeypatch, tmp_path):
     subprocess.run([viz.rerun_executable(), "analytics", "disable"], capture_output=True, check=True)
     with pytest.raises(viz.ViewError, match="did not come up.*--view URL"):
         viz.spawn_viewer(port=free_port(), wait_s=20.0)
+
+
+def test_record_writes_the_same_stream_to_a_second_file(tmp_path):
+    """--record FILE: the run's run.rrd and FILE hold the same stream."""
+    _need_rerun()
+    v = viz.open_view("t", 1, tmp_path / "run", str(tmp_path / "copy.rrd"), None)
+    for k in range(3):
+        v.keyframe(0, k, _pose(k, 0))
+    v.add_query(0, {"kf": 2, "bytes": {"partial_query": 10}, "verifications": []})
+    assert sorted(p.name for p in v.close()) == ["copy.rrd", "run.rrd"]
+    assert viz.summary(tmp_path / "run" / "run.rrd") == viz.summary(tmp_path / "copy.rrd")
+    assert viz.summary(tmp_path / "copy.rrd")["/world/robot_0/trajectory"] == 3
