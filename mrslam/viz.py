@@ -52,12 +52,10 @@ class ViewError(MrslamError):
 
 
 def available() -> bool:
-    """Whether rerun (the viz extra) is installed."""
-    try:
-        import rerun  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether rerun (the viz extra) is installed (found, not imported: the import takes seconds)."""
+    import importlib.util
+
+    return importlib.util.find_spec("rerun") is not None
 
 
 def _rerun():
@@ -305,13 +303,16 @@ def spawn_viewer(port: int = DEFAULT_PORT, wait_s: float = 15.0) -> str:
     p = subprocess.Popen([rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)],
                          stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
     deadline = time.monotonic() + wait_s
-    while not listening():
+    settled = None  # the viewer listens before it opens its window, which fails without a display: wait it out
+    while settled is None or time.monotonic() < settled:
         if p.poll() is not None or time.monotonic() > deadline:
             err.seek(0)
             last = [x for x in err.read().decode(errors="replace").splitlines() if x.strip()][-1:]
             raise ViewError(f"rerun's viewer did not come up on 127.0.0.1:{port} ({(last or ['no output'])[0][-160:]}"
                             "); without a display, stream to a viewer elsewhere with --view URL, or open the "
                             "run's run.rrd later with mrslam view RUNDIR")
+        if settled is None and listening():
+            settled = time.monotonic() + 3.0
         time.sleep(0.1)
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
@@ -326,6 +327,7 @@ def open_view(recording_id: str, robots: int, out: Path | None, record: str | No
             _rerun()
         return None
     files = ([Path(out) / "run.rrd"] if out is not None else []) + ([Path(record)] if record else [])
+    files = list({p.resolve(): p for p in files}.values())  # one sink per file
     if not files and not view:
         return None
     return FleetView(recording_id, robots, files, view, member)

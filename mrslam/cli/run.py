@@ -103,6 +103,7 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     from mrslam.fleet.launcher import choose_parts
     from mrslam.fleet.local import LocalFleet, run_local_fleet
     from mrslam.io import KittiSequence
+    from mrslam.viz import available as viz_available
     from mrslam.vocab import default_vocabulary
 
     for flag, used in (("--compare", opts.compare), ("--realtime", opts.realtime), ("--ports", opts.ports),
@@ -122,7 +123,7 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     rep = run_local_fleet(LocalFleet(opts.root, opts.sequence, parts, str(voc), str(out), replicas=args.replicas,
                                      rate_hz=args.rate if args.rate is not None else 0.0, sets=sets,
                                      mono_robots=opts.mono_robots, config=args.config or "",
-                                     linger_s=args.linger, view=opts.view))
+                                     linger_s=args.linger, view=opts.view, record=viz_available()))
     r0 = rep["per_robot"][rep["merged_from_robot"]]
     print(f"{rep['robots']} standalone robots in {rep['wall_s']:.0f} s: robot {rep['merged_from_robot']} aligned "
           f"{r0['aligned_robots']} with {r0['closures']['accepted']} accepted closures "

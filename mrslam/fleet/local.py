@@ -46,6 +46,7 @@ class LocalFleet:
     alignment: str = "online"
     config: str = ""  # a configuration file every robot reads
     view: str | None = None  # the live view: "spawn" (one viewer for the fleet) or a viewer's URL
+    record: bool = False  # each robot records RUNDIR/robot_<r>/run.rrd (mrslam run --live: with the viz extra)
 
 
 def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int]) -> list[str]:
@@ -64,6 +65,8 @@ def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int
         cmd += ["--connect", ",".join(f"127.0.0.1:{ports[x]}" for x in up)]
     if f.view:
         cmd += ["--view", f.view]
+    if f.record:  # every robot's stream in RUNDIR/robot_<r>/run.rrd (a standalone robot records when asked)
+        cmd += ["--record", str(Path(f.out) / f"robot_{r}" / "run.rrd")]
     return cmd
 
 

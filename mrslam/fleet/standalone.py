@@ -156,7 +156,10 @@ class StandaloneRobot:
         self.ep.declare_alive(member_name(self.robot))
         from mrslam.viz import open_view
 
-        self.view = open_view(opts.fleet, self.n, self.out, opts.record or None, opts.view, member=self.robot)
+        # a standalone robot records (OUT/run.rrd) only when asked: importing rerun costs it seconds of startup
+        asked = bool(opts.view or opts.record)
+        self.view = open_view(opts.fleet, self.n, self.out if asked else None, opts.record or None, opts.view,
+                              member=self.robot) if asked else None
         self.view_t0 = 0.0  # the VO's first frame's time: the view's data clock
 
     def _show(self, what: str, *args, data_s: float | None = None) -> None:
