@@ -54,7 +54,7 @@ class PlaceRecognitionConfig:
     full_query: str = field(default="lean", metadata=_range(choices=("full", "lean")))
     full_query_features: int = field(default=600, metadata=_range(0, 100000))
     # the progressive full query: a lean one the receiver rejects with at least this many inliers (it saw the
-    # place, too few features were sent) goes again, with every feature, to the same robot (0: never)
+    # place, too few features were sent) goes again, larger, to the same robot (0: never) ...
     second_round_min_inliers: int = field(default=10, metadata=_range(0, 100000))
     # ... with a lean query of this many features (0: the complete query, the paper's payload)
     second_round_features: int = field(default=1200, metadata=_range(0, 100000))

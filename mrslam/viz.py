@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import threading
 from pathlib import Path
 
@@ -239,28 +240,25 @@ class FleetView:
             self.rec.log(f"{self.st_path}/alignment/aligned_robots",
                          self.rr.Scalars(float(len(self.aligned) if aligned is None else aligned)))
 
-    def optimised(self, r: int, T_world_cam: dict[int, np.ndarray]) -> dict[int, np.ndarray] | None:
+    def optimised(self, r: int, T_world_cam: dict[int, np.ndarray]) -> np.ndarray | None:
         """The back end's keyframe poses of robot r (world frame): its keyframes move to them and its
         odometry frame becomes their rigid fit (its landmarks go with that frame). Returns the fitted
         T_world_odom (to give :meth:`alignment`), or None when fewer than 3 keyframes can be fitted."""
         from backend.align import umeyama
 
         with self.lock:
-            return self._optimised(r, T_world_cam, umeyama)
-
-    def _optimised(self, r: int, T_world_cam: dict[int, np.ndarray], umeyama) -> np.ndarray | None:
-        ks = [k for k in sorted(T_world_cam) if k in self.pos[r]]
-        if len(ks) < 3:
-            return None
-        src = np.array([self.pos[r][k] for k in ks])
-        dst = np.array([np.asarray(T_world_cam[k])[:3, 3] for k in ks])
-        R, t, _s = umeyama(src, dst)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t
-        for k in ks:  # the optimised positions, expressed in the fitted odometry frame
-            self.pos[r][k] = R.T @ (dst[ks.index(k)] - t)
-        self._trajectory(r)
-        return T
+            ks = [k for k in sorted(T_world_cam) if k in self.pos[r]]
+            if len(ks) < 3:
+                return None
+            src = np.array([self.pos[r][k] for k in ks])
+            dst = np.array([np.asarray(T_world_cam[k])[:3, 3] for k in ks])
+            R, t, _s = umeyama(src, dst)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, t
+            for k, p in zip(ks, (dst - t) @ R, strict=True):  # the optimised positions, in the fitted frame
+                self.pos[r][k] = p
+            self._trajectory(r)
+            return T
 
     def warning(self, msg: str) -> None:
         with self.lock:
@@ -299,21 +297,21 @@ def spawn_viewer(port: int = DEFAULT_PORT, wait_s: float = 15.0) -> str:
 
     if listening():
         return f"rerun+http://127.0.0.1:{port}/proxy"
-    err = tempfile.TemporaryFile()
-    p = subprocess.Popen([rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)],
-                         stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
-    deadline = time.monotonic() + wait_s
-    settled = None  # the viewer listens before it opens its window, which fails without a display: wait it out
-    while settled is None or time.monotonic() < settled:
-        if p.poll() is not None or time.monotonic() > deadline:
-            err.seek(0)
-            last = [x for x in err.read().decode(errors="replace").splitlines() if x.strip()][-1:]
-            raise ViewError(f"rerun's viewer did not come up on 127.0.0.1:{port} ({(last or ['no output'])[0][-160:]}"
-                            "); without a display, stream to a viewer elsewhere with --view URL, or open the "
-                            "run's run.rrd later with mrslam view RUNDIR")
-        if settled is None and listening():
-            settled = time.monotonic() + 3.0
-        time.sleep(0.1)
+    with tempfile.TemporaryFile() as err:
+        p = subprocess.Popen([rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)],
+                             stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        deadline = time.monotonic() + wait_s
+        settled = None  # it listens before it opens its window, which fails without a display: wait that out
+        while settled is None or time.monotonic() < settled:
+            if p.poll() is not None or time.monotonic() > deadline:
+                err.seek(0)
+                last = [x for x in err.read().decode(errors="replace").splitlines() if x.strip()][-1:]
+                raise ViewError(f"rerun's viewer did not come up on 127.0.0.1:{port} "
+                                f"({(last or ['no output'])[0][-160:]}); without a display, stream to a viewer "
+                                "elsewhere with --view URL, or open the run's run.rrd later with mrslam view RUNDIR")
+            if settled is None and listening():
+                settled = time.monotonic() + 3.0
+            time.sleep(0.1)
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
@@ -336,7 +334,7 @@ def open_view(recording_id: str, robots: int, out: Path | None, record: str | No
 def rerun_executable() -> str:
     """The rerun CLI of the installed extra (its viewer)."""
     _rerun()
-    exe = shutil.which("rerun") or str(Path(__import__("sys").executable).with_name("rerun"))
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     if not Path(exe).is_file():
         raise ViewError("the rerun viewer executable was not found beside this Python (reinstall the viz extra)")
     return exe

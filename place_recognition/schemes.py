@@ -135,7 +135,7 @@ class QueryResult:
     unreachable: list[int] = field(default_factory=list)  # robots known gone, not queried
     retries: int = 0
     times: dict[str, float] = field(default_factory=dict)
-    second_round: list[int] = field(default_factory=list)  # robots the complete query went to after a lean one
+    second_round: list[int] = field(default_factory=list)  # robots asked again after a lean query (the second round)
 
     @property
     def total_bytes(self) -> int:
@@ -304,8 +304,8 @@ class CentralServices(RobotServices):
 
 
 def second_round_due(accepted: bool, inliers: int, min_inliers: int) -> bool:
-    """Whether a verification of a lean full query calls for the complete one (the progressive full query):
-    rejected, yet with at least ``min_inliers`` inliers (0: never)."""
+    """Whether a verification of a lean full query calls for a larger one (the progressive full query's second
+    round): rejected, yet with at least ``min_inliers`` inliers (0: never)."""
     return bool(min_inliers) and not accepted and inliers >= min_inliers
 
 
@@ -328,7 +328,7 @@ class SchemeEngine:
         self.prev_bow: BowVector | None = None
         self.gone: set[int] = set()  # robots whose liveliness vanished: not queried any more
         # a lean full query the receiver rejected with at least this many inliers goes again to the same
-        # robot with every feature (the complete query): a progressive full query (0: never)
+        # robot, larger (``FullQuery.second``, else the complete query): a progressive full query (0: never)
         self.second_round_min_inliers = second_round_min_inliers
 
     def _partial_round(self, kind: str, targets: list[tuple[int, PartialQuery]], responses: list, res: QueryResult):
@@ -414,9 +414,7 @@ class SchemeEngine:
         res = QueryResult(self.robot, frame, t)
         dests = self._destinations(frame, t, bow, ref, counts, norm, res)
         if dests:
-            fq = full_query(ref)
-            if fq.lean and fq.bow is not None and self.prev_bow is not None:
-                fq = dataclasses.replace(fq, ref_score=sum_score(fq.bow, self.prev_bow))
+            fq = self._subset_ref(full_query(ref))
             res.contacted = [d for d in dests if d != self.robot]
             t_full = time.perf_counter()
             remote = self.transport.request_many(VQ, [(d, fq) for d in res.contacted], res)
@@ -438,6 +436,12 @@ class SchemeEngine:
         res.times["t_total"] = time.perf_counter() - t_start
         return res
 
+    def _subset_ref(self, fq: FullQuery) -> FullQuery:
+        """A lean query's reference score is its own subset's vector against the previous keyframe's."""
+        if fq.lean and fq.bow is not None and self.prev_bow is not None:
+            return dataclasses.replace(fq, ref_score=sum_score(fq.bow, self.prev_bow))
+        return fq
+
     def _second_round(self, fq: FullQuery, dests: list[int], got: list, res: QueryResult) -> list:
         """The progressive full query: the lean query's remote rejections with at least
         ``second_round_min_inliers`` inliers (a place seen, too few of its features sent) are asked again with
@@ -450,9 +454,7 @@ class SchemeEngine:
                  if d != self.robot and v is not None and v.candidate and second_round_due(v.accepted, v.inliers, m)]
         if not again:
             return got
-        q2 = fq.second if fq.second is not None else fq.complete
-        if q2.lean and q2.bow is not None and self.prev_bow is not None:  # (its own subset's reference score)
-            q2 = dataclasses.replace(q2, ref_score=sum_score(q2.bow, self.prev_bow))
+        q2 = self._subset_ref(fq.second if fq.second is not None else fq.complete)
         t0 = time.perf_counter()
         replies = self.transport.request_many(VQ, [(dests[i], q2) for i in again], res)
         res.times["t_full"] = res.times.get("t_full", 0.0) + time.perf_counter() - t0

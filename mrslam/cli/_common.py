@@ -19,8 +19,8 @@ def add_view_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view", nargs="?", const="spawn", metavar="URL",
                    help="live 3D view: spawn rerun's viewer (or reuse one on port 9876), or stream to the viewer at "
                         "URL (rerun+http://HOST:PORT/proxy); needs pip install -e '.[viz]'")
-    p.add_argument("--record", metavar="FILE.rrd", help="also save the live view's stream to this file "
-                                                         "(RUNDIR/run.rrd is written whenever the extra is installed)")
+    p.add_argument("--record", metavar="FILE.rrd", help="also save the live view's stream to this file (mrslam "
+                                                         "run writes RUNDIR/run.rrd whenever the extra is installed)")
 
 
 def frame_range(s: str | None, flag: str = "--frames"):

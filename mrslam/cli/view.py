@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 from pathlib import Path
 
@@ -46,4 +45,4 @@ def view(args: argparse.Namespace) -> int:
     cmd = [rerun_executable(), *map(str, files)]
     if args.web:
         cmd += ["--serve-web", "--bind", "127.0.0.1"]
-    return subprocess.call(cmd, env={**os.environ})
+    return subprocess.call(cmd)

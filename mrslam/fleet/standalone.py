@@ -86,7 +86,7 @@ class RobotOptions:
     online: bool = True  # while mapping: the incremental alignment (iSAM2; stereo fleets); at exit: batch
     sync_every_s: float = 10.0  # fetch the live members' graphs this often (publications lost on the way)
     view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
-    record: str = ""  # also save the live view's stream here (OUT/run.rrd is written anyway with the extra)
+    record: str = ""  # also save the live view's stream here (with --view or --record, OUT/run.rrd too)
 
 
 class StandaloneRobot:
@@ -154,13 +154,12 @@ class StandaloneRobot:
         self.last_alignment: dict | None = None
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
-        from mrslam.viz import open_view
-
         # a standalone robot records (OUT/run.rrd) only when asked: importing rerun costs it seconds of startup
-        asked = bool(opts.view or opts.record)
-        self.view = open_view(opts.fleet, self.n, self.out if asked else None, opts.record or None, opts.view,
-                              member=self.robot) if asked else None
-        self.view_t0 = 0.0  # the VO's first frame's time: the view's data clock
+        self.view = None
+        if opts.view or opts.record:
+            from mrslam.viz import open_view
+
+            self.view = open_view(opts.fleet, self.n, self.out, opts.record or None, opts.view, member=self.robot)
 
     def _show(self, what: str, *args, data_s: float | None = None) -> None:
         """Call the live view (its method ``what``) on this robot's clock; a view that fails is dropped."""

@@ -16,9 +16,9 @@ from mrslam.vo.keyframe import Keyframe, keyframe_path
 
 
 class RunViewFeed:
-    def __init__(self, view, seq, map_root: Path, t0: float | None = None):
+    def __init__(self, view, seq, map_root: Path):
         self.view, self.seq, self.map_root = view, seq, Path(map_root)
-        self.t0 = time.perf_counter() if t0 is None else t0
+        self.t0 = time.perf_counter()
         self.dt: dict[tuple[int, int], float] = {}  # (robot, kf) -> data time, for the add-queries' clock
 
     def start(self) -> None:
@@ -71,4 +71,3 @@ class RunViewFeed:
 
         self.view.alignment(T, accepted=[key(x) for x in rows if x["status"] == "accepted"],
                             rejected=[key(x) for x in rows if x["status"] == "rejected-backend"])
-
