@@ -34,6 +34,7 @@ class Exclusion:
 
 #: runs with at least this many postings get a dense word -> offset table
 DENSE_RUN = 1 << 16
+_INT32_MAX = np.iinfo(np.int32).max
 
 
 class _Run:
@@ -66,6 +67,7 @@ class _Run:
             if beyond.any():
                 hi = np.where(beyond, lo, hi)
             return lo, hi
+        # (qwords int32 like the run's words: a mixed-dtype search would convert the whole run every call)
         return np.searchsorted(self.words, qwords, "left"), np.searchsorted(self.words, qwords, "right")
 
 
@@ -197,6 +199,10 @@ class InvertedIndex:
         """Score of every slot: sum over common words of min(v_iw, v_qw) (eq. 3 / eq. 4)."""
         qw = np.asarray(words, dtype=np.int64)
         qv = np.asarray(weights, dtype=np.float32).astype(np.float64)
+        if len(qw) and (qw.min() < 0 or qw.max() >= _INT32_MAX):  # (no run holds such a word: runs are int32)
+            keep = (qw >= 0) & (qw < _INT32_MAX)
+            qw, qv = qw[keep], qv[keep]
+        qw = qw.astype(np.int32)
         slots, contribs = [], []
         for run in self._runs:
             sl, c = _gather(run, qw, qv)

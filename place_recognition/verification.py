@@ -108,17 +108,55 @@ class VerificationParams:
     ba_iterations: int = 4
 
 
+def _hamming16(da: np.ndarray, db: np.ndarray, block: int = 256) -> np.ndarray:
+    """(len(da), len(db)) uint16 Hamming distances of 32-byte descriptors, in row blocks that stay in cache
+    (about twice OpenCV's brute-force matcher here, which has no vectorised popcount in this build)."""
+    A = np.ascontiguousarray(da).view(np.uint64)
+    B = np.ascontiguousarray(np.ascontiguousarray(db).view(np.uint64).T)
+    out = np.empty((len(A), B.shape[1]), np.uint16)
+    for i in range(0, len(A), block):
+        a = A[i:i + block]
+        d = np.bitwise_count(a[:, 0, None] ^ B[0])  # (two words per uint8 sum: at most 128)
+        d += np.bitwise_count(a[:, 1, None] ^ B[1])
+        e = np.bitwise_count(a[:, 2, None] ^ B[2])
+        e += np.bitwise_count(a[:, 3, None] ^ B[3])
+        np.add(d, e, out=out[i:i + block], dtype=np.uint16)
+    return out
+
+
 def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
                       mutual: bool = True, nodes_a: np.ndarray | None = None,
                       nodes_b: np.ndarray | None = None) -> np.ndarray:
-    """(M, 2) index pairs (ia, ib) of matched descriptors."""
+    """(M, 2) index pairs (ia, ib) of matched descriptors: each a's nearest b (the first of equals) within
+    ``max_hamming`` and under ``ratio`` x the second nearest; ``mutual``: b's nearest a is it too.
+    ``nodes_a``/``nodes_b``: only descriptors of the same vocabulary node match."""
     if len(da) < 2 or len(db) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    mask = None
     if nodes_a is not None and nodes_b is not None:
-        mask = (np.asarray(nodes_a)[:, None] == np.asarray(nodes_b)[None, :]).astype(np.uint8)
-    knn = bf.knnMatch(da, db, k=2, mask=mask) if mask is not None else bf.knnMatch(da, db, k=2)
+        return _match_masked(da, db, ratio, max_hamming, mutual, nodes_a, nodes_b)
+    D = _hamming16(da, db)
+    rows = np.arange(len(D))
+    i1 = D.argmin(1)
+    d1 = D[rows, i1]
+    D[rows, i1] = np.iinfo(np.uint16).max
+    d2 = D.min(1)
+    D[rows, i1] = d1
+    d1, d2 = d1.astype(np.float64), d2.astype(np.float64)
+    keep = (d1 <= max_hamming) & (d1 < ratio * d2)
+    p = np.stack([rows[keep], i1[keep]], 1).astype(np.int64)
+    if mutual and len(p):
+        cols = np.unique(p[:, 1])  # b's nearest a, only for the b descriptors that were matched
+        rev = np.full(len(db), -1, np.int64)
+        rev[cols] = D[:, cols].argmin(0)
+        p = p[rev[p[:, 1]] == p[:, 0]]
+    return p
+
+
+def _match_masked(da, db, ratio, max_hamming, mutual, nodes_a, nodes_b) -> np.ndarray:
+    """match_descriptors restricted to equal vocabulary nodes (OpenCV's matcher with a mask)."""
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    mask = (np.asarray(nodes_a)[:, None] == np.asarray(nodes_b)[None, :]).astype(np.uint8)
+    knn = bf.knnMatch(da, db, k=2, mask=mask)
     # (one pass over OpenCV's DMatch objects into arrays, then the tests vectorised)
     inf = float("inf")
     rows = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance if len(m) > 1 else inf)
@@ -126,10 +164,8 @@ def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ha
     keep = (rows[:, 2] <= max_hamming) & (rows[:, 2] < ratio * rows[:, 3])
     p = rows[keep, :2].astype(np.int64)
     if mutual and len(p):
-        # the reverse nearest neighbour is only needed for the b descriptors that were matched
         cols = np.unique(p[:, 1])
-        sub_mask = None if mask is None else np.ascontiguousarray(mask.T[cols])
-        back = bf.match(np.ascontiguousarray(db[cols]), da, mask=sub_mask)
+        back = bf.match(np.ascontiguousarray(db[cols]), da, mask=np.ascontiguousarray(mask.T[cols]))
         rev = np.full(len(db), -1, np.int64)
         if back:
             qt = np.array([(m.queryIdx, m.trainIdx) for m in back], np.int64)

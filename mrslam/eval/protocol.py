@@ -72,6 +72,15 @@ def _vo_part(args) -> dict:
 
 
 _CACHE = None  # a trial worker's view of the run's verifications (mrslam.replay.VerificationCache)
+_PARTS: dict = {}  # a trial worker's keyframe maps, by part directory: read once, replayed by every trial
+
+
+def _part_map(d: Path) -> list:
+    from mrslam.vo.keyframe import MapStore
+
+    if d not in _PARTS:
+        _PARTS[d] = list(MapStore(d / "map"))
+    return _PARTS[d]
 
 
 def _init_worker(shared) -> None:
@@ -103,7 +112,6 @@ def _trial(args) -> dict:
     )
     from mrslam.io import KittiSequence
     from mrslam.replay import VerificationCache, replay
-    from mrslam.vo.keyframe import MapStore
 
     if _CACHE is None:
         _CACHE = VerificationCache()
@@ -112,7 +120,7 @@ def _trial(args) -> dict:
     cfg = load_config(cfg_toml, [])
     seq = KittiSequence.open(root, sequence)
     c = seq.calib
-    maps = {i: list(MapStore(Path(parts_dir) / f"part_{p:02d}" / "map")) for i, p in enumerate(chosen)}
+    maps = {i: _part_map(Path(parts_dir) / f"part_{p:02d}") for i, p in enumerate(chosen)}
     t0 = {i: float(seq.times_all[bounds[p][0]]) for i, p in enumerate(chosen)}
     kf_time = {(r, k.index): float(k.t) for r, ks in maps.items() for k in ks}
     kf_frame = {(r, k.index): int(k.frame) for r, ks in maps.items() for k in ks}

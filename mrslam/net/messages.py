@@ -18,6 +18,7 @@ Key expressions, under ``mrslam/<fleet>/`` (other tools, e.g. ROS 2 over rmw_zen
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -290,26 +291,33 @@ def reply_from(m: Message) -> VerificationReply:
 
 
 # ----------------------------------------------------------------------------- sizes, for the loopback
+@functools.lru_cache(maxsize=8192)
+def _wire_size(mtype: MsgType, shapes: tuple) -> int:
+    """(message_size, memoised: a replay asks the same few shapes hundreds of thousands of times)"""
+    return message_size(mtype, **dict(shapes))
+
+
 class WireSizes(MessageSizes):
     """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay."""
 
     def partial_query(self, pq) -> int:
         w = len(pq.words)
-        return message_size(MsgType.PARTIAL_QUERY, words=(w,), counts=(w,))
+        return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (w,))))
 
     def partial_response(self, resp) -> int:
         k = len(resp.robots)
-        return message_size(MsgType.PARTIAL_RESPONSE, robots=(k,), frames=(k,), scores=(k,))
+        return _wire_size(MsgType.PARTIAL_RESPONSE, (("robots", (k,)), ("frames", (k,)), ("scores", (k,))))
 
     def full_query(self, fq: FullQuery) -> int:
         n = len(fq.features.keypoints)
         m, k = (0, n) if fq.lean else (_depth_count(fq.features), 0)
-        return message_size(MsgType.VERIFICATION_QUERY, keypoints=(n, 2), octaves=(n,), descriptors=(n, 32),
-                            points=(m, 3), depths=(k,))
+        return _wire_size(MsgType.VERIFICATION_QUERY, (("keypoints", (n, 2)), ("octaves", (n,)),
+                                                       ("descriptors", (n, 32)), ("points", (m, 3)),
+                                                       ("depths", (k,))))
 
     def verification_response(self, reply: VerificationReply) -> int:
-        return message_size(MsgType.VERIFICATION_RESPONSE, T_ab=(4, 4), information=(6, 6),
-                            reason=(len(reply.reason.encode("utf-8")[:REASON_MAX]),))
+        return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)),
+                                                          ("reason", (len(reply.reason.encode("utf-8")[:REASON_MAX]),))))
 
 
 KINDS = {PQ: MsgType.PARTIAL_QUERY, LQ: MsgType.PARTIAL_QUERY, VQ: MsgType.VERIFICATION_QUERY}

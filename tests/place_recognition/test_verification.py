@@ -124,6 +124,33 @@ def test_real_kitti_pair_agrees_with_independent_pnp(kitti_root):
     assert r.T_ab[2, 3] > 6.0  # driving forward, frame 10 ahead of frame 0
 
 
+def _opencv_matches(da, db, ratio, max_hamming, mutual):
+    """The reference: OpenCV's brute-force matcher, k = 2 ratio test, reverse nearest neighbour."""
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    out = [(m[0].queryIdx, m[0].trainIdx) for m in bf.knnMatch(da, db, k=2)
+           if m[0].distance <= max_hamming and m[0].distance < ratio * m[1].distance]
+    if mutual:
+        back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
+        out = [(i, j) for i, j in out if back[j] == i]
+    return np.array(out, np.int64).reshape(-1, 2)
+
+
+def test_descriptor_matching_equals_opencv_brute_force_on_real_frames(kitti_root, euroc_dir):
+    """The vectorised matcher finds exactly OpenCV's brute-force matches (nearest of equals first) on
+    real KITTI and EuRoC ORB descriptors, repeated descriptors (exact ties) included."""
+    from mrslam.io import EurocSequence, KittiSequence
+
+    kit, eu = KittiSequence.open(kitti_root, "00"), EurocSequence.open(euroc_dir)
+    k0, k5, e0, e30 = (_real(s, i).descriptors for s, i in ((kit, 0), (kit, 5), (eu, 0), (eu, 30)))
+    tied = np.vstack([k0, k0[:40], k5[:40]])
+    cases = [(k0, k5), (k5, k0), (e0, e30), (k0, e0), (tied, tied[::-1].copy()), (tied, k5)]
+    for da, db in cases:
+        for ratio, hmax, mutual in ((0.8, 64, True), (0.75, 50, True), (0.9, 80, False), (1.01, 256, True)):
+            got = match_descriptors(da, db, ratio, hmax, mutual)
+            assert np.array_equal(got, _opencv_matches(da, db, ratio, hmax, mutual)), (len(da), len(db), ratio)
+    assert len(match_descriptors(k0, k5)) > 100  # (real frames 0.5 s apart: many matches to compare)
+
+
 def test_real_unrelated_places_are_rejected(kitti_root, euroc_dir):
     from mrslam.io import EurocSequence, KittiSequence
 
