@@ -34,6 +34,7 @@ from place_recognition.schemes import (
     RobotServices,
     SchemeEngine,
 )
+from place_recognition.index import InvertedIndex
 from place_recognition.verification import FrameFeatures, VerificationResult
 
 
@@ -72,12 +73,64 @@ class VerificationCache:
         return got
 
 
+class OwnScores:
+    """Scores against each robot's index of its own keyframes, reused across a sweep's trials.
+
+    That index holds one robot's keyframes in their order whatever fleet it is replayed in, and a frame's score
+    is the sum of its own postings' terms in the query's word order (:meth:`InvertedIndex.scores`; every
+    posting of a frame is in one run), so its scores against a query are the first ``len(index)`` entries of
+    the query's scores against the index of all the robot's keyframes, bit for bit. query_all sends every
+    full query to every robot's own index, query_all_gv1 every whole vector: n - 1 scorings per add-query
+    that every trial drawing the robot's part repeats."""
+
+    def __init__(self, max_entries: int = 1_000_000):
+        self.parts: dict[bytes, InvertedIndex] = {}
+        self.memo: dict[tuple[bytes, bytes], np.ndarray] = {}
+        self.max_entries, self.hits, self.misses = max_entries, 0, 0
+
+    def index(self, kfs: list[Keyframe]) -> OwnIndex:
+        h = hashlib.blake2b(repr([(k.index, k.frame, k.t) for k in kfs]).encode(), digest_size=16).digest()
+        if h not in self.parts:
+            whole = InvertedIndex()
+            for k in kfs:
+                b = keyframe_bow(k)
+                whole.add(0, k.index, k.t, b.words, b.weights.astype(np.float32))
+            self.parts[h] = whole
+        return OwnIndex(self, h)
+
+
+class OwnIndex(InvertedIndex):
+    """A robot's index of its own keyframes whose scores come from :class:`OwnScores` (the same numbers)."""
+
+    def __init__(self, scores: OwnScores, part: bytes):
+        super().__init__()
+        self._memo, self._part = scores, part
+
+    def scores(self, words: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        whole, n = self._memo.parts[self._part], len(self)
+        if n == 0 or n > len(whole) or not np.array_equal(self.frames[:n], whole.frames[:n]):
+            return super().scores(words, weights)  # (not the robot's keyframes in order: computed here)
+        words, weights = np.asarray(words), np.asarray(weights)
+        h = hashlib.blake2b(words.astype(np.int64).tobytes(), digest_size=16)
+        h.update(weights.astype(np.float32).tobytes())
+        key = (self._part, h.digest())
+        s = self._memo.memo.get(key)
+        if s is None:
+            self._memo.misses += 1
+            s = whole.scores(words, weights)
+            if len(self._memo.memo) < self._memo.max_entries:
+                self._memo.memo[key] = s
+        else:
+            self._memo.hits += 1
+        return s[:n].copy()
+
+
 class _Replay:
     """Robots' services and engines over the loopback; ``timing`` collects each verification's time."""
 
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str, cfg: Config, K: np.ndarray, fb: float,
                  verify_candidates: bool, top_k: int | None, payload: Payload,
-                 cache: VerificationCache | None = None):
+                 cache: VerificationCache | None = None, own_scores: OwnScores | None = None):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.fb, self.payload, self.K = fb, payload, K
@@ -103,6 +156,9 @@ class _Replay:
         self.services: dict[int, RobotServices] = {
             i: RobotServices(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], fb)), check, top_k=top_k,
                              selection=sel) for i, r in enumerate(self.robots)}
+        if own_scores is not None:
+            for i, r in enumerate(self.robots):
+                self.services[i].local = own_scores.index(maps[r])
         if scheme == "centralized":
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
         self.transport = LoopbackTransport(self.services, WireSizes())
@@ -142,14 +198,15 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
-           cache: VerificationCache | None = None):
+           cache: VerificationCache | None = None, own_scores: OwnScores | None = None):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
     ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
-    ``cache``: verifications to reuse (one parameter set per cache). Returns (the replay: its services, memory
+    ``cache``: verifications to reuse (one parameter set per cache); ``own_scores``: scores against the robots'
+    own indices to reuse (:class:`OwnScores`). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
-    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache)
+    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache, own_scores)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

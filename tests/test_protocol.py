@@ -56,3 +56,35 @@ def test_protocol_small(tmp_path):
                       variants=("dii_k2", "dii_lean"), log=logs.append)
     assert any("2 finished trials found, 0 to run" in m for m in logs)
     assert s2["schemes"]["dii"] == s["schemes"]["dii"]
+    # a rerun of a deleted trial verifies nothing again (the run's verifications on disk) and gets the same
+    f0 = tmp_path / "p" / "trials" / "n02_t00.json"
+    f0.unlink()
+    logs.clear()
+    run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
+                 variants=("dii_k2", "dii_lean"), log=logs.append)
+    assert any("verifications reused" in m for m in logs), logs
+    t2 = json.loads(f0.read_text())
+    assert t2["verification_cache"]["misses"] == 0 and t2["verification_cache"]["hits"] > 0
+    for name, v in t["schemes"].items():
+        assert t2["schemes"][name]["matches"] == v["matches"], name
+        assert t2["schemes"][name]["bytes_per_query"] == v["bytes_per_query"], name
+        assert t2["schemes"][name]["closure_errors"] == v["closure_errors"], name
+
+
+def test_verification_store_holds_only_for_its_verification(tmp_path):
+    from mrslam.eval.protocol import VerificationStore
+
+    cfg = Config()
+    cfg.save(tmp_path / "a.toml")
+    cfg.verification.min_inliers += 5
+    cfg.save(tmp_path / "b.toml")
+    logs = []
+    store = VerificationStore(tmp_path / "v.pkl", tmp_path / "a.toml")
+    assert store.load(logs.append) == {}  # no file yet: nothing, silently
+    store.save_now_and_then({"k": ("result", 0.1)}, last=True)
+    assert VerificationStore(tmp_path / "v.pkl", tmp_path / "a.toml").load(logs.append) == {"k": ("result", 0.1)}
+    assert VerificationStore(tmp_path / "v.pkl", tmp_path / "b.toml").load(logs.append) == {}
+    assert "another verification" in logs[-1]
+    (tmp_path / "v.pkl").write_bytes(b"not a pickle")
+    assert VerificationStore(tmp_path / "v.pkl", tmp_path / "a.toml").load(logs.append) == {}
+    assert "unreadable" in logs[-1] and str(tmp_path / "v.pkl") in logs[-1]

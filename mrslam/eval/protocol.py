@@ -72,6 +72,7 @@ def _vo_part(args) -> dict:
 
 
 _CACHE = None  # a trial worker's view of the run's verifications (mrslam.replay.VerificationCache)
+_OWN = None  # a trial worker's scores against robots' own indices (mrslam.replay.OwnScores), across trials
 _PARTS: dict = {}  # a trial worker's keyframe maps, by part directory: read once, replayed by every trial
 
 
@@ -96,7 +97,7 @@ def _trial(args) -> dict:
     import dataclasses
 
     (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
-    global _CACHE
+    global _CACHE, _OWN
     import cv2
 
     from mrslam.config import load_config
@@ -111,10 +112,12 @@ def _trial(args) -> dict:
         metric_units,
     )
     from mrslam.io import KittiSequence
-    from mrslam.replay import VerificationCache, replay
+    from mrslam.replay import OwnScores, VerificationCache, replay
 
     if _CACHE is None:
         _CACHE = VerificationCache()
+    if _OWN is None:
+        _OWN = OwnScores()
 
     cv2.setNumThreads(1)
     cfg = load_config(cfg_toml, [])
@@ -138,7 +141,7 @@ def _trial(args) -> dict:
         t = time.perf_counter()
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
-                                     payload=o["payload"], cache=_CACHE)
+                                     payload=o["payload"], cache=_CACHE, own_scores=_OWN)
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
@@ -274,6 +277,56 @@ def _vo_parts(ctx, workers, root, sequence, bounds, cfg_toml, voc, parts_dir: Pa
     log(f"[{time.perf_counter() - t_start:6.0f} s] VO of {len(todo)} parts done")
 
 
+class VerificationStore:
+    """The run's verifications on disk (OUT/verifications.pkl), so that a resumed or extended run (more n,
+    trials or variants) does not verify again what it verified before. Its entries hold only for the
+    verification that made them: the file names the verification's parameters and the source of the modules
+    that verify, and a file made by another one is ignored (and replaced)."""
+
+    def __init__(self, path: Path, cfg_toml):
+        import hashlib
+        import inspect
+
+        import mrslam.keyframes as kf
+        import place_recognition.verification as ver
+        from mrslam.config import load_config
+
+        h = hashlib.blake2b(repr(kf.verification_params(load_config(cfg_toml, []))).encode(), digest_size=16)
+        for mod in (ver, kf):
+            h.update(inspect.getsource(mod).encode())
+        self.path, self.identity, self.saved_at, self.saved_n = Path(path), h.hexdigest(), time.monotonic(), 0
+
+    def load(self, log) -> dict:
+        import pickle
+
+        try:
+            data = pickle.loads(self.path.read_bytes())
+        except FileNotFoundError:
+            return {}
+        except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as e:
+            log(f"{self.path}: unreadable ({type(e).__name__}), verifying afresh")
+            return {}
+        if not isinstance(data, dict) or data.get("identity") != self.identity:
+            log(f"{self.path}: made by another verification (its parameters or code), verifying afresh")
+            return {}
+        self.saved_n = len(data["entries"])
+        log(f"{self.path}: {self.saved_n} verifications reused")
+        return data["entries"]
+
+    def save_now_and_then(self, shared, last: bool, every_s: float = 300.0) -> None:
+        """Written (atomically) at most every ``every_s`` seconds and at the end, when it has grown."""
+        import pickle
+
+        if not last and time.monotonic() - self.saved_at < every_s:
+            return
+        entries = dict(shared)
+        if len(entries) > self.saved_n:
+            write_bytes_atomic(self.path, pickle.dumps({"identity": self.identity, "entries": entries},
+                                                       protocol=pickle.HIGHEST_PROTOCOL))
+            self.saved_n = len(entries)
+        self.saved_at = time.monotonic()
+
+
 def _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, robots, trials, seed, schemes,
             variants, tdir: Path, log, t_start) -> list[dict]:
     """Every (n, trial): finished ones read back, draws of the same parts copied, the rest run in parallel."""
@@ -304,15 +357,19 @@ def _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, ro
     if jobs:
         bar = ProgressBar("trials", len(jobs))
         jobs.sort(key=lambda j: -j[6])  # the big ones first: better packing on the workers
-        with ctx.Manager() as manager, ctx.Pool(workers, _init_worker, (manager.dict(),)) as pool:
-            for k, res in enumerate(pool.imap_unordered(_trial, jobs), 1):
-                done.append(res)
-                bar.update(k, len(jobs))
-                if not bar.p:
-                    log(f"[{time.perf_counter() - t_start:6.0f} s] n = {res['n']:2d} trial {res['trial']}: "
-                        + ", ".join(f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
-                            f" r={v['relative_recall']:.2f}" if v.get("relative_recall") is not None else "")
-                            for s, v in res["schemes"].items()))
+        store = VerificationStore(tdir.parent / "verifications.pkl", cfg_toml)
+        with ctx.Manager() as manager:
+            shared = manager.dict(store.load(log))
+            with ctx.Pool(workers, _init_worker, (shared,)) as pool:
+                for k, res in enumerate(pool.imap_unordered(_trial, jobs), 1):
+                    done.append(res)
+                    bar.update(k, len(jobs))
+                    store.save_now_and_then(shared, last=k == len(jobs))
+                    if not bar.p:
+                        log(f"[{time.perf_counter() - t_start:6.0f} s] n = {res['n']:2d} trial {res['trial']}: "
+                            + ", ".join(f"{s} {v['bytes_per_query']['total'] / 1e3:.1f} kB" + (
+                                f" r={v['relative_recall']:.2f}" if v.get("relative_recall") is not None else "")
+                                for s, v in res["schemes"].items()))
         bar.close()
     for k0, n, k, f in copies:
         src = json.loads((tdir / f"n{n:02d}_t{k0:02d}.json").read_text())
