@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections import OrderedDict
 
 import numpy as np
 
@@ -27,6 +28,7 @@ from mrslam.keyframes import (
 )
 from mrslam.net.messages import SERVER_ID, Payload, WireSizes, full_query_of
 from mrslam.vo.keyframe import Keyframe
+from place_recognition.index import InvertedIndex
 from place_recognition.schemes import (
     CentralServices,
     LoopbackTransport,
@@ -34,7 +36,6 @@ from place_recognition.schemes import (
     RobotServices,
     SchemeEngine,
 )
-from place_recognition.index import InvertedIndex
 from place_recognition.verification import FrameFeatures, VerificationResult
 
 
@@ -73,56 +74,80 @@ class VerificationCache:
         return got
 
 
-class OwnScores:
-    """Scores against each robot's index of its own keyframes, reused across a sweep's trials.
+class SweepScores:
+    """Scores of queries against every keyframe of a sweep (all the protocol's parts), reused across its
+    trials and schemes.
 
-    That index holds one robot's keyframes in their order whatever fleet it is replayed in, and a frame's score
-    is the sum of its own postings' terms in the query's word order (:meth:`InvertedIndex.scores`; every
-    posting of a frame is in one run), so its scores against a query are the first ``len(index)`` entries of
-    the query's scores against the index of all the robot's keyframes, bit for bit. query_all sends every
-    full query to every robot's own index, query_all_gv1 every whole vector: n - 1 scorings per add-query
-    that every trial drawing the robot's part repeats."""
+    A frame's score against a query is the sum of its own postings' terms in the query's word order
+    (:meth:`InvertedIndex.scores`: every posting of a frame is in one run), so it is the same number, bit for
+    bit, in any index that holds the frame's postings for the query's words: a robot's index of its own
+    keyframes, a DII shard (a partial query holds only the shard's words, and the shard holds every frame's
+    postings of them) or the centralized server's index (of the keyframes' whole vectors: the paper's full
+    query). :class:`SweepIndex` takes its scores from here, the query's scores against the sweep's index
+    gathered at its frames. Each trial repeats the n - 1 partial queries of each add-query and the full
+    vectors' scorings (query_all, query_all_gv1) that every other trial drawing the same parts made.
+    ``check``: every score also computed the ordinary way, and a difference is an error (the tests)."""
 
-    def __init__(self, max_entries: int = 1_000_000):
-        self.parts: dict[bytes, InvertedIndex] = {}
-        self.memo: dict[tuple[bytes, bytes], np.ndarray] = {}
-        self.max_entries, self.hits, self.misses = max_entries, 0, 0
-
-    def index(self, kfs: list[Keyframe]) -> OwnIndex:
-        h = hashlib.blake2b(repr([(k.index, k.frame, k.t) for k in kfs]).encode(), digest_size=16).digest()
-        if h not in self.parts:
-            whole = InvertedIndex()
+    def __init__(self, parts: list[list[Keyframe]], max_entries: int = 40_000, check: bool = False):
+        self.index = InvertedIndex()
+        self.where: dict[bytes, dict[int, int]] = {}  # part -> its keyframe index -> position in the sweep
+        for kfs in parts:
+            pos = self.where.setdefault(self.part_key(kfs), {})
             for k in kfs:
-                b = keyframe_bow(k)
-                whole.add(0, k.index, k.t, b.words, b.weights.astype(np.float32))
-            self.parts[h] = whole
-        return OwnIndex(self, h)
+                if k.index not in pos:
+                    b = keyframe_bow(k)
+                    pos[k.index] = self.index.add(len(self.where) - 1, k.index, k.t, b.words,
+                                                  b.weights.astype(np.float32))
+        self.memo: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self.max_entries, self.check, self.hits, self.misses = max_entries, check, 0, 0
 
+    @staticmethod
+    def part_key(kfs: list[Keyframe]) -> bytes:
+        return hashlib.blake2b(repr([(k.index, k.frame, k.t) for k in kfs]).encode(), digest_size=16).digest()
 
-class OwnIndex(InvertedIndex):
-    """A robot's index of its own keyframes whose scores come from :class:`OwnScores` (the same numbers)."""
-
-    def __init__(self, scores: OwnScores, part: bytes):
-        super().__init__()
-        self._memo, self._part = scores, part
-
-    def scores(self, words: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        whole, n = self._memo.parts[self._part], len(self)
-        if n == 0 or n > len(whole) or not np.array_equal(self.frames[:n], whole.frames[:n]):
-            return super().scores(words, weights)  # (not the robot's keyframes in order: computed here)
+    def vector(self, words: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """The query's score of every keyframe of the sweep (memoised, least recently used dropped)."""
         words, weights = np.asarray(words), np.asarray(weights)
         h = hashlib.blake2b(words.astype(np.int64).tobytes(), digest_size=16)
         h.update(weights.astype(np.float32).tobytes())
-        key = (self._part, h.digest())
-        s = self._memo.memo.get(key)
-        if s is None:
-            self._memo.misses += 1
-            s = whole.scores(words, weights)
-            if len(self._memo.memo) < self._memo.max_entries:
-                self._memo.memo[key] = s
-        else:
-            self._memo.hits += 1
-        return s[:n].copy()
+        key = h.digest()
+        v = self.memo.get(key)
+        if v is not None:
+            self.hits += 1
+            self.memo.move_to_end(key)
+            return v
+        self.misses += 1
+        v = self.memo[key] = self.index.scores(words, weights)
+        if len(self.memo) > self.max_entries:
+            self.memo.popitem(last=False)
+        return v
+
+
+class SweepIndex(InvertedIndex):
+    """An index of a replay whose scores come from :class:`SweepScores` (the same numbers); ``parts``: the
+    replay robot -> its keyframes' positions in the sweep (keyframe index -> position)."""
+
+    def __init__(self, sweep: SweepScores, parts: dict[int, dict[int, int]]):
+        super().__init__()
+        self._sweep, self._parts = sweep, parts
+        self._g = np.zeros(0, np.int64)  # each slot's position in the sweep (-1: not a sweep keyframe)
+
+    def _positions(self) -> np.ndarray:
+        n = len(self)
+        if len(self._g) < n:
+            new = [self._parts.get(int(r), {}).get(int(f), -1)
+                   for r, f in zip(self.robots[len(self._g):n], self.frames[len(self._g):n], strict=True)]
+            self._g = np.concatenate([self._g, np.asarray(new, np.int64)])
+        return self._g[:n]
+
+    def scores(self, words: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        g = self._positions()
+        if len(g) == 0 or g.min() < 0:
+            return super().scores(words, weights)
+        s = self._sweep.vector(words, weights)[g]
+        if self._sweep.check and not np.array_equal(s, super().scores(words, weights)):
+            raise AssertionError("SweepIndex: a score differs from the index's own")
+        return s
 
 
 class _Replay:
@@ -130,7 +155,7 @@ class _Replay:
 
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str, cfg: Config, K: np.ndarray, fb: float,
                  verify_candidates: bool, top_k: int | None, payload: Payload,
-                 cache: VerificationCache | None = None, own_scores: OwnScores | None = None):
+                 cache: VerificationCache | None = None, sweep: SweepScores | None = None):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.fb, self.payload, self.K = fb, payload, K
@@ -156,15 +181,24 @@ class _Replay:
         self.services: dict[int, RobotServices] = {
             i: RobotServices(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], fb)), check, top_k=top_k,
                              selection=sel) for i, r in enumerate(self.robots)}
-        if own_scores is not None:
-            for i, r in enumerate(self.robots):
-                self.services[i].local = own_scores.index(maps[r])
         if scheme == "centralized":
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
+        if sweep is not None:
+            self._sweep_indices(sweep, maps, scheme == "centralized" and payload.kind == "full")
         self.transport = LoopbackTransport(self.services, WireSizes())
         self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k,
                                         second_round_min_inliers=payload.second_round)
                         for i, r in enumerate(self.robots)}
+
+    def _sweep_indices(self, sweep: SweepScores, maps: dict[int, list[Keyframe]], central: bool) -> None:
+        """Every robot's own index and DII shard (and the server's index when it holds the keyframes' whole
+        vectors, i.e. with the paper's full query) scored through the sweep."""
+        parts = {i: sweep.where.get(sweep.part_key(maps[r]), {}) for i, r in enumerate(self.robots)}
+        for i in range(len(self.robots)):
+            self.services[i].local = SweepIndex(sweep, parts)
+            self.services[i].shard.index = SweepIndex(sweep, parts)
+        if central:
+            self.services[SERVER_ID].index = SweepIndex(sweep, parts)
 
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)
@@ -198,15 +232,15 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
-           cache: VerificationCache | None = None, own_scores: OwnScores | None = None):
+           cache: VerificationCache | None = None, sweep: SweepScores | None = None):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
     ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
-    ``cache``: verifications to reuse (one parameter set per cache); ``own_scores``: scores against the robots'
-    own indices to reuse (:class:`OwnScores`). Returns (the replay: its services, memory
+    ``cache``: verifications to reuse (one parameter set per cache); ``sweep``: scores to reuse
+    (:class:`SweepScores`, over keyframes that include these). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
-    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache, own_scores)
+    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache, sweep)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

@@ -14,7 +14,10 @@ def test_parse_counts():
     assert parse_counts("2..5") == [2, 3, 4, 5] and parse_counts("2,5,10") == [2, 5, 10]
 
 
-def test_protocol_small(tmp_path):
+def test_protocol_small(tmp_path, monkeypatch):
+    # every score the replay takes from the sweep's (SweepScores) is computed the index's own way too, and a
+    # difference fails the trial
+    monkeypatch.setenv("MRSLAM_CHECK_SWEEP", "1")
     traj = grid_route(blocks=2, legs=8, seed=4)
     simulate(traj, tmp_path / "data", "00", np.arange(0, 120), seed=0, workers=2)
     cfg = Config()
@@ -26,6 +29,7 @@ def test_protocol_small(tmp_path):
     sch = s["schemes"]
     assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_lean"}
     t = json.loads((tmp_path / "p" / "trials" / "n02_t00.json").read_text())
+    assert t["sweep_scores"]["hits"] > 0  # (the schemes of a trial share their partial queries' scores)
     full = t["schemes"]["query_all"]["bytes_per_query"]["verification_query"]
     # n = 2: query_all sends the full query to the one other robot; dii adds its partial queries
     assert full > 20_000 and t["schemes"]["dii"]["bytes_per_query"]["partial_query"] > 0

@@ -13,6 +13,7 @@ verification; it is replayed without verifying (its recall is not the subject of
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -72,7 +73,7 @@ def _vo_part(args) -> dict:
 
 
 _CACHE = None  # a trial worker's view of the run's verifications (mrslam.replay.VerificationCache)
-_OWN = None  # a trial worker's scores against robots' own indices (mrslam.replay.OwnScores), across trials
+_SWEEP = None  # a trial worker's scores against every part's keyframes (mrslam.replay.SweepScores)
 _PARTS: dict = {}  # a trial worker's keyframe maps, by part directory: read once, replayed by every trial
 
 
@@ -97,7 +98,7 @@ def _trial(args) -> dict:
     import dataclasses
 
     (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
-    global _CACHE, _OWN
+    global _CACHE, _SWEEP
     import cv2
 
     from mrslam.config import load_config
@@ -112,12 +113,13 @@ def _trial(args) -> dict:
         metric_units,
     )
     from mrslam.io import KittiSequence
-    from mrslam.replay import OwnScores, VerificationCache, replay
+    from mrslam.replay import SweepScores, VerificationCache, replay
 
     if _CACHE is None:
         _CACHE = VerificationCache()
-    if _OWN is None:
-        _OWN = OwnScores()
+    if _SWEEP is None:  # (all the parts: a trial's scores are the sweep's, gathered at its parts' frames)
+        _SWEEP = SweepScores([_part_map(Path(parts_dir) / f"part_{p:02d}") for p in range(len(bounds))],
+                             check=os.environ.get("MRSLAM_CHECK_SWEEP") == "1")  # (the tests: each score twice)
 
     cv2.setNumThreads(1)
     cfg = load_config(cfg_toml, [])
@@ -134,14 +136,14 @@ def _trial(args) -> dict:
                                                  for k in ks]))}
     from mrslam.net.messages import FULL
 
-    h0, m0 = _CACHE.hits, _CACHE.misses
+    h0, m0, sh0, sm0 = _CACHE.hits, _CACHE.misses, _SWEEP.hits, _SWEEP.misses
     runs = [(s, {"scheme": s, "payload": FULL}) for s in schemes] + [(v, variant_options(v, cfg)) for v in variants]
     matches = {}
     for name, o in runs:
         t = time.perf_counter()
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
-                                     payload=o["payload"], cache=_CACHE, own_scores=_OWN)
+                                     payload=o["payload"], cache=_CACHE, sweep=_SWEEP)
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
@@ -171,6 +173,7 @@ def _trial(args) -> dict:
             res["schemes"][name]["relative_recall"] = relative_recall(m_all, ref_all, w) if ok else None
             res["schemes"][name]["relative_recall_correct"] = relative_recall(m_all, ref_ok, w) if ok else None
     res["verification_cache"] = {"hits": _CACHE.hits - h0, "misses": _CACHE.misses - m0}
+    res["sweep_scores"] = {"hits": _SWEEP.hits - sh0, "misses": _SWEEP.misses - sm0}
     write_json_atomic(out_file, res)
     return res
 

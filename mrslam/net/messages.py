@@ -316,8 +316,8 @@ class WireSizes(MessageSizes):
                                                        ("depths", (k,))))
 
     def verification_response(self, reply: VerificationReply) -> int:
-        return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)),
-                                                          ("reason", (len(reply.reason.encode("utf-8")[:REASON_MAX]),))))
+        r = len(reply.reason.encode("utf-8")[:REASON_MAX])
+        return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)), ("reason", (r,))))
 
 
 KINDS = {PQ: MsgType.PARTIAL_QUERY, LQ: MsgType.PARTIAL_QUERY, VQ: MsgType.VERIFICATION_QUERY}
