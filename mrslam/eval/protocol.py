@@ -344,7 +344,10 @@ def _trials(ctx, workers, root, sequence, cfg_toml, parts_dir, bounds, links, ro
             f = tdir / f"n{n:02d}_t{k:02d}.json"
             chosen = sample_trial(links, n, k, seed)
             if f.is_file():
-                done.append(json.loads(f.read_text()))
+                r = json.loads(f.read_text())
+                done.append(r)
+                if "same_parts_as_trial" not in r:  # (a later draw of its parts is a copy of it)
+                    first.setdefault(tuple(chosen), k)
                 continue
             if tuple(chosen) in first:  # the same parts drawn again (always when n = P): the same result
                 copies.append((first[tuple(chosen)], n, k, f))
