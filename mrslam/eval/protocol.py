@@ -613,6 +613,27 @@ def tradeoff_md(s: dict) -> list[str]:
     return lines
 
 
+def per_n_md(s: dict) -> list[str]:
+    """Per n, each verified scheme's relative recall mean / min / max over the trials and its accepted
+    verifications' median error (Fig. 7 and the accuracy, as numbers)."""
+    sch = s["schemes"]
+    names = [x for x in sch if any(v.get("relative_recall_mean") is not None for v in sch[x].values())]
+    lines = ["", "## Per n: relative recall mean / min / max, and the accepted verifications' median error", "",
+             "| n | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for n in [str(x) for x in s["robots"]]:
+        cells = []
+        for x in names:
+            v = sch[x].get(n, {})
+            if v.get("relative_recall_mean") is None:
+                cells.append("-")
+                continue
+            err = (f", {1e3 * v['closure_error_median_m']:.1f} mm" if v.get("accepted_verifications") else "")
+            cells.append(f"{v['relative_recall_mean']:.3f} / {v['relative_recall_min']:.3f} / "
+                         f"{v['relative_recall_max']:.3f}{err}")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def report_md(out: Path, s: dict) -> None:
     sch = s["schemes"]
     vo = "monocular" if s.get("mono") else "stereo"
@@ -670,6 +691,7 @@ def report_md(out: Path, s: dict) -> None:
             lines.append(f"| {n} | {x} | {e['closures']} | {100 * e['median_abs']:.1f} % | "
                          f"{100 * e['p90_abs']:.1f} % | {100 * e['within_5pct']:.0f} % | {100 * e['max_abs']:.1f} % |")
     lines += tradeoff_md(s)
+    lines += per_n_md(s)
     lines += ["", "## The paper's published figures beside ours", ""]
     for k, v in PAPER.items():
         lines.append(f"- {k}: {v}")
