@@ -94,11 +94,23 @@ def _init_worker(shared) -> None:
     _CACHE = VerificationCache(entries=shared)
 
 
+def _worker_state(parts_dir: Path, n_parts: int) -> None:
+    """A trial worker's verifications (unless the pool shared the run's) and its sweep of every part's
+    keyframes: a trial's scores are the sweep's, gathered at its parts' frames."""
+    global _CACHE, _SWEEP
+    from mrslam.replay import SweepScores, VerificationCache
+
+    if _CACHE is None:
+        _CACHE = VerificationCache()
+    if _SWEEP is None:
+        _SWEEP = SweepScores([_part_map(parts_dir / f"part_{p:02d}") for p in range(n_parts)],
+                             check=os.environ.get("MRSLAM_CHECK_SWEEP") == "1")  # (the tests: each score twice)
+
+
 def _trial(args) -> dict:
     import dataclasses
 
     (root, sequence, cfg_toml, parts_dir, chosen, bounds, n, trial, schemes, variants, out_file) = args
-    global _CACHE, _SWEEP
     import cv2
 
     from mrslam.config import load_config
@@ -113,14 +125,9 @@ def _trial(args) -> dict:
         metric_units,
     )
     from mrslam.io import KittiSequence
-    from mrslam.replay import SweepScores, VerificationCache, replay
+    from mrslam.replay import replay
 
-    if _CACHE is None:
-        _CACHE = VerificationCache()
-    if _SWEEP is None:  # (all the parts: a trial's scores are the sweep's, gathered at its parts' frames)
-        _SWEEP = SweepScores([_part_map(Path(parts_dir) / f"part_{p:02d}") for p in range(len(bounds))],
-                             check=os.environ.get("MRSLAM_CHECK_SWEEP") == "1")  # (the tests: each score twice)
-
+    _worker_state(Path(parts_dir), len(bounds))
     cv2.setNumThreads(1)
     cfg = load_config(cfg_toml, [])
     seq = KittiSequence.open(root, sequence)
