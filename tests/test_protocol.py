@@ -29,7 +29,13 @@ def test_protocol_small(tmp_path, monkeypatch):
     sch = s["schemes"]
     assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_lean"}
     t = json.loads((tmp_path / "p" / "trials" / "n02_t00.json").read_text())
-    assert t["sweep_scores"]["hits"] > 0  # (the schemes of a trial share their partial queries' scores)
+    # trial 0 is timed (the engine's own scoring, its lookup times reported); the other takes its scores from
+    # the sweep (the schemes of a trial share their partial queries' scores) and reports no lookup times
+    assert t["timed"] and t["sweep_scores"]["hits"] == 0 and t["schemes"]["dii"]["t_ld_ms"] > 0
+    t1 = json.loads((tmp_path / "p" / "trials" / "n02_t01.json").read_text())
+    assert "same_parts_as_trial" not in t1  # (else the next assertions test nothing)
+    assert not t1["timed"] and t1["sweep_scores"]["hits"] > 0 and t1["schemes"]["dii"]["t_ld_ms"] is None
+    assert sch["dii"]["2"]["timed_trials"] == 1 and sch["dii"]["2"]["t_ld_ms"] == t["schemes"]["dii"]["t_ld_ms"]
     full = t["schemes"]["query_all"]["bytes_per_query"]["verification_query"]
     # n = 2: query_all sends the full query to the one other robot; dii adds its partial queries
     assert full > 20_000 and t["schemes"]["dii"]["bytes_per_query"]["partial_query"] > 0

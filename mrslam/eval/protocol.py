@@ -144,13 +144,18 @@ def _trial(args) -> dict:
     from mrslam.net.messages import FULL
 
     h0, m0, sh0, sm0 = _CACHE.hits, _CACHE.misses, _SWEEP.hits, _SWEEP.misses
+    # trial 0 of every n is timed: replayed with the engine's own scoring end to end, so its lookup and
+    # candidate-selection times (Fig. 8 and 9) are the engine's; the others take their scores from the sweep
+    # (the same numbers, not the same time) and record no such times
+    timed = trial == 0
+    res["timed"] = timed
     runs = [(s, {"scheme": s, "payload": FULL}) for s in schemes] + [(v, variant_options(v, cfg)) for v in variants]
     matches = {}
     for name, o in runs:
         t = time.perf_counter()
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
-                                     payload=o["payload"], cache=_CACHE, sweep=_SWEEP)
+                                     payload=o["payload"], cache=_CACHE, sweep=None if timed else _SWEEP)
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting
@@ -168,7 +173,7 @@ def _trial(args) -> dict:
                                 "verifications_per_query": timing["verifications"] / max(1, len(recs)),
                                 "backend": backend, "by_viewpoint_angle": closure_angle_bins(maps, recs, seq.gt, units),
                                 "closure_errors": closure_errors(maps, recs, seq.gt, units),
-                                **timing_of(fleet)}
+                                **{k: v if timed else None for k, v in timing_of(fleet).items()}}
         if units:  # monocular robots: each accepted Sim(3) closure's scale against ground truth
             res["schemes"][name]["closure_scale_error"] = closure_scale_errors(maps, recs, seq.gt)
     if "centralized" in matches:
@@ -426,6 +431,11 @@ def _median_of(xs) -> float | None:
     return float(np.median(v)) if v else None
 
 
+def _mean_or_none(xs) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
 def summarise(results: list[dict], robots: list[int]) -> dict:
     by: dict = {}
     for r in results:
@@ -452,8 +462,10 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                 "memory_per_robot_mb": float(np.mean([v["memory_mean_bytes"] for v in vs])) / 1e6,
                 "t_rgv_ms": float(np.mean([v["t_rgv_mean_ms"] for v in vs if v["t_rgv_mean_ms"]]))
                 if any(v["t_rgv_mean_ms"] for v in vs) else None,
-                **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_ld_ms", "t_rcs_ms", "t_lp_ms",
-                                                                              "verifications_per_query")},
+                **{k: float(np.mean([v.get(k, 0.0) for v in vs])) for k in ("t_lp_ms", "verifications_per_query")},
+                # (the timed trials': the others' scores came from the sweep, see _trial)
+                **{k: _mean_or_none(v.get(k, 0.0) for v in vs) for k in ("t_ld_ms", "t_rcs_ms")},
+                "timed_trials": sum(1 for v in vs if v.get("t_rcs_ms") is not None),
                 "backend": _backend_summary(vs),
                 **_error_summary(vs),
             }
