@@ -497,9 +497,9 @@ def estimated_time_ms(name: str, row: dict, n: int, bandwidth_mb_s: float = BAND
     (t_lp), the partial lookups on the n shards in parallel (t_ld summed over shards / n), candidate selection
     and verification at the receiver (t_rcs + verifications x t_rgv), and the add-query's bytes over one link
     at ``bandwidth_mb_s`` (our model: sequential steps summed). None for what was not verified (query_all is
-    replayed without verifying)."""
-    if row.get("t_rgv_ms") is None or name == "query_all":
-        return None
+    replayed without verifying) or without a timed trial."""
+    if row.get("t_rgv_ms") is None or row.get("t_rcs_ms") is None or name == "query_all":
+        return None  # (t_rcs None: no timed trial at this n)
     t_ld = (row.get("t_ld_ms") or 0.0) / max(1, n) if name.startswith("dii") else 0.0
     per_ver = row.get("t_rgv_ms") or 0.0
     ver = row.get("verifications_per_query", 1.0)
@@ -563,7 +563,8 @@ def figures(out: Path, s: dict) -> None:
         ns = [int(n) for n in sch["dii"]]
         for k, lab in (("t_ld_ms", "t_ld: DII lookup, summed over shards"), ("t_rcs_ms", "t_rcs: candidate selection"),
                        ("t_rgv_ms", "t_rgv: geometric verification")):
-            ax.plot(ns, [sch["dii"][str(n)][k] or 0 for n in ns], "o-", label=lab)
+            tn = [n for n in ns if sch["dii"][str(n)].get(k) is not None]  # (t_ld, t_rcs: timed trials only)
+            ax.plot(tn, [sch["dii"][str(n)][k] for n in tn], "o-", label=lab)
     _finish(fig, ax, "ms per add-query (dii)", "Fig. 8: subroutine times", out / "fig8_subroutine_times.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in sch:
