@@ -145,6 +145,18 @@ def _viewer_stand_in(tmp_path):
     return p, f"rerun+http://127.0.0.1:{port}/proxy"
 
 
+def _stop_viewer(p) -> None:
+    """The headless viewer stopped: SIGINT (it closes its file), then SIGTERM and SIGKILL if it hangs (rerun's
+    servers sometimes ignore Ctrl-C, rerun-io/rerun#1843; under load a CI-equivalent run saw 30 s pass)."""
+    for sig, wait_s in ((signal.SIGINT, 30), (signal.SIGTERM, 15), (signal.SIGKILL, 15)):
+        p.send_signal(sig)
+        try:
+            p.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def _check_live_recordings(out, received):
     """Each standalone robot's RUNDIR/robot_<r>/run.rrd holds its own entities, counted against its map and
     closures; the viewer got both robots' streams in one recording."""
@@ -187,8 +199,7 @@ def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
                     str(world / "voc.npz"), "--linger", "2", "--out", str(out), *view)
     finally:
         if viewer:
-            viewer[0].send_signal(signal.SIGINT)
-            viewer[0].wait(timeout=30)
+            _stop_viewer(viewer[0])
     assert r.returncode == 0, r.stdout + r.stderr
     if viewer:
         _check_live_recordings(out, tmp_path / "viewer.rrd")
