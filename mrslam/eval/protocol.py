@@ -144,11 +144,8 @@ def _trial(args) -> dict:
     from mrslam.net.messages import FULL
 
     h0, m0, sh0, sm0 = _CACHE.hits, _CACHE.misses, _SWEEP.hits, _SWEEP.misses
-    # trial 0 of every n is timed: replayed with the engine's own scoring end to end, so its lookup and
-    # candidate-selection times (Fig. 8 and 9) are the engine's; the others take their scores from the sweep
-    # (the same numbers, not the same time) and record no such times
-    timed = trial == 0
-    res["timed"] = timed
+    # trial 0 of every n is timed (the engine's own scoring: Fig. 8/9's t_ld, t_rcs); others use the sweep's
+    res["timed"] = timed = trial == 0  # (the same numbers, not the same time) and record no such times
     runs = [(s, {"scheme": s, "payload": FULL}) for s in schemes] + [(v, variant_options(v, cfg)) for v in variants]
     matches = {}
     for name, o in runs:
