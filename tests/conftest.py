@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,9 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the renderers' texture banks (mrslam.sim.textures.cached_texture_bank): one cache for the test run and the
+# processes it starts, outside the user's own (content-addressed, so sharing it between runs is safe)
+os.environ.setdefault("MRSLAM_CACHE_DIR", str(Path(tempfile.gettempdir()) / f"mrslam-test-cache-{os.getuid()}"))
 
 
 def data_root() -> Path:

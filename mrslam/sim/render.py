@@ -19,7 +19,7 @@ import numpy as np
 
 from mrslam.errors import MrslamError
 from mrslam.io.common import StereoCalib
-from mrslam.sim.textures import texture_bank
+from mrslam.sim.textures import cached_texture_bank
 from mrslam.sim.world import N_CLUTTER, N_FACADES, N_GROUND, World
 
 VERT = """
@@ -86,7 +86,7 @@ class StereoRenderer:
                               "libgl1-mesa-dri") from None
         self.calib, self.near, self.far = calib, near, far
         ctx = self.ctx
-        bank = texture_bank(seed, N_FACADES, N_GROUND, N_CLUTTER)
+        bank = cached_texture_bank(seed, N_FACADES, N_GROUND, N_CLUTTER)
         L, S, _ = bank.shape
         self.tex = ctx.texture_array((S, S, L), 1, bank.tobytes())
         self.tex.build_mipmaps()

@@ -154,6 +154,10 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
                     on_progress(self.k, len(todo))
         _worker((poses, calib, seed, todo, seq_dir, depth, threads_per_worker, _Q()))
     elif workers > 1:
+        from mrslam.sim.textures import warm_texture_cache
+        from mrslam.sim.world import N_CLUTTER, N_FACADES, N_GROUND
+
+        warm_texture_cache(seed, N_FACADES, N_GROUND, N_CLUTTER)  # one bank for all the workers
         chunks = [todo[w::workers] for w in range(workers)]
         ctx = mp.get_context("spawn")
         with ctx.Manager() as mgr:

@@ -9,8 +9,14 @@ for repeated use; every facade also gets its own offset into its texture.
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
+
 import cv2
 import numpy as np
+
+from mrslam.io.atomic import atomic_open
 
 TEX = 512  # texels per side
 FACADE_M = 8.0  # metres of facade covered by one facade texture (both axes): 64 texels per metre
@@ -154,3 +160,53 @@ def texture_bank(seed: int, n_facades: int = 192, n_ground: int = 4, n_clutter: 
     layers += [clutter(rng) for _ in range(n_clutter)]
     layers += [facade(rng) for _ in range(n_facades)]
     return np.stack(layers)
+
+
+def cache_dir() -> Path | None:
+    """Where generated texture banks are kept: ``$MRSLAM_CACHE_DIR`` ("off": nowhere), else
+    ``$XDG_CACHE_HOME/mrslam`` (``~/.cache/mrslam``)."""
+    d = os.environ.get("MRSLAM_CACHE_DIR")
+    if d == "off":
+        return None
+    if d:
+        return Path(d)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mrslam"
+
+
+def bank_path(seed: int, n_facades: int, n_ground: int, n_clutter: int, root: Path) -> Path:
+    """The bank's file, named by this module's source and the parameters: editing the generator names a new
+    file, so a cached bank is always the one :func:`texture_bank` would make now."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(f"{seed},{n_facades},{n_ground},{n_clutter},{TEX}".encode())
+    return root / f"textures-{h.hexdigest()[:20]}.npy"
+
+
+def cached_texture_bank(seed: int, n_facades: int = 192, n_ground: int = 4, n_clutter: int = 32) -> np.ndarray:
+    """:func:`texture_bank`, kept on disk (about 15 s to generate, 60 MB): every renderer of the same seed
+    (each simulate worker, each run) loads it instead. A file that does not load as the expected array is
+    generated again and replaced; a cache that cannot be written is only a slower start."""
+    root = cache_dir()
+    if root is None:
+        return texture_bank(seed, n_facades, n_ground, n_clutter)
+    path = bank_path(seed, n_facades, n_ground, n_clutter, root)
+    shape = (n_ground + n_clutter + n_facades, TEX, TEX)
+    try:
+        bank = np.load(path, allow_pickle=False)
+        if bank.shape == shape and bank.dtype == np.uint8:
+            return bank
+    except (OSError, ValueError, EOFError):
+        pass
+    bank = texture_bank(seed, n_facades, n_ground, n_clutter)
+    try:
+        with atomic_open(path, "wb") as fh:
+            np.save(fh, bank, allow_pickle=False)
+    except OSError:
+        pass
+    return bank
+
+
+def warm_texture_cache(seed: int, n_facades: int = 192, n_ground: int = 4, n_clutter: int = 32) -> None:
+    """Generate the bank once before several processes need it (they would each generate it at once)."""
+    root = cache_dir()
+    if root is not None and not bank_path(seed, n_facades, n_ground, n_clutter, root).is_file():
+        cached_texture_bank(seed, n_facades, n_ground, n_clutter)

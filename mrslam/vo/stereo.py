@@ -108,20 +108,20 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, pl: np.ndarray, xr: np
     idx = np.flatnonzero(valid)
     if len(idx) == 0:
         return out, valid
-    L = left.astype(np.float32)
-    R = right.astype(np.float32)
+    # integer SADs (exact in any order): the left patch, and one strip of the right row band per point that
+    # holds every shifted patch (a sliding window over it), instead of one gather per shift
+    work = np.int16 if left.dtype == np.uint8 and right.dtype == np.uint8 else np.float64
     offs = np.arange(-half, half + 1)
     rows = vl[idx, None, None] + offs[None, :, None]  # (k, 11, 1)
-    pl_cols = ul[idx, None, None] + offs[None, None, :]  # (k, 1, 11)
-    patch_l = L[rows, pl_cols]
-    patch_l = patch_l - patch_l[:, half:half + 1, half:half + 1]  # ORB-SLAM: subtract the centre value
+    patch_l = left[rows, ul[idx, None, None] + offs[None, None, :]].astype(work)  # (k, 11, 11)
+    patch_l -= patch_l[:, half:half + 1, half:half + 1]  # ORB-SLAM: subtract the centre value
     shifts = np.arange(-search - 1, search + 2)  # one extra on each side for the parabola at the ends
-    sad = np.empty((len(idx), len(shifts)), np.float32)
-    for j, s in enumerate(shifts):
-        cols = ur[idx, None, None] + s + offs[None, None, :]
-        patch_r = R[rows, cols]
-        patch_r = patch_r - patch_r[:, half:half + 1, half:half + 1]
-        sad[:, j] = np.abs(patch_l - patch_r).sum(axis=(1, 2))
+    reach = half + search + 1
+    strip = right[rows, ur[idx, None, None] + np.arange(-reach, reach + 1)[None, None, :]].astype(work)
+    win = np.lib.stride_tricks.sliding_window_view(strip, 2 * half + 1, axis=2)  # (k, 11, shifts, 11)
+    centre = strip[:, half, half:half + len(shifts)]  # (k, shifts): each shifted patch's centre value
+    diff = patch_l[:, :, None, :] - (win - centre[:, None, :, None])
+    sad = np.abs(diff).sum(axis=(1, 3), dtype=np.int32 if work is np.int16 else np.float64).astype(np.float32)
     inner = sad[:, 1:-1]
     best = inner.argmin(axis=1) + 1
     d1, d2, d3 = sad[np.arange(len(idx)), best - 1], sad[np.arange(len(idx)), best], sad[np.arange(len(idx)), best + 1]

@@ -16,6 +16,8 @@ data (word ids, BoW) without this module depending on place_recognition.
 
 from __future__ import annotations
 
+import itertools
+
 import math
 import time
 from collections.abc import Callable
@@ -85,11 +87,11 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     tree = cKDTree(np.asarray(kp, np.float64))
     rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
     lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
-    cnt = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+    cnt = np.fromiter(map(len, lists), np.int64, len(lists))
     if cnt.sum() == 0:
         return none
     mi = np.repeat(vis, cnt)
-    fi = np.fromiter((j for x in lists for j in x), np.int64, int(cnt.sum()))
+    fi = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
     ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
     mi, fi = mi[ok], fi[ok]
     if len(mi) == 0:
