@@ -6,7 +6,9 @@ it skip with a reason when it is absent, except under CI=true, where they fail.
 
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -72,3 +74,20 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
     """Run the real `mrslam` entry point in a subprocess (``timeout``: a guard against a hang, seconds)."""
     return subprocess.run([sys.executable, "-m", "mrslam", *args], capture_output=True, text=True,
                           cwd=cwd or ROOT, timeout=timeout)
+
+
+def shared_dir(tmp_path_factory, name: str, build) -> Path:
+    """A directory ``build(path)`` fills once per test run, shared by pytest-xdist's workers (a file lock: the
+    first one builds, the others wait for it); read-only to the tests that use it."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # (each worker's base temp is a folder of the run's)
+    d = base / name
+    with open(base / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (d / ".built").is_file():
+            shutil.rmtree(d, ignore_errors=True)
+            d.mkdir()
+            build(d)
+            (d / ".built").touch()
+    return d

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import argparse
 
 from mrslam.cli._common import add_dataset_args, add_view_args, frame_range
@@ -58,7 +60,7 @@ def robot(args: argparse.Namespace) -> int:
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
                         mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas,
                         online=args.alignment == "online", view=args.view, record=args.record or "")
-    rb = StandaloneRobot(opts, cfg)
+    rb = StandaloneRobot(opts, cfg, log=functools.partial(print, flush=True))  # (live lines in a log file)
 
     def on_term(_sig, _frm) -> None:
         rb.stop.set()

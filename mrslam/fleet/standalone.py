@@ -260,6 +260,7 @@ class StandaloneRobot:
                 self.applied = tuple(self.node.members)
                 self.events.append({"t": self._now(), "robot": self.robot, "event": "members",
                                     "members": list(live), "postings_handed_off": n})
+            self.log(f"robot {self.robot}: members {list(live)} ({n} postings handed off)")
             self._announce()
             self._settle()
 
@@ -492,6 +493,7 @@ class StandaloneRobot:
         ticker = threading.Thread(target=self._tick, daemon=True)
         ticker.start()
         self.vo_state = "mapping"
+        self.log(f"robot {self.robot}: mapping, members {live}")
         vo = self._load_map() or self._run_vo()
         self.vo_state = "lingering"
         self.jobs.put(None)

@@ -66,7 +66,18 @@ def _robot(world, tmp_path, r, hosts, secret, *extra):
            str(world / "voc.npz"), "--fleet", "netns-test", "--secret", str(secret), "--listen", f"{host}:{port}",
            "--connect", ",".join(others), "--replicas", "2", "--startup-timeout", "3", "--align-every", "0.5",
            "--out", str(tmp_path / f"r{r}"), *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open(tmp_path / f"r{r}.log", "w") as log:  # (the child keeps its own descriptor)
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(tmp_path, r, text, until, what):
+    """Until robot r's log has ``text`` and the monotonic clock passed ``until`` (120 s at most)."""
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end:
+        if text in (tmp_path / f"r{r}.log").read_text() and time.monotonic() >= until:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"robot {r} never logged {text!r} ({what}): {(tmp_path / f'r{r}.log').read_text()}")
 
 
 def _events(tmp_path, r):
@@ -77,15 +88,24 @@ def test_members_join_die_and_leave_across_namespaces(world, tmp_path, hosts):
     secret = tmp_path / "secret"
     assert subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)]).returncode == 0
     t0 = time.monotonic()
-    procs = {r: _robot(world, tmp_path, r, hosts, secret, "--rate", "5", "--linger", "2") for r in (0, 1)}
-    # (a robot is up ~4 s after its start, imports done; 0 and 1 wait 3 s for 2, then map 12 s at 5 Hz)
-    while time.monotonic() - t0 < 5:
-        time.sleep(0.1)
-    procs[2] = _robot(world, tmp_path, 2, hosts, secret, "--fast", "--linger", "14")  # a late join, at ~9 s
-    while time.monotonic() - t0 < 14:
-        time.sleep(0.1)
-    procs[1].kill()  # a death
-    outs = {r: procs[r].communicate(timeout=240)[0] for r in (0, 2)}
+    procs = {r: _robot(world, tmp_path, r, hosts, secret, "--rate", "5", "--linger", "6") for r in (0, 1)}
+    # (a robot is up ~4 s after its start, imports done, more on a loaded machine; 0 and 1 wait 3 s for 2, then
+    # map 12 s at 5 Hz). By their logs, not the clock alone: 2 starts once both are mapping (a late join, at
+    # ~9 s), and 1 dies once 0 has taken 2 in (at 14 s at the earliest)
+    try:
+        for r in (0, 1):
+            _wait_for(tmp_path, r, f"robot {r}: mapping, members [0, 1]", t0 + 5, "mapping without 2")
+        procs[2] = _robot(world, tmp_path, 2, hosts, secret, "--fast", "--linger", "14")
+        _wait_for(tmp_path, 0, "robot 0: members [0, 1, 2]", t0 + 14, "2 taken in")
+        procs[1].kill()  # a death
+        for r in (0, 2):
+            procs[r].wait(timeout=240)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    outs = {r: (tmp_path / f"r{r}.log").read_text() for r in (0, 2)}
     assert procs[0].returncode == 0 and procs[2].returncode == 0, outs
     rep0, rep2 = _events(tmp_path, 0), _events(tmp_path, 2)
     ev0, ev2 = rep0["membership"], rep2["membership"]
