@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import functools
-
 import argparse
+import functools
 
 from mrslam.cli._common import add_dataset_args, add_view_args, frame_range
 from mrslam.errors import DatasetError

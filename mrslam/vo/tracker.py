@@ -17,7 +17,6 @@ data (word ids, BoW) without this module depending on place_recognition.
 from __future__ import annotations
 
 import itertools
-
 import math
 import time
 from collections.abc import Callable
