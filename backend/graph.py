@@ -35,12 +35,14 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from backend.errors import BackendError
 from backend.keys import key
 
 CHI2_6_99 = 16.812  # chi-square, 6 dof, 0.99
+# chi2.ppf(0.99, dof) for the pose (6) and Sim(3) (7) graphs' factors: constants, not scipy.stats (a second's
+# import in every robot process); tests/backend check them against scipy
+CHI2_99 = {6: 16.811893829770927, 7: 18.475306906582357}
 CHI2_7_99 = 18.475
 
 
@@ -450,7 +452,7 @@ class PoseGraph:
             # ten LM solves or more on large graphs).
             ls = gtsam.LevenbergMarquardtOptimizer(graph, init, lm)
             result = ls.optimize()
-            thr = 0.5 * chi2.ppf(0.99, self.dim)
+            thr = 0.5 * CHI2_99[self.dim]
             if all(graph.at(i).error(result) <= thr for i in closure_factor.values()):
                 final = float(graph.error(result))
                 return (result, weights, closure_factor, components, initial_error, final, int(ls.iterations()),

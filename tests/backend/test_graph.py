@@ -335,3 +335,11 @@ def test_real_kitti00_ten_robots_with_outliers(kitti_root):
     odo_ate = ate_rmse(odo, np.concatenate([chains[r][1][:, :3, 3] for r in aligned]))
     assert ate(res, aligned) <= 1.5 * ate(clean, aligned)
     assert ate(res, aligned) < 0.05 * odo_ate
+
+
+def test_chi2_constants_are_scipys():
+    from scipy.stats import chi2
+
+    from backend.graph import CHI2_99
+
+    assert set(CHI2_99) == {6, 7} and all(CHI2_99[d] == chi2.ppf(0.99, d) for d in CHI2_99)
