@@ -22,6 +22,7 @@ def test_protocol_small(tmp_path, monkeypatch):
     simulate(traj, tmp_path / "data", "00", np.arange(0, 120), seed=0, workers=2)
     cfg = Config()
     cfg.revisits.min_gap_frames = 0  # on 120 frames: neighbouring parts share their boundary
+    cfg.place_recognition.vocab_levels = 4  # the default vocabulary, trained here: 10^4 words (10^5: 21 s more)
     logs = []
     s = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
                      variants=("dii_k2", "dii_lean"), log=logs.append)

@@ -77,13 +77,14 @@ def _digest(root):
 def test_simulate_layout_determinism_and_resume(tmp_path):
     traj = grid_route(blocks=2, legs=6, seed=3)
     frames = parse_frames("0:4,40:42", len(traj))
-    a = simulate(traj, tmp_path / "a", "07", frames, seed=5, workers=1)
+    # (seeds 0 and 1: the texture banks other tests use too, generated once per run)
+    a = simulate(traj, tmp_path / "a", "07", frames, seed=0, workers=1)
     assert a["frames_rendered"] == 6
-    simulate(traj, tmp_path / "b", "07", frames, seed=5, workers=2)
+    simulate(traj, tmp_path / "b", "07", frames, seed=0, workers=2)
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")  # same seed: identical PNG bytes
-    simulate(traj, tmp_path / "c", "07", frames, seed=6, workers=1)
+    simulate(traj, tmp_path / "c", "07", frames, seed=1, workers=1)
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
-    again = simulate(traj, tmp_path / "a", "07", frames, seed=5, workers=1)
+    again = simulate(traj, tmp_path / "a", "07", frames, seed=0, workers=1)
     assert again["frames_rendered"] == 0 and again["frames_skipped"] == 6
     seq = KittiSequence.open(tmp_path / "a", "07")
     assert list(seq.frame_ids) == [0, 1, 2, 3, 40, 41]
