@@ -39,11 +39,9 @@ import numpy as np
 from backend.errors import BackendError
 from backend.keys import key
 
-CHI2_6_99 = 16.812  # chi-square, 6 dof, 0.99
-# chi2.ppf(0.99, dof) for the pose (6) and Sim(3) (7) graphs' factors: constants, not scipy.stats (a second's
-# import in every robot process); tests/backend check them against scipy
+# chi2.ppf(0.99, dof) for 6 (a pose: PCM's test, the SE(3) factors) and 7 dof (Sim(3) factors): constants, not
+# scipy.stats (a second's import in every robot process); tests/backend check them against scipy
 CHI2_99 = {6: 16.811893829770927, 7: 18.475306906582357}
-CHI2_7_99 = 18.475
 
 
 @dataclass
@@ -301,7 +299,7 @@ class PoseGraph:
         d = np.abs(pa[:, None] - pa[None]) + np.abs(pb[:, None] - pb[None])
         s_t2 = st[:, None] ** 2 + st[None] ** 2 + (self.drift_t * d) ** 2
         s_r2 = sr[:, None] ** 2 + sr[None] ** 2 + (self.drift_r * d) ** 2
-        ok = (t2 / s_t2 + ang2 / s_r2 < CHI2_6_99) & (det > 0)
+        ok = (t2 / s_t2 + ang2 / s_r2 < CHI2_99[6]) & (det > 0)
         np.fill_diagonal(ok, False)
         return ok & ok.T
 
