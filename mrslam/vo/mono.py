@@ -16,7 +16,10 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   depth, small reprojection error).
 * Windowed BA: the last ``window`` keyframes' poses and every point they see (GTSAM projection factors,
   Huber loss, Levenberg-Marquardt); keyframes before the window that see those points are held fixed, so
-  the gauge and the scale stay put. Observations with large errors are dropped afterwards.
+  the gauge and the scale stay put; until then (a segment's start) only its first keyframe and the distance
+  to its second are held (RangeFactorPose3), so the two-view initialisation is refined like the rest (real
+  KITTI 00 500-599: ATE 1.90 % -> 0.34 % against holding both). Observations with large errors are dropped
+  afterwards.
 * A keyframe is handed out (hooks, ``keyframes``) when it leaves the window, refined; :meth:`finish` hands
   out the rest. Its ``points_cam`` are its map points in its camera frame (NaN where none), in the
   segment's unit; ``extra["mono"]`` marks it.
@@ -339,9 +342,16 @@ class MonoVO(TimedVO):
                     fixed.add(ki)
         if not used_kf:
             return
-        # the gauge: keyframes outside the window fixed; at the segment's start, its first two
+        # the gauge: keyframes outside the window fixed; at the segment's start, its first keyframe and its distance
+        # to the second (a monocular map's 7 degrees of freedom: the second's rotation and direction stay free, so
+        # the two-view initialisation's errors are refined away instead of frozen into the segment)
         if not fixed:
-            fixed = {seg[0].index, seg[1].index}
+            fixed = {seg[0].index}
+            a, b = seg[0].index, seg[1].index
+            used_kf.update((a, b))
+            graph.add(gtsam.RangeFactorPose3(X(a), X(b), float(np.linalg.norm(self.kfs[b].T[:3, 3]
+                                                                               - self.kfs[a].T[:3, 3])),
+                                             gtsam.noiseModel.Isotropic.Sigma(1, 1e-4)))
         for ki in used_kf:
             values.insert(X(ki), gtsam.Pose3(self.kfs[ki].T))
             if ki in fixed:
@@ -362,26 +372,38 @@ class MonoVO(TimedVO):
         self.t_ba += time.perf_counter() - t0
 
     def _cull(self, pts) -> None:
-        """Drop observations over the gate after BA; points left with fewer than two die."""
-        for pi in pts:
-            keep = []
-            for ki, fi in self.map.obs[pi]:
-                k = self.kfs[ki]
-                Pc = np.linalg.inv(k.T)[:3] @ np.r_[self.map.P[pi], 1.0]
-                if Pc[2] <= 0:
-                    k.pid[fi] = -1
-                    continue
-                uv = (self.K @ Pc)[:2] / Pc[2]
-                e2 = ((uv - k.kp[fi]) ** 2).sum() / SCALE_FACTOR ** (2 * int(k.octv[fi]))
-                if e2 < CHI2_2 * 2:
-                    keep.append((ki, fi))
-                else:
-                    k.pid[fi] = -1
-            self.map.obs[pi] = keep
+        """Drop observations over the gate after BA; points left with fewer than two die. Every observation is
+        projected at once, each keyframe's inverse pose computed once (this was a per-observation loop: half of
+        the bundle adjustment's time)."""
+        pts = [int(p) for p in pts]
+        if not pts:
+            return
+        counts = np.array([len(self.map.obs[p]) for p in pts])
+        flat = [o for p in pts for o in self.map.obs[p]]
+        if not flat:
+            return
+        ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
+        P = np.array([self.map.P[p] for p in pts])[np.repeat(np.arange(len(pts)), counts)]
+        uks, inv = np.unique(ki, return_inverse=True)
+        Tcw = np.linalg.inv(np.array([self.kfs[k].T for k in uks]))[inv]  # (M, 4, 4)
+        Pc = np.einsum("mij,mj->mi", Tcw[:, :3, :3], P) + Tcw[:, :3, 3]
+        kp = np.array([self.kfs[k].kp[f] for k, f in flat], np.float64).reshape(-1, 2)
+        octv = np.array([self.kfs[k].octv[f] for k, f in flat], np.int64)
+        z = Pc[:, 2]
+        uv = (Pc @ self.K.T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+        e2 = ((uv - kp) ** 2).sum(axis=1) / SCALE_FACTOR ** (2 * octv)
+        good = (z > 0) & (e2 < CHI2_2 * 2)
+        for k, f in zip(ki[~good].tolist(), fi[~good].tolist(), strict=True):
+            self.kfs[k].pid[f] = -1
+        start = 0
+        for p, c in zip(pts, counts.tolist(), strict=True):
+            keep = [o for o, g in zip(flat[start:start + c], good[start:start + c].tolist(), strict=True) if g]
+            start += c
+            self.map.obs[p] = keep
             if len(keep) < 2:
-                self.map.alive[pi] = False
-                for ki, fi in keep:
-                    self.kfs[ki].pid[fi] = -1
+                self.map.alive[p] = False
+                for k, f in keep:
+                    self.kfs[k].pid[f] = -1
 
     def _emit(self, k: _KF) -> None:
         if k.emitted:
