@@ -17,9 +17,8 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
 * Windowed BA: the last ``window`` keyframes' poses and every point they see (GTSAM projection factors,
   Huber loss, Levenberg-Marquardt); keyframes before the window that see those points are held fixed, so
   the gauge and the scale stay put; until then (a segment's start) only its first keyframe and the distance
-  to its second are held (RangeFactorPose3), so the two-view initialisation is refined like the rest (real
-  KITTI 00 500-599: ATE 1.90 % -> 0.34 % against holding both). Observations with large errors are dropped
-  afterwards.
+  to its second are held (RangeFactorPose3), so the two-view initialisation is refined like the rest.
+  Observations with large errors are dropped afterwards.
 * A keyframe is handed out (hooks, ``keyframes``) when it leaves the window, refined; :meth:`finish` hands
   out the rest. Its ``points_cam`` are its map points in its camera frame (NaN where none), in the
   segment's unit; ``extra["mono"]`` marks it.
@@ -346,8 +345,8 @@ class MonoVO(TimedVO):
         # to the second (a monocular map's 7 degrees of freedom: the second's rotation and direction stay free, so
         # the two-view initialisation's errors are refined away instead of frozen into the segment)
         if not fixed:
-            fixed = {seg[0].index}
             a, b = seg[0].index, seg[1].index
+            fixed = {a}
             used_kf.update((a, b))
             graph.add(gtsam.RangeFactorPose3(X(a), X(b), float(np.linalg.norm(self.kfs[b].T[:3, 3]
                                                                                - self.kfs[a].T[:3, 3])),
@@ -373,11 +372,8 @@ class MonoVO(TimedVO):
 
     def _cull(self, pts) -> None:
         """Drop observations over the gate after BA; points left with fewer than two die. Every observation is
-        projected at once, each keyframe's inverse pose computed once (this was a per-observation loop: half of
-        the bundle adjustment's time)."""
+        projected at once, each keyframe's inverse pose computed once."""
         pts = [int(p) for p in pts]
-        if not pts:
-            return
         counts = np.array([len(self.map.obs[p]) for p in pts])
         flat = [o for p in pts for o in self.map.obs[p]]
         if not flat:
