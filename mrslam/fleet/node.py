@@ -133,7 +133,7 @@ class RobotNode:
         with self.lock:
             ks = sorted(self.keyframes) if indices is None else list(indices)
             kfs = [self.keyframes[k] for k in ks]
-        return dict(keyframes=[k.index for k in kfs], frames=[k.frame for k in kfs],
+        return dict(robot=self.robot, keyframes=[k.index for k in kfs], frames=[k.frame for k in kfs],
                     segments=[k.segment for k in kfs], times=[k.t for k in kfs],
                     poses=np.array([k.T_odom_cam for k in kfs]).reshape(-1, 4, 4),
                     mono=int(any(is_mono(k) for k in kfs)))
@@ -207,6 +207,9 @@ class CentralNode:
 class GraphCollector:
     """Collects the fleet's odometry and closures; aligns the fleet on demand (batch, PCM + robust).
 
+    It also relays what it heard on ``robot/<r>/fleet``: a member that joins late, or missed publications,
+    gets from any survivor the graphs of members that died before it could ask them (``sync(fleet=True)``).
+
     ``use_information``: closures carry the verification's information matrix into PCM and the factors
     (else the configured sigmas)."""
 
@@ -219,14 +222,20 @@ class GraphCollector:
         self.lock = threading.Lock()
         node.ep.subscribe(ALL_ODOMETRY, self._on_odometry)
         node.ep.subscribe(ALL_CLOSURES, self._on_closures)
+        node.ep.serve(robot_key(node.robot, "fleet"), self._on_fleet)
 
-    def _on_odometry(self, m: Message) -> None:
+    def _on_odometry(self, m: Message, relayed: bool = False) -> None:
+        """A robot's keyframes, from itself (they replace what was known) or relayed (they only fill gaps)."""
+        r = int(m.scalar("robot")) if relayed else int(m.sender)  # (a robot speaks for itself alone)
+        if relayed and r == self.node.robot:
+            return
         with self.lock:
-            d = self.odom.setdefault(int(m.sender), {})
+            d = self.odom.setdefault(r, {})
             if m.scalar("mono"):
-                self.mono.add(int(m.sender))
+                self.mono.add(r)
             for k, f, s, t, T in zip(m["keyframes"], m["frames"], m["segments"], m["times"], m["poses"], strict=True):
-                d[int(k)] = (int(f), int(s), float(t), T.copy())
+                if not relayed or int(k) not in d:
+                    d[int(k)] = (int(f), int(s), float(t), T.copy())
 
     def _on_closures(self, m: Message) -> None:
         with self.lock:
@@ -236,17 +245,36 @@ class GraphCollector:
                             inliers=int(m["inliers"][i]))
                 self.closures[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] = c
 
-    def sync(self, robots: list[int], timeout_s: float) -> list[int]:
-        """Fetch every robot's complete odometry and closures (publications may have been lost)."""
+    def _on_fleet(self, _m: Message) -> list:
+        """Everything heard: one odometry message per robot, then every closure."""
+        self.add_local()
+        with self.lock:
+            odom = {r: sorted(d.items()) for r, d in self.odom.items()}
+            mono = set(self.mono)
+            closures = list(self.closures.values())
+        out = [(MsgType.ODOMETRY, dict(robot=r, keyframes=[k for k, _v in kv], frames=[v[0] for _k, v in kv],
+                                       segments=[v[1] for _k, v in kv], times=[v[2] for _k, v in kv],
+                                       poses=np.array([v[3] for _k, v in kv]).reshape(-1, 4, 4), mono=int(r in mono)))
+               for r, kv in sorted(odom.items())]
+        return [*out, (MsgType.CLOSURE, self.node.closure_fields(closures))]
+
+    def sync(self, robots: list[int], timeout_s: float, fleet: bool = False) -> list[int]:
+        """Fetch every robot's complete odometry and closures (publications may have been lost); with
+        ``fleet``, also what each of them heard of the others (members that died before this robot asked)."""
         missing = set()
-        for what in ("odometry", "closures"):  # one message each, so that a lost one is asked for again
-            targets = [(robot_key(r, "graph"), r, dict(text=what)) for r in robots if r != self.node.robot]
+        # (odometry and closures one message each, so that a lost one is asked for again)
+        for what in ("odometry", "closures", *(["fleet"] if fleet else [])):
+            key = "fleet" if what == "fleet" else "graph"
+            targets = [(robot_key(r, key), r, dict(text=what)) for r in robots if r != self.node.robot]
             got = self.node.ep.request_many(targets, MsgType.CONTROL, timeout_s, retries=max(2, self.node.max_retries))
             for (_t, r, _f), msgs in zip(targets, got, strict=True):
                 if not msgs:
                     missing.add(r)
                 for m in msgs:
-                    (self._on_odometry if m.type == MsgType.ODOMETRY else self._on_closures)(m)
+                    if m.type == MsgType.ODOMETRY:
+                        self._on_odometry(m, relayed=what == "fleet")
+                    elif m.type == MsgType.CLOSURE:
+                        self._on_closures(m)
         self.add_local()
         return sorted(missing)
 

@@ -16,7 +16,10 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    (a restart on the ``out`` of a previous life whose VO finished reloads that map instead);
 4. keeps serving ``linger_s`` seconds after its last add-query (others still query its shard), then aligns
    once more, with the batch back end, after fetching every live member's graph, writes its outputs and
-   exits. SIGTERM or Ctrl-C end it the same way, with complete outputs.
+   exits. SIGTERM or Ctrl-C end it the same way, with complete outputs. At its start and at that last
+   alignment it also asks the live members for all they heard of the others (``robot/<r>/fleet``; not with
+   ``tls``, where a robot's graph is taken from that robot alone): a late joiner gets the graphs of members
+   that died before it came.
 
 Membership: with ``replicas`` = 1, the fixed fleet of ``robots`` ids, word w owned by robot w mod n (the
 paper's scheme); a member whose liveliness token vanishes is skipped from then on and its shard's postings
@@ -127,6 +130,9 @@ class StandaloneRobot:
                               selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None,
                               payload=payload_of(cfg))
         self.graph = GraphCollector(self.node, cfg)
+        # others' graphs relayed by a member: only where every holder of the secret may speak as any id anyway
+        # (with --tls a robot's graph is taken from that robot alone)
+        self.relays = tls is None
         self.membership_jobs: queue.Queue = queue.Queue()  # live-member sets to apply (replicated DII)
         self.handed_off = 0
         self.t_start = time.time()
@@ -366,7 +372,7 @@ class StandaloneRobot:
         if sync:
             with self.lock:
                 live = sorted(self.alive - {self.robot})
-            self.graph.sync(live, self.cfg.net.verify_timeout_s)
+            self.graph.sync(live, self.cfg.net.verify_timeout_s, fleet=final and self.relays)
             self.last_sync = self._now()
         else:
             self.graph.add_local()
@@ -482,7 +488,7 @@ class StandaloneRobot:
         self._announce()
         self._settle()
         # a late joiner: what the fleet mapped before it came (publications are not kept)
-        self.graph.sync([r for r in live if r != self.robot], self.cfg.net.verify_timeout_s)
+        self.graph.sync([r for r in live if r != self.robot], self.cfg.net.verify_timeout_s, fleet=self.relays)
         members = threading.Thread(target=self._membership, daemon=True)
         members.start()
         if missing:

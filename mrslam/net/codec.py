@@ -81,9 +81,9 @@ SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
         ("cand_kf", "<u4", 0, ()), ("accepted", "u1", 0, ()), ("T_ab", "<f8", 2, (4,)),
         ("inliers", "<u4", 0, ()), ("matches", "<u4", 0, ()), ("information", "<f8", 2, (6,)),
         ("t_cs", "<f8", 0, ()), ("t_gv", "<f8", 0, ()), ("reason", "u1", 1, ())),
-    MsgType.ODOMETRY: (
-        ("keyframes", "<u4", 1, ()), ("frames", "<u4", 1, ()), ("segments", "<u2", 1, ()), ("times", "<f8", 1, ()),
-        ("poses", "<f8", 3, (4, 4)), ("mono", "u1", 0, ())),
+    MsgType.ODOMETRY: (  # robot's keyframes (a member relays those it heard of others: GraphCollector)
+        ("robot", "<u2", 0, ()), ("keyframes", "<u4", 1, ()), ("frames", "<u4", 1, ()), ("segments", "<u2", 1, ()),
+        ("times", "<f8", 1, ()), ("poses", "<f8", 3, (4, 4)), ("mono", "u1", 0, ())),
     MsgType.CLOSURE: (  # a batch of verified closures (T_ab maps b's camera into a's)
         ("robot_a", "<u2", 1, ()), ("kf_a", "<u4", 1, ()), ("robot_b", "<u2", 1, ()), ("kf_b", "<u4", 1, ()),
         ("T_ab", "<f8", 3, (4, 4)), ("inliers", "<u4", 1, ()), ("information", "<f8", 3, (6, 6))),

@@ -91,12 +91,14 @@ def test_members_join_die_and_leave_across_namespaces(world, tmp_path, hosts):
     procs = {r: _robot(world, tmp_path, r, hosts, secret, "--rate", "5", "--linger", "6") for r in (0, 1)}
     # (a robot is up ~4 s after its start, imports done, more on a loaded machine; 0 and 1 wait 3 s for 2, then
     # map 12 s at 5 Hz). By their logs, not the clock alone: 2 starts once both are mapping (a late join, at
-    # ~9 s), and 1 dies once 0 has taken 2 in (at 14 s at the earliest)
+    # ~9 s), and 1 dies once both have taken 2 in (at 14 s at the earliest) and said so (every 0.5 s: 1 s more)
     try:
         for r in (0, 1):
             _wait_for(tmp_path, r, f"robot {r}: mapping, members [0, 1]", t0 + 5, "mapping without 2")
         procs[2] = _robot(world, tmp_path, 2, hosts, secret, "--fast", "--linger", "14")
-        _wait_for(tmp_path, 0, "robot 0: members [0, 1, 2]", t0 + 14, "2 taken in")
+        for r in (0, 1):
+            _wait_for(tmp_path, r, f"robot {r}: members [0, 1, 2]", t0 + 14, "2 taken in")
+        time.sleep(1.0)
         procs[1].kill()  # a death
         for r in (0, 2):
             procs[r].wait(timeout=240)
