@@ -52,7 +52,7 @@ class PlaceRecognitionConfig:
     # of those with depth (the paper's Table II); "lean" = at most full_query_features features with depth,
     # spread over the image, depths as float16 (0 = every feature with depth)
     full_query: str = field(default="lean", metadata=_range(choices=("full", "lean")))
-    full_query_features: int = field(default=600, metadata=_range(0, 100000))
+    full_query_features: int = field(default=700, metadata=_range(0, 100000))
     # the progressive full query: a lean one the receiver rejects with at least this many inliers (it saw the
     # place, too few features were sent) goes again, larger, to the same robot (0: never) ...
     second_round_min_inliers: int = field(default=10, metadata=_range(0, 100000))

@@ -40,10 +40,10 @@ def test_protocol_small(tmp_path, monkeypatch):
     full = t["schemes"]["query_all"]["bytes_per_query"]["verification_query"]
     # n = 2: query_all sends the full query to the one other robot; dii adds its partial queries
     assert full > 20_000 and t["schemes"]["dii"]["bytes_per_query"]["partial_query"] > 0
-    # the lean full query (at most 600 features with depth, float16 depths; 1200 in the progressive query's
-    # second round after a near miss) is well under half the paper's (a third, second rounds aside)
+    # the lean full query (at most 700 features with depth, float16 depths; 1200 in the progressive query's
+    # second round after a near miss) is under half the paper's (about a third, second rounds aside)
     lean = t["schemes"]["dii_lean"]["bytes_per_query"]["verification_query"]
-    assert lean < 0.4 * t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
+    assert lean < 0.5 * t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
     assert sch["dii_lean"]["2"]["relative_recall_mean"] >= 0.75
     # the trials share revisits: the centralized reference verifies matches, dii finds most of them, the
     # centralized run is its own reference, and query_all (never verified) has no recall at all

@@ -28,8 +28,9 @@ from mrslam.errors import MrslamError
 
 MAGIC = b"MRSL"
 # 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off); 4: the full queries'
-# keypoints in fixed point, lean full queries (float16 depths)
-VERSION = 4
+# keypoints in fixed point, lean full queries (float16 depths); 5: partial queries' words and counts as varints,
+# ODOMETRY names its robot (a member relays others')
+VERSION = 5
 HEADER = struct.Struct("<4sBBHIHHII")
 BROADCAST = 0xFFFF
 OBSERVER = 0xFFF2  # the sender id of tools that only ask (mrslam fleet status)
@@ -57,14 +58,70 @@ class MsgType(IntEnum):
     POSTINGS = 10  # a replicated DII's hand-off: postings of words whose owners changed
 
 
+# Varint fields (1-D; on the wire a byte string, its shape the byte count): LEB128, 7 bits a byte, low first;
+# "dv4": strictly increasing uint32 as the first value then the gaps, "v2": uint16 values
+VARINTS = {"dv4": (np.dtype("<u4"), True), "v2": (np.dtype("<u2"), False)}
+
+
+def varint_bytes(values, dtype: str) -> np.ndarray:
+    """The wire bytes of a varint field (``dtype`` in :data:`VARINTS`); ValueError on values that do not fit."""
+    dt, delta = VARINTS[dtype]
+    v = np.asarray(values, np.int64).ravel()
+    if len(v) and (v.min() < 0 or v.max() > np.iinfo(dt).max):
+        raise ValueError(f"varint {dtype}: values outside {dt}")
+    if delta and len(v):
+        d = np.diff(v)
+        if len(d) and d.min() < 1:
+            raise ValueError(f"varint {dtype}: values must be strictly increasing")
+        v = np.concatenate([v[:1], d])
+    v = v.astype(np.uint64)
+    n = np.ones(len(v), np.int64)
+    for k in range(1, 5):
+        n += v >= (1 << (7 * k))
+    out = np.empty(int(n.sum()), np.uint8)
+    start = np.cumsum(n) - n
+    for k in range(5):
+        sel = n > k
+        out[start[sel] + k] = ((v[sel] >> np.uint64(7 * k)) & np.uint64(0x7F)).astype(np.uint8) | \
+            np.where(n[sel] > k + 1, 0x80, 0).astype(np.uint8)
+    return out
+
+
+def varint_values(data: np.ndarray, dtype: str, where: str) -> np.ndarray:
+    """A varint field's values from its wire bytes; WireError on a truncated, overlong or out-of-range one."""
+    dt, delta = VARINTS[dtype]
+    b = np.asarray(data, np.uint8)
+    if len(b) == 0:
+        return np.zeros(0, dt)
+    if b[-1] & 0x80:
+        raise WireError("bad varint", f"{where}: truncated")
+    ends = np.flatnonzero(b < 0x80)
+    n = np.diff(np.concatenate([[-1], ends]))
+    if n.max() > 5:
+        raise WireError("bad varint", f"{where}: longer than 5 bytes")
+    start = ends - n + 1
+    v = np.zeros(len(ends), np.uint64)
+    for k in range(int(n.max())):
+        sel = n > k
+        v[sel] |= (b[start[sel] + k] & 0x7F).astype(np.uint64) << np.uint64(7 * k)
+    if delta:
+        if len(v) > 1 and (v[1:] == 0).any():
+            raise WireError("bad varint", f"{where}: not strictly increasing")
+        v = np.cumsum(v, dtype=np.uint64)  # (at most 5 * 2^35 per byte of input: no wrap in 64 bits)
+    if v.max() > np.iinfo(dt).max:
+        raise WireError("bad varint", f"{where}: value over {np.iinfo(dt).max}")
+    return v.astype(dt)
+
+
 # (name, dtype, ndim, fixed trailing shape)
 SCHEMAS: dict[MsgType, tuple[tuple[str, str, int, tuple[int, ...]], ...]] = {
     # BoW entries as word id + occurrence count; the receiver's weight is count * idf(word) / norm (the fleet
-    # shares the vocabulary; norm = sum of count * idf over the whole vector): exact, 6 B per word
+    # shares the vocabulary; norm = sum of count * idf over the whole vector): exact; the ids ascending as
+    # varint gaps, the counts as varints (2-3 B per word, 6 B as u4 + u2)
     MsgType.PARTIAL_QUERY: (
         ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()), ("t", "<f8", 0, ()),
         ("ref_score", "<f8", 0, ()), ("insert", "u1", 0, ()), ("top_k", "<u2", 0, ()), ("norm", "<f8", 0, ()),
-        ("words", "<u4", 1, ()), ("counts", "<u2", 1, ())),
+        ("words", "dv4", 1, ()), ("counts", "v2", 1, ())),
     MsgType.PARTIAL_RESPONSE: (
         ("query_robot", "<u2", 0, ()), ("query_kf", "<u4", 0, ()),
         ("robots", "<u2", 1, ()), ("frames", "<u4", 1, ()), ("scores", "<f8", 1, ())),
@@ -142,6 +199,12 @@ def encode(mtype: MsgType, fleet: int, sender: int, receiver: int, seq: int, **v
         v = values[name]
         if isinstance(v, str):
             v = np.frombuffer(v.encode("utf-8"), np.uint8)
+        if dtype in VARINTS:
+            try:
+                v = varint_bytes(v, dtype)
+            except ValueError as e:
+                raise ValueError(f"{MsgType(mtype).name}.{name}: {e}") from None
+            dtype = "u1"
         a = np.asarray(v).astype(dtype, copy=False)
         if not a.flags.c_contiguous:  # (np.ascontiguousarray would turn a 0-d scalar into 1-d)
             a = a.copy(order="C")
@@ -155,7 +218,8 @@ def encode(mtype: MsgType, fleet: int, sender: int, receiver: int, seq: int, **v
 
 
 def message_size(mtype: MsgType, **shapes: tuple[int, ...]) -> int:
-    """Exact encoded size of a message whose array fields have these shapes (scalars need none)."""
+    """Exact encoded size of a message whose array fields have these shapes (scalars need none; a varint
+    field's shape is its byte count, :func:`varint_bytes`)."""
     n = HEADER.size
     for name, dtype, ndim, trail in SCHEMAS[MsgType(mtype)]:
         shape = tuple(shapes.get(name, ())) if ndim else ()
@@ -165,7 +229,7 @@ def message_size(mtype: MsgType, **shapes: tuple[int, ...]) -> int:
         count = 1
         for d in shape:
             count *= int(d)
-        n += 1 + 4 * ndim + count * np.dtype(dtype).itemsize
+        n += 1 + 4 * ndim + count * (1 if dtype in VARINTS else np.dtype(dtype).itemsize)
     return n
 
 
@@ -209,7 +273,7 @@ def decode(data: bytes, fleet: int | None = None, max_bytes: int = DEFAULT_MAX_B
         off += 4 * nd
         if tuple(shape[1:]) != trail:
             raise WireError("bad shape", f"{mt.name}.{name}: {shape}, trailing dims must be {trail}")
-        dt = np.dtype(dtype)
+        dt = np.dtype("u1" if dtype in VARINTS else dtype)
         count = 1
         for s in shape:
             count *= s
@@ -217,6 +281,8 @@ def decode(data: bytes, fleet: int | None = None, max_bytes: int = DEFAULT_MAX_B
         if size > len(data) - off:  # checked before any allocation
             raise WireError("truncated", f"{mt.name}.{name}: {size} bytes declared, {len(data) - off} left")
         out[name] = np.frombuffer(data, dt, count, off).reshape(shape).copy()
+        if dtype in VARINTS:
+            out[name] = varint_values(out[name], dtype, f"{mt.name}.{name}")
         off += size
     if off != len(data):
         raise WireError("length mismatch", f"{len(data) - off} trailing bytes")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrslam.net.codec import OBSERVER, Message, MsgType, message_size
+from mrslam.net.codec import OBSERVER, Message, MsgType, message_size, varint_bytes
 from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector, subset_bow
@@ -75,7 +75,7 @@ LEAN_GRID = (8, 4)  # lean subset: cells over the keypoints' extent, filled roun
 @dataclass(frozen=True)
 class Payload:
     kind: str = "lean"
-    features: int = 600
+    features: int = 700
     # the progressive full query (lean only): a rejection with at least this many inliers is asked again
     # (0: never; see place_recognition.schemes.SchemeEngine) with a lean query of ``second_features`` features
     # (0: the complete query, the paper's payload)
@@ -301,8 +301,9 @@ class WireSizes(MessageSizes):
     """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay."""
 
     def partial_query(self, pq) -> int:
-        w = len(pq.words)
-        return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (w,))))
+        counts = pq.counts if pq.counts is not None else np.ones(len(pq.words), np.int64)
+        w, c = len(varint_bytes(pq.words, "dv4")), len(varint_bytes(counts, "v2"))
+        return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (c,))))
 
     def partial_response(self, resp) -> int:
         k = len(resp.robots)

@@ -3,7 +3,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrslam.net.codec import HEADER, SCHEMAS, ByteCounter, MsgType, WireError, decode, encode, fleet_id
+from mrslam.net.codec import (
+    HEADER,
+    SCHEMAS,
+    VARINTS,
+    ByteCounter,
+    MsgType,
+    WireError,
+    decode,
+    encode,
+    fleet_id,
+    varint_bytes,
+    varint_values,
+)
 
 FLEET = fleet_id("test-fleet")
 
@@ -16,10 +28,12 @@ def _pq(n=5):
 def test_roundtrip_and_exact_size():
     data = _pq(100)
     scalars = (1 + 2) + (1 + 4) + (1 + 8) + (1 + 8) + (1 + 1) + (1 + 2) + (1 + 8)  # ndim byte + value each
-    assert len(data) == HEADER.size + scalars + (1 + 4 + 100 * 4) + (1 + 4 + 100 * 2)  # + ndim, shape, data
+    # words 0, 3, 6, ...: gaps of 3, one varint byte each; counts of 1, one byte each
+    assert len(data) == HEADER.size + scalars + (1 + 4 + 100) + (1 + 4 + 100)  # + ndim, shape, data
     m = decode(data, FLEET)
     assert m.type == MsgType.PARTIAL_QUERY and m.sender == 2 and m.receiver == 1 and m.seq == 7
     assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_kf") == 40
+    assert m["words"].dtype == np.uint32 and m["counts"].tolist() == [1] * 100
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
                fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
                descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
@@ -100,7 +114,7 @@ def test_fuzz_mutated_valid_messages(pos, byte, cut):
 def test_message_size_is_the_encoded_length():
     from mrslam.net.codec import message_size
 
-    assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))
+    assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))  # (1 B per varint)
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
                fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
                descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
@@ -115,6 +129,10 @@ def _valid(mtype, rng, n):
     vals = {}
     for name, dtype, ndim, trail in SCHEMAS[mtype]:
         shape = () if ndim == 0 else (int(n),) + trail
+        if dtype in VARINTS:  # (gaps up to 2^20: varints of 1-3 bytes)
+            v = rng.integers(1, 1 << rng.integers(1, 21), shape)
+            vals[name] = np.cumsum(v) if VARINTS[dtype][1] else np.minimum(v, 65535)
+            continue
         kind = np.dtype(dtype).kind
         if kind == "f":
             vals[name] = rng.standard_normal(shape)
@@ -141,3 +159,30 @@ def test_fuzz_every_decoder_with_mutated_messages(mtype, seed, n, pos, byte, cut
         assert m.type in SCHEMAS and m.nbytes == len(bad)
     except WireError:
         pass
+
+
+def test_varints_round_trip_and_reject_what_is_malformed():
+    rng = np.random.default_rng(4)
+    words = np.unique(rng.integers(0, 2**32, 3000))
+    b = varint_bytes(words, "dv4")
+    assert np.array_equal(varint_values(b, "dv4", "w"), words) and varint_values(b, "dv4", "w").dtype == np.uint32
+    counts = rng.integers(0, 65536, 500)
+    assert np.array_equal(varint_values(varint_bytes(counts, "v2"), "v2", "c"), counts)
+    # sizes: 7 bits a byte
+    assert [len(varint_bytes([x], "v2")) for x in (0, 127, 128, 16383, 16384, 65535)] == [1, 1, 2, 2, 3, 3]
+    assert len(varint_bytes([5, 6, 6 + 128], "dv4")) == 4  # first value, then the gaps 1 and 128
+    for bad, why in (([3, 3], "increasing"), ([5, 2], "increasing"), ([-1], "outside"), ([2**32], "outside")):
+        with pytest.raises(ValueError, match=why):
+            varint_bytes(bad, "dv4")
+    with pytest.raises(ValueError, match="outside"):
+        varint_bytes([65536], "v2")
+    for data, why in (([0x81], "truncated"), ([0x80] * 5 + [1], "longer"), ([5, 0], "increasing"),
+                      ([0xFF, 0xFF, 0x04], "over 65535")):
+        with pytest.raises(WireError, match=why):
+            varint_values(np.array(data, np.uint8), "v2" if why.startswith("over") else "dv4", "f")
+    with pytest.raises(WireError, match="over 4294967295"):
+        varint_values(varint_bytes([2**32 - 1], "dv4").tolist() + [1], "dv4", "f")
+    # a partial query's unordered words are a clear error at the sender, not a silent reordering
+    with pytest.raises(ValueError, match="PARTIAL_QUERY.words"):
+        encode(MsgType.PARTIAL_QUERY, FLEET, 2, 1, 7, query_robot=2, query_kf=40, t=4.0, ref_score=0.3,
+               insert=1, top_k=1, norm=2.5, words=[9, 4], counts=[1, 1])
