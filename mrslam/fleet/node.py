@@ -207,7 +207,7 @@ class CentralNode:
 class GraphCollector:
     """Collects the fleet's odometry and closures; aligns the fleet on demand (batch, PCM + robust).
 
-    It also relays what it heard on ``robot/<r>/fleet``: a member that joins late, or missed publications,
+    It also relays what it heard of others on ``robot/<r>/fleet``: a member that joins late, or missed publications,
     gets from any survivor the graphs of members that died before it could ask them (``sync(fleet=True)``).
 
     ``use_information``: closures carry the verification's information matrix into PCM and the factors
@@ -245,13 +245,14 @@ class GraphCollector:
                             inliers=int(m["inliers"][i]))
                 self.closures[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] = c
 
-    def _on_fleet(self, _m: Message) -> list:
-        """Everything heard: one odometry message per robot, then every closure."""
-        self.add_local()
+    def _on_fleet(self, m: Message) -> list:
+        """What this robot heard of the others: one odometry message per robot, then their closures (not its
+        own graph nor the asker's: ``sync`` fetches a robot's own on ``robot/<r>/graph``)."""
+        mine = {self.node.robot, int(m.sender)}
         with self.lock:
-            odom = {r: sorted(d.items()) for r, d in self.odom.items()}
+            odom = {r: sorted(d.items()) for r, d in self.odom.items() if r not in mine}
             mono = set(self.mono)
-            closures = list(self.closures.values())
+            closures = [c for c in self.closures.values() if c.robot_b not in mine]  # (b: who found it)
         out = [(MsgType.ODOMETRY, dict(robot=r, keyframes=[k for k, _v in kv], frames=[v[0] for _k, v in kv],
                                        segments=[v[1] for _k, v in kv], times=[v[2] for _k, v in kv],
                                        poses=np.array([v[3] for _k, v in kv]).reshape(-1, 4, 4), mono=int(r in mono)))

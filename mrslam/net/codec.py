@@ -63,8 +63,9 @@ class MsgType(IntEnum):
 VARINTS = {"dv4": (np.dtype("<u4"), True), "v2": (np.dtype("<u2"), False)}
 
 
-def varint_bytes(values, dtype: str) -> np.ndarray:
-    """The wire bytes of a varint field (``dtype`` in :data:`VARINTS`); ValueError on values that do not fit."""
+def _varints(values, dtype: str) -> tuple[np.ndarray, np.ndarray]:
+    """(the numbers a varint field writes: the values or their gaps, each one's byte count); ValueError on
+    values that do not fit."""
     dt, delta = VARINTS[dtype]
     v = np.asarray(values, np.int64).ravel()
     if len(v) and (v.min() < 0 or v.max() > np.iinfo(dt).max):
@@ -74,10 +75,20 @@ def varint_bytes(values, dtype: str) -> np.ndarray:
         if len(d) and d.min() < 1:
             raise ValueError(f"varint {dtype}: values must be strictly increasing")
         v = np.concatenate([v[:1], d])
-    v = v.astype(np.uint64)
     n = np.ones(len(v), np.int64)
     for k in range(1, 5):
         n += v >= (1 << (7 * k))
+    return v.astype(np.uint64), n
+
+
+def varint_size(values, dtype: str) -> int:
+    """The byte count of a varint field (its shape on the wire) without encoding it."""
+    return int(_varints(values, dtype)[1].sum())
+
+
+def varint_bytes(values, dtype: str) -> np.ndarray:
+    """The wire bytes of a varint field (``dtype`` in :data:`VARINTS`); ValueError on values that do not fit."""
+    v, n = _varints(values, dtype)
     out = np.empty(int(n.sum()), np.uint8)
     start = np.cumsum(n) - n
     for k in range(5):
@@ -219,7 +230,7 @@ def encode(mtype: MsgType, fleet: int, sender: int, receiver: int, seq: int, **v
 
 def message_size(mtype: MsgType, **shapes: tuple[int, ...]) -> int:
     """Exact encoded size of a message whose array fields have these shapes (scalars need none; a varint
-    field's shape is its byte count, :func:`varint_bytes`)."""
+    field's shape is its byte count, :func:`varint_size`)."""
     n = HEADER.size
     for name, dtype, ndim, trail in SCHEMAS[MsgType(mtype)]:
         shape = tuple(shapes.get(name, ())) if ndim else ()

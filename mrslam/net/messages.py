@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrslam.net.codec import OBSERVER, Message, MsgType, message_size, varint_bytes
+from mrslam.net.codec import OBSERVER, Message, MsgType, message_size, varint_size
 from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector, subset_bow
@@ -302,7 +302,7 @@ class WireSizes(MessageSizes):
 
     def partial_query(self, pq) -> int:
         counts = pq.counts if pq.counts is not None else np.ones(len(pq.words), np.int64)
-        w, c = len(varint_bytes(pq.words, "dv4")), len(varint_bytes(counts, "v2"))
+        w, c = varint_size(pq.words, "dv4"), varint_size(counts, "v2")
         return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (c,))))
 
     def partial_response(self, resp) -> int:

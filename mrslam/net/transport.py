@@ -8,7 +8,7 @@ Key expressions (other tools, e.g. ROS 2 over rmw_zenoh, can listen on them)::
     mrslam/<fleet>/robot/<r>/closure   publication: verified closures
     mrslam/<fleet>/robot/<r>/lq        queryable: whole-vector queries on the robot's own frames (query_all_gv1)
     mrslam/<fleet>/robot/<r>/graph     queryable: the robot's odometry and closures (the backend's sync)
-    mrslam/<fleet>/robot/<r>/fleet     queryable: every robot's odometry and closures it heard (a relay)
+    mrslam/<fleet>/robot/<r>/fleet     queryable: the other robots' odometry and closures it heard (a relay)
     mrslam/<fleet>/robot/<r>/ctl       queryable: control commands of the fleet runner (JSON text)
     mrslam/<fleet>/robot/<r>/status    publication: keyframes, progress, query results (JSON text)
     mrslam/<fleet>/robot/<r>/alignment publication: the backend robot's alignment of the fleet
