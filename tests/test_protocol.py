@@ -51,11 +51,17 @@ def test_protocol_small(tmp_path, monkeypatch):
     assert t["schemes"]["centralized"]["relative_recall"] == 1.0
     assert sch["dii"]["2"]["relative_recall_mean"] >= 0.75
     assert t["schemes"]["query_all"]["relative_recall"] is None
+    # the accuracy on the closures both accepted: the reference matches itself on every one of its closures,
+    # dii on at most as many as either accepted
+    c2, d2 = sch["centralized"]["2"], sch["dii"]["2"]
+    assert c2["matched_closures"] == c2["accepted_verifications"] and c2["closure_error_matched_ratio"] == 1.0
+    assert 0 < d2["matched_closures"] <= min(c2["accepted_verifications"], d2["accepted_verifications"])
     assert sch["query_all"]["2"]["relative_recall_mean"] is None
     for f in ("protocol.json", "report.md", "fig1_bytes_per_query.png", "fig7_relative_recall.png",
               "fig8_subroutine_times.png", "fig9_estimated_time.png", "fig_memory_per_robot.png"):
         assert (tmp_path / "p" / f).is_file(), f
     assert "paper" in (tmp_path / "p" / "report.md").read_text()
+    assert "all accepted / matched" in (tmp_path / "p" / "report.md").read_text()
     # report.html: the same tables as HTML, every figure inline, nothing fetched
     page = (tmp_path / "p" / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 5 and "<script" not in page and "src=\"http" not in page
@@ -99,3 +105,24 @@ def test_verification_store_holds_only_for_its_verification(tmp_path):
     (tmp_path / "v.pkl").write_bytes(b"not a pickle")
     assert VerificationStore(tmp_path / "v.pkl", tmp_path / "a.toml").load(logs.append) == {}
     assert "unreadable" in logs[-1] and str(tmp_path / "v.pkl") in logs[-1]
+
+
+def test_matched_errors_compare_the_closures_both_accepted():
+    from mrslam.eval.protocol import _matched_errors
+
+    def scheme(closures):  # closures: {key: error (m)}
+        return {"closure_errors": {"m": list(closures.values()), "deg": [0.1] * len(closures),
+                                   "keys": [list(k) for k in closures]}}
+
+    ref = {(0, 1, 1, 5): 0.010, (0, 2, 1, 6): 0.020, (0, 3, 1, 7): 0.030}
+    # the other scheme: the same three closures 10 % better, one harder extra (0.5 m) and one the reference
+    # missed (a different candidate for the same query keyframe)
+    other = {k: 0.9 * e for k, e in ref.items()} | {(0, 9, 1, 8): 0.5, (0, 4, 1, 7): 0.04}
+    results = [{"n": 2, "schemes": {"centralized": scheme(ref), "dii_lean": scheme(other)}},
+               {"n": 2, "schemes": {"centralized": {"closure_errors": {"m": [0.01], "deg": [0.1]}},  # (no keys)
+                                    "dii_lean": scheme({(0, 1, 1, 5): 9.0})}}]
+    rows = {"centralized": {"2": {}}, "dii_lean": {"2": {}}}
+    _matched_errors(results, rows)
+    assert rows["dii_lean"]["2"]["matched_closures"] == 3
+    assert abs(rows["dii_lean"]["2"]["closure_error_matched_ratio"] - 0.9) < 1e-9
+    assert rows["centralized"]["2"]["closure_error_matched_ratio"] == 1.0

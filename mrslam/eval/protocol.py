@@ -428,6 +428,32 @@ def _median_of(xs) -> float | None:
     return float(np.median(v)) if v else None
 
 
+def _matched_errors(results: list[dict], schemes: dict, ref: str = "centralized") -> None:
+    """Each scheme's accuracy on the closures it and ``ref`` both accepted (the same keyframe pair in the same
+    trial), per n: their number and the ratio of the two medians (this scheme's over ``ref``'s). Unlike the
+    medians over each scheme's own closures, a scheme that accepts more (harder) closures is not penalised
+    for them. Trials without closure keys (older runs) add nothing."""
+    pooled: dict = {}
+    for r in results:
+        ce = r["schemes"].get(ref, {}).get("closure_errors", {})
+        if "keys" not in ce:
+            continue
+        at = {tuple(k): e for k, e in zip(ce["keys"], ce["m"], strict=True)}
+        for s, v in r["schemes"].items():
+            c = v.get("closure_errors", {})
+            pairs = [(e, at[tuple(k)]) for k, e in zip(c.get("keys", []), c.get("m", []), strict=True)
+                     if tuple(k) in at]
+            pooled.setdefault(s, {}).setdefault(str(r["n"]), []).extend(pairs)
+    for s, per_n in pooled.items():
+        for n, pairs in per_n.items():
+            if pairs and n in schemes.get(s, {}):
+                e = np.asarray(pairs, np.float64)
+                ref_med = float(np.median(e[:, 1]))
+                schemes[s][n]["matched_closures"] = len(e)
+                schemes[s][n]["closure_error_matched_ratio"] = float(np.median(e[:, 0])) / ref_med \
+                    if ref_med > 0 else None
+
+
 def _mean_or_none(xs) -> float | None:
     xs = [x for x in xs if x is not None]
     return float(np.mean(xs)) if xs else None
@@ -480,6 +506,7 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                     "closures": len(e), "median_abs": float(np.median(e)), "p90_abs": float(np.percentile(e, 90)),
                     "within_5pct": float(np.mean(e < 0.05)), "max_abs": float(e.max())}
         out["schemes"][s] = rows
+    _matched_errors(results, out["schemes"])
     if "dii" in out["schemes"] and "query_all" in out["schemes"]:
         out["query_all_over_dii"] = {n: out["schemes"]["query_all"][n]["bytes_per_query"] /
                                      out["schemes"]["dii"][n]["bytes_per_query"] for n in out["schemes"]["dii"]}
@@ -651,6 +678,35 @@ def per_n_md(s: dict) -> list[str]:
     return lines
 
 
+def accuracy_md(s: dict, ref: str = "centralized") -> list[str]:
+    """Per n, each verified scheme's median closure error over ``ref``'s: over the closures each accepted, and
+    over the closures both accepted (``matched``, :func:`_matched_errors`)."""
+    sch = s["schemes"]
+    if ref not in sch:
+        return []
+    names = [x for x in sch if x != ref and any(v.get("matched_closures") for v in sch[x].values())]
+    if not names:
+        return []
+    lines = ["", f"## Per n: median closure error over {ref}'s, all accepted / matched", "",
+             f"All: each scheme's accepted verifications against {ref}'s (a scheme that accepts more, harder "
+             f"closures pays for them); matched: the closures both accepted, the same keyframe pair in the same "
+             f"trial (how many in brackets).", "",
+             "| n | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for n in [str(x) for x in s["robots"]]:
+        cells = []
+        r = sch[ref].get(n, {})
+        for x in names:
+            v = sch[x].get(n, {})
+            if not (v.get("matched_closures") and v.get("accepted_verifications") and r.get("accepted_verifications")):
+                cells.append("-")
+                continue
+            own = v["closure_error_median_m"] / r["closure_error_median_m"]
+            m = v.get("closure_error_matched_ratio")
+            cells.append(f"{own:.3f} / {m:.3f} ({v['matched_closures']})" if m is not None else f"{own:.3f} / -")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def report_md(out: Path, s: dict) -> None:
     sch = s["schemes"]
     vo = "monocular" if s.get("mono") else "stereo"
@@ -709,6 +765,7 @@ def report_md(out: Path, s: dict) -> None:
                          f"{100 * e['p90_abs']:.1f} % | {100 * e['within_5pct']:.0f} % | {100 * e['max_abs']:.1f} % |")
     lines += tradeoff_md(s)
     lines += per_n_md(s)
+    lines += accuracy_md(s)
     lines += ["", "## The paper's published figures beside ours", ""]
     for k, v in PAPER.items():
         lines.append(f"- {k}: {v}")

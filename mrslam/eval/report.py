@@ -199,10 +199,12 @@ def closure_angle_bins(maps: dict[int, list], records: list[dict], gt, units: di
 
 
 def closure_errors(maps: dict[int, list], records: list[dict], gt, units: dict | None = None) -> dict:
-    """Every accepted verification's error against ground truth: translation (m) and rotation (deg) lists."""
+    """Every accepted verification's error against ground truth: translation (m) and rotation (deg) lists, and
+    its keyframes (candidate robot, candidate keyframe, query robot, query keyframe), so that schemes can be
+    compared on the closures both accepted."""
     units = units or {}
     kf = {(r, k.index): k for r, ks in maps.items() for k in ks}
-    et, er = [], []
+    et, er, keys = [], [], []
     for a in records:
         for v in a["verifications"]:
             if v["accepted"]:
@@ -210,7 +212,8 @@ def closure_errors(maps: dict[int, list], records: list[dict], gt, units: dict |
                 e = gt_error(np.asarray(v["T_ab"]), gt, ka.frame, kb.frame, units.get(v["cand_robot"], 1.0))
                 et.append(round(float(e[0]), 5))
                 er.append(round(float(e[1]), 4))
-    return {"m": et, "deg": er}
+                keys.append([int(v["cand_robot"]), int(v["cand_kf"]), int(a["robot"]), int(a["kf"])])
+    return {"m": et, "deg": er, "keys": keys}
 
 
 def closure_rows(add_results: list[dict], kf_frame: dict, verdict: dict, gt, units: dict | None = None
