@@ -595,15 +595,22 @@ def _pair_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
 
 
 def _ransac(Pa, Pb, ka, kb, va, vb, rel_a, rel_b, pairs, a: FrameFeatures, b: FrameFeatures, K,
-            p: VerificationParams):
+            p: VerificationParams, near_first: bool = False):
     """Batched 3-point RANSAC with local optimisation: (best inlier mask or None, its size, iterations,
-    the refit of the best mask when the last local optimisation made one, else None)."""
+    the refit of the best mask when the last local optimisation made one, else None). ``near_first``: samples
+    favour near points (see :func:`verify`)."""
     M = len(pairs)
     rng = np.random.default_rng(p.seed)
     best_mask, best_n, it, needed, best_fit = None, 0, 0, p.max_iterations, None
+    # near first: each sample drawn with weights 1 / z^2 (z: the farther of the pair's depths), without
+    # replacement (Efraimidis-Spirakis keys u^(1/w), the 3 largest): stereo depth errors grow as z^2
+    scale = np.maximum(np.maximum(Pa[:, 2], Pb[:, 2]), 1e-3) ** 2 if near_first else None
     while it < needed:
         H = min(p.batch, needed - it)
-        idx = np.argsort(rng.random((H, M)), axis=1)[:, :3]
+        if scale is None:
+            idx = np.argsort(rng.random((H, M)), axis=1)[:, :3]
+        else:
+            idx = np.argpartition(np.log(rng.random((H, M))) * scale[None], M - 3, axis=1)[:, M - 3:]
         R, t, s, ok = umeyama_batch(Pa[idx], Pb[idx], with_scale=not p.fix_scale)
         it += H
         if not ok.any():
@@ -647,6 +654,9 @@ def _sim3_finish(T, mask, Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b, K, round
     return T, mask
 
 
+POORLY_CONSTRAINED = "degenerate geometry (poorly constrained"
+
+
 def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> str:
     """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds), or ''."""
     try:
@@ -659,7 +669,7 @@ def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> 
     sig_r = math.degrees(math.sqrt(float(np.trace(cov[:3, :3]))))
     sig_t = math.sqrt(float(np.trace(cov[3:6, 3:6])))
     if sig_r > p.max_sigma_r_deg or sig_t > (p.max_sigma_t_m if metric else p.max_sigma_t_sim3):
-        return f"degenerate geometry (poorly constrained: sigma {sig_t:.3f} m, {sig_r:.2f} deg)"
+        return f"{POORLY_CONSTRAINED}: sigma {sig_t:.3f} m, {sig_r:.2f} deg)"
     return ""
 
 
@@ -696,8 +706,31 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     M = len(pairs)
     if M < max(3, p.min_matches):
         return reject(f"too few matches ({M} < {max(3, p.min_matches)})", matches=M)
+    res = _estimate(a, b, K, p, pairs, da_ok, t0, near_first=False)
+    if not res.accepted and res.reason.startswith(POORLY_CONSTRAINED):
+        # a pose whose inliers are nearly all far points: their depths (errors growing as z^2) fix the rotation
+        # but hardly the translation, and a minimal sample of three of them makes a wrong translation that
+        # most far points still fit, often the most inliers of the first batch, which then ends the search.
+        # One more search whose samples favour near points; its pose, if it passes every check, is taken.
+        again = _estimate(a, b, K, p, pairs, da_ok, t0, near_first=True)
+        if again.accepted:
+            again.iterations += res.iterations
+            return again
+        res.iterations, res.time_s = res.iterations + again.iterations, again.time_s
+    return res
+
+
+def _estimate(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams, pairs: np.ndarray,
+              da_ok: np.ndarray, t0: float, near_first: bool) -> VerificationResult:
+    """:func:`verify` from its descriptor matches ``pairs`` on: RANSAC, guided matching, refinement, checks
+    (``t0``: when the verification began, for its time)."""
+
+    def reject(reason: str, **kw) -> VerificationResult:
+        return VerificationResult(False, reason, time_s=time.perf_counter() - t0, **kw)
+
+    M = len(pairs)
     Pa, Pb, ka, kb, sa, sb, va, vb, rel_a, rel_b = _pair_arrays(a, b, pairs)
-    best_mask, best_n, it, best_fit = _ransac(Pa, Pb, ka, kb, va, vb, rel_a, rel_b, pairs, a, b, K, p)
+    best_mask, best_n, it, best_fit = _ransac(Pa, Pb, ka, kb, va, vb, rel_a, rel_b, pairs, a, b, K, p, near_first)
     if best_mask is None:
         return reject("degenerate geometry (no non-degenerate sample)", matches=M, iterations=it)
     if best_n < max(3, p.min_initial_inliers):

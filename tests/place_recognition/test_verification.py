@@ -503,3 +503,47 @@ def test_sim3_verification_needs_more_inliers_than_se3():
     r = verify(a, b, K, VerificationParams(fix_scale=False))
     assert not r.accepted and "too few inliers" in r.reason and "< 40" in r.reason, r.reason
     assert verify(a, b, K, VerificationParams(fix_scale=False, min_inliers_sim3=20)).accepted
+
+
+def _far_scene(seed: int, n_far: int = 300, n_near: int = 12, n_out: int = 100):
+    """A stereo pair that mostly sees far points (40-80 m: disparity noise makes their depths metres off, and
+    their depth sigmas say so) and a few near ones (6-14 m), a third of the matches wrong."""
+    rng = np.random.default_rng(seed)
+    fb, sd_px = 718.856 * 0.537, 0.3
+    z = np.r_[rng.uniform(40, 80, n_far), rng.uniform(6, 14, n_near)]
+    Pb = np.c_[rng.uniform(-0.85, 0.85, len(z)) * z, rng.uniform(-0.25, 0.25, len(z)) * z, z]
+    R, t = cv2.Rodrigues(np.array([0.0, np.radians(10), 0.0]))[0], np.array([1.5, 0.1, -3.0])
+    Pa = Pb @ R.T + t
+
+    def frame(P):  # what a stereo camera measures: noisy keypoints and disparities, and its depth sigma
+        kp = _proj(P) + rng.normal(0, 0.5, (len(P), 2))
+        zn = fb / (fb / P[:, 2] + rng.normal(0, sd_px, len(P)))
+        pts = np.c_[(kp[:, 0] - K[0, 2]) * zn / K[0, 0], (kp[:, 1] - K[1, 2]) * zn / K[1, 1], zn]
+        return FrameFeatures(kp.astype(np.float32), np.zeros(len(P), np.int8), np.zeros((len(P), 32), np.uint8),
+                             pts.astype(np.float32), depth_sigma=(zn**2 / fb * sd_px).astype(np.float32), fb=fb)
+
+    pairs = np.stack([np.arange(len(z))] * 2, 1)
+    wrong = rng.choice(len(z), n_out, replace=False)
+    pairs[wrong, 0] = rng.permutation(pairs[wrong, 0])
+    return frame(Pa), frame(Pb), t, pairs
+
+
+def test_a_far_point_pose_is_searched_again_near_first():
+    # a minimal sample of three far points makes a translation metres off that most far points still fit: the
+    # first search often ends on it (rejected: poorly constrained); the second, sampling near points first,
+    # finds the pose
+    import place_recognition.verification as ver
+
+    first, final = [], []
+    for seed in range(30):
+        a, b, t, pairs = _far_scene(seed)
+        first.append(ver._estimate(a, b, K, VerificationParams(), pairs, np.arange(len(pairs)), 0.0, near_first=False))
+        final.append(verify(a, b, K, pairs=pairs))
+    trapped = [i for i, r in enumerate(first) if r.reason.startswith(ver.POORLY_CONSTRAINED)]
+    assert len(trapped) >= 5  # (else this scene tests nothing)
+    assert sum(final[i].accepted for i in trapped) >= len(trapped) - 3
+    for f, r in zip(first, final, strict=True):
+        if f.accepted:  # an accepted first search is the result, untouched
+            assert r.accepted and np.array_equal(r.T_ab, f.T_ab)
+        if r.accepted:
+            assert np.linalg.norm(r.T_ab[:3, 3] - t) < 0.1
