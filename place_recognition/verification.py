@@ -711,9 +711,12 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         # a pose whose inliers are nearly all far points: their depths (errors growing as z^2) fix the rotation
         # but hardly the translation, and a minimal sample of three of them makes a wrong translation that
         # most far points still fit, often the most inliers of the first batch, which then ends the search.
-        # One more search whose samples favour near points; its pose, if it passes every check, is taken.
+        # One more search whose samples favour near points; its pose is taken if it passes every check with
+        # more inliers than the first (a trap has less support than the pose; fewer inliers say the first
+        # search was no trap but a weak place, and near points alone can be biased: real EuRoC pair 11/28
+        # went 13.5 cm / 2.8 deg off on 5 fewer inliers).
         again = _estimate(a, b, K, p, pairs, da_ok, t0, near_first=True)
-        if again.accepted:
+        if again.accepted and again.inliers > res.inliers:
             again.iterations += res.iterations
             return again
         res.iterations, res.time_s = res.iterations + again.iterations, again.time_s

@@ -542,6 +542,8 @@ def test_a_far_point_pose_is_searched_again_near_first():
     trapped = [i for i, r in enumerate(first) if r.reason.startswith(ver.POORLY_CONSTRAINED)]
     assert len(trapped) >= 5  # (else this scene tests nothing)
     assert sum(final[i].accepted for i in trapped) >= len(trapped) - 3
+    # the second search's pose is taken only on more support than the first's
+    assert all(final[i].inliers > first[i].inliers for i in trapped if final[i].accepted)
     for f, r in zip(first, final, strict=True):
         if f.accepted:  # an accepted first search is the result, untouched
             assert r.accepted and np.array_equal(r.T_ab, f.T_ab)
