@@ -58,6 +58,12 @@ class PlaceRecognitionConfig:
     second_round_min_inliers: int = field(default=10, metadata=_range(0, 100000))
     # ... with a lean query of this many features (0: the complete query, the paper's payload)
     second_round_features: int = field(default=1200, metadata=_range(0, 100000))
+    # a byte budget for the lean full query: the mean bytes per add-query (all its messages) each robot aims
+    # at, a token bucket; a full query takes what the add-query's partial messages leave of it (with what
+    # earlier add-queries saved, or less to pay back a second round), at least full_query_features features,
+    # at most second_round_features (0: no budget, always full_query_features; off by default: on synthetic
+    # KITTI its extra features did not make the closures measurably more accurate, see the results README)
+    byte_budget: int = field(default=0, metadata=_range(0, 10_000_000))
 
 
 @dataclass

@@ -155,7 +155,7 @@ class _Replay:
 
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str, cfg: Config, K: np.ndarray, fb: float,
                  verify_candidates: bool, top_k: int | None, payload: Payload,
-                 cache: VerificationCache | None = None, sweep: SweepScores | None = None):
+                 cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int = 0):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.fb, self.payload, self.K = fb, payload, K
@@ -187,7 +187,7 @@ class _Replay:
             self._sweep_indices(sweep, maps, scheme == "centralized" and payload.kind == "full")
         self.transport = LoopbackTransport(self.services, WireSizes())
         self.engines = {r: SchemeEngine(i, n, scheme, self.transport, self.services[i], top_k=top_k,
-                                        second_round_min_inliers=payload.second_round)
+                                        second_round_min_inliers=payload.second_round, byte_budget=budget)
                         for i, r in enumerate(self.robots)}
 
     def _sweep_indices(self, sweep: SweepScores, maps: dict[int, list[Keyframe]], central: bool) -> None:
@@ -203,9 +203,9 @@ class _Replay:
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)
         bow = keyframe_bow(kf)
-        return self.engines[r].add_query(ki, dt, bow, lambda ref: full_query_of(
+        return self.engines[r].add_query(ki, dt, bow, lambda ref, room: full_query_of(
             i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
-            self.payload, self.K, kf.extra.get("words")))
+            self.payload, self.K, kf.extra.get("words"), room))
 
     def memory_per_robot(self) -> list[int]:
         if SERVER_ID in self.services:
@@ -232,15 +232,19 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
-           cache: VerificationCache | None = None, sweep: SweepScores | None = None):
+           cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int | None = None):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
     ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
+    ``budget``: a lean payload's byte budget per add-query (default: the configuration's; 0: none);
     ``cache``: verifications to reuse (one parameter set per cache); ``sweep``: scores to reuse
     (:class:`SweepScores`, over keyframes that include these). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
-    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload or payload_of(cfg), cache, sweep)
+    payload = payload or payload_of(cfg)
+    budget = cfg.place_recognition.byte_budget if budget is None else budget
+    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload, cache, sweep,
+                 budget if payload.kind == "lean" else 0)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

@@ -316,7 +316,7 @@ class SchemeEngine:
 
     def __init__(self, robot: int, n: int, scheme: str, transport: Transport, own: RobotServices,
                  owner: Owner = owner_mod, top_k: int = 1, owners: Callable[[np.ndarray], np.ndarray] | None = None,
-                 second_round_min_inliers: int = 0):
+                 second_round_min_inliers: int = 0, byte_budget: int = 0):
         if scheme not in SCHEMES:
             raise PlaceRecognitionError(f"unknown scheme {scheme!r} (one of {', '.join(SCHEMES)})")
         if n < 1:
@@ -330,6 +330,12 @@ class SchemeEngine:
         # a lean full query the receiver rejected with at least this many inliers goes again to the same
         # robot, larger (``FullQuery.second``, else the complete query): a progressive full query (0: never)
         self.second_round_min_inliers = second_round_min_inliers
+        # a byte budget: the mean bytes per add-query (all its messages) its full queries are sized to, a
+        # token bucket: each add-query earns ``byte_budget``, spends what it sent; what no full query used is
+        # saved up to one budget, an overspend (a second round) is paid back by the next ones (0: no budget)
+        if byte_budget < 0:
+            raise PlaceRecognitionError(f"a byte budget cannot be negative, got {byte_budget}")
+        self.byte_budget, self.credit = int(byte_budget), 0.0
 
     def _partial_round(self, kind: str, targets: list[tuple[int, PartialQuery]], responses: list, res: QueryResult):
         t = time.perf_counter()
@@ -404,18 +410,21 @@ class SchemeEngine:
             res.messages["replication"] += res.messages[k] - n
             res.bytes[k], res.messages[k] = b, n
 
-    def add_query(self, frame: int, t: float, bow: BowVector, full_query: Callable[[float], FullQuery],
+    def add_query(self, frame: int, t: float, bow: BowVector,
+                  full_query: Callable[[float, float | None], FullQuery],
                   counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:
         """Add-query keyframe ``frame`` (time ``t``, vector ``bow``; word occurrence ``counts`` aligned with
-        ``bow.words`` and the vector's ``norm`` for the wire's exact encoding); ``full_query(ref_score)`` builds
-        the verification query when one is sent. The keyframe joins this robot's own index afterwards."""
+        ``bow.words`` and the vector's ``norm`` for the wire's exact encoding); ``full_query(ref_score, room)``
+        builds the verification query when one is sent, ``room`` the bytes the byte budget leaves for each
+        destination's full query and its reply (None: no budget, or no remote destination). The keyframe joins
+        this robot's own index afterwards."""
         t_start = time.perf_counter()
         ref = sum_score(bow, self.prev_bow) if self.prev_bow is not None else 0.0
         res = QueryResult(self.robot, frame, t)
         dests = self._destinations(frame, t, bow, ref, counts, norm, res)
         if dests:
-            fq = self._subset_ref(full_query(ref))
             res.contacted = [d for d in dests if d != self.robot]
+            fq = self._subset_ref(full_query(ref, self._room(res)))
             t_full = time.perf_counter()
             remote = self.transport.request_many(VQ, [(d, fq) for d in res.contacted], res)
             res.times["t_full"] = time.perf_counter() - t_full
@@ -433,8 +442,19 @@ class SchemeEngine:
                     res.verifications.append(v)
         self.own.add_own(frame, t, bow)
         self.prev_bow = bow
+        if self.byte_budget:
+            spent = float(res.total_bytes)
+            self.credit = min(float(self.byte_budget), self.credit + self.byte_budget - spent)
         res.times["t_total"] = time.perf_counter() - t_start
         return res
+
+    def _room(self, res: QueryResult) -> float | None:
+        """What the byte budget leaves of this add-query for each remote full query and its reply: the saved
+        credit plus this add-query's budget, less what its partial messages already sent (may be negative)."""
+        if not self.byte_budget or not res.contacted:
+            return None
+        left = self.credit + self.byte_budget - float(res.total_bytes)
+        return left / len(res.contacted)
 
     def _subset_ref(self, fq: FullQuery) -> FullQuery:
         """A lean query's reference score is its own subset's vector against the previous keyframe's."""
@@ -455,6 +475,8 @@ class SchemeEngine:
         if not again:
             return got
         q2 = self._subset_ref(fq.second if fq.second is not None else fq.complete)
+        if len(q2.features.keypoints) <= len(fq.features.keypoints):  # (the budget sent as many already)
+            return got
         t0 = time.perf_counter()
         replies = self.transport.request_many(VQ, [(dests[i], q2) for i in again], res)
         res.times["t_full"] = res.times.get("t_full", 0.0) + time.perf_counter() - t0
@@ -572,8 +594,8 @@ class InProcessFleet:
         if not 0 <= robot < self.n:
             raise PlaceRecognitionError(f"robot {robot} outside 0..{self.n - 1}")
         self.features[(robot, frame)] = features
-        res = self.engines[robot].add_query(frame, t, bow, lambda ref: FullQuery(robot, frame, t, ref, features, bow),
-                                            counts, norm)
+        res = self.engines[robot].add_query(
+            frame, t, bow, lambda ref, _room: FullQuery(robot, frame, t, ref, features, bow), counts, norm)
         self.results.append(res)
         return res
 

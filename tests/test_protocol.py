@@ -25,10 +25,10 @@ def test_protocol_small(tmp_path, monkeypatch):
     cfg.place_recognition.vocab_levels = 4  # the default vocabulary, trained here: 10^4 words (10^5: 21 s more)
     logs = []
     s = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
-                     variants=("dii_k2", "dii_lean"), log=logs.append)
+                     variants=("dii_k2", "dii_lean", "dii_lean_b36000"), log=logs.append)
     assert sorted(p.name for p in (tmp_path / "p" / "trials").iterdir()) == ["n02_t00.json", "n02_t01.json"]
     sch = s["schemes"]
-    assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_lean"}
+    assert set(sch) == {"dii", "centralized", "query_all", "query_all_gv1", "dii_k2", "dii_lean", "dii_lean_b36000"}
     t = json.loads((tmp_path / "p" / "trials" / "n02_t00.json").read_text())
     # trial 0 is timed (the engine's own scoring, its lookup times reported); the other takes its scores from
     # the sweep (the schemes of a trial share their partial queries' scores) and reports no lookup times
@@ -45,6 +45,11 @@ def test_protocol_small(tmp_path, monkeypatch):
     lean = t["schemes"]["dii_lean"]["bytes_per_query"]["verification_query"]
     assert lean < 0.5 * t["schemes"]["dii"]["bytes_per_query"]["verification_query"]
     assert sch["dii_lean"]["2"]["relative_recall_mean"] >= 0.75
+    # a byte budget (dii_lean_b36000): the full queries take the room the budget leaves, more than 700
+    # features where the partial messages leave it (here the second rounds keep it in debt part of the time)
+    lean_b = t["schemes"]["dii_lean_b36000"]
+    assert lean_b["bytes_per_query"]["verification_query"] > 1.03 * lean
+    assert sch["dii_lean_b36000"]["2"]["relative_recall_mean"] >= 0.75
     # the trials share revisits: the centralized reference verifies matches, dii finds most of them, the
     # centralized run is its own reference, and query_all (never verified) has no recall at all
     assert t["schemes"]["centralized"]["matches"] > 0
@@ -70,7 +75,7 @@ def test_protocol_small(tmp_path, monkeypatch):
     # resumable: a rerun finds the finished trials and runs nothing
     logs.clear()
     s2 = run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
-                      variants=("dii_k2", "dii_lean"), log=logs.append)
+                      variants=("dii_k2", "dii_lean", "dii_lean_b36000"), log=logs.append)
     assert any("2 finished trials found, 0 to run" in m for m in logs)
     assert s2["schemes"]["dii"] == s["schemes"]["dii"]
     # a rerun of a deleted trial verifies nothing again (the run's verifications on disk) and gets the same
@@ -78,7 +83,7 @@ def test_protocol_small(tmp_path, monkeypatch):
     f0.unlink()
     logs.clear()
     run_protocol(str(tmp_path / "data"), "00", tmp_path / "p", cfg, parts=3, robots=[2], trials=2,
-                 variants=("dii_k2", "dii_lean"), log=logs.append)
+                 variants=("dii_k2", "dii_lean", "dii_lean_b36000"), log=logs.append)
     assert any("verifications reused" in m for m in logs), logs
     t2 = json.loads(f0.read_text())
     assert t2["verification_cache"]["misses"] == 0 and t2["verification_cache"]["hits"] > 0

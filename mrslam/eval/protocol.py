@@ -25,10 +25,12 @@ from mrslam.io.atomic import write_bytes_atomic, write_json_atomic, write_text_a
 
 SCHEMES = ("dii", "centralized", "query_all", "query_all_gv1")
 #: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
-#: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>] (the lean full query of at most N features with
-#: depth, N = 0: all of them; no N: the configured count), e.g. dii_k2, dii_lean, dii_lean400, centralized_lean
+#: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>][_r<M>][_b<B>] (the lean full query of at most N
+#: features with depth, N = 0: all of them; no N: the configured count; _r<M>: its second round after a
+#: rejection with at least M inliers, 0: none; _b<B>: a byte budget of B bytes per add-query, 0: none; absent:
+#: the configured ones), e.g. dii_k2, dii_lean, dii_lean400, dii_lean_b0, centralized_lean
 VARIANT_EXAMPLES = ("dii_k2", "dii_k4", "dii_lean", "dii_lean0", "dii_lean400", "dii_lean800", "dii_lean_r0",
-                    "centralized_lean")
+                    "dii_lean_b0", "dii_lean_b39000", "centralized_lean")
 
 
 def variant_options(name: str, cfg: Config) -> dict:
@@ -37,16 +39,18 @@ def variant_options(name: str, cfg: Config) -> dict:
 
     from mrslam.net.messages import FULL, Payload
 
-    m = re.fullmatch(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\d*)(?:_r(\d+))?)", name)
+    m = re.fullmatch(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\d*)(?:_r(\d+))?(?:_b(\d+))?)",
+                     name)
     if not m:
-        raise ValueError(f"unknown variant {name!r} (SCHEME_k<K> or SCHEME_lean[<N>][_r<M>], e.g. "
+        raise ValueError(f"unknown variant {name!r} (SCHEME_k<K> or SCHEME_lean[<N>][_r<M>][_b<B>], e.g. "
                          f"{', '.join(VARIANT_EXAMPLES)})")
     if m.group(3):
         return {"scheme": m.group(1), "top_k": int(m.group(3)), "payload": FULL}
     pr = cfg.place_recognition
     n = int(m.group(4)) if m.group(4) else pr.full_query_features
     second = int(m.group(5)) if m.group(5) is not None else pr.second_round_min_inliers
-    return {"scheme": m.group(1), "payload": Payload("lean", n, second, pr.second_round_features)}
+    budget = int(m.group(6)) if m.group(6) is not None else pr.byte_budget
+    return {"scheme": m.group(1), "payload": Payload("lean", n, second, pr.second_round_features), "budget": budget}
 #: the paper's published figures (Cieslewski & Scaramuzza 2017), quoted beside ours in the report
 PAPER = {
     "relative_recall": "> 0.9 typically, 0.8 in the worst trial (Fig. 7, KITTI 00, n up to 20)",
@@ -152,7 +156,8 @@ def _trial(args) -> dict:
         t = time.perf_counter()
         fleet, recs, timing = replay(maps, t0, o["scheme"], cfg, c.K, c.fx * c.baseline,
                                      verify_candidates=o["scheme"] != "query_all", top_k=o.get("top_k"),
-                                     payload=o["payload"], cache=_CACHE, sweep=None if timed else _SWEEP)
+                                     payload=o["payload"], cache=_CACHE, sweep=None if timed else _SWEEP,
+                                     budget=o.get("budget", 0))
         matches[name] = (matches_of(recs, kf_time), correct_matches(recs, kf_time, kf_frame, seq.gt, units))
         backend = {}
         if o["scheme"] != "query_all":  # the back end on the verified closures, with each closure weighting

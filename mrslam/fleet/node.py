@@ -42,7 +42,8 @@ class RobotNode:
     def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
                  scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
                  params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1,
-                 selection: Selection | None = None, replicas: int | None = None, payload: Payload = FULL):
+                 selection: Selection | None = None, replicas: int | None = None, payload: Payload = FULL,
+                 byte_budget: int = 0):
         self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
         self.payload = payload
         self.voc, self.fb, self.max_retries = voc, fb, retries
@@ -61,7 +62,8 @@ class RobotNode:
         owners = None if self.ownership is None else self._owners
         self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
                                                                    verify_timeout_s, retries), self.services,
-                                   top_k=top_k, owners=owners, second_round_min_inliers=payload.second_round)
+                                   top_k=top_k, owners=owners, second_round_min_inliers=payload.second_round,
+                                   byte_budget=byte_budget if payload.kind == "lean" else 0)
         self.timeout_s = timeout_s
         if self.services.shard is not None:  # its shard names no dead robot's frame as a candidate
             self.services.shard.gone = self.engine.gone
@@ -167,9 +169,10 @@ class RobotNode:
         bow = keyframe_bow(kf)
         counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
         res = self.engine.add_query(
-            kf.index, dt, bow, lambda ref: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints, kf.octaves,
-                                                         kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
-                                                         self.payload, self.K, kf.extra.get("words")),
+            kf.index, dt, bow, lambda ref, room: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints,
+                                                               kf.octaves, kf.descriptors, kf.points_cam,
+                                                               stereo_fb(kf, self.fb), bow, self.payload, self.K,
+                                                               kf.extra.get("words"), room),
             counts, norm)
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]

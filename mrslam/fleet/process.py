@@ -64,7 +64,8 @@ class RobotProcess:
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(self.cfg), payload=payload_of(self.cfg))
+                              selection=selection_params(self.cfg), payload=payload_of(self.cfg),
+                              byte_budget=self.cfg.place_recognition.byte_budget)
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)
         self.ep.watch_alive(self._on_alive)

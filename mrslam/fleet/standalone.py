@@ -128,7 +128,7 @@ class StandaloneRobot:
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
                               selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None,
-                              payload=payload_of(cfg))
+                              payload=payload_of(cfg), byte_budget=cfg.place_recognition.byte_budget)
         self.graph = GraphCollector(self.node, cfg)
         # others' graphs relayed by a member: only where every holder of the secret may speak as any id anyway
         # (with --tls a robot's graph is taken from that robot alone)

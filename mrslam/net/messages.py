@@ -139,12 +139,15 @@ def backproject(kp: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octaves, descriptors, points_cam,
                   fb: float, bow: BowVector | None = None, payload: Payload = FULL, K=None,
-                  words=None) -> FullQuery:
+                  words=None, room: float | None = None) -> FullQuery:
     """A keyframe's full query, with the features exactly as its receiver rebuilds them (keypoints in
     1/16 px). ``full``: features with depth first (only their 3-D points travel), each depth's std from the
     disparity model. ``lean`` (:class:`Payload`): the :func:`lean_subset`, back-projected through ``K`` from
     float16 depths; with ``bow`` and ``words`` (each feature's vocabulary word) it carries the subset's BoW
-    vector, which is what the receiver derives from the descriptors it gets."""
+    vector, which is what the receiver derives from the descriptors it gets. ``room``: the bytes a byte budget
+    leaves for the query and its reply (:class:`~place_recognition.schemes.SchemeEngine`): a lean query then
+    carries as many features as fit, never fewer than ``payload.features``, never more than its second
+    round's."""
     pc = np.asarray(points_cam)
     kp0 = np.asarray(keypoints)
     s = kp_scale(kp0)
@@ -162,7 +165,8 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
 
         complete = full_query_of(robot, frame, t, ref, keypoints, octaves, descriptors, points_cam, fb, bow)
         second = lean(payload.second_features) if payload.second_round and payload.second_features else None
-        return dataclasses.replace(lean(payload.features), complete=complete, second=second)
+        return dataclasses.replace(lean(budgeted_features(payload, room, len(pc))), complete=complete,
+                                   second=second)
     has = np.isfinite(pc[:, 2]) if len(pc) else np.zeros(0, bool)
     order = np.argsort(~has, kind="stable")
     m = int(has.sum())
@@ -170,6 +174,44 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
     octv, desc = np.asarray(octaves)[order], np.asarray(descriptors)[order]
     pts = pc[order[:m]].astype(np.float32)
     return FullQuery(robot, frame, t, ref, features_from_arrays(kp, octv, desc, pts, fb), bow)
+
+
+def budgeted_features(payload: Payload, room: float | None, available: int) -> int:
+    """A lean query's feature count under a byte budget's ``room`` for it and its reply (None: no budget):
+    as many as fit, at least ``payload.features``, at most the second round's (all ``available``, when the
+    second round is the complete query). ``payload.features`` = 0 (every feature) stays 0."""
+    n = payload.features
+    if room is None or n <= 0:
+        return n
+    cap = max(n, payload.second_features if payload.second_features else available)
+    return min(cap, max(n, lean_features_within(room - _reply_reserve())))
+
+
+def _full_query_size(n: int, with_points: int, depths: int) -> int:
+    """Bytes at the wire of a full query of ``n`` features, ``with_points`` of them with a 3-D point (the
+    paper's payload) or ``depths`` of them with a depth (lean)."""
+    return _wire_size(MsgType.VERIFICATION_QUERY, (("keypoints", (n, 2)), ("octaves", (n,)),
+                                                   ("descriptors", (n, 32)), ("points", (with_points, 3)),
+                                                   ("depths", (depths,))))
+
+
+def _reply_reserve() -> int:
+    """The largest verification response: what a budget keeps back for the reply to a full query."""
+    return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)),
+                                                      ("reason", (REASON_MAX,))))
+
+
+def lean_features_within(nbytes: float) -> int:
+    """The most features a lean full query carries within ``nbytes`` at the wire (0 when none fits)."""
+    if _full_query_size(0, 0, 0) > nbytes:
+        return 0
+    lo, hi = 0, 1
+    while _full_query_size(hi, 0, hi) <= nbytes:
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:  # (the size grows with the count: the largest that fits lies in [lo, hi))
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if _full_query_size(mid, 0, mid) <= nbytes else (lo, mid)
+    return lo
 
 
 def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
@@ -311,10 +353,7 @@ class WireSizes(MessageSizes):
 
     def full_query(self, fq: FullQuery) -> int:
         n = len(fq.features.keypoints)
-        m, k = (0, n) if fq.lean else (_depth_count(fq.features), 0)
-        return _wire_size(MsgType.VERIFICATION_QUERY, (("keypoints", (n, 2)), ("octaves", (n,)),
-                                                       ("descriptors", (n, 32)), ("points", (m, 3)),
-                                                       ("depths", (k,))))
+        return _full_query_size(n, 0, n) if fq.lean else _full_query_size(n, _depth_count(fq.features), 0)
 
     def verification_response(self, reply: VerificationReply) -> int:
         r = len(reply.reason.encode("utf-8")[:REASON_MAX])

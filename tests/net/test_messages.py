@@ -12,9 +12,12 @@ from mrslam.net.messages import (
     full_query_fields,
     full_query_from,
     full_query_of,
+    lean_features_within,
     lean_subset,
 )
 from place_recognition.bow import bow_from_words
+from place_recognition.schemes import FullQuery, VerificationReply
+from place_recognition.verification import FrameFeatures
 
 K = np.array([[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1]])
 
@@ -90,3 +93,40 @@ def test_a_lean_query_needs_the_receivers_camera():
     assert len(back.features.keypoints) == 50
     with pytest.raises(ValueError, match="payload"):
         Payload("tiny", 10)
+
+
+def test_a_byte_budgets_room_sizes_the_lean_query_to_the_byte_between_its_floor_and_its_second_round():
+    """Under a budget the lean query carries the most features whose encoding, with the largest reply, fits
+    the room it is given: exactly (one more feature would not fit), never under the payload's count, never
+    over its second round's; without a room (no budget) it keeps the payload's count."""
+    kp, octv, desc, pts, words, idf = _frame()
+    bow = bow_from_words(words, idf)
+    pay = Payload("lean", 600, 10, 1100)
+    sizes = WireSizes()
+
+    def lean(room):
+        return full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, pay, K, words, room)
+
+    reply = sizes.verification_response(VerificationReply(0, 0, True, np.eye(4), information=np.eye(6),
+                                                          reason="x" * 300))
+    assert sizes.full_query(lean(None)) == _size_of(600) and 30 < _size_of(701) - _size_of(700) < 60  # B a feature
+    for room in (30_000.0, 34_567.0, 38_001.0, 41_000.0):
+        fq = lean(room)
+        n = len(fq.features.keypoints)
+        assert 600 < n < 1100, room
+        assert sizes.full_query(fq) + reply <= room
+        data, back = _wire(fq)  # the size is the wire's
+        assert len(data) == sizes.full_query(fq) and len(back.features.keypoints) == n
+        assert lean_features_within(room - reply) == n and _size_of(n + 1) + reply > room
+    assert len(lean(None).features.keypoints) == 600  # no budget
+    assert len(lean(-5_000.0).features.keypoints) == 600  # in debt: the floor
+    assert len(lean(1e9).features.keypoints) == 1100  # never past the second round's
+    assert len(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600, 10, 0), K,
+                             words, 1e9).features.keypoints) == int(np.isfinite(pts[:, 2]).sum())
+    assert full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, FULL, K, words, 1e3).features is not None
+
+
+def _size_of(n: int) -> int:
+    return WireSizes().full_query(FullQuery(0, 0, 0.0, 0.0, FrameFeatures(
+        np.zeros((n, 2), np.float32), np.zeros(n, np.int8), np.zeros((n, 32), np.uint8),
+        np.ones((n, 3), np.float32)), None, lean=True))

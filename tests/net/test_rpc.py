@@ -75,8 +75,8 @@ def test_engine_over_the_wire_matches_the_loopback(pair):
     counts, norm = bow_counts(words, bow, IDF)
     results = []
     for eng in (engine_wire, engine_loop):
-        results.append(eng.add_query(5, 1.0, bow, lambda ref: full_query_of(0, 5, 1.0, ref, kp, octv, desc, pts, 300.0),
-                                     counts, norm))
+        results.append(eng.add_query(
+            5, 1.0, bow, lambda ref, _room: full_query_of(0, 5, 1.0, ref, kp, octv, desc, pts, 300.0), counts, norm))
     wire, loop = results
     assert wire.best is not None and wire.best[:2] == (1, 0) and loop.best == wire.best
     assert [(v.cand_robot, v.cand_kf, v.accepted, v.inliers) for v in wire.verifications] == [(1, 0, True, 42)]

@@ -124,11 +124,83 @@ def test_the_progressive_full_query_asks_again_with_every_feature_after_a_near_m
         transport = LoopbackTransport(services)
         engines = {r: SchemeEngine(r, 2, "dii", transport, services[r], second_round_min_inliers=m) for r in (0, 1)}
         b0, b1 = frame(0), frame(0)  # robot 1 revisits robot 0's place
-        engines[0].add_query(0, 0.0, b0, lambda ref, b0=b0: FullQuery(0, 0, 0.0, ref, feats[0], b0))
-        res = engines[1].add_query(0, 100.0, b1, lambda ref, b1=b1: FullQuery(
+        engines[0].add_query(0, 0.0, b0, lambda ref, _room, b0=b0: FullQuery(0, 0, 0.0, ref, feats[0], b0))
+        res = engines[1].add_query(0, 100.0, b1, lambda ref, _room, b1=b1: FullQuery(
             1, 0, 100.0, ref, lean, b1, lean=True, complete=FullQuery(1, 0, 100.0, ref, full, b1)))
         assert res.second_round == again, m
         assert [v.accepted for v in res.verifications] == [accepted], m
         assert res.messages["verification_query"] == 1 + len(again), m
         if again:
             assert res.verifications[0].inliers == 60
+
+
+def test_a_byte_budget_is_a_token_bucket_over_the_add_queries():
+    """With a byte budget B each add-query earns B and spends what it sent: its full query's room is the saved
+    credit plus B less its partial messages' bytes; savings stop at one B, a second round's overspend is a
+    debt the next rooms pay back, and over the run the bytes sent are at most N B less the final credit. A
+    first round as large as the second is not asked again. Without a budget the room is None."""
+    from place_recognition.schemes import FullQuery, LoopbackTransport, RobotServices, SchemeEngine
+
+    rng = np.random.default_rng(5)
+    idf = np.ones(100_000)
+
+    def frame(p):  # places with words of their own: a place robot 0 never saw has no candidate
+        return bow_from_words(rng.choice(np.arange(500 * p, 500 * p + 500), 300), idf)
+
+    B = 40_000
+    feats = {p: _tagged(p) for p in range(12)}
+
+    def verify(cand, query):  # a revisit with under 800 features: seen, too few inliers; place 5: never accepted
+        same = cand.keypoints[0, 0] == query.keypoints[0, 0]
+        return VerificationResult(same and len(query.keypoints) >= 800 and cand.keypoints[0, 0] != 5, "seen",
+                                  inliers=14 if same else 3)
+
+    def subset(f, n):
+        return FrameFeatures(f.keypoints[:n], f.octaves[:n], f.descriptors[:n], f.points[:n], subset=True)
+
+    for budget in (B, 0):
+        services = {r: RobotServices(r, 2, lambda f: feats[f], verify) for r in (0, 1)}
+        transport = LoopbackTransport(services)  # (52 B a feature, 64 B a reply)
+        engines = {r: SchemeEngine(r, 2, "dii", transport, services[r], second_round_min_inliers=10,
+                                   byte_budget=budget) for r in (0, 1)}
+        rooms, sizes, credits, spent = [], [], [], []
+
+        def build(ref, room, p, t, bow, rooms=rooms, sizes=sizes):
+            rooms.append(room)
+            n = 600 if room is None else int(np.clip((room - 64) // 52, 600, 1000))
+            sizes.append(n)
+            f = feats[p]
+            return FullQuery(1, t, t, ref, subset(f, n), bow, lean=True, complete=FullQuery(1, t, t, ref, f, bow),
+                             second=FullQuery(1, t, t, ref, subset(f, 1000), bow, lean=True))
+
+        for p in range(12):
+            engines[0].add_query(p, float(p), frame(p), lambda ref, _room, p=p: FullQuery(0, p, p, ref, feats[p]))
+        for k in range(60):  # robot 1 revisits robot 0's places; runs of new places (no candidate) in between
+            p = 100 + k if k % 12 < 5 else k % 12
+            c0, n0 = engines[1].credit, len(sizes)
+            res = engines[1].add_query(k, 100.0 + k, frame(p), lambda ref, room, p=p, k=k: build(
+                ref, room, p, 100.0 + k, frame(p)))
+            spent.append(res.total_bytes)
+            credits.append(engines[1].credit)
+            if len(sizes) > n0 and sizes[-1] == 1000:
+                assert res.second_round == []
+            if not budget:
+                continue
+            if res.contacted:
+                partial = res.bytes["partial_query"] + res.bytes["partial_response"]
+                assert rooms[-1] == pytest.approx(c0 + B - partial)
+            assert engines[1].credit == pytest.approx(min(B, c0 + B - res.total_bytes))
+        if not budget:
+            assert rooms and set(rooms) == {None} and engines[1].credit == 0.0 and set(sizes) == {600}
+            continue
+        assert min(credits) < 0 < max(credits) == B  # debts and savings (up to one budget) both happen
+        assert max(sizes) == 1000 and min(sizes) == 600 and len(set(sizes)) >= 3  # the room sizes the query
+        assert sum(spent) <= len(spent) * B - credits[-1] + 1e-6
+
+
+def test_a_negative_byte_budget_is_an_error():
+    from place_recognition.schemes import LoopbackTransport, RobotServices, SchemeEngine
+
+    services = {0: RobotServices(0, 1, lambda f: None, _same_place)}
+    with pytest.raises(PlaceRecognitionError, match="byte budget"):
+        SchemeEngine(0, 1, "dii", LoopbackTransport(services), services[0], byte_budget=-1)
