@@ -131,3 +131,28 @@ def test_matched_errors_compare_the_closures_both_accepted():
     assert rows["dii_lean"]["2"]["matched_closures"] == 3
     assert abs(rows["dii_lean"]["2"]["closure_error_matched_ratio"] - 0.9) < 1e-9
     assert rows["centralized"]["2"]["closure_error_matched_ratio"] == 1.0
+
+
+def test_pooled_accuracy_takes_every_distinct_draw_and_bootstraps_over_trials():
+    from mrslam.eval.protocol import pooled_accuracy
+
+    def scheme(closures):
+        return {"closure_errors": {"m": list(closures.values()), "deg": [0.1] * len(closures),
+                                   "keys": [list(k) for k in closures]}}
+
+    rng = np.random.default_rng(1)
+    results = []
+    for t in range(12):  # n = 2 and 5 draws: dii_lean 5 % worse on every shared closure, plus a harder one
+        ref = {(0, k, 1, 100 + k): float(e) for k, e in enumerate(rng.uniform(0.002, 0.02, 20))}
+        other = {k: 1.05 * e for k, e in ref.items()} | {(0, 99, 1, 99): 0.3}
+        results.append({"n": 2 + 3 * (t % 2), "trial": t // 2,
+                        "schemes": {"centralized": scheme(ref), "dii_lean": scheme(other)}})
+    # a copied draw (the same parts drawn again) adds nothing, even when its numbers differ
+    results.append({"n": 5, "trial": 9, "same_parts_as_trial": 0,
+                    "schemes": {"centralized": scheme({(0, 1, 1, 2): 0.01}), "dii_lean": scheme({(0, 1, 1, 2): 9.0})}})
+    p = pooled_accuracy(results)["dii_lean"]
+    assert p["trials"] == 12 and p["matched_closures"] == 240 and p["closures"] == 252 and p["ref_closures"] == 240
+    assert abs(p["matched_ratio"] - 1.05) < 1e-9 and p["own_ratio"] > 1.05  # its harder extras count in "own"
+    lo, hi = p["matched_ratio_90"]
+    assert lo <= 1.05 <= hi and hi - lo < 1e-6  # every trial 5 % worse: every resample says so
+    assert pooled_accuracy(results)["centralized"]["matched_ratio"] == 1.0

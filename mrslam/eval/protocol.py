@@ -459,6 +459,43 @@ def _matched_errors(results: list[dict], schemes: dict, ref: str = "centralized"
                     if ref_med > 0 else None
 
 
+def pooled_accuracy(results: list[dict], ref: str = "centralized", resamples: int = 1000, seed: int = 0) -> dict:
+    """Each scheme's median closure error over ``ref``'s with every n's distinct draws pooled (a copied draw
+    adds nothing), over its own closures and over the closures both accepted, and the matched ratio's 90 %
+    interval from a bootstrap over the trials (closures of one trial share their parts: resampled together).
+    The per-n medians rest on a few hundred closures at small n; pooled they rest on every trial's."""
+    trials: dict = {}
+    for r in results:
+        ce = r["schemes"].get(ref, {}).get("closure_errors", {})
+        if "same_parts_as_trial" in r or "keys" not in ce:
+            continue
+        at = {tuple(k): e for k, e in zip(ce["keys"], ce["m"], strict=True)}
+        for s, v in r["schemes"].items():
+            c = v.get("closure_errors", {})
+            if "keys" not in c:
+                continue
+            m = [(e, at[tuple(k)]) for k, e in zip(c["keys"], c["m"], strict=True) if tuple(k) in at]
+            trials.setdefault(s, []).append((np.asarray(c["m"], np.float64), np.asarray(ce["m"], np.float64),
+                                             np.asarray(m, np.float64).reshape(-1, 2)))
+    rng = np.random.default_rng(seed)
+    out = {}
+    for s, ts in trials.items():
+        own, refs, m = (np.concatenate([t[i] for t in ts]) for i in range(3))
+        if not len(m) or not len(refs) or np.median(refs) <= 0:
+            continue
+        boot = []
+        for _ in range(resamples):
+            pick = rng.integers(0, len(ts), len(ts))
+            mm = np.concatenate([ts[i][2] for i in pick])
+            if len(mm):
+                boot.append(np.median(mm[:, 0]) / np.median(mm[:, 1]))
+        out[s] = {"trials": len(ts), "closures": len(own), "ref_closures": len(refs),
+                  "own_ratio": float(np.median(own) / np.median(refs)) if len(own) else None,
+                  "matched_closures": len(m), "matched_ratio": float(np.median(m[:, 0]) / np.median(m[:, 1])),
+                  "matched_ratio_90": [float(np.percentile(boot, 5)), float(np.percentile(boot, 95))]}
+    return out
+
+
 def _mean_or_none(xs) -> float | None:
     xs = [x for x in xs if x is not None]
     return float(np.mean(xs)) if xs else None
@@ -512,6 +549,7 @@ def summarise(results: list[dict], robots: list[int]) -> dict:
                     "within_5pct": float(np.mean(e < 0.05)), "max_abs": float(e.max())}
         out["schemes"][s] = rows
     _matched_errors(results, out["schemes"])
+    out["accuracy_pooled"] = pooled_accuracy(results)
     if "dii" in out["schemes"] and "query_all" in out["schemes"]:
         out["query_all_over_dii"] = {n: out["schemes"]["query_all"][n]["bytes_per_query"] /
                                      out["schemes"]["dii"][n]["bytes_per_query"] for n in out["schemes"]["dii"]}
@@ -709,6 +747,13 @@ def accuracy_md(s: dict, ref: str = "centralized") -> list[str]:
             m = v.get("closure_error_matched_ratio")
             cells.append(f"{own:.3f} / {m:.3f} ({v['matched_closures']})" if m is not None else f"{own:.3f} / -")
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    pool = s.get("accuracy_pooled", {})
+    cells = [f"{pool[x]['own_ratio']:.3f} / {pool[x]['matched_ratio']:.3f} ({pool[x]['matched_closures']}; "
+             f"{pool[x]['matched_ratio_90'][0]:.3f}-{pool[x]['matched_ratio_90'][1]:.3f})"
+             if x in pool and pool[x]["own_ratio"] is not None else "-" for x in names]
+    lines.append("| every n pooled | " + " | ".join(cells) + " |")
+    lines += ["", "Every n pooled: the distinct draws' closures together (copied draws left out); in brackets the "
+              "matched closures and the matched ratio's 90 % interval, a bootstrap over the trials."]
     return lines
 
 
