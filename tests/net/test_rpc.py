@@ -108,3 +108,45 @@ def test_a_failing_receiver_answers_with_its_reason(pair):
     assert len(res.errors) == 1 and "verification exploded" in res.errors[0] and "robot 1" in res.errors[0]
     assert b.stats["handler_errors"] == 1 and "RuntimeError" in b.handler_errors[0]
     assert res.bytes["handler_error"] > 0
+
+
+def test_a_byte_budget_gives_the_same_room_over_the_wire_as_on_the_loopback(pair):
+    """With a byte budget the engine sizes the lean full query from the bytes the wire counted for the partial
+    messages: over zenoh the room, the feature count and every byte are the loopback's."""
+    from mrslam.net.messages import Payload, lean_features_within
+
+    a, b = pair
+    rng = np.random.default_rng(2)
+    K = np.array([[500.0, 0, 300], [0, 500.0, 300], [0, 0, 1]])
+    remote = _services(1, 2)
+    serve(b, remote, IDF, K=K)
+    b.serve("robot/1/ping", lambda m: (MsgType.CONTROL, dict(text="pong")))
+    _wait_link(a, "robot/1/ping", 1)
+    kp, octv, desc, pts = _keyframe_arrays(rng, 2000)
+    pts[:, :2] = (kp - 300.0) * pts[:, 2:3] / 500.0  # (points on their keypoints' rays)
+    words = desc[:, 0].astype(np.int64)
+    bow = bow_from_words(words, IDF)
+    remote.add_own(0, 0.0, bow)
+    loop_services = {1: _services(1, 2)}
+    loop_services[1].add_own(0, 0.0, bow)
+    pay, budget = Payload("lean", 700, 10, 1200), 40_000
+    engines = (SchemeEngine(0, 2, "query_all_gv1", WireTransport(a, IDF), _services(0, 2), byte_budget=budget),
+               SchemeEngine(0, 2, "query_all_gv1", LoopbackTransport(loop_services, WireSizes()), _services(0, 2),
+                            byte_budget=budget))
+    counts, norm = bow_counts(words, bow, IDF)
+    rooms, sizes, results = [], [], []
+    for eng in engines:
+        def build(ref, room):
+            fq = full_query_of(0, 5, 1.0, ref, kp, octv, desc, pts, 300.0, bow, pay, K, words, room)
+            rooms.append(room)
+            sizes.append(len(fq.features.keypoints))
+            return fq
+        results.append(eng.add_query(5, 1.0, bow, build, counts, norm))
+    wire, loop = results
+    assert rooms[0] == rooms[1] == budget - wire.bytes["partial_query"] - wire.bytes["partial_response"]
+    assert 700 < sizes[0] == sizes[1] < 1200  # more than the floor, as many as the room buys
+    assert sizes[0] <= lean_features_within(rooms[0] - wire.bytes["verification_response"])
+    for t in ("partial_query", "partial_response", "verification_query", "verification_response"):
+        assert wire.bytes[t] == loop.bytes[t] > 0, t
+    assert wire.total_bytes <= budget and engines[0].credit == engines[1].credit == budget - wire.total_bytes
+    assert [v.accepted for v in wire.verifications] == [True] and not wire.timeouts and not wire.errors
