@@ -433,6 +433,13 @@ def _median_of(xs) -> float | None:
     return float(np.median(v)) if v else None
 
 
+def _matched_pairs(c: dict, ref: dict) -> list[tuple[float, float]]:
+    """(error, the reference's error) of each closure in ``c`` that ``ref`` accepted too (``closure_errors``
+    of one trial: the same keyframe pair)."""
+    at = {tuple(k): e for k, e in zip(ref["keys"], ref["m"], strict=True)}
+    return [(e, at[tuple(k)]) for k, e in zip(c.get("keys", []), c.get("m", []), strict=True) if tuple(k) in at]
+
+
 def _matched_errors(results: list[dict], schemes: dict, ref: str = "centralized") -> None:
     """Each scheme's accuracy on the closures it and ``ref`` both accepted (the same keyframe pair in the same
     trial), per n: their number and the ratio of the two medians (this scheme's over ``ref``'s). Unlike the
@@ -443,11 +450,8 @@ def _matched_errors(results: list[dict], schemes: dict, ref: str = "centralized"
         ce = r["schemes"].get(ref, {}).get("closure_errors", {})
         if "keys" not in ce:
             continue
-        at = {tuple(k): e for k, e in zip(ce["keys"], ce["m"], strict=True)}
         for s, v in r["schemes"].items():
-            c = v.get("closure_errors", {})
-            pairs = [(e, at[tuple(k)]) for k, e in zip(c.get("keys", []), c.get("m", []), strict=True)
-                     if tuple(k) in at]
+            pairs = _matched_pairs(v.get("closure_errors", {}), ce)
             pooled.setdefault(s, {}).setdefault(str(r["n"]), []).extend(pairs)
     for s, per_n in pooled.items():
         for n, pairs in per_n.items():
@@ -469,12 +473,11 @@ def pooled_accuracy(results: list[dict], ref: str = "centralized", resamples: in
         ce = r["schemes"].get(ref, {}).get("closure_errors", {})
         if "same_parts_as_trial" in r or "keys" not in ce:
             continue
-        at = {tuple(k): e for k, e in zip(ce["keys"], ce["m"], strict=True)}
         for s, v in r["schemes"].items():
             c = v.get("closure_errors", {})
             if "keys" not in c:
                 continue
-            m = [(e, at[tuple(k)]) for k, e in zip(c["keys"], c["m"], strict=True) if tuple(k) in at]
+            m = _matched_pairs(c, ce)
             trials.setdefault(s, []).append((np.asarray(c["m"], np.float64), np.asarray(ce["m"], np.float64),
                                              np.asarray(m, np.float64).reshape(-1, 2)))
     rng = np.random.default_rng(seed)

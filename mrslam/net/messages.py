@@ -202,16 +202,10 @@ def _reply_reserve() -> int:
 
 
 def lean_features_within(nbytes: float) -> int:
-    """The most features a lean full query carries within ``nbytes`` at the wire (0 when none fits)."""
-    if _full_query_size(0, 0, 0) > nbytes:
-        return 0
-    lo, hi = 0, 1
-    while _full_query_size(hi, 0, hi) <= nbytes:
-        lo, hi = hi, 2 * hi
-    while hi - lo > 1:  # (the size grows with the count: the largest that fits lies in [lo, hi))
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if _full_query_size(mid, 0, mid) <= nbytes else (lo, mid)
-    return lo
+    """The most features a lean full query carries within ``nbytes`` at the wire (0 when none fits): its size
+    is affine in the count (the codec's shapes are fixed-width), a fixed part plus the same bytes a feature."""
+    base = _full_query_size(0, 0, 0)
+    return max(0, int((nbytes - base) // (_full_query_size(1, 0, 1) - base)))
 
 
 def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
