@@ -173,9 +173,9 @@ def main() -> None:
         res = {"current": best(rounds)}
         show("current", res["current"])
         far = Config().vo
-        far.far_point_baselines = 40.0
-        res["far_point_baselines_40"] = real(args.data, 1, far)  # the option, off by default
-        show("far 40 b", res["far_point_baselines_40"])
+        far.far_point_baselines = 0.0
+        res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
+        show("far off", res["far_point_baselines_off"])
         k = os.path.join(args.data, "kitti")
         res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
                                    "00_0_10": disparity_offset(k, "00", 11,

@@ -39,9 +39,8 @@ class VOConfig:
     keyframe_max_rotation_deg: float = field(default=10.0, metadata=_range(0.0, 180.0))
     # stereo: points farther than this many baselines are "far" (ORB-SLAM2 uses 40): their bearings fix the
     # rotation, the translation comes from the near ones (at least min_near_points: the nearest); 0 = off.
-    # Off by default: at 40 the real highway 01 0-50 ends 6.3 % off instead of 8.8 %, but 00 0-10 moves from
-    # 7.9 to 11.2 cm off ORB-SLAM's estimate (benchmarks/results/vo_real_kitti.json)
-    far_point_baselines: float = field(default=0.0, metadata=_range(0.0, 1e6))
+    # Measured (benchmarks/bench_vo.py, docs/results.md): better on both real KITTI stretches and the renders
+    far_point_baselines: float = field(default=40.0, metadata=_range(0.0, 1e6))
     min_near_points: int = field(default=30, metadata=_range(3, 100000))
     # after a tracking loss, before a new map segment: relocalise on the segment's last this many keyframes
     # (descriptor matches, PnP RANSAC; stereo and monocular), accepted with at least this many inliers; 0 = off

@@ -111,33 +111,39 @@ def test_black_frame_relocalises_on_real_kitti(kitti_root):
 
 
 def test_relocalisation_across_a_gap_and_a_new_segment_when_it_fails(kitti_root):
-    """Real highway 01: after a loss at frame 11 the VO is next fed frame 16 (5.8 m on, 13 deg turned): it
-    relocalises on a recent keyframe, about as close to the ground truth as tracking through gets (0.62 m,
-    0.19 deg); fed frame 48 instead (40 m on, 95 deg turned: none of the keyframes sees that view)
-    relocalisation rightly fails and a new segment starts."""
+    """Real highway 01: after a loss at frame 11 the VO is next fed frame 13..18 (3-8 m on, up to 19 deg
+    turned): it relocalises on a recent keyframe each time, about as close to the ground truth as tracking
+    through gets (this data's scale runs 10 % long, see test_real_kitti01_highway_ramp; measured: 0.53-1.09 m,
+    12-19 % of the step, mean 0.76 m, at most 1.02 deg); fed frame 48 instead (40 m on, 95 deg turned: none of
+    the keyframes sees that view) relocalisation rightly fails and a new segment starts."""
+    import copy
+
+    from mrslam.metrics import relative_pose_error
+
     seq = KittiSequence.open(kitti_root, "01")
     gt = seq.groundtruth(np.arange(51)).poses
     gt = np.linalg.inv(gt[0]) @ gt
-    for nxt, expect_reloc in ((16, True), (48, False)):
-        vo = StereoVO(seq.calib)
-        for i in range(11):
-            P10 = vo.process(seq.read(i)).T_odom_cam
-            assert P10 is not None
-        f = seq.read(11)
-        assert vo.process(StereoFrame(11, f.t, np.zeros_like(f.left), np.zeros_like(f.right))).status == "lost"
+    vo0 = StereoVO(seq.calib)
+    for i in range(11):
+        P10 = vo0.process(seq.read(i)).T_odom_cam
+        assert P10 is not None
+    f = seq.read(11)
+    assert vo0.process(StereoFrame(11, f.t, np.zeros_like(f.left), np.zeros_like(f.right))).status == "lost"
+    errs = []
+    for nxt in range(13, 19):
+        vo = copy.deepcopy(vo0)
         r = vo.process(seq.read(nxt))
-        if expect_reloc:
-            assert r.relocalised and r.segment == 0 and vo.stats.relocalisations == 1
-            from mrslam.metrics import relative_pose_error
-
-            # the motion from the last tracked frame, against the ground truth's (this data's scale runs 10 %
-            # long, see test_real_kitti01_highway_ramp)
-            err = relative_pose_error(np.linalg.inv(gt[10]) @ gt[nxt], np.linalg.inv(P10) @ r.T_odom_cam)
-            # (0.81 m / 0.71 deg; a lost relocalisation would start a new segment, asserted above)
-            assert err["translation_error_m"] < 1.0 and err["rotation_error_deg"] < 1.0, err
-        else:
-            assert not r.relocalised and r.status == "new_segment" and r.segment == 1
-            assert vo.stats.relocalisations == 0
+        assert r.relocalised and r.segment == 0 and vo.stats.relocalisations == 1, nxt
+        true = np.linalg.inv(gt[10]) @ gt[nxt]
+        err = relative_pose_error(true, np.linalg.inv(P10) @ r.T_odom_cam)
+        assert err["translation_error_m"] < 0.25 * np.linalg.norm(true[:3, 3]), (nxt, err)
+        assert err["rotation_error_deg"] < 1.2, (nxt, err)
+        errs.append(err["translation_error_m"])
+    assert np.mean(errs) < 1.0, errs
+    vo = copy.deepcopy(vo0)
+    r = vo.process(seq.read(48))
+    assert not r.relocalised and r.status == "new_segment" and r.segment == 1
+    assert vo.stats.relocalisations == 0
 
 
 def test_real_kitti_short_run(kitti_root, tmp_path):
@@ -189,7 +195,7 @@ def test_real_kitti_agrees_with_the_published_estimates(kitti_root, tmp_path):
     from mrslam.metrics import rotation_angle_deg as rot_deg
 
     end = np.linalg.norm(ours[10][:3, 3] - orb[10][:3, 3])
-    assert end < 0.02 * path_len(orb), end  # 1.25 % measured (ORB-SLAM and S-PTAM differ by 2.8 %)
+    assert end < 0.02 * path_len(orb), end  # 1.07 % (1.31 without far points); ORB-SLAM/S-PTAM differ 2.8 %
     assert min(path_len(orb), path_len(sptam)) - 0.1 < path_len(ours) < max(path_len(orb), path_len(sptam)) + 0.1
     per_frame = [rot_deg((np.linalg.inv(ours[i]) @ ours[i + 1])[:3, :3].T
                          @ (np.linalg.inv(orb[i]) @ orb[i + 1])[:3, :3]) for i in range(10)]
@@ -203,18 +209,19 @@ def test_real_kitti01_highway_ramp(kitti_root, tmp_path):
     around the first pose put it 2.8 deg off (the car turns 2.5 deg and moves 1 m per frame), and the whole
     trajectory's heading with it. The remaining scale error is the data's: with the ground-truth motion the
     real images' disparities are 0.6 px short of their depths at every range (0.02 px on a render of the
-    same drive), which makes the translation 8-10 % long (benchmarks/results/vo_real_kitti.json); the
-    issue's target (1.5 %) is not met yet."""
+    same drive), which makes the translation 8-10 % long (benchmarks/results/vo_real_kitti.json). Points
+    farther than 40 baselines fix the rotation only (ORB-SLAM2's far points, the default): 5.7 % and 0.58 deg
+    (8.1 % and 0.98 deg without); the issue's target (1.5 %, 0.3 deg) is not met yet."""
     seq = KittiSequence.open(kitti_root, "01")
     rep = run_vo(seq, tmp_path / "vo", Config(), frames=range(51))
     assert rep["tracked"] == 51 and rep["segments"] == 1
-    # 2.76 deg before (the second frame); 0.92 now, 0.14 with the disparity sub-pixel fix that is left out
-    # (it costs the real EuRoC verification, see benchmarks/results/README.md)
+    # 2.76 deg before the second frame was matched by descriptor
     assert rep["per_frame_rotation_error_deg_max"] < 1.5
-    assert rep["endpoint_error_pct"] < 9.5, rep["endpoint_error_pct"]  # 10.5 % before
+    # 10.5 % two sessions ago, 8.1 % without far points
+    assert rep["endpoint_error_pct"] < 7.0, rep["endpoint_error_pct"]
     ours = _kitti_poses(tmp_path / "vo" / "frames.kitti.txt", 51)
     gt = seq.groundtruth(np.arange(51)).poses
     from mrslam.metrics import rotation_angle_deg as rot_deg
 
     heading = rot_deg(np.linalg.inv(np.linalg.inv(gt[0]) @ gt[50]) @ ours[50])
-    assert heading < 1.3, heading  # 1.7 deg before
+    assert heading < 0.85, heading  # 1.7 deg two sessions ago, 0.98 without far points
