@@ -1,5 +1,6 @@
 """Stereo VO: triangulation, PnP, persistence, tracking loss, real-data accuracy."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -108,6 +109,29 @@ def test_black_frame_relocalises_on_real_kitti(kitti_root):
     orb = _kitti_poses(kitti_root / "estimates" / "00_orbslam.txt")
     for k in (6, 10):  # the relocalised pose and the tracking after it agree with ORB-SLAM's
         assert np.linalg.norm(res[k].T_odom_cam[:3, 3] - orb[k][:3, 3]) < 0.15
+
+
+def test_a_frame_that_tracking_fails_is_relocalised_at_once_on_real_kitti(kitti_root):
+    """Tracking that fails on a frame (here: the last frame's pose 5 m and 15 deg off, as after a few badly
+    tracked frames in a sharp turn, so the motion model and the projection search point the wrong way) tries
+    the segment's recent keyframes on the same frame before giving up: no frame lost, the pose right."""
+    import copy
+
+    seq = KittiSequence.open(kitti_root, "00")
+    vo = StereoVO(seq.calib)
+    for f in seq.frames(0, 7):
+        vo.process(f)
+    ref = copy.deepcopy(vo).process(seq.read(7))
+    assert ref.status in ("ok", "keyframe") and not ref.relocalised
+    off = np.eye(4)
+    off[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(15.0), 0.0]))[0]
+    off[:3, 3] = [5.0, 0.0, 0.0]
+    vo.T_last, vo.T_prev = vo.T_last @ off, vo.T_prev @ off
+    r = vo.process(seq.read(7))
+    assert r.relocalised and r.status == "keyframe" and r.segment == 0 and vo.stats.lost == 0, r.message
+    assert "tracking failed" in r.message and "relocalised" in r.message
+    assert np.linalg.norm(r.T_odom_cam[:3, 3] - ref.T_odom_cam[:3, 3]) < 0.05
+    assert vo.process(seq.read(8)).status in ("ok", "keyframe")  # and tracking goes on from it
 
 
 def test_relocalisation_across_a_gap_and_a_new_segment_when_it_fails(kitti_root):

@@ -280,11 +280,13 @@ class StereoVO(TimedVO):
         return T, int(len(inl))
 
     # ------------------------------------------------------------------ relocalisation
-    def _relocalise(self, frame: StereoFrame, sf: StereoFeatures) -> FrameResult | None:
-        """After a loss: the frame matched by descriptor to each of the segment's last keyframes (newest
-        first), PnP RANSAC on that keyframe's 3-D points; the first with ``relocalise_min_inliers`` inliers
-        wins and tracking goes on in the same segment (ORB-SLAM's relocalisation, with the recent keyframes as
-        the candidates). None when none does: a new segment starts."""
+    def _relocalise(self, frame: StereoFrame, sf: StereoFeatures, failed: str = "") -> FrameResult | None:
+        """After a loss, or when tracking this frame failed (``failed`` says how; an implausible jump from the
+        last frame may be that frame's error, not this one's): the frame matched by descriptor to each of the
+        segment's last keyframes (newest first), PnP RANSAC on that keyframe's 3-D points; the first with
+        ``relocalise_min_inliers`` inliers wins and tracking goes on in the same segment (ORB-SLAM's
+        relocalisation, with the recent keyframes as the candidates). None when none does: a new segment starts
+        (after a loss) or tracking is lost."""
         from place_recognition.verification import match_descriptors
 
         need = self.cfg.relocalise_min_inliers
@@ -309,9 +311,11 @@ class StereoVO(TimedVO):
             self.T_prev, self.T_last = None, T.copy()
             self.stats.relocalisations += 1
             self._make_keyframe(frame, sf, T)
+            why = f"tracking failed ({failed}); " if failed else ""
             return FrameResult(frame.index, frame.t, T.copy(), "keyframe", int(len(inl)), self.segment,
-                               f"frame {frame.index}: relocalised on keyframe {mk.kf.index} (frame {mk.kf.frame}, "
-                               f"{len(inl)} PnP inliers); segment {self.segment} goes on", relocalised=True)
+                               f"frame {frame.index}: {why}relocalised on keyframe {mk.kf.index} (frame "
+                               f"{mk.kf.frame}, {len(inl)} PnP inliers); segment {self.segment} goes on",
+                               relocalised=True)
         return None
 
     # ------------------------------------------------------------------ main
@@ -365,13 +369,22 @@ class StereoVO(TimedVO):
         if T is None or n_in < self.min_inliers:
             mi, fi = self._match_global(sf)
             T, n_in = self._pnp(sf, mi, fi, self.T_last)
+        why = ""
         if T is None or n_in < self.min_inliers:
-            return self._lose(frame, f"frame {frame.index}: {n_in} PnP inliers (< {self.min_inliers}); "
-                                     "tracking lost")
-        step = np.linalg.inv(self.T_last) @ T
-        if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
-            return self._lose(frame, f"frame {frame.index}: implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
-                                     f"{_rot_deg(step[:3, :3]):.1f} deg); tracking lost")
+            why = f"{n_in} PnP inliers (< {self.min_inliers})"
+        else:
+            step = np.linalg.inv(self.T_last) @ T
+            if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
+                why = f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, {_rot_deg(step[:3, :3]):.1f} deg)"
+        if why:
+            # the local map's projection and the newest keyframe failed: the same frame is tried on the segment's
+            # recent keyframes first (a sharp turn that outran the motion model is often found there), and only
+            # then is tracking lost
+            if self.recent and c.relocalise_keyframes > 0:
+                res = self._relocalise(frame, sf, why)
+                if res is not None:
+                    return res
+            return self._lose(frame, f"frame {frame.index}: {why}; tracking lost")
         self.T_prev, self.T_last = self.T_last, T
         ref = self.local[-1]
         off = sum(len(x.desc) for x in self.local[:-1])

@@ -63,7 +63,7 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
         for t in ("partial_query", "partial_response", "verification_query"):
             assert sum(a["bytes"].get(t, 0) for a in records) == sum(a["bytes"].get(t, 0) for a in net), (scheme, t)
         vr = [sum(a["bytes"].get("verification_response", 0) for a in x) for x in (records, net)]
-        assert abs(vr[0] - vr[1]) <= 0.02 * vr[1], scheme  # (a response's size includes its reason's text)
+        assert vr[0] == vr[1], (scheme, vr)  # (the same verifications: the same reasons, to the byte)
         same = {(a["robot"], a["kf"], v["cand_robot"], v["cand_kf"]) for a in records for v in a["verifications"]}
         assert same == {(a["robot"], a["kf"], v["cand_robot"], v["cand_kf"]) for a in net
                         for v in a["verifications"]}, scheme
