@@ -45,7 +45,9 @@ class VOConfig:
     # after a tracking loss, before a new map segment: relocalise on the segment's last this many keyframes
     # (descriptor matches, PnP RANSAC; stereo and monocular), accepted with at least this many inliers; 0 = off
     relocalise_keyframes: int = field(default=10, metadata=_range(0, 1000))
-    relocalise_min_inliers: int = field(default=50, metadata=_range(6, 100000))
+    # (80: a monocular relocalisation on 50 inliers in a real turn, KITTI 00 frame 591 after a 10-frame gap, lost
+    # track again on the next frame; the right ones seen here had 144-1159)
+    relocalise_min_inliers: int = field(default=80, metadata=_range(6, 100000))
 
 
 @dataclass
@@ -134,10 +136,11 @@ class NetConfig:
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
     verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
     retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
-    # a query's first attempts wait a measured round trip (srtt + 4 rttvar, at least min_timeout_s), its last
-    # the full timeout: a lost message then costs about a round trip instead of the fixed timeout. Off by
-    # default: on clean links a slow reply (a verification) is re-sent, which adds bytes to the measurements
-    adaptive_timeouts: bool = False
+    # once a query of a type went unanswered (or with injected faults), its first attempts wait a measured round
+    # trip (srtt + 4 rttvar of that type, at least min_timeout_s), its last the full timeout: a lost message then
+    # costs about a round trip instead of the fixed timeout. On clean links nothing is lost and every attempt
+    # waits the full timeout (the bytes stay the replay's)
+    adaptive_timeouts: bool = True
     min_timeout_s: float = field(default=0.05, metadata=_range(0.001, 600.0))
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay

@@ -157,7 +157,8 @@ class _Replay:
 
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str | Scheme, cfg: Config, K: np.ndarray, fb: float,
                  verify_candidates: bool, top_k: int | None, payload: Payload,
-                 cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int = 0):
+                 cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int = 0,
+                 signed: bool = False):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.fb, self.payload, self.K, self.strategy = fb, payload, K, scheme_of(scheme)
@@ -187,7 +188,7 @@ class _Replay:
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
         if sweep is not None:
             self._sweep_indices(sweep, maps, self.strategy.central and payload.kind == "full")
-        self.transport = LoopbackTransport(self.services, WireSizes())
+        self.transport = LoopbackTransport(self.services, WireSizes(signed))
         self.engines = {r: SchemeEngine(i, n, self.strategy, self.transport, self.services[i], top_k=top_k,
                                         second_round_min_inliers=payload.second_round, byte_budget=budget)
                         for i, r in enumerate(self.robots)}
@@ -230,19 +231,21 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str | Scheme, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
-           cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int | None = None):
+           cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int | None = None,
+           signed: bool = False):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
     ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
     ``budget``: a lean payload's byte budget per add-query (default: the configuration's; 0: none);
     ``cache``: verifications to reuse (one parameter set per cache); ``sweep``: scores to reuse
-    (:class:`SweepScores`, over keyframes that include these). Returns (the replay: its services, memory
+    (:class:`SweepScores`, over keyframes that include these); ``signed``: count each message's signature, as a
+    signed fleet's wire does (``mrslam run``'s). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
     payload = payload or payload_of(cfg)
     budget = cfg.place_recognition.byte_budget if budget is None else budget
     rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload, cache, sweep,
-                 budget if payload.kind == "lean" else 0)
+                 budget if payload.kind == "lean" else 0, signed)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

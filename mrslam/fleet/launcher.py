@@ -62,7 +62,9 @@ class RunOptions:
     quiet: bool = False
     kill: list[tuple[int, float]] = field(default_factory=list)  # fault injection: SIGKILL robot r at fraction f
     resume: bool = False  # continue in an existing RUNDIR: robots with a complete map load it
-    authenticate: bool = True  # zenoh user/password links with a fresh per-run secret: outsiders cannot join
+    # zenoh user/password links with a fresh per-run secret (outsiders cannot join), and every message signed
+    # with a key of the run's own (a member cannot speak as another)
+    authenticate: bool = True
     mono: bool | None = None  # monocular VO on every robot (None: when the sequence has no right camera)
     mono_robots: list[int] = field(default_factory=list)  # a mixed fleet: monocular VO on these robots only
     view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
@@ -134,7 +136,15 @@ class Fleet:
         write_json_atomic(spec_path, spec)
         if spec.get("auth_file"):
             write_auth(spec["auth_file"])
-        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [], auth_file=spec.get("auth_file"))
+        ids = list(range(self.n)) + ([SERVER_ID] if spec.get("server_port") else [])
+        keys = None
+        if spec.get("keys_dir"):
+            from mrslam.net.certs import make_signing_keys, signing_keys_of
+
+            make_signing_keys(spec["keys_dir"], [*range(self.n), "runner"] + (["server"] if SERVER_ID in ids else []))
+            keys = signing_keys_of(spec["keys_dir"], "runner")
+        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [], auth_file=spec.get("auth_file"),
+                           keys=keys)
         self.ep.subscribe(ALL_STATUS, self._on_status)
         self.ep.subscribe(ALL_ALIGNMENTS, self._on_alignment)
         self.t_launch = time.perf_counter()
@@ -143,7 +153,6 @@ class Fleet:
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "PYTHONUNBUFFERED": "1"}
-        ids = list(range(self.n)) + ([SERVER_ID] if spec.get("server_port") else [])
         for r in ids:
             if self.opts.robot_cmd and r in self.opts.robot_cmd:
                 cmd = self.opts.robot_cmd[r]
@@ -379,7 +388,9 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
             "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed), "mono": opts.mono,
             "mono_robots": [int(r) for r in opts.mono_robots],
             "drop_frames": [[int(r), int(a), int(b)] for r, a, b in opts.drop_frames],
-            "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
+            "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else "",
+            # every member's messages signed with a key of this run's own (mrslam.net.certs.make_signing_keys)
+            "keys_dir": str(Path(cfg_path).parent / f".keys-{scheme}") if opts.authenticate else ""}
 
 
 def _print_flush(msg: str) -> None:

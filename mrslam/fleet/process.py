@@ -61,7 +61,7 @@ class RobotProcess:
         faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
         self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
                            spec.get("auth_file"), adaptive_timeouts=net.adaptive_timeouts,
-                           min_timeout_s=net.min_timeout_s)
+                           min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot))
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
@@ -237,6 +237,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _keys(spec: dict, member: int | str):
+    """This member's signing keys of the run (``spec["keys_dir"]``, made by the runner), or None (unsigned)."""
+    if not spec.get("keys_dir"):
+        return None
+    from mrslam.net.certs import SigningKeys
+
+    return SigningKeys.load(spec["keys_dir"], member)
+
+
 def _serve_central(spec: dict) -> int:
     from mrslam.config import load_config
     from mrslam.io import KittiSequence
@@ -248,7 +257,8 @@ def _serve_central(spec: dict) -> int:
     members = set(range(spec["robots"])) | {RUNNER_ID}
     ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,
                   members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999),
-                  spec.get("auth_file"))
+                  spec.get("auth_file"), adaptive_timeouts=cfg.net.adaptive_timeouts,
+                  min_timeout_s=cfg.net.min_timeout_s, keys=_keys(spec, "server"))
     ep.declare_alive(member_name(SERVER_ID))
     srv = CentralNode(ep, seq.calib.K, voc, verification_params(cfg), selection_params(cfg))
     quit_evt = threading.Event()

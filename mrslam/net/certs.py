@@ -103,6 +103,41 @@ def make_fleet_certs(out, robots: int, hosts: list[str] = (), days: int = 365) -
     return written
 
 
+def _stem(member: int | str) -> str:
+    return f"robot_{member}" if isinstance(member, int) else str(member)
+
+
+def make_signing_keys(out, members: list[int | str], hours: float = 72.0) -> list[Path]:
+    """Message-signing keys for one run of ``mrslam run``: a fresh CA that certifies an Ed25519 signing key per
+    member (robot ids, ``"runner"``, ``"server"``) and is then forgotten (its key is never written: nobody can
+    certify a member afterwards). Writes ``ca.pem`` and each member's ``<member>.sign.{cert,key}.pem`` into
+    ``out`` (0700); returns the files written."""
+    try:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ed25519
+        from cryptography.x509.oid import NameOID
+    except ImportError:
+        raise CertError("signing a fleet's messages needs the 'cryptography' package (pip install cryptography)") \
+            from None
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    out.chmod(0o700)
+    now = datetime.datetime.now(datetime.UTC)
+    valid = (now - datetime.timedelta(hours=1), now + datetime.timedelta(hours=hours))
+    ca_key = ed25519.Ed25519PrivateKey.generate()
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "mrslam run CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(valid[0]).not_valid_after(valid[1])
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .sign(ca_key, None))
+    written = [out / "ca.pem"]
+    write_bytes_atomic(written[0], ca.public_bytes(serialization.Encoding.PEM))
+    for m in members:
+        written += _signing_cert(out, _stem(m), cert_name(m), ca_name, ca_key, valid)
+    return written
+
+
 def _signing_cert(out: Path, stem: str, cn: str, ca_name, ca_key, valid) -> list[Path]:
     """A member's Ed25519 message-signing key and its certificate (common name ``cn``) by the fleet's CA."""
     from cryptography import x509
@@ -118,7 +153,7 @@ def _signing_cert(out: Path, stem: str, cn: str, ca_name, ca_key, valid) -> list
                                          data_encipherment=False, key_agreement=False, key_cert_sign=False,
                                          crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(ca_key, hashes.SHA256()))
+            .sign(ca_key, None if isinstance(ca_key, ed25519.Ed25519PrivateKey) else hashes.SHA256()))
     c, kp = out / f"{stem}.sign.cert.pem", out / f"{stem}.sign.key.pem"
     write_bytes_atomic(c, cert.public_bytes(serialization.Encoding.PEM))
     _write_private(kp, _key_pem(k))
@@ -126,11 +161,14 @@ def _signing_cert(out: Path, stem: str, cn: str, ca_name, ca_key, valid) -> list
 
 
 def member_of_name(cn: str) -> int | None:
-    """The member id of a certificate's common name (robot r, or the observer's id), None for others."""
+    """The member id of a certificate's common name (robot r, the observer's, the runner's or the centralized
+    server's id), None for others."""
     from mrslam.net.codec import OBSERVER
+    from mrslam.net.messages import RUNNER_ID, SERVER_ID
 
-    if cn == cert_name("observer"):
-        return OBSERVER
+    tools = {cert_name("observer"): OBSERVER, cert_name("runner"): RUNNER_ID, cert_name("server"): SERVER_ID}
+    if cn in tools:
+        return tools[cn]
     head = cert_name(0)[:-1]
     return int(cn[len(head):]) if cn.startswith(head) and cn[len(head):].isdigit() else None
 
@@ -153,7 +191,7 @@ class SigningKeys:
         from cryptography.x509.oid import NameOID
 
         d = Path(directory)
-        stem = f"robot_{member}" if isinstance(member, int) else str(member)
+        stem = _stem(member)
         try:
             ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
             key = serialization.load_pem_private_key((d / f"{stem}.sign.key.pem").read_bytes(), None)
@@ -198,7 +236,6 @@ class SigningKeys:
 def signing_keys_of(directory, member: int | str) -> SigningKeys | None:
     """The fleet's signing keys for ``member`` from its TLS directory, None when the directory holds no signing
     key of it (certificates made without: the fleet's messages then go unsigned)."""
-    stem = f"robot_{member}" if isinstance(member, int) else str(member)
-    if not (Path(directory) / f"{stem}.sign.key.pem").is_file():
+    if not (Path(directory) / f"{_stem(member)}.sign.key.pem").is_file():
         return None
     return SigningKeys.load(directory, member)

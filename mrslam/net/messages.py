@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrslam.net.codec import OBSERVER, Message, MsgType, WireError, message_size, varint_size
+from mrslam.net.codec import OBSERVER, SIG_BYTES, Message, MsgType, WireError, message_size, varint_size
 from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
 from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector, subset_bow
@@ -344,24 +344,31 @@ def _wire_size(mtype: MsgType, shapes: tuple) -> int:
 
 
 class WireSizes(MessageSizes):
-    """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay."""
+    """Sizes of mrslam's wire messages (:mod:`mrslam.net.codec`), for the in-process replay; ``signed``: each
+    message carries its sender's signature (:data:`mrslam.net.codec.SIG_BYTES` more, as in a signed fleet)."""
+
+    def __init__(self, signed: bool = False):
+        self.extra = SIG_BYTES if signed else 0
 
     def partial_query(self, pq) -> int:
         counts = pq.counts if pq.counts is not None else np.ones(len(pq.words), np.int64)
         w, c = varint_size(pq.words, "dv4"), varint_size(counts, "v2")
-        return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (c,))))
+        return _wire_size(MsgType.PARTIAL_QUERY, (("words", (w,)), ("counts", (c,)))) + self.extra
 
     def partial_response(self, resp) -> int:
         k = len(resp.robots)
-        return _wire_size(MsgType.PARTIAL_RESPONSE, (("robots", (k,)), ("frames", (k,)), ("scores", (k,))))
+        return (_wire_size(MsgType.PARTIAL_RESPONSE, (("robots", (k,)), ("frames", (k,)), ("scores", (k,))))
+                + self.extra)
 
     def full_query(self, fq: FullQuery) -> int:
         n = len(fq.features.keypoints)
-        return _full_query_size(n, 0, n) if fq.lean else _full_query_size(n, _depth_count(fq.features), 0)
+        return (_full_query_size(n, 0, n) if fq.lean else _full_query_size(n, _depth_count(fq.features), 0)) \
+            + self.extra
 
     def verification_response(self, reply: VerificationReply) -> int:
         r = len(reply.reason.encode("utf-8")[:REASON_MAX])
-        return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)), ("reason", (r,))))
+        return _wire_size(MsgType.VERIFICATION_RESPONSE, (("T_ab", (4, 4)), ("information", (6, 6)),
+                                                          ("reason", (r,)))) + self.extra
 
 
 KINDS = {PQ: MsgType.PARTIAL_QUERY, LQ: MsgType.PARTIAL_QUERY, VQ: MsgType.VERIFICATION_QUERY}

@@ -317,7 +317,7 @@ class Endpoint:
     def __init__(self, fleet: str, robot: int, listen_port: int | None, connect_ports: list[int] = (),
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
                  auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None,
-                 adaptive_timeouts: bool = False, min_timeout_s: float = 0.05, client: bool = False,
+                 adaptive_timeouts: bool = True, min_timeout_s: float = 0.05, client: bool = False,
                  keys=None):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
         # keys (mrslam.net.certs.SigningKeys): every message sent is signed, every one received must be signed by

@@ -47,8 +47,19 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert len(frames) >= 100  # robots 0 and 1 are both in the merged trajectory (60 frames each)
     err = [np.linalg.norm((world0 @ gt[f])[:3, 3] - P[:3, 3]) for f, P in zip(frames, est, strict=True)]
     assert max(err) < 0.5, max(err)
+    # every member's messages are signed with a key of the run's own: a CA made for the run certified them and
+    # was forgotten (no CA key on disk), the keys only the owner may read
+    import stat
+
+    keys = out / ".keys-dii"
+    assert stat.S_IMODE(keys.stat().st_mode) == 0o700 and (keys / "ca.pem").is_file()
+    assert not list(keys.glob("ca.key*")) and {p.name for p in keys.glob("*.sign.key.pem")} == {
+        "robot_0.sign.key.pem", "robot_1.sign.key.pem", "robot_2.sign.key.pem", "runner.sign.key.pem"}
+    assert stat.S_IMODE((keys / "robot_1.sign.key.pem").stat().st_mode) == 0o600
+    assert (out / ".keys-centralized" / "server.sign.key.pem").is_file()
     # the in-process replay (the protocol's instrument) runs the same engine: for every scheme, the same
-    # add-queries, the same candidates verified, exactly the bytes the wire carried
+    # add-queries, the same candidates verified, exactly the bytes the wire carried (each message with its
+    # 64-byte signature: signed=True; the protocol's figures are the unsigned ones)
     from mrslam.replay import replay
     from mrslam.vo.keyframe import MapStore
 
@@ -56,7 +67,8 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     maps = {r: list(MapStore(out / "robots" / f"robot_{r}" / "map")) for r in range(3)}
     t0 = {r: float(seq.times_all[a]) for r, (a, _b) in enumerate(PARTS)}
     for scheme in ("dii", "centralized", "query_all", "query_all_gv1"):
-        _fleet, records, _t = replay(maps, t0, scheme, Config(), seq.calib.K, seq.calib.fx * seq.calib.baseline)
+        _fleet, records, _t = replay(maps, t0, scheme, Config(), seq.calib.K, seq.calib.fx * seq.calib.baseline,
+                                     signed=True)
         d = out if scheme == "dii" else out / "compare" / scheme
         net = [json.loads(x) for x in (d / "queries.jsonl").read_text().splitlines()]
         assert [(a["robot"], a["kf"]) for a in records] == [(a["robot"], a["kf"]) for a in net], scheme
