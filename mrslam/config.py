@@ -145,6 +145,14 @@ class NetConfig:
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay
     max_message_bytes: int = field(default=16 * 1024 * 1024, metadata=_range(1024, 1 << 31))
+    # a member's queries served per queryable type: at most this many a second after a burst of this many (the
+    # rest refused at once with an ERROR, counted as "flood"): full queries (a verification each) and the
+    # others (partial queries, graph and status fetches); 0 = no limit. A robot's own add-queries ask one robot
+    # for at most two verifications and one or two partial queries each, a few add-queries a second
+    verify_rate_per_s: float = field(default=20.0, metadata=_range(0.0, 1e6))
+    verify_burst: int = field(default=60, metadata=_range(1, 10**6))
+    query_rate_per_s: float = field(default=50.0, metadata=_range(0.0, 1e6))
+    query_burst: int = field(default=200, metadata=_range(1, 10**6))
 
 
 @dataclass

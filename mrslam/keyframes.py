@@ -111,3 +111,9 @@ def verify_pair(cand: FrameFeatures, query: FrameFeatures, K: np.ndarray, params
     if not (cand.fb and query.fb) and params.fix_scale:
         params = dataclasses.replace(params, fix_scale=False)
     return verify(cand, query, K, params)
+
+
+def endpoint_limits(net) -> dict:
+    """:class:`~mrslam.net.transport.Endpoint`'s query rate limits from ``net`` (``net.*_rate_per_s``, ``*_burst``)."""
+    return {"query_limit": (net.query_rate_per_s, net.query_burst),
+            "verify_limit": (net.verify_rate_per_s, net.verify_burst)}

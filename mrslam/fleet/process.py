@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.fleet.node import CentralNode, GraphCollector, RobotNode
-from mrslam.keyframes import payload_of, selection_params, verification_params
+from mrslam.keyframes import endpoint_limits, payload_of, selection_params, verification_params
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import RUNNER_ID, SERVER_ID, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults
@@ -61,7 +61,7 @@ class RobotProcess:
         faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
         self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
                            spec.get("auth_file"), adaptive_timeouts=net.adaptive_timeouts,
-                           min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot))
+                           min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot), **endpoint_limits(net))
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
@@ -258,7 +258,7 @@ def _serve_central(spec: dict) -> int:
     ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,
                   members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999),
                   spec.get("auth_file"), adaptive_timeouts=cfg.net.adaptive_timeouts,
-                  min_timeout_s=cfg.net.min_timeout_s, keys=_keys(spec, "server"))
+                  min_timeout_s=cfg.net.min_timeout_s, keys=_keys(spec, "server"), **endpoint_limits(cfg.net))
     ep.declare_alive(member_name(SERVER_ID))
     srv = CentralNode(ep, seq.calib.K, voc, verification_params(cfg), selection_params(cfg))
     quit_evt = threading.Event()

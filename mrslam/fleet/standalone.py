@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.fleet.node import GraphCollector, RobotNode
-from mrslam.keyframes import payload_of, selection_params, verification_params
+from mrslam.keyframes import endpoint_limits, payload_of, selection_params, verification_params
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults, TlsFiles
@@ -123,7 +123,8 @@ class StandaloneRobot:
         self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
                            set(range(self.n)), auth_file=opts.secret, host=host, tls=tls,
                            adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s,
-                           faults=Faults(net.drop_rate, net.delay_ms, seed=self.robot), keys=keys)
+                           faults=Faults(net.drop_rate, net.delay_ms, seed=self.robot), keys=keys,
+                           **endpoint_limits(net))
         self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
                               cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,

@@ -304,6 +304,30 @@ class RttEstimator:
         return min(ceiling, max(floor, self.srtt + 4 * self.rttvar))
 
 
+class RateLimit:
+    """Token buckets per (sender, message type): a sender's queries of one type are served at most ``rate`` a
+    second after a burst of ``burst``; the rest are refused at once (a flood from one member cannot take a
+    robot's queryables from the others, whose buckets are their own). ``rate`` 0: no limit."""
+
+    def __init__(self, rate: float, burst: float):
+        self.rate, self.burst = float(rate), max(1.0, float(burst))
+        self._b: dict[tuple[int, int], list[float]] = {}
+        self._lock = threading.Lock()
+
+    def admit(self, sender: int, mtype: int) -> bool:
+        if self.rate <= 0:
+            return True
+        now = time.monotonic()
+        with self._lock:
+            b = self._b.setdefault((int(sender), int(mtype)), [self.burst, now])
+            b[0] = min(self.burst, b[0] + (now - b[1]) * self.rate)
+            b[1] = now
+            if b[0] < 1.0:
+                return False
+            b[0] -= 1.0
+            return True
+
+
 REPLAY_WINDOW = 4096  # a signed message's seq may trail its sender's latest by this much (and be new)
 
 
@@ -318,7 +342,8 @@ class Endpoint:
                  max_bytes: int = 16 * 1024 * 1024, members: set[int] | None = None, faults: Faults | None = None,
                  auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None,
                  adaptive_timeouts: bool = True, min_timeout_s: float = 0.05, client: bool = False,
-                 keys=None):
+                 keys=None, query_limit: tuple[float, float] = (50.0, 200.0),
+                 verify_limit: tuple[float, float] = (20.0, 60.0)):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
         # keys (mrslam.net.certs.SigningKeys): every message sent is signed, every one received must be signed by
         # its sender's key and not seen before (its seq within a window of the sender's latest)
@@ -336,6 +361,8 @@ class Endpoint:
         self.members = members
         self.faults = faults or Faults()
         self.stats = {"retries": 0, "timeouts": 0, "dropped": 0, "handler_errors": 0}
+        # the queries served per sender (rate a second, burst): full queries (a verification each) and the others
+        self.limits = {True: RateLimit(*verify_limit), False: RateLimit(*query_limit)}
         self.handler_errors: list[str] = []  # the reasons of this endpoint's handlers' failures (last 100 kept)
         import zenoh
 
@@ -484,10 +511,15 @@ class Endpoint:
             m = self._decode(payload.to_bytes(), k, query=True) if payload is not None else None
             if m is None:
                 return
-            try:
-                out = handler(m)
-            except Exception as e:  # noqa: BLE001 - a bad request must not take the robot down
-                out = error(self._failed(topic, m, e))  # (a rejection too: the asker need not wait it out)
+            lim = self.limits[m.type == MsgType.VERIFICATION_QUERY]
+            if not lim.admit(m.sender, m.type):  # a flood: refused at once, its handler not run
+                self.received.reject("flood: over the query rate")
+                out = error(f"flood: over {lim.rate:g} {m.type.name.lower()} a second from member {m.sender}")
+            else:
+                try:
+                    out = handler(m)
+                except Exception as e:  # noqa: BLE001 - a bad request must not take the robot down
+                    out = error(self._failed(topic, m, e))  # (a rejection too: the asker need not wait it out)
             if out is None:
                 return
             try:

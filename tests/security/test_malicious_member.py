@@ -217,3 +217,39 @@ def test_an_observer_may_only_query(monkeypatch):
     f.bus.put(f"mrslam/{FLEET}/robot/1/closure", encode(MsgType.CLOSURE, FID, OBSERVER, 0xFFFF, 4, **fields))
     assert f.rejected(0) == {"the observer may only query": 1}  # (robot/*/closure: the second one only)
     assert f.graphs[0].closures == {}
+
+
+def test_a_flood_of_queries_is_refused_beyond_the_rate_and_the_others_are_still_served(monkeypatch):
+    """Robot 1 floods robot 0's partial-query queryable: after its burst (net.query_burst, 200) it is served at
+    most net.query_rate_per_s (50) a second, the rest refused at once with an ERROR and counted; robot 2, whose
+    bucket is its own, is served as before."""
+    import time
+
+    from mrslam.net.transport import RateLimit
+
+    f = Fleet(monkeypatch)
+    words = np.arange(0, len(f.voc.weights), 3)
+
+    def pq(sender, seq):
+        return encode(MsgType.PARTIAL_QUERY, FID, sender, 0, seq, query_robot=sender, query_kf=5, t=0.5,
+                      ref_score=0.0, insert=0, top_k=1, norm=float(f.voc.weights[words].sum()), words=words,
+                      counts=np.ones(len(words)))
+
+    def ask(sender, seq):
+        (r,) = f.bus.get(f"mrslam/{FLEET}/robot/0/pq", pq(sender, seq))
+        return f.nodes[sender].ep._decode(r.ok.payload.to_bytes(), r.ok.key_expr)
+
+    t0 = time.monotonic()
+    kinds = [ask(1, 100 + i).type for i in range(400)]
+    dt = time.monotonic() - t0
+    served, refused = kinds.count(MsgType.PARTIAL_RESPONSE), kinds.count(MsgType.ERROR)
+    assert served + refused == 400 and 200 <= served <= 200 + 50 * dt + 1, (served, dt)
+    assert f.rejected(0) == {"flood: over the query rate": refused}
+    assert kinds[-1] == MsgType.ERROR and ask(2, 7).type == MsgType.PARTIAL_RESPONSE
+    # the buckets: per sender and per message type, refilled at the rate
+    lim = RateLimit(2.0, 3)
+    assert [lim.admit(1, 5) for _ in range(4)] == [True, True, True, False]
+    assert lim.admit(2, 5) and lim.admit(1, 6)
+    time.sleep(0.6)  # 1.2 tokens (up to 1.0 s of oversleep still gives one)
+    assert lim.admit(1, 5) and not lim.admit(1, 5)
+    assert all(RateLimit(0.0, 1).admit(1, 5) for _ in range(100))  # rate 0: no limit
