@@ -16,6 +16,7 @@ from mrslam.eval.matches import matches_of, relative_precision, relative_recall
 from mrslam.eval.segments import alignment_summary, frame_tracks, segments_of, world_chains
 from mrslam.io.rundir import Track, merged_of
 from mrslam.metrics import ate, rotation_angle_deg
+from place_recognition.schemes import scheme_of
 
 MESSAGE_TYPES = ("partial_query", "partial_response", "verification_query", "verification_response")
 TIMINGS = ("t_lp", "t_ld", "t_rd", "t_rcs", "t_rgv", "t_total")
@@ -344,7 +345,7 @@ def accuracy(robots: dict[int, dict], poses_net, world: set, tracks: dict[int, T
 
 def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float, units: dict | None = None) -> dict:
     """Relative recall and precision of ``scheme`` against the centralized run, when there is one."""
-    if "centralized" not in runs or scheme == "centralized":
+    if "centralized" not in runs or scheme_of(scheme).central:  # (the reference itself)
         return {}
     found = matches_of(runs[scheme].add_results, kf_time)
     ref = matches_of(runs["centralized"].add_results, kf_time)

@@ -37,6 +37,7 @@ from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import ALL_ALIGNMENTS, ALL_STATUS, RUNNER_ID, SERVER_ID, robot_key
 from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
 from mrslam.vocab import default_vocabulary
+from place_recognition.schemes import scheme_of
 
 
 @dataclass
@@ -379,7 +380,7 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
         if p not in ports:
             ports.append(p)
     runner = free_port()
-    server = free_port() if scheme == "centralized" else 0
+    server = free_port() if scheme_of(scheme).central else 0  # (the full queries go to a server)
     # the fleet's name (its key expressions' prefix and wire id): net.fleet, made unique per run and scheme
     return {"fleet": f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports,
             "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root),
