@@ -114,7 +114,7 @@ def make_signing_keys(out, members: list[int | str], hours: float = 72.0) -> lis
     ``out`` (0700); returns the files written."""
     try:
         from cryptography import x509
-        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives import serialization
         from cryptography.hazmat.primitives.asymmetric import ed25519
         from cryptography.x509.oid import NameOID
     except ImportError:

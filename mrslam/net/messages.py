@@ -24,12 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mrslam.net.codec import OBSERVER, SIG_BYTES, Message, MsgType, WireError, message_size, varint_size
-from mrslam.vo.mono import MONO_DEPTH_SIGMA_REL
-from mrslam.vo.stereo import DISPARITY_SIGMA_PX
 from place_recognition.bow import BowVector, subset_bow
 from place_recognition.dii import PartialQuery, PartialResponse
 from place_recognition.schemes import LQ, PQ, SERVER, VQ, FullQuery, MessageSizes, VerificationReply
-from place_recognition.verification import SCALE_FACTOR, FrameFeatures
+from place_recognition.verification import DISPARITY_SIGMA_PX, MONO_DEPTH_SIGMA_REL, SCALE_FACTOR, FrameFeatures
 
 SERVER_ID = SERVER  # the centralized scheme's server, as a wire sender id
 RUNNER_ID = 0xFFF1  # the fleet runner

@@ -38,11 +38,9 @@ from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, match_by_projection, pnp_pose
-from place_recognition.verification import SCALE_FACTOR, match_descriptors
+from place_recognition.verification import MONO_DEPTH_SIGMA_REL, SCALE_FACTOR, match_descriptors
 
 CHI2_1, CHI2_2 = 3.841, 5.991
-#: a mono map point's depth std as a share of its depth (keyframe records and received full queries)
-MONO_DEPTH_SIGMA_REL = 0.05
 
 
 def _rot_deg(R: np.ndarray) -> float:

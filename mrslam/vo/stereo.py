@@ -17,10 +17,7 @@ import numpy as np
 
 from mrslam.io.common import StereoCalib
 from mrslam.vo.features import detect_orb
-from place_recognition.verification import SCALE_FACTOR
-
-DISPARITY_SIGMA_PX = 0.5  # std of a matched disparity at octave 0 (px)
-
+from place_recognition.verification import DISPARITY_SIGMA_PX, SCALE_FACTOR  # (the depth noise model)
 
 
 @dataclass

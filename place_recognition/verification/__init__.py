@@ -43,7 +43,9 @@ from place_recognition.verification.matching import guided_pairs, match_descript
 from place_recognition.verification.pipeline import POORLY_CONSTRAINED, verify
 from place_recognition.verification.records import (
     CHI2_2_95,
+    DISPARITY_SIGMA_PX,
     GUIDED_K,
+    MONO_DEPTH_SIGMA_REL,
     SCALE_FACTOR,
     FrameFeatures,
     VerificationParams,
@@ -52,6 +54,7 @@ from place_recognition.verification.records import (
 from place_recognition.verification.sim3 import _information, sim3_refine
 from place_recognition.verification.stereo_ba import stereo_pose_information, stereo_two_view_ba
 
-__all__ = ["CHI2_2_95", "GUIDED_K", "POORLY_CONSTRAINED", "SCALE_FACTOR", "FrameFeatures", "VerificationParams",
+__all__ = ["CHI2_2_95", "DISPARITY_SIGMA_PX", "GUIDED_K", "MONO_DEPTH_SIGMA_REL", "POORLY_CONSTRAINED",
+           "SCALE_FACTOR", "FrameFeatures", "VerificationParams",
            "VerificationResult", "_information", "guided_pairs", "match_descriptors", "sim3_refine",
            "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify"]

@@ -9,6 +9,10 @@ import numpy as np
 CHI2_2_95 = 5.991  # chi-square, 2 dof, 95 % (ORB-SLAM's gate); 99 % (9.21) let aliased poses through
 GUIDED_K = 8  # candidates per projected point in guided matching
 SCALE_FACTOR = 1.2
+#: the depth noise of features with depth (a keyframe's, a received full query's): a matched disparity's std at
+#: octave 0 (px, times the octave's scale) for stereo; a share of the depth for a monocular map point
+DISPARITY_SIGMA_PX = 0.5
+MONO_DEPTH_SIGMA_REL = 0.05
 
 
 @dataclass
