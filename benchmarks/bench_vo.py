@@ -82,7 +82,8 @@ def disparity_offset(root: str, name: str, n: int, reference: str | None = None,
         T = np.linalg.inv(G[k + gap]) @ G[k]
         da = a.keypoints[pr[:, 0], 0] - a.right_x[pr[:, 0]]
         db = b.keypoints[pr[:, 1], 0] - b.right_x[pr[:, 1]]
-        rows.append(np.c_[a.keypoints[pr[:, 0]], da, b.keypoints[pr[:, 1]], db, np.repeat(T.reshape(1, 16), len(pr), 0)])
+        rows.append(np.c_[a.keypoints[pr[:, 0]], da, b.keypoints[pr[:, 1]], db, np.repeat(T.reshape(1, 16), len(pr), 0),
+                          np.full(len(pr), k)])
     for k in range(0, n, 5):  # negative disparities: the matcher without its lower bound
         f = seq.read(k)
         kl, dl = detect_orb(f.left, 2000)
@@ -98,7 +99,7 @@ def disparity_offset(root: str, name: str, n: int, reference: str | None = None,
     def resid(delta, A):
         Z = fb / (A[:, 2] + delta)
         X = np.c_[(A[:, 0] - K[0, 2]) * Z / K[0, 0], (A[:, 1] - K[1, 2]) * Z / K[1, 1], Z]
-        T = A[:, 6:].reshape(-1, 4, 4)
+        T = A[:, 6:22].reshape(-1, 4, 4)
         Y = np.einsum("nij,nj->ni", T[:, :3, :3], X) + T[:, :3, 3]
         return np.c_[K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2] - A[:, 3], K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2] - A[:, 4],
                      fb / Y[:, 2] - delta - A[:, 5]]
@@ -115,6 +116,18 @@ def disparity_offset(root: str, name: str, n: int, reference: str | None = None,
         m = (A[:, 2] >= lo) & (A[:, 2] < hi)
         if m.sum() >= 50:
             out["by_disparity_px"][f"{lo}-{hi}"] = fit(m)
+    # per frame pair, beside the pair's turn (the reference's rotation about the camera's vertical axis): an
+    # offset made by the two cameras exposing at slightly different times would follow the turn rate
+    out["by_pair"] = []
+    for k in np.unique(A[:, 22]).astype(int):
+        m = A[:, 22] == k
+        if m.sum() >= 50:
+            T = A[np.flatnonzero(m)[0], 6:22].reshape(4, 4)
+            yaw = float(np.degrees(cv2.Rodrigues(T[:3, :3])[0][1, 0]))
+            out["by_pair"].append({"frame": int(k), "offset_px": fit(m), "turn_deg": yaw, "points": int(m.sum())})
+    if len(out["by_pair"]) > 2:
+        o, y = (np.array([p[x] for p in out["by_pair"]]) for x in ("offset_px", "turn_deg"))
+        out["offset_vs_turn_correlation"] = float(np.corrcoef(o, np.abs(y))[0, 1])
     return out
 
 
@@ -185,7 +198,9 @@ def main() -> None:
         for key, d in res["disparity_offset"].items():
             print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
                   f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "
-                  f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px")
+                  f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px; per frame pair "
+                  f"{min(p['offset_px'] for p in d['by_pair']):+.2f}..{max(p['offset_px'] for p in d['by_pair']):+.2f}"
+                  f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
         if base:
             res["baseline"] = best(base)
             show("baseline", res["baseline"])
