@@ -163,6 +163,12 @@ class RunConfig:
 
 
 @dataclass
+class BagConfig:
+    # ROS 2 bag input (mrslam.io.bag): a right image belongs to the left one stamped nearest, within this
+    stereo_tolerance_s: float = field(default=0.005, metadata=_range(0.0, 10.0))
+
+
+@dataclass
 class Config:
     vo: VOConfig = field(default_factory=VOConfig)
     place_recognition: PlaceRecognitionConfig = field(default_factory=PlaceRecognitionConfig)
@@ -171,6 +177,7 @@ class Config:
     net: NetConfig = field(default_factory=NetConfig)
     revisits: RevisitConfig = field(default_factory=RevisitConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    bag: BagConfig = field(default_factory=BagConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return dataclasses.asdict(self)

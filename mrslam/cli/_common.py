@@ -12,6 +12,41 @@ def add_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kitti", metavar="ROOT", help="KITTI odometry root (holds sequences/ and poses/)")
     p.add_argument("--sequence", metavar="SEQ", help="KITTI sequence, e.g. 00")
     p.add_argument("--euroc", metavar="DIR", help="EuRoC ASL folder (holds mav0/)")
+    g = p.add_argument_group("ROS 2 bag input (the optional extra ros)")
+    g.add_argument("--bag", metavar="PATH", help="a ROS 2 bag (directory with metadata.yaml; mcap or sqlite3)")
+    g.add_argument("--left-topic", metavar="T", help="the left (or only) camera: sensor_msgs/msg/Image or "
+                                                      "CompressedImage")
+    g.add_argument("--right-topic", metavar="T", help="the right camera (stereo); without it: monocular")
+    g.add_argument("--camera-info-topic", metavar="T", help="the left camera's sensor_msgs/msg/CameraInfo (rectified "
+                   "images: P gives fx, fy, cx, cy; the right one's P the baseline)")
+    g.add_argument("--right-camera-info-topic", metavar="T",
+                   help="the right camera's CameraInfo (default: the right topic's sibling camera_info)")
+    g.add_argument("--calib", metavar="FILE", help="calibration instead of CameraInfo: a KITTI calib.txt (rectified "
+                   "images) or EuRoC sensor.yaml files LEFT.yaml,RIGHT.yaml (raw images, rectified on reading)")
+
+
+def bag_spec(args: argparse.Namespace, cfg=None):
+    """The --bag flags as a :class:`mrslam.io.bag.BagSpec` (None without --bag)."""
+    from mrslam.io.bag import BagSpec
+
+    bag = getattr(args, "bag", None)
+    if not bag:
+        for flag in ("left_topic", "right_topic", "camera_info_topic", "right_camera_info_topic", "calib"):
+            if getattr(args, flag, None):
+                raise DatasetError(f"--{flag.replace('_', '-')} is an option of --bag PATH")
+        return None
+    if not args.left_topic:
+        raise DatasetError(f"--bag {bag}: give the camera's topic, --left-topic T")
+    tol = cfg.bag.stereo_tolerance_s if cfg is not None else BagSpec.tolerance_s
+    return BagSpec(bag, args.left_topic, args.right_topic or "", args.camera_info_topic or "",
+                   args.right_camera_info_topic or "", args.calib or "", tol)
+
+
+def open_dataset(args: argparse.Namespace, cfg=None):
+    """The sequence the dataset flags name (--kitti/--sequence, --euroc or --bag)."""
+    from mrslam.io import open_sequence
+
+    return open_sequence(args.kitti, args.sequence, args.euroc, bag_spec(args, cfg))
 
 
 def add_view_args(p: argparse.ArgumentParser) -> None:

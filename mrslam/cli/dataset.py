@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mrslam.cli._common import add_dataset_args
+from mrslam.cli._common import add_dataset_args, open_dataset
 
 
 def add(sub, common) -> None:
@@ -52,11 +52,10 @@ def _print_info(info: dict) -> None:
 
 def info(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
-    from mrslam.io import open_sequence
     from mrslam.io.info import dataset_info
 
     cfg = load_config(args.config, args.set)
-    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    seq = open_dataset(args, cfg)
     info = dataset_info(seq, verify=args.verify, revisit_cfg=cfg.revisits)
     if args.json:
         print(json.dumps(info, indent=2))

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from mrslam.cli._common import add_dataset_args
+from mrslam.cli._common import add_dataset_args, open_dataset
 from mrslam.errors import DatasetError
 
 
@@ -24,13 +24,12 @@ def add(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
-    from mrslam.io import open_sequence
     from mrslam.keyframes import frame_features, verification_params
     from mrslam.metrics import relative_pose_error
     from place_recognition.verification import verify
 
     cfg = load_config(args.config, args.set)
-    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    seq = open_dataset(args, cfg)
     i, j = args.frames
     for f in (i, j):
         if f not in set(seq.frame_ids.tolist()):

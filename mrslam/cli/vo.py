@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mrslam.cli._common import add_dataset_args
+from mrslam.cli._common import add_dataset_args, open_dataset
 from mrslam.progress import ProgressBar
 
 
@@ -21,11 +21,11 @@ def add(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
-    from mrslam.io import open_sequence, parse_frame_range
+    from mrslam.io import parse_frame_range
     from mrslam.vo.run import run_vo
 
     cfg = load_config(args.config, args.set)
-    seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    seq = open_dataset(args, cfg)
     a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
     ids = seq.ids_in(a, b)
     if getattr(seq, "monocular", False) and not args.mono:

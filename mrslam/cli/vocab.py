@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from mrslam.cli._common import add_dataset_args
+from mrslam.cli._common import add_dataset_args, open_dataset
 from mrslam.errors import DatasetError
 
 
@@ -36,7 +36,7 @@ def train(args: argparse.Namespace) -> int:
     import glob
 
     from mrslam import vocab
-    from mrslam.io import open_sequence, parse_frame_range
+    from mrslam.io import parse_frame_range
     from mrslam.io.atomic import write_json_atomic
     from mrslam.progress import progress
 
@@ -47,8 +47,8 @@ def train(args: argparse.Namespace) -> int:
             if not hits:
                 raise DatasetError(f"{pattern}: no image matches")
             images.extend(Path(h) for h in hits)
-    if args.kitti or args.euroc:
-        seq = open_sequence(args.kitti, args.sequence, args.euroc)
+    if args.kitti or args.euroc or args.bag:
+        seq = open_dataset(args)
         a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
         ids = seq.ids_in(a, b)[:: args.every]
         images.extend((seq, int(i)) for i in ids)

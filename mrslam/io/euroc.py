@@ -73,6 +73,29 @@ def read_sensor_yaml(path: Path) -> CameraYaml:
     return CameraYaml(K, dist, T, (w, h))
 
 
+def rectify_stereo(c0: CameraYaml, c1: CameraYaml, where: str, alpha: float = 0.0):
+    """OpenCV's stereoRectify of two raw cameras (their sensor.yaml): (the rectified left camera's
+    :class:`StereoCalib`, the remap tables (map0x, map0y, map1x, map1y), ``T_cam0_rect`` mapping points
+    from the rectified left camera to the raw cam0). ``where`` names the source in errors."""
+    if c0.size != c1.size:
+        raise CalibrationError(f"{where}: cam0 and cam1 resolutions differ")
+    # T_c1_c0 maps cam0 points into cam1: x1 = R x0 + t
+    T_c1_c0 = np.linalg.inv(c1.T_BS) @ c0.T_BS
+    R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
+        c0.K, c0.dist, c1.K, c1.dist, c0.size, T_c1_c0[:3, :3].copy(), T_c1_c0[:3, 3].reshape(3, 1).copy(),
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+    )
+    m0 = cv2.initUndistortRectifyMap(c0.K, c0.dist, R1, P1, c0.size, cv2.CV_32FC1)
+    m1 = cv2.initUndistortRectifyMap(c1.K, c1.dist, R2, P2, c1.size, cv2.CV_32FC1)
+    baseline = float(-P2[0, 3] / P2[0, 0])
+    if baseline <= 0:
+        raise CalibrationError(f"{where}: cameras give a non-positive baseline ({baseline:.4f} m)")
+    T_cam0_rect = np.eye(4)
+    T_cam0_rect[:3, :3] = R1.T  # x_rect = R1 x_cam0
+    calib = StereoCalib(K=P1[:3, :3].copy(), baseline=baseline, width=c0.size[0], height=c0.size[1])
+    return calib, (m0[0], m0[1], m1[0], m1[1]), T_cam0_rect
+
+
 def _read_data_csv(path: Path) -> list[tuple[int, str]]:
     if not path.is_file():
         raise DatasetError(f"{path}: camera data.csv not found")
@@ -158,32 +181,17 @@ class EurocSequence:
             raise DatasetError(f"{path}: not an EuRoC ASL folder (no mav0/cam0)")
         c0 = read_sensor_yaml(mav / "cam0" / "sensor.yaml")
         c1 = read_sensor_yaml(mav / "cam1" / "sensor.yaml")
-        if c0.size != c1.size:
-            raise CalibrationError(f"{mav}: cam0 and cam1 resolutions differ")
         r0 = dict(_read_data_csv(mav / "cam0" / "data.csv"))
         r1 = dict(_read_data_csv(mav / "cam1" / "data.csv"))
         stamps = np.asarray(sorted(set(r0) & set(r1)), dtype=np.int64)
         if len(stamps) == 0:
             raise DatasetError(f"{mav}: cam0 and cam1 share no timestamps")
-        # T_c1_c0 maps cam0 points into cam1: x1 = R x0 + t
-        T_c1_c0 = np.linalg.inv(c1.T_BS) @ c0.T_BS
-        R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
-            c0.K, c0.dist, c1.K, c1.dist, c0.size, T_c1_c0[:3, :3].copy(), T_c1_c0[:3, 3].reshape(3, 1).copy(),
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
-        )
-        m0 = cv2.initUndistortRectifyMap(c0.K, c0.dist, R1, P1, c0.size, cv2.CV_32FC1)
-        m1 = cv2.initUndistortRectifyMap(c1.K, c1.dist, R2, P2, c1.size, cv2.CV_32FC1)
-        baseline = float(-P2[0, 3] / P2[0, 0])
-        if baseline <= 0:
-            raise CalibrationError(f"{mav}: cameras give a non-positive baseline ({baseline:.4f} m)")
-        T_cam0_rect = np.eye(4)
-        T_cam0_rect[:3, :3] = R1.T  # x_rect = R1 x_cam0
-        calib = StereoCalib(K=P1[:3, :3].copy(), baseline=baseline, width=c0.size[0], height=c0.size[1])
+        calib, maps, T_cam0_rect = rectify_stereo(c0, c1, str(mav), alpha)
         return cls(
             path=path, calib=calib, T_body_cam=c0.T_BS @ T_cam0_rect, stamps_ns=stamps,
             left_files=[mav / "cam0" / "data" / r0[s] for s in stamps],
             right_files=[mav / "cam1" / "data" / r1[s] for s in stamps],
-            maps=(m0[0], m0[1], m1[0], m1[1]), raw=(c0, c1),
+            maps=maps, raw=(c0, c1),
         )
 
     def __len__(self) -> int:
@@ -191,7 +199,7 @@ class EurocSequence:
 
     @property
     def times(self) -> np.ndarray:
-        return self.stamps_ns.astype(np.float64) * 1e-9
+        return self.stamps_ns / 1e9  # (correctly rounded: the nearest double to the ns stamp)
 
     @property
     def frame_ids(self) -> np.ndarray:
@@ -214,7 +222,7 @@ class EurocSequence:
             if im.shape != want:
                 raise DatasetError(f"{p}: image is {im.shape[1]}x{im.shape[0]}, camera is {want[1]}x{want[0]}")
         lr, rr = self.rectify(left, right)
-        return StereoFrame(int(i), float(self.stamps_ns[i] * 1e-9), lr, rr)
+        return StereoFrame(int(i), float(self.stamps_ns[i] / 1e9), lr, rr)
 
     def frames(self, start: int | None = None, stop: int | None = None) -> Iterator[StereoFrame]:
         for i in self.ids_in(start, stop):
