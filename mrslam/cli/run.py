@@ -13,6 +13,10 @@ from mrslam.optional import require
 def add(sub, common) -> None:
     rn = sub.add_parser("run", parents=[common], help="multi-robot mapping: robot processes over zenoh")
     add_dataset_args(rn)
+    rn.add_argument("--robot-data", metavar="SPEC,...|FLEET.toml",
+                    help="a recording per robot: kitti:ROOT:SEQ[:A:B], euroc:DIR[:A:B], bag:PATH[:A:B] (with the "
+                         "--left-topic ... flags), comma-separated, or a fleet file of [[robot]] tables (README, "
+                         "'Your own robots')")
     rn.add_argument("--robots", type=int, help="robots (processes), default run.robots = 2")
     rn.add_argument("--parts", type=int, help="parts the sequence is cut into (default run.parts = 20); "
                                               "n of them are drawn per trial so that two share a revisit")
@@ -55,12 +59,14 @@ def run(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.fleet.launcher import RunOptions, install_sigterm, run_fleet
 
-    if not args.kitti or args.sequence is None:
-        raise DatasetError("mrslam run needs --kitti ROOT and --sequence SEQ")
     cfg = load_config(args.config, args.set)
+    recordings = _recordings(args, cfg)
+    if not recordings and (not args.kitti or args.sequence is None):
+        raise DatasetError("mrslam run needs --kitti ROOT and --sequence SEQ, --euroc DIR, --bag PATH or "
+                           "--robot-data SPEC,...")
     install_sigterm()
     rc = cfg.run
-    opts = RunOptions(root=args.kitti, sequence=args.sequence, out=args.out,
+    opts = RunOptions(root=args.kitti or "", sequence=args.sequence or "", out=args.out,
                       robots=args.robots if args.robots is not None else rc.robots,
                       parts=args.parts if args.parts is not None else rc.parts,
                       trial=args.trial if args.trial is not None else rc.trial,
@@ -73,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
                       frames=frame_range(args.frames),
                       robot_frames=[frame_range(x, "--robot-frames") for x in (args.robot_frames or "").split(",")
                                     if x])
+    opts.recordings = [r.to_dict() for r in recordings]
+    if len(recordings) > 1 and (opts.robot_frames or args.robots is not None or args.parts is not None):
+        raise DatasetError("--robot-data gives a robot per recording: no --robots, --parts or --robot-frames")
     if opts.robot_frames:
         opts.robots = len(opts.robot_frames)
     opts.resume = args.resume
@@ -101,6 +110,30 @@ def run(args: argparse.Namespace) -> int:
     return 130 if report.get("interrupted") else 0
 
 
+def _recordings(args: argparse.Namespace, cfg) -> list:
+    """--robot-data (a recording per robot), or --euroc / --bag (one recording, cut into parts like KITTI's)."""
+    from mrslam.cli._common import bag_spec
+    from mrslam.io.recordings import Recording, parse_robot_data
+
+    given = [f for f, v in (("--kitti", args.kitti), ("--euroc", args.euroc), ("--bag", args.bag),
+                            ("--robot-data", args.robot_data)) if v]
+    if len(given) > 1:
+        raise DatasetError(f"give one of --kitti, --euroc, --bag, --robot-data (got {', '.join(given)})")
+    if args.robot_data:
+        fields = {"left_topic": args.left_topic or "", "right_topic": args.right_topic or "",
+                  "camera_info_topic": args.camera_info_topic or "",
+                  "right_camera_info_topic": args.right_camera_info_topic or "", "calib": args.calib or "",
+                  "tolerance_s": cfg.bag.stereo_tolerance_s}
+        return parse_robot_data(args.robot_data, fields)
+    if args.euroc:
+        return [Recording("euroc", args.euroc)]
+    b = bag_spec(args, cfg)
+    if b is not None:
+        d = b.to_dict()
+        return [Recording("bag", d.pop("path"), bag=d)]
+    return []
+
+
 def _live(args: argparse.Namespace, opts, cfg) -> int:
     """mrslam run --live: the parts of the run, one standalone robot each (:mod:`mrslam.fleet.local`)."""
     from mrslam.errors import FleetError
@@ -110,6 +143,9 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     from mrslam.viz import available as viz_available
     from mrslam.vocab import default_vocabulary
 
+    if opts.recordings:
+        raise FleetError("--live runs KITTI sequences only for now; a recording per robot: mrslam robot --bag/"
+                         "--euroc on each, or mrslam run without --live")
     for flag, used in (("--compare", opts.compare), ("--realtime", opts.realtime), ("--ports", opts.ports),
                        ("--resume", opts.resume), ("--kill", opts.kill), ("--mono", opts.mono),
                        ("--drop-frames", opts.drop_frames)):

@@ -40,6 +40,8 @@ def load_robot(map_root: Path, r: int, keyframes: bool = True) -> dict:
 def run_meta(kind: str, seq, robots: int, parts: dict[int, tuple[int, int]], scheme: str, map_root: str,
              **extra) -> dict:
     """run.json: what ran, where its data and maps are."""
+    if hasattr(seq, "describe"):  # a recording per robot (mrslam.io.recordings.MultiSequence)
+        extra = {"recordings": seq.describe(), "ground_truth": seq.gt_note or "shared world frame", **extra}
     return {"kind": kind, "root": str(seq.root), "sequence": str(seq.sequence), "robots": int(robots),
             "parts": {str(r): [int(a), int(b)] for r, (a, b) in sorted(parts.items())}, "scheme": scheme,
             "map_root": map_root, **extra}

@@ -69,6 +69,9 @@ class RunOptions:
     record: str = ""  # also save the live view's stream to this .rrd (RUN/run.rrd is written anyway)
     # a forced gap: (robot, a, b), robot r's VO does not see frames [a, b) (robot -1: no robot does)
     drop_frames: list[tuple[int, int, int]] = field(default_factory=list)
+    # a recording per robot (mrslam.io.recordings.Recording dicts), or one EuRoC folder / bag cut into parts;
+    # empty: the KITTI sequence root / sequence
+    recordings: list[dict] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -352,7 +355,7 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
 
 
 def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str,
-               fleet_prefix: str = "mrslam") -> dict:
+               fleet_prefix: str = "mrslam", seq=None) -> dict:
     import re
 
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", fleet_prefix):
@@ -374,12 +377,23 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
     # the fleet's name (its key expressions' prefix and wire id): net.fleet, made unique per run and scheme
     return {"fleet": f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports,
             "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root),
-            "sequence": str(opts.sequence),
+            "sequence": str(opts.sequence), "recordings": list(opts.recordings),
+            "blocks": [vars(b) for b in getattr(seq, "blocks", [])],
             "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
             "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed), "mono": opts.mono,
             "mono_robots": [int(r) for r in opts.mono_robots],
             "drop_frames": [[int(r), int(a), int(b)] for r, a, b in opts.drop_frames],
             "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else ""}
+
+
+def open_run_sequence(opts: RunOptions):
+    """The run's sequence: its recordings end to end (mrslam.io.recordings.MultiSequence), else the KITTI one."""
+    from mrslam.io import KittiSequence
+    from mrslam.io.recordings import MultiSequence, Recording
+
+    if opts.recordings:
+        return MultiSequence.open([Recording.from_dict(d) for d in opts.recordings])
+    return KittiSequence.open(opts.root, opts.sequence)
 
 
 def _print_flush(msg: str) -> None:
@@ -388,9 +402,10 @@ def _print_flush(msg: str) -> None:
 
 def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     """``mrslam run``: the whole run; returns the report (also written to ``OUT/report.json``)."""
-    from mrslam.io import KittiSequence
-
-    seq = KittiSequence.open(opts.root, opts.sequence)
+    seq = open_run_sequence(opts)
+    if len(opts.recordings) > 1 and not opts.robot_frames:  # a recording per robot: its block of run frames
+        opts.robot_frames = seq.parts()
+        opts.robots = len(opts.robot_frames)
     out = Path(opts.out)
     if (out / "robots").is_dir() and any((out / "robots").iterdir()) and not opts.resume:
         raise FleetError(f"{out} already holds a run; pass --resume to continue it (robots with a complete map "
@@ -420,7 +435,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
     feed = None
     try:
         for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
-            spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet)
+            spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet, seq)
             if i == 0:
                 feed = _open_feed(spec["fleet"], len(parts), seq, out, opts)
             if not _run_scheme(opts, spec, out, i, runs, feed, t_all, log):

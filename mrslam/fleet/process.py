@@ -42,13 +42,13 @@ class RobotProcess:
 
     def __init__(self, spec: dict, robot: int):
         from mrslam.config import load_config
-        from mrslam.io import KittiSequence
+        from mrslam.io.recordings import open_fleet_sequence
         from place_recognition.vocabulary import VocabularyTree
 
         self.spec, self.robot, self.n = spec, robot, spec["robots"]
         self.cfg = load_config(spec["config"], [])
         drop = [(a, b) for r, a, b in spec.get("drop_frames", ()) if r in (-1, robot)]  # (a forced gap)
-        self.seq = KittiSequence.open(spec["root"], spec["sequence"], drop)
+        self.seq = open_fleet_sequence(spec, robot, drop)  # (a recording per robot: its own only)
         self.voc = VocabularyTree.load(spec["vocabulary"])
         self.dir = Path(spec["map_root"]) / f"robot_{robot}"
         self.frames = self.seq.keep(np.arange(*spec["parts"][robot])) if robot < self.n else np.zeros(0, int)
@@ -239,11 +239,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _serve_central(spec: dict) -> int:
     from mrslam.config import load_config
-    from mrslam.io import KittiSequence
+    from mrslam.io.recordings import open_fleet_sequence
     from place_recognition.vocabulary import VocabularyTree
 
     cfg = load_config(spec["config"], [])
-    seq = KittiSequence.open(spec["root"], spec["sequence"])
+    seq = open_fleet_sequence(spec)
     voc = VocabularyTree.load(spec["vocabulary"])
     members = set(range(spec["robots"])) | {RUNNER_ID}
     ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,

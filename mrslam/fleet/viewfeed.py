@@ -48,8 +48,11 @@ class RunViewFeed:
             kf = Keyframe.from_bytes(path.read_bytes(), str(path))
         except (OSError, MrslamError):  # the view must never stop a run (a keyframe not readable)
             return
-        left, _right = self.seq.image_paths(int(kf.frame))
-        img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
+        try:
+            left, _right = self.seq.image_paths(int(kf.frame))
+            img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
+        except (AttributeError, MrslamError):  # a recording without image files (EuRoC, a bag): read it
+            img = self.seq.read(int(kf.frame)).left
         self._clock(dt)
         self.view.keyframe(r, k, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K)
 

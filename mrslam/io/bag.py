@@ -130,6 +130,7 @@ class BagSequence:
     maps: tuple | None = field(repr=False, default=None)  # remap tables from sensor.yaml (raw images), or None
     unpaired: int = 0  # left images without a right one within the tolerance (left out)
     gt = None  # a bag carries no ground truth
+    kind = "bag"
     _reader: object = field(repr=False, default=None)
     _typestore: object = field(repr=False, default=None)
 

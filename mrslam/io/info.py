@@ -15,7 +15,7 @@ def dataset_info(seq, verify: bool = False, revisit_cfg=None) -> dict:
     c = seq.calib
     times = seq.times
     info: dict = {
-        "dataset": "kitti" if isinstance(seq, KittiSequence) else "euroc",
+        "dataset": "kitti" if isinstance(seq, KittiSequence) else getattr(seq, "kind", "euroc"),
         "path": str(seq.seq_dir if isinstance(seq, KittiSequence) else seq.path),
         "frames": int(len(seq)),
         "first_frame": int(seq.frame_ids[0]),
