@@ -50,10 +50,12 @@ def robot(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.fleet.standalone import RobotOptions, StandaloneRobot
 
-    if not args.kitti or args.sequence is None:
-        raise DatasetError("mrslam robot needs --kitti ROOT and --sequence SEQ")
     cfg = load_config(args.config, args.set)
-    opts = RobotOptions(robot=args.id, robots=args.robots, root=args.kitti, sequence=args.sequence,
+    recording = _recording(args, cfg)
+    if recording is None and (not args.kitti or args.sequence is None):
+        raise DatasetError("mrslam robot needs --kitti ROOT and --sequence SEQ, --euroc DIR or --bag PATH")
+    opts = RobotOptions(robot=args.id, robots=args.robots, root=args.kitti or "", sequence=args.sequence or "",
+                        recording=recording,
                         fleet=args.fleet, secret=args.secret, listen=args.listen, out=args.out,
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
@@ -77,3 +79,19 @@ def robot(args: argparse.Namespace) -> int:
           f"{rep['closures']['heard']} closures heard ({rep['closures']['accepted']} accepted); "
           f"{rep['headline']}; outputs in {args.out}")
     return 0
+
+
+def _recording(args: argparse.Namespace, cfg) -> dict | None:
+    """--euroc DIR or --bag PATH (with its topics) as the robot's recording; None for --kitti."""
+    from mrslam.cli._common import bag_spec
+    from mrslam.io.recordings import Recording
+
+    if sum(map(bool, (args.kitti, args.euroc, args.bag))) > 1:
+        raise DatasetError("give one of --kitti ROOT --sequence SEQ, --euroc DIR or --bag PATH")
+    if args.euroc:
+        return Recording("euroc", args.euroc).to_dict()
+    b = bag_spec(args, cfg)
+    if b is None:
+        return None
+    d = b.to_dict()
+    return Recording("bag", d.pop("path"), bag=d).to_dict()

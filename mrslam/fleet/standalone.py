@@ -87,6 +87,9 @@ class RobotOptions:
     view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
     record: str = ""  # also save the live view's stream here (with --view or --record, OUT/run.rrd too)
     drop_frames: list[tuple[int, int]] = field(default_factory=list)  # frames [a, b) left out (a forced gap)
+    # the robot's recording when it is not a KITTI root / sequence (an EuRoC folder, a ROS 2 bag): a
+    # mrslam.io.recordings.Recording dict, its frames numbered as its own
+    recording: dict | None = None
 
 
 class StandaloneRobot:
@@ -102,7 +105,12 @@ class StandaloneRobot:
                              f"(0..{opts.robots - 1})")
         self.opts, self.cfg, self.log = opts, cfg, log
         self.robot, self.n = opts.robot, opts.robots
-        self.seq = KittiSequence.open(opts.root, opts.sequence, opts.drop_frames)
+        if opts.recording:
+            from mrslam.io.recordings import MultiSequence, Recording
+
+            self.seq = MultiSequence.open([Recording.from_dict(opts.recording)], drop=opts.drop_frames)
+        else:
+            self.seq = KittiSequence.open(opts.root, opts.sequence, opts.drop_frames)
         ids = self.seq.frame_ids
         a, b = opts.frames if opts.frames else (int(ids[0]), int(ids[-1]) + 1)
         self.frames = np.array([f for f in ids if a <= f < b], np.int64)

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
+import sys
 
 import numpy as np
+import pytest
 
 from tests.conftest import need_data, run_cli
 from tests.e2e.conftest import fleet_processes
@@ -15,18 +18,29 @@ from tests.io.bagwriter import write_bag
 CLOCK = 1_700_000_000 * 10**9  # robot 1's clock starts here (ns)
 
 
-def test_a_kitti_folder_and_a_bag_as_two_robots(tmp_path):
+BAG_FLAGS = ("--left-topic", "/cam0/image_raw", "--right-topic", "/cam1/image_raw", "--camera-info-topic",
+             "/cam0/camera_info")
+
+
+@pytest.fixture(scope="module")
+def kitti_and_bag(tmp_path_factory):
+    """The real KITTI 00 folder, and a bag of its 11 frames on robot 1's clock (sqlite3 storage)."""
     from mrslam.io import KittiSequence
 
     kitti = need_data("kitti")
     seq = KittiSequence.open(kitti, "00")
     P = seq.projections
-    bag = write_bag(tmp_path / "robot1", "mcap", [(CLOCK + int(round(f.t * 1e9)), f.left, f.right)
-                                                  for f in seq.frames()], infos=(P["P0"], P["P1"], 1241, 376))
+    bag = write_bag(tmp_path_factory.mktemp("bag") / "robot1", "sqlite3",
+                    [(CLOCK + int(round(f.t * 1e9)), f.left, f.right) for f in seq.frames()],
+                    infos=(P["P0"], P["P1"], 1241, 376))
+    return kitti, seq, bag
+
+
+def test_a_kitti_folder_and_a_bag_as_two_robots(kitti_and_bag, tmp_path):
+    kitti, seq, bag = kitti_and_bag
     out = tmp_path / "run"
-    r = run_cli("run", "--robot-data", f"kitti:{kitti}:00,bag:{bag}", "--left-topic", "/cam0/image_raw",
-                "--right-topic", "/cam1/image_raw", "--camera-info-topic", "/cam0/camera_info",
-                "--compare", "centralized", "--out", str(out))
+    r = run_cli("run", "--robot-data", f"kitti:{kitti}:00,bag:{bag}", *BAG_FLAGS, "--compare", "centralized",
+                "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert not fleet_processes(out / "fleet.json")
     run = json.loads((out / "run.json").read_text())
@@ -48,3 +62,31 @@ def test_a_kitti_folder_and_a_bag_as_two_robots(tmp_path):
     np.testing.assert_allclose(t1, CLOCK / 1e9 + seq.times_all[:11], rtol=0, atol=1e-6)
     t0 = np.loadtxt(out / "robots" / "robot_0" / "frames.tum.txt")[:, 0]
     np.testing.assert_allclose(t0, seq.times_all[:11], rtol=0, atol=1e-6)
+
+
+def test_standalone_robots_one_on_a_kitti_folder_one_on_a_bag(kitti_and_bag, tmp_path):
+    """mrslam robot --bag: a standalone robot on its bag finds the other one, on its KITTI folder."""
+    from mrslam.net.transport import free_port
+    from mrslam.vo.features import detect_orb
+    from place_recognition.vocabulary import VocabularyTree
+
+    kitti, seq, bag = kitti_and_bag
+    VocabularyTree.train([detect_orb(f.left, 1000)[1] for f in seq.frames()], k=8, L=3).save(tmp_path / "voc.npz")
+    secret = tmp_path / "secret"
+    subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True, capture_output=True)
+    ports = [free_port(), free_port()]
+    data = [["--kitti", str(kitti), "--sequence", "00"], ["--bag", str(bag), *BAG_FLAGS]]
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", "2", *data[r], "--vocabulary",
+         str(tmp_path / "voc.npz"), "--fleet", "bag-test", "--secret", str(secret), "--listen",
+         f"127.0.0.1:{ports[r]}", "--fast", "--linger", "6", "--out", str(tmp_path / f"r{r}"),
+         *(["--connect", f"127.0.0.1:{ports[0]}"] if r else [])],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for r in (0, 1)]
+    texts = [p.communicate(timeout=240)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], texts
+    for r in (0, 1):
+        rep = json.loads((tmp_path / f"r{r}" / "report.json").read_text())
+        assert rep["closures"]["accepted"] >= 1, texts[r]
+        assert rep["aligned_robots"] == [0, 1]
+    t1 = np.loadtxt(tmp_path / "r1" / "robot_1" / "frames.tum.txt")[:, 0]
+    np.testing.assert_allclose(t1, CLOCK / 1e9 + seq.times_all[:11], rtol=0, atol=1e-6)
