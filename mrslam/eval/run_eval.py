@@ -57,13 +57,13 @@ def evaluate_run(run_dir, reference=None) -> dict:
     from mrslam.config import load_config
     from mrslam.errors import DatasetError
     from mrslam.eval.report import bytes_summary
-    from mrslam.io import KittiSequence
+    from mrslam.io.recordings import run_sequence
     from mrslam.io.rundir import read_run_dir
 
     rd = read_run_dir(run_dir)
     run = rd.path
     cfg = load_config(run / "config.toml", []) if (run / "config.toml").is_file() else load_config(None, [])
-    seq = KittiSequence.open(rd.run["root"], rd.run["sequence"])
+    seq = run_sequence(rd.run)
     n = int(rd.run.get("robots", 0))
     maps = _maps(rd)
     kf_time = _times(maps)

@@ -10,7 +10,9 @@ recording, each with its own camera and clock:
 
 A fleet file holds one ``[[robot]]`` table per robot: ``kitti = "ROOT"`` and ``sequence = "00"``, or
 ``euroc = "DIR"``, or ``bag = "PATH"`` with ``left_topic``, ``right_topic``, ``camera_info_topic``,
-``right_camera_info_topic``, ``calib``; and optionally ``frames = "A:B"``.
+``right_camera_info_topic``, ``calib``; and optionally ``frames = "A:B"`` and ``world = "NAME"`` (recordings naming
+the same world have their ground truth in one frame: e.g. renders of one synthetic world, or KITTI roots that
+hold pieces of one drive; without it, the same KITTI sequence and EuRoC flights of one room share theirs).
 
 :class:`MultiSequence` lays the recordings end to end in one frame numbering, recording r's frames at
 ``offset_r + (frame - first_r)``, so that the fleet runner, its robot processes and the evaluation keep
@@ -24,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +45,7 @@ class Recording:
     sequence: str = ""  # KITTI's
     frames: list[int] | None = None  # [a, b): the recording's frames a..b-1 (its own numbers)
     bag: dict = field(default_factory=dict)  # a bag's BagSpec fields but its path
+    world_frame: str = ""  # names the world frame its ground truth is in (recordings naming the same share it)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,6 +72,8 @@ class Recording:
 
     def world(self) -> str | None:
         """The world frame its ground truth is in (recordings with the same one can be compared); None: none."""
+        if self.world_frame and self.kind != "bag":
+            return f"named:{self.world_frame}"
         if self.kind == "kitti":
             return f"kitti:{Path(self.path).resolve()}:{self.sequence}"
         if self.kind == "euroc":
@@ -144,7 +149,7 @@ def read_fleet_file(path: Path, bag: dict | None = None) -> list[Recording]:
         if len(kinds) != 1:
             raise DatasetError(f"{w}: give one of kitti = ROOT (with sequence), euroc = DIR or bag = PATH")
         kind = kinds[0]
-        known = {kind, "frames"} | ({"sequence"} if kind == "kitti" else set()) | \
+        known = {kind, "frames", "world"} | ({"sequence"} if kind == "kitti" else set()) | \
             (set(BAG_KEYS) if kind == "bag" else set())
         extra = sorted(set(t) - known)
         if extra:
@@ -153,9 +158,10 @@ def read_fleet_file(path: Path, bag: dict | None = None) -> list[Recording]:
         if kind == "kitti":
             if "sequence" not in t:
                 raise DatasetError(f"{w}: kitti needs sequence = \"SEQ\"")
-            out.append(Recording("kitti", where_(t["kitti"]), str(t["sequence"]), frames))
+            out.append(Recording("kitti", where_(t["kitti"]), str(t["sequence"]), frames,
+                                 world_frame=str(t.get("world", ""))))
         elif kind == "euroc":
-            out.append(Recording("euroc", where_(t["euroc"]), "", frames))
+            out.append(Recording("euroc", where_(t["euroc"]), "", frames, world_frame=str(t.get("world", ""))))
         else:
             b = {**(bag or {}), **{k: str(t[k]) for k in BAG_KEYS if k in t}}
             if b.get("calib"):
@@ -319,9 +325,14 @@ class MultiSequence:
             poses[local - b.first + b.offset] = gt.poses
         return Trajectory(poses, self.times_all.copy()), ""
 
+    def cameras(self) -> list[str]:
+        """Each opened recording's camera (fx fy cx cy, baseline), as text: a fleet's differ when they differ."""
+        return [f"{c.fx:.3f} {c.fy:.3f} {c.cx:.3f} {c.cy:.3f} {c.baseline:.4f}"
+                for c in (s.calib for s in self._opened)]
+
     def describe(self) -> list[dict]:
         """run.json's account of the recordings: each one's spec and block."""
-        return [{**r.to_dict(), "label": r.label(), "run_frames": [b.offset, b.offset + b.span]}
+        return [{**r.to_dict(), "label": r.label(), "run_frames": [b.offset, b.offset + b.span], "block": vars(b)}
                 for r, b in zip(self.recordings, self.blocks, strict=True)]
 
 
@@ -338,3 +349,14 @@ def open_fleet_sequence(spec: dict, robot: int | None = None, drop=()):
     from mrslam.io.kitti import KittiSequence
 
     return KittiSequence.open(spec["root"], spec["sequence"], drop)
+
+
+def run_sequence(run: dict):
+    """The sequence a run directory's run.json names: its recordings (``describe``), else its KITTI sequence."""
+    if run.get("recordings"):
+        names = {f.name for f in fields(Recording)}
+        recs = [Recording.from_dict({k: v for k, v in d.items() if k in names}) for d in run["recordings"]]
+        return MultiSequence.open(recs, [Block(**d["block"]) for d in run["recordings"]])
+    from mrslam.io.kitti import KittiSequence
+
+    return KittiSequence.open(run["root"], run["sequence"])

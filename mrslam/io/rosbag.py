@@ -118,10 +118,10 @@ class _Bag:
 
 def _sequence(rep: dict):
     """The run's dataset, for the keyframe images; None where it is not on this machine."""
-    from mrslam.io import KittiSequence
+    from mrslam.io.recordings import run_sequence
 
     try:
-        return KittiSequence.open(rep["root"], rep["sequence"])
+        return run_sequence(rep)
     except Exception:  # noqa: BLE001 - images are optional
         return None
 

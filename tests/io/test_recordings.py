@@ -3,6 +3,8 @@ end to end in one run numbering, on the real KITTI 00 / 01 and EuRoC V1_01 folde
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -108,3 +110,18 @@ def test_a_robot_process_opens_its_own_recording_only(tmp_path):
         mine.read(20)
     with pytest.raises(DatasetError, match="KITTI sequence folder not found"):
         open_fleet_sequence(spec, robot=1)
+
+
+def test_a_named_world_frame_and_the_run_directory_account(tmp_path):
+    kitti = need_data("kitti")
+    f = tmp_path / "fleet.toml"
+    f.write_text(f'[[robot]]\nkitti = "{kitti}"\nsequence = "00"\nframes = "0:5"\nworld = "drive"\n\n'
+                 f'[[robot]]\nkitti = "{kitti}"\nsequence = "01"\nframes = "0:4"\nworld = "drive"\n')
+    ms = MultiSequence.open(parse_robot_data(str(f)))
+    assert ms.gt is not None and ms.gt_note == ""  # (named one world: trusted as such)
+    from mrslam.io.recordings import run_sequence
+
+    again = run_sequence({"recordings": json.loads(json.dumps(ms.describe()))})
+    assert again.parts() == ms.parts() == [(0, 5), (5, 9)]
+    np.testing.assert_array_equal(again.times_all, ms.times_all)
+    assert len(set(ms.cameras())) == 1
