@@ -332,7 +332,7 @@ class MultiSequence:
 
     def describe(self) -> list[dict]:
         """run.json's account of the recordings: each one's spec and block."""
-        return [{**r.to_dict(), "label": r.label(), "run_frames": [b.offset, b.offset + b.span], "block": vars(b)}
+        return [{**r.to_dict(), "label": r.label(), "run_frames": [b.offset, b.offset + b.span]}
                 for r, b in zip(self.recordings, self.blocks, strict=True)]
 
 
@@ -356,7 +356,10 @@ def run_sequence(run: dict):
     if run.get("recordings"):
         names = {f.name for f in fields(Recording)}
         recs = [Recording.from_dict({k: v for k, v in d.items() if k in names}) for d in run["recordings"]]
-        return MultiSequence.open(recs, [Block(**d["block"]) for d in run["recordings"]])
+        blocks = [Block(int(d["run_frames"][0]), int(r.frames[0]) if r.frames else 0,
+                        int(d["run_frames"][1]) - int(d["run_frames"][0])) for r, d in zip(recs, run["recordings"],
+                                                                                          strict=True)]
+        return MultiSequence.open(recs, blocks)
     from mrslam.io.kitti import KittiSequence
 
     return KittiSequence.open(run["root"], run["sequence"])
