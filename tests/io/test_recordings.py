@@ -125,3 +125,15 @@ def test_a_named_world_frame_and_the_run_directory_account(tmp_path):
     assert again.parts() == ms.parts() == [(0, 5), (5, 9)]
     np.testing.assert_array_equal(again.times_all, ms.times_all)
     assert len(set(ms.cameras())) == 1
+
+
+def test_cli_run_robot_data_errors_are_one_line(tmp_path):
+    from tests.conftest import run_cli
+
+    r = run_cli("run", "--robot-data", "euroc:/x,euroc:/y", "--robots", "3", "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "--robot-data gives a robot per recording: no --robots" in r.stderr
+    r = run_cli("run", "--robot-data", "euroc:/x", "--kitti", "/k", "--sequence", "00", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "give one of --kitti, --euroc, --bag, --robot-data" in r.stderr
+    r = run_cli("run", "--robot-data", f"euroc:{tmp_path / 'none'}", "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not an EuRoC ASL folder" in r.stderr
