@@ -115,6 +115,9 @@ def print_run(rep: dict, out: Path) -> None:
     if "ate_keyframes_aligned_m" in a:
         rows.append(("ATE (keyframes)", f"odometry only {a['ate_keyframes_odometry_only_m']:.2f} m -> aligned "
                                         f"{a['ate_keyframes_aligned_m']:.2f} m; robots aligned {a['robots_aligned']}"))
+    if "ate_keyframes_aligned_m" not in a and a.get("ate_per_robot_m"):  # recordings without a shared world
+        rows.append(("ATE per robot", ", ".join(f"robot {r} {v:.2f} m" for r, v in a["ate_per_robot_m"].items())
+                     + f" ({a.get('note', '')})"))
     world = (rep.get("backend") or {}).get("world_scale", "")
     if "ate_keyframes_aligned_sim3_m" in a and "monocular" in world:  # the SE(3) figure is in a robot's unit
         rows.append(("  after Sim(3)", f"{a['ate_keyframes_aligned_sim3_m']:.2f} m (the world frame is in {world})"))

@@ -428,6 +428,13 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
         "query_timeouts": sum(len(a["timeouts"]) for a in primary.add_results) + primary.timeouts,
         "faults": _faults(primary, cfg, stats),
     }
+    own = getattr(seq, "gt_own", None)  # recordings' ground truth in frames of their own (no shared world)
+    if gt is None and own is not None:
+        mine = {r for r, (a, _b) in enumerate(parts) if seq.recording_of(a) in seq.gt_recordings}
+        report["accuracy"] = {"ate_per_robot_m": {str(r): ate(own.poses[t.frames[t.output()], :3, 3],
+                                                              t.poses[t.output(), :3, 3])
+                                                  for r, t in tracks.items() if r in mine and t.output().sum() >= 3},
+                              "note": f"per robot only: {seq.gt_note}"}
     if primary.alignment is not None:
         report["backend_batch_check"] = batch_check(robots, closures, cfg, poses_net)
     report["headline"] = report["aligned"]["headline"]

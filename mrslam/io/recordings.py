@@ -306,24 +306,31 @@ class MultiSequence:
         return Trajectory(self.gt.poses[ids].copy(), self.times_all[ids].copy())
 
     def _groundtruth(self) -> tuple[Trajectory | None, str]:
-        """Every opened recording's ground truth in one world frame, at run frames; else (None, why)."""
-        opened = [(r, s, b) for r, s, b in zip(self.recordings, self.seqs, self.blocks, strict=True) if s is not None]
-        worlds = {r.world() for r, _s, _b in opened}
-        if None in worlds:
-            return None, "a recording without ground truth"
-        if len(worlds) > 1:
-            return None, f"the recordings' ground truth is in {len(worlds)} world frames ({', '.join(sorted(worlds))})"
-        poses = np.tile(np.eye(4), (self.total, 1, 1))
-        for rec, s, b in opened:
+        """Every opened recording's ground truth in one world frame, at run frames; else (None, why). Each
+        recording's own ground truth, in its own frame, is ``gt_own`` (at the run frames of the recordings
+        ``gt_recordings``; None when none has any): a robot's own ATE needs no shared frame."""
+        poses, have, notes = np.tile(np.eye(4), (self.total, 1, 1)), [], []
+        for i, (rec, s, b) in enumerate(zip(self.recordings, self.seqs, self.blocks, strict=True)):
+            if s is None:
+                continue
             local = np.asarray(s.frame_ids, np.int64)
             local = local[(local >= b.first) & (local < b.first + b.span)]
-            gt = s.groundtruth(local)
+            gt = s.groundtruth(local) if rec.world() is not None else None
             if gt is None:
-                return None, f"{rec.label()} has no ground truth"
-            if len(gt) != len(local):
-                return None, f"{rec.label()}: ground truth covers {len(gt)} of {len(local)} frames"
-            poses[local - b.first + b.offset] = gt.poses
-        return Trajectory(poses, self.times_all.copy()), ""
+                notes.append(f"{rec.label()} has no ground truth")
+            elif len(gt) != len(local):
+                notes.append(f"{rec.label()}: ground truth covers {len(gt)} of {len(local)} frames")
+            else:
+                poses[local - b.first + b.offset] = gt.poses
+                have.append(i)
+        self.gt_recordings = have
+        self.gt_own = Trajectory(poses, self.times_all.copy()) if have else None
+        if notes:
+            return None, notes[0]
+        worlds = sorted({self.recordings[i].world() for i in have})
+        if len(worlds) > 1:
+            return None, f"the recordings' ground truth is in {len(worlds)} world frames ({', '.join(worlds)})"
+        return self.gt_own, ""
 
     def cameras(self) -> list[str]:
         """Each opened recording's camera (fx fy cx cy, baseline), as text: a fleet's differ when they differ."""

@@ -46,9 +46,12 @@ def test_a_kitti_folder_and_a_bag_as_two_robots(kitti_and_bag, tmp_path):
     run = json.loads((out / "run.json").read_text())
     assert [x["kind"] for x in run["recordings"]] == ["kitti", "bag"]
     assert run["parts"] == {"0": [0, 11], "1": [11, 22]}
-    assert run["ground_truth"] == "a recording without ground truth"
+    assert run["ground_truth"] == f"bag:{bag} has no ground truth"
     rep = json.loads((out / "report.json").read_text())
     assert rep["relative_recall"] == 1.0 and rep["reference_matches"] >= 3
+    # no shared ground truth: the KITTI robot's own ATE only, against its own ground truth
+    assert set(rep["accuracy"]["ate_per_robot_m"]) == {"0"} and 0 < rep["accuracy"]["ate_per_robot_m"]["0"] < 1.0
+    assert rep["accuracy"]["note"] == f"per robot only: bag:{bag} has no ground truth"
     rows = [x for x in csv.DictReader((out / "closures.csv").open()) if x["status"] == "accepted"]
     pairs = [x for x in rows if {x["query_robot"], x["candidate_robot"]} == {"0", "1"}]
     assert len(pairs) >= 3

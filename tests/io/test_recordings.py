@@ -81,6 +81,9 @@ def test_recordings_end_to_end_in_one_numbering():
     np.testing.assert_array_equal(ms.calib.K, k0.calib.K)
     # three world frames: no ground truth for the run, and it says why
     assert ms.gt is None and "3 world frames" in ms.gt_note
+    assert ms.gt_recordings == [0, 1, 2]  # ... but each robot's own, in its own frame
+    np.testing.assert_array_equal(ms.gt_own.poses[11:31], k1.gt.poses[5:25])
+    np.testing.assert_array_equal(ms.gt_own.poses[31:], e.groundtruth(np.arange(12)).poses)
     with pytest.raises(DatasetError, match="frame 43 is in none of the run's recordings"):
         ms.read(43)
 
