@@ -263,3 +263,12 @@ def test_cli_vo_on_a_bag_and_its_one_line_errors(kitti_bags, tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no calibration" in r.stderr
     r = run_cli("vo", "--kitti", "k", "--sequence", "00", "--left-topic", "/a", "--out", str(tmp_path / "y"))
     assert r.returncode == 2 and "--left-topic is an option of --bag PATH" in r.stderr
+
+
+def test_dataset_info_of_a_bag(kitti_bags):
+    from mrslam.io.info import dataset_info
+
+    seq, bags = kitti_bags
+    info = dataset_info(_open(_kitti_spec(bags["sqlite3"])), verify=True)
+    assert info["dataset"] == "bag" and info["frames"] == 11 and info["poses"] is False
+    assert info["baseline_m"] == seq.calib.baseline and info["verified"]["stereo_frames"] == 11
