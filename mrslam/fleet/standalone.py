@@ -43,6 +43,7 @@ owners get insert-only copies (:func:`place_recognition.ownership.transitional_o
 
 from __future__ import annotations
 
+import copy
 import json
 import queue
 import threading
@@ -52,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mrslam.errors import DatasetError
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.keyframes import payload_of, selection_params, verification_params
 from mrslam.net.codec import MsgType
@@ -109,8 +111,14 @@ class StandaloneRobot:
             from mrslam.io.recordings import MultiSequence, Recording
 
             self.seq = MultiSequence.open([Recording.from_dict(opts.recording)], drop=opts.drop_frames)
+            # its frames are numbered as its own recording's, the other members' as theirs: ground truth
+            # cannot be looked up across the fleet, so the fleet's outputs have none (its VO's report has its own)
+            self.seq_out = copy.copy(self.seq)
+            self.seq_out.gt, self.seq_out.gt_own = None, None
+            self.seq_out.gt_note = "a robot on its own recording: no ground truth across the fleet"
         else:
             self.seq = KittiSequence.open(opts.root, opts.sequence, opts.drop_frames)
+            self.seq_out = self.seq  # (every member numbers the frames of the one sequence alike)
         ids = self.seq.frame_ids
         a, b = opts.frames if opts.frames else (int(ids[0]), int(ids[-1]) + 1)
         self.frames = np.array([f for f in ids if a <= f < b], np.int64)
@@ -343,7 +351,10 @@ class StandaloneRobot:
             if self.view is not None:
                 import cv2
 
-                img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
+                try:
+                    img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
+                except (AttributeError, DatasetError):  # a recording without image files (EuRoC, a bag)
+                    img = self.seq.read(int(kf.frame)).left
                 self._show("keyframe", self.robot, kf.index, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K,
                            data_s=kf.t - t0)
 
@@ -452,10 +463,10 @@ class StandaloneRobot:
         with self.lock:
             queries = list(self.queries)
         a, b = int(self.frames[0]), int(self.frames[-1]) + 1
-        meta = run_meta("robot", self.seq, self.n, {self.robot: (a, b)}, "dii", ".", robot=self.robot,
+        meta = run_meta("robot", self.seq_out, self.n, {self.robot: (a, b)}, "dii", ".", robot=self.robot,
                         fleet=self.opts.fleet, drop_frames=[list(x) for x in self.opts.drop_frames])
         frames_given = len(self.frames) + sum(len(d) for r, d in odom.items() if r != self.robot)
-        o = robot_outputs(self.robot, own, odom, mono, fields, res, heard, queries, self.seq, meta,
+        o = robot_outputs(self.robot, own, odom, mono, fields, res, heard, queries, self.seq_out, meta,
                           self.report(fields, res), frames_given, final)
         self.merged_ate = o.report["ate_merged_keyframes"]
         write_run_dir(self.out, o)

@@ -91,5 +91,8 @@ def test_standalone_robots_one_on_a_kitti_folder_one_on_a_bag(kitti_and_bag, tmp
         rep = json.loads((tmp_path / f"r{r}" / "report.json").read_text())
         assert rep["closures"]["accepted"] >= 1, texts[r]
         assert rep["aligned_robots"] == [0, 1]
+    run1 = json.loads((tmp_path / "r1" / "run.json").read_text())
+    assert run1["recordings"][0]["kind"] == "bag"
+    assert run1["ground_truth"] == "a robot on its own recording: no ground truth across the fleet"
     t1 = np.loadtxt(tmp_path / "r1" / "robot_1" / "frames.tum.txt")[:, 0]
     np.testing.assert_allclose(t1, CLOCK / 1e9 + seq.times_all[:11], rtol=0, atol=1e-6)
