@@ -1,6 +1,7 @@
 """ROS 2 bag reader (the ``rosbags`` library, the optional extra ``ros``): a recorded camera as a sequence.
 
-A bag (a rosbag2 directory: ``metadata.yaml`` and its ``.mcap`` or ``.db3`` storage) holds::
+A bag (a rosbag2 directory: ``metadata.yaml`` and its ``.mcap`` or ``.db3`` storage; or a bare ``.mcap``
+file) holds::
 
     LEFT_TOPIC    sensor_msgs/msg/Image (mono8, bgr8, rgb8, bgra8, rgba8, 8UC1, 8UC3, 8UC4)
                   or sensor_msgs/msg/CompressedImage (any format OpenCV decodes: jpeg, png, ...)
@@ -74,6 +75,14 @@ class BagSpec:
 
 def _stamp_ns(msg) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _deserialize(ts, raw: bytes, msgtype: str, where: str):
+    """A message from its CDR bytes; BagError naming ``where`` for a message that does not decode."""
+    try:
+        return ts.deserialize_cdr(raw, msgtype)
+    except Exception as e:  # noqa: BLE001 - rosbags' decoding errors: a truncated or foreign message
+        raise BagError(f"{where}: a {msgtype} message does not decode ({type(e).__name__}: {e})") from None
 
 
 def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
@@ -172,7 +181,7 @@ class BagSequence:
             conns = need(topic, (IMAGE, COMPRESSED), what)
             stamps, log = [], []
             for conn, t, raw in reader.messages(connections=conns):
-                stamps.append(_stamp_ns(ts.deserialize_cdr(raw, conn.msgtype)))
+                stamps.append(_stamp_ns(_deserialize(ts, raw, conn.msgtype, f"{path} {topic}")))
                 log.append(int(t))
             if not stamps:
                 raise BagError(f"{path}: topic {topic} has no messages")
@@ -191,7 +200,7 @@ class BagSequence:
         def first_info(topic: str, what: str):
             conns = need(topic, (CAMERA_INFO,), what)
             for conn, _t, raw in reader.messages(connections=conns):
-                return ts.deserialize_cdr(raw, conn.msgtype)
+                return _deserialize(ts, raw, conn.msgtype, f"{path} {topic}")
             raise BagError(f"{path}: topic {topic} ({what}) has no messages")
 
         maps = None
@@ -286,7 +295,7 @@ class BagSequence:
     def _image(self, s: _Stream, k: int) -> np.ndarray:
         want, t = int(s.stamps[k]), int(s.log[k])
         for conn, _t, raw in self._reader.messages(connections=s.connections, start=t, stop=t + 1):
-            msg = self._typestore.deserialize_cdr(raw, conn.msgtype)
+            msg = _deserialize(self._typestore, raw, conn.msgtype, f"{self.path} {s.topic}")
             if _stamp_ns(msg) == want:
                 return decode_image(msg, s.msgtype, f"{self.path} {s.topic} at {want * 1e-9:.9f} s")
         raise BagError(f"{self.path}: {s.topic}: the image stamped {want * 1e-9:.9f} s is gone")  # pragma: no cover

@@ -272,3 +272,15 @@ def test_dataset_info_of_a_bag(kitti_bags):
     info = dataset_info(_open(_kitti_spec(bags["sqlite3"])), verify=True)
     assert info["dataset"] == "bag" and info["frames"] == 11 and info["poses"] is False
     assert info["baseline_m"] == seq.calib.baseline and info["verified"]["stereo_frames"] == 11
+
+
+def test_a_message_that_does_not_decode(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    path = tmp_path / "broken"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/cam0/image_raw", "sensor_msgs/msg/Image", typestore=get_typestore(Stores.ROS2_HUMBLE))
+        w.write(c, 10**9, b"\x00\x01\x00\x00\x05")  # a CDR header and one byte: truncated
+    with pytest.raises(BagError, match=r"/cam0/image_raw: a sensor_msgs/msg/Image message does not decode"):
+        _open(BagSpec(str(path), "/cam0/image_raw", calib=_calib_file(tmp_path)))
