@@ -143,9 +143,6 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     from mrslam.viz import available as viz_available
     from mrslam.vocab import default_vocabulary
 
-    if opts.recordings:
-        raise FleetError("--live runs KITTI sequences only for now; a recording per robot: mrslam robot --bag/"
-                         "--euroc on each, or mrslam run without --live")
     for flag, used in (("--compare", opts.compare), ("--realtime", opts.realtime), ("--ports", opts.ports),
                        ("--resume", opts.resume), ("--kill", opts.kill), ("--mono", opts.mono),
                        ("--drop-frames", opts.drop_frames)):
@@ -155,8 +152,22 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
         raise FleetError(f"--live runs the DII (standalone robots); --scheme {opts.scheme} needs the runner")
     if opts.record:
         raise FleetError("--record is the runner's: with --live each robot records RUNDIR/robot_<r>/run.rrd")
-    seq = KittiSequence.open(opts.root, opts.sequence)
-    parts = choose_parts(seq, cfg, opts)
+    robot_data: list[list[str]] = []
+    if opts.recordings:  # each robot's mrslam robot dataset flags: its recording, in its own frame numbers
+        from mrslam.fleet.launcher import open_run_sequence
+        from mrslam.io.recordings import Recording, robot_flags
+
+        seq = open_run_sequence(opts)
+        recs = [Recording.from_dict(d) for d in opts.recordings]
+        if len(recs) > 1:
+            parts = [(b.first, b.first + b.span) for b in seq.blocks]
+            robot_data = [robot_flags(rec, part) for rec, part in zip(recs, parts, strict=True)]
+        else:  # one recording cut into parts: run frames are its own
+            parts = choose_parts(seq, cfg, opts)
+            robot_data = [robot_flags(recs[0], part) for part in parts]
+    else:
+        seq = KittiSequence.open(opts.root, opts.sequence)
+        parts = choose_parts(seq, cfg, opts)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     voc = Path(opts.vocabulary) if opts.vocabulary else default_vocabulary(seq, cfg, out.parent, print)
@@ -164,7 +175,8 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     rep = run_local_fleet(LocalFleet(opts.root, opts.sequence, parts, str(voc), str(out), replicas=args.replicas,
                                      rate_hz=args.rate if args.rate is not None else 0.0, sets=sets,
                                      mono_robots=opts.mono_robots, config=args.config or "",
-                                     linger_s=args.linger, view=opts.view, record=viz_available()))
+                                     linger_s=args.linger, view=opts.view, record=viz_available(),
+                                     robot_data=robot_data))
     r0 = rep["per_robot"][rep["merged_from_robot"]]
     print(f"{rep['robots']} standalone robots in {rep['wall_s']:.0f} s: robot {rep['merged_from_robot']} aligned "
           f"{r0['aligned_robots']} with {r0['closures']['accepted']} accepted closures "

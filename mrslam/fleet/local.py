@@ -49,12 +49,16 @@ class LocalFleet:
     config: str = ""  # a configuration file every robot reads
     view: str | None = None  # the live view: "spawn" (one viewer for the fleet) or a viewer's URL
     record: bool = False  # each robot records RUNDIR/robot_<r>/run.rrd (mrslam run --live: with the viz extra)
+    # each robot's dataset flags for mrslam robot (a recording per robot: --euroc DIR, --bag PATH --left-topic ...,
+    # --kitti ROOT --sequence SEQ, with --frames); empty: --kitti root --sequence sequence --frames of its part
+    robot_data: list[list[str]] = field(default_factory=list)
 
 
 def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int]) -> list[str]:
     a, b = f.parts[r]
-    cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(f.parts)), "--kitti", f.root,
-           "--sequence", f.sequence, "--frames", f"{a}:{b}", "--vocabulary", f.vocabulary, "--fleet", f.fleet,
+    data = f.robot_data[r] if f.robot_data else ["--kitti", f.root, "--sequence", f.sequence, "--frames", f"{a}:{b}"]
+    cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(f.parts)), *data,
+           "--vocabulary", f.vocabulary, "--fleet", f.fleet,
            "--secret", str(secret), "--listen", f"127.0.0.1:{ports[r]}", "--linger", str(f.linger_s),
            "--out", str(Path(f.out) / f"robot_{r}"), "--replicas", str(f.replicas), "--alignment", f.alignment,
            "--startup-timeout", "10" if f.late else "60", *[x for kv in f.sets for x in ("--set", kv)]]

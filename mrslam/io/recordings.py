@@ -343,6 +343,21 @@ class MultiSequence:
                 for r, b in zip(self.recordings, self.blocks, strict=True)]
 
 
+def robot_flags(rec: Recording, frames: tuple[int, int] | None = None) -> list[str]:
+    """``mrslam robot``'s dataset flags for a recording (``frames``: its frames [a, b), its own numbers)."""
+    if rec.kind == "kitti":
+        out = ["--kitti", rec.path, "--sequence", rec.sequence]
+    elif rec.kind == "euroc":
+        out = ["--euroc", rec.path]
+    else:
+        out = ["--bag", rec.path]
+        for k in BAG_KEYS:
+            if rec.bag.get(k):
+                out += [f"--{k.replace('_', '-')}", str(rec.bag[k])]
+    a, b = frames if frames is not None else (rec.frames or (None, None))
+    return out + ([] if a is None else ["--frames", f"{a}:{b}"])
+
+
 def open_fleet_sequence(spec: dict, robot: int | None = None, drop=()):
     """The sequence of a run's fleet.json: its recordings (robot r's alone with ``robot``), else its KITTI
     sequence (``root`` / ``sequence``)."""

@@ -140,3 +140,20 @@ def test_cli_run_robot_data_errors_are_one_line(tmp_path):
     assert r.returncode == 2 and "give one of --kitti, --euroc, --bag, --robot-data" in r.stderr
     r = run_cli("run", "--robot-data", f"euroc:{tmp_path / 'none'}", "--out", str(tmp_path / "c"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not an EuRoC ASL folder" in r.stderr
+
+
+def test_robot_flags_give_each_live_robot_its_recording(tmp_path):
+    from mrslam.fleet.local import LocalFleet, _command
+    from mrslam.io.recordings import robot_flags
+
+    recs = [Recording("kitti", "/k", "05", [100, 400]), Recording("euroc", "/e"),
+            Recording("bag", "/b", bag={"left_topic": "/l", "right_topic": "", "calib": "/c.txt", "tolerance_s": 0.01})]
+    flags = [robot_flags(r) for r in recs]
+    assert flags == [["--kitti", "/k", "--sequence", "05", "--frames", "100:400"], ["--euroc", "/e"],
+                     ["--bag", "/b", "--left-topic", "/l", "--calib", "/c.txt"]]
+    assert robot_flags(recs[1], (3, 9)) == ["--euroc", "/e", "--frames", "3:9"]
+    f = LocalFleet("", "", [(100, 400), (0, 95), (0, 10)], "v.npz", str(tmp_path), robot_data=flags)
+    cmd = _command(f, 2, [1, 2, 3], tmp_path / "s", [0, 1])
+    i = cmd.index("robot")
+    assert cmd[i + 1:i + 5] == ["--id", "2", "--robots", "3"] and cmd[i + 5:i + 11] == flags[2]
+    assert "--kitti" not in cmd
