@@ -128,3 +128,12 @@ def test_require_returns_the_module():
     import json
 
     assert require("json", "a test") is json
+
+
+def test_a_bag_without_the_ros_extra(tmp_path, monkeypatch, capsys):
+    _hide(monkeypatch, "rosbags")
+    (tmp_path / "bag").mkdir()
+    assert main(["vo", "--bag", str(tmp_path / "bag"), "--left-topic", "/cam0/image_raw", "--out",
+                 str(tmp_path / "vo")]) == 2
+    line = _one_line(capsys)
+    assert line.startswith("mrslam: error: reading a ROS 2 bag (--bag) needs rosbags, the optional extra ros")
