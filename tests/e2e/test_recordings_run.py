@@ -30,17 +30,22 @@ def kitti_and_bag(tmp_path_factory):
     kitti = need_data("kitti")
     seq = KittiSequence.open(kitti, "00")
     P = seq.projections
-    bag = write_bag(tmp_path_factory.mktemp("bag") / "robot1", "sqlite3",
-                    [(CLOCK + int(round(f.t * 1e9)), f.left, f.right) for f in seq.frames()],
+    d = tmp_path_factory.mktemp("bag")
+    bag = write_bag(d / "robot1", "sqlite3", [(CLOCK + int(round(f.t * 1e9)), f.left, f.right) for f in seq.frames()],
                     infos=(P["P0"], P["P1"], 1241, 376))
-    return kitti, seq, bag
+    from mrslam.vo.features import detect_orb
+    from place_recognition.vocabulary import VocabularyTree
+
+    # the fleet's vocabulary, small and quick (the runner's default would train one on the run's frames)
+    VocabularyTree.train([detect_orb(f.left, 1000)[1] for f in seq.frames()], k=8, L=3).save(d / "voc.npz")
+    return kitti, seq, bag, d / "voc.npz"
 
 
 def test_a_kitti_folder_and_a_bag_as_two_robots(kitti_and_bag, tmp_path):
-    kitti, seq, bag = kitti_and_bag
+    kitti, seq, bag, voc = kitti_and_bag
     out = tmp_path / "run"
     r = run_cli("run", "--robot-data", f"kitti:{kitti}:00,bag:{bag}", *BAG_FLAGS, "--compare", "centralized",
-                "--out", str(out))
+                "--vocabulary", str(voc), "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert not fleet_processes(out / "fleet.json")
     run = json.loads((out / "run.json").read_text())
@@ -70,19 +75,16 @@ def test_a_kitti_folder_and_a_bag_as_two_robots(kitti_and_bag, tmp_path):
 def test_standalone_robots_one_on_a_kitti_folder_one_on_a_bag(kitti_and_bag, tmp_path):
     """mrslam robot --bag: a standalone robot on its bag finds the other one, on its KITTI folder."""
     from mrslam.net.transport import free_port
-    from mrslam.vo.features import detect_orb
-    from place_recognition.vocabulary import VocabularyTree
 
-    kitti, seq, bag = kitti_and_bag
-    VocabularyTree.train([detect_orb(f.left, 1000)[1] for f in seq.frames()], k=8, L=3).save(tmp_path / "voc.npz")
+    kitti, seq, bag, voc = kitti_and_bag
     secret = tmp_path / "secret"
     subprocess.run([sys.executable, "-m", "mrslam", "fleet", "secret", str(secret)], check=True, capture_output=True)
     ports = [free_port(), free_port()]
     data = [["--kitti", str(kitti), "--sequence", "00"], ["--bag", str(bag), *BAG_FLAGS]]
     procs = [subprocess.Popen(
         [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", "2", *data[r], "--vocabulary",
-         str(tmp_path / "voc.npz"), "--fleet", "bag-test", "--secret", str(secret), "--listen",
-         f"127.0.0.1:{ports[r]}", "--fast", "--linger", "6", "--out", str(tmp_path / f"r{r}"),
+         str(voc), "--fleet", "bag-test", "--secret", str(secret), "--listen",
+         f"127.0.0.1:{ports[r]}", "--fast", "--linger", "4", "--out", str(tmp_path / f"r{r}"),
          *(["--connect", f"127.0.0.1:{ports[0]}"] if r else [])],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for r in (0, 1)]
     texts = [p.communicate(timeout=240)[0] for p in procs]
