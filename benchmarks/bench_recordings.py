@@ -9,6 +9,9 @@ Fleets:
   robot 2 frames 300-359 (elsewhere, its clock 5000 s later); a fleet file names their one world frame.
 * ``kitti_bag``: the real KITTI 00 folder (frames 0-10) and a ROS 2 bag (MCAP) of the same frames stamped on
   another clock (1.7e9 s later): two robots, no ground truth (a bag has none).
+* ``kitti_bag_mono``: the real KITTI 00 folder (stereo, frames 0-10) and a bag of the same left images only (PNG
+  CompressedImage, CameraInfo): a stereo and a monocular robot; printed too: how far apart the two aligned
+  trajectories put the same images (no ground truth for the bag, but the same images are the same poses).
 * ``kitti_mono`` (``--slow``): the real KITTI 00 left images, frames 500-639 and 560-699, as two recordings of
   one root (monocular robots; ground truth shared).
 
@@ -54,18 +57,30 @@ def _synthetic(work: Path) -> str:
     return str(fleet)
 
 
-def _kitti_bag(work: Path) -> str:
+def _kitti_bag(work: Path, mono: bool = False) -> str:
     sys.path.insert(0, str(ROOT))
     from mrslam.io import KittiSequence
     from tests.io.bagwriter import write_bag
 
     seq = KittiSequence.open(DATA / "kitti", "00")
-    bag = work / "kitti00_bag"
+    bag = work / ("kitti00_bag_mono" if mono else "kitti00_bag")
     if not bag.exists():
         P = seq.projections
-        write_bag(bag, "mcap", [(1_700_000_000 * 10**9 + int(round(f.t * 1e9)), f.left, f.right)
-                                for f in seq.frames()], infos=(P["P0"], P["P1"], 1241, 376))
+        write_bag(bag, "mcap", [(1_700_000_000 * 10**9 + int(round(f.t * 1e9)), f.left, None if mono else f.right)
+                                for f in seq.frames()], kind="png" if mono else "mono8",
+                  infos=(P["P0"], None if mono else P["P1"], 1241, 376))
     return f"kitti:{DATA / 'kitti'}:00,bag:{bag}"
+
+
+def _same_image_gap(out: Path) -> dict:
+    """Robots 0 and 1 drove the same images: the distance between their aligned positions of each."""
+    import numpy as np
+
+    a = np.loadtxt(out / "robot_a.kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+    b = np.loadtxt(out / "robot_b.kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+    d = np.linalg.norm(a - b, axis=1)
+    return {"same_image_gap_m_median": float(np.median(d)), "same_image_gap_m_max": float(d.max()),
+            "images": int(len(d))}
 
 
 BAG_FLAGS = ["--left-topic", "/cam0/image_raw", "--right-topic", "/cam1/image_raw",
@@ -92,7 +107,9 @@ def _run(name: str, robot_data: str, work: Path, extra=()) -> dict:
            "closures_accepted": c["accepted"], "closures_verified": c["verified"],
            "robot_pairs": c["robot_pairs"], "relative_recall": rep.get("relative_recall"),
            "reference_matches": rep.get("reference_matches"), "headline": rep.get("headline"),
-           "bytes_per_add_query_kB": round(rep["bytes_per_query"]["total"] / 1e3, 1)}
+           "bytes_per_add_query_kB": round(rep["bytes_per_query"]["total"] / 1e3, 1),
+           "monocular_robots": rep.get("monocular_robots"),
+           "world_scale": (rep.get("backend") or {}).get("world_scale")}
     for k in ("verified_correct", "accepted_wrong"):
         if k in c:
             res[f"closures_{k}"] = c[k]
@@ -112,7 +129,13 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     results = {"synthetic": _run("synthetic", _synthetic(work), work),
-               "kitti_bag": _run("kitti_bag", _kitti_bag(work), work, BAG_FLAGS)}
+               "kitti_bag": _run("kitti_bag", _kitti_bag(work), work, BAG_FLAGS),
+               "kitti_bag_mono": _run("kitti_bag_mono", _kitti_bag(work, mono=True), work,
+                                      BAG_FLAGS[:2] + BAG_FLAGS[4:])}
+    for name in ("kitti_bag", "kitti_bag_mono"):
+        results[name].update(_same_image_gap(work / f"run_{name}"))
+        print(f"{name}: the same images {results[name]['same_image_gap_m_median']:.3f} m apart (median), "
+              f"{results[name]['same_image_gap_m_max']:.3f} m at most", flush=True)
     if args.slow:
         mono = DATA / "kitti_mono"
         results["kitti_mono"] = _run("kitti_mono", f"kitti:{mono}:00:500:640,kitti:{mono}:00:560:700", work)

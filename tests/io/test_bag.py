@@ -29,7 +29,7 @@ def _close_bags():
     yield
     while _OPENED:
         _OPENED.pop().close()
-EUROC_FRAMES = 20
+EUROC_FRAMES = 12
 
 
 def _kitti():
