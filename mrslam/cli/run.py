@@ -80,8 +80,10 @@ def run(args: argparse.Namespace) -> int:
                       robot_frames=[frame_range(x, "--robot-frames") for x in (args.robot_frames or "").split(",")
                                     if x])
     opts.recordings = [r.to_dict() for r in recordings]
-    if len(recordings) > 1 and (opts.robot_frames or args.robots is not None or args.parts is not None):
-        raise DatasetError("--robot-data gives a robot per recording: no --robots, --parts or --robot-frames")
+    if len(recordings) > 1 and (opts.robot_frames or args.robots is not None or args.parts is not None
+                                or args.frames or args.whole):
+        raise DatasetError("--robot-data gives a robot per recording: no --robots, --parts, --whole, --frames or "
+                           "--robot-frames (a recording's frames: kitti:ROOT:SEQ:A:B, euroc:DIR:A:B, ...)")
     if opts.robot_frames:
         opts.robots = len(opts.robot_frames)
     opts.resume = args.resume
