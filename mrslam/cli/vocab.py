@@ -48,7 +48,9 @@ def train(args: argparse.Namespace) -> int:
                 raise DatasetError(f"{pattern}: no image matches")
             images.extend(Path(h) for h in hits)
     if args.kitti or args.euroc or args.bag:
-        seq = open_dataset(args)
+        from mrslam.config import load_config
+
+        seq = open_dataset(args, load_config(args.config, args.set) if args.bag else None)
         a, b = parse_frame_range(args.frames, int(seq.frame_ids[-1]) + 1)
         ids = seq.ids_in(a, b)[:: args.every]
         images.extend((seq, int(i)) for i in ids)
