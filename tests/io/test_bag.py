@@ -284,3 +284,14 @@ def test_a_message_that_does_not_decode(tmp_path):
         w.write(c, 10**9, b"\x00\x01\x00\x00\x05")  # a CDR header and one byte: truncated
     with pytest.raises(BagError, match=r"/cam0/image_raw: a sensor_msgs/msg/Image message does not decode"):
         _open(BagSpec(str(path), "/cam0/image_raw", calib=_calib_file(tmp_path)))
+
+
+def test_vocab_train_on_a_bag(kitti_bags, tmp_path):
+    from mrslam.cli import main
+    from place_recognition.vocabulary import VocabularyTree
+
+    _seq, bags = kitti_bags
+    assert main(["vocab", "train", "--bag", str(bags["mcap"]), "--left-topic", "/cam0/image_raw", "--calib",
+                 str(_seq.seq_dir / "calib.txt"), "--every", "2", "--k", "4", "--L", "2", "--features", "500",
+                 "--out", str(tmp_path / "v.npz")]) == 0
+    assert VocabularyTree.load(tmp_path / "v.npz").n_words == 16
