@@ -329,6 +329,12 @@ class BagSequence:
             self._reader.close()
             self._reader = None
 
+    def __del__(self) -> None:  # a sequence nobody closed (a command's): its storage file closes with it
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - at interpreter exit the reader's modules may be gone
+            pass
+
     def __enter__(self) -> BagSequence:
         return self
 
