@@ -249,3 +249,20 @@ def test_real_kitti01_highway_ramp(kitti_root, tmp_path):
 
     heading = rot_deg(np.linalg.inv(np.linalg.inv(gt[0]) @ gt[50]) @ ours[50])
     assert heading < 0.85, heading  # 1.7 deg two sessions ago, 0.98 without far points
+
+
+def test_reports_of_a_run_whose_first_segment_has_two_frames():
+    """A first segment of one or two frames (lost at once, e.g. the real EuRoC sparse frames spread over a whole
+    flight) has nothing to align: the reports are empty instead of failing (mrslam vo used to crash there)."""
+    from types import SimpleNamespace
+
+    from mrslam.vo.run import mono_report, trajectory_report
+
+    T = [np.eye(4) for _ in range(5)]
+    for i, P in enumerate(T):
+        P[0, 3] = float(i)
+    seq = SimpleNamespace(groundtruth=lambda f: SimpleNamespace(poses=np.array([T[int(i)] for i in f])))
+    frames, segs = list(range(5)), [0, 0, 1, 1, 1]
+    assert trajectory_report(seq, frames, T, segs) == {} and mono_report(seq, frames, T, segs) == {}
+    rep = trajectory_report(seq, frames, T, [0, 0, 0, 1, 1])  # three frames: a report
+    assert rep["ate_rmse_m"] < 1e-9 and abs(rep["path_length_m"] - 2.0) < 1e-9

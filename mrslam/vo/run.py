@@ -73,6 +73,8 @@ def mono_report(seq, frames, poses, segs, window: int = 50) -> dict:
         return {}
     P, segs_a = np.asarray(poses), np.asarray(segs)
     main = segs_a == segs_a[0]
+    if main.sum() <= 2:  # (a first segment of one or two frames: nothing to align)
+        return {}
     G, E = gt.poses[main, :3, 3], P[main, :3, 3]
     R, t, s = umeyama(E, G, with_scale=True)
     err = np.linalg.norm(E @ R.T * s + t - G, axis=1)
@@ -99,6 +101,8 @@ def trajectory_report(seq, frames, poses, segs) -> dict:
         return {}
     P, segs_a = np.asarray(poses), np.asarray(segs)
     main = segs_a == segs_a[0]
+    if main.sum() <= 2:  # (a first segment of one or two frames: nothing to align)
+        return {}
     G = np.linalg.inv(gt.poses[0]) @ gt.poses
     rep = {"ate_rmse_m": ate(G[main, :3, 3], P[main, :3, 3]), **kitti_odometry_error(G[main], P[main])}
     e = np.linalg.inv(G[main][-1]) @ P[main][-1]
