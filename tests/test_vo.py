@@ -261,7 +261,9 @@ def test_reports_of_a_run_whose_first_segment_has_two_frames():
     T = [np.eye(4) for _ in range(5)]
     for i, P in enumerate(T):
         P[0, 3] = float(i)
-    seq = SimpleNamespace(groundtruth=lambda f: SimpleNamespace(poses=np.array([T[int(i)] for i in f])))
+    from mrslam.io.trajectory import Trajectory
+
+    seq = SimpleNamespace(groundtruth=lambda f: Trajectory(np.array([T[int(i)] for i in f])))
     frames, segs = list(range(5)), [0, 0, 1, 1, 1]
     assert trajectory_report(seq, frames, T, segs) == {} and mono_report(seq, frames, T, segs) == {}
     rep = trajectory_report(seq, frames, T, [0, 0, 0, 1, 1])  # three frames: a report
