@@ -25,8 +25,8 @@ def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = 
     if len(kps) > n_features:
         h, w = img.shape[:2]
         gx, gy = grid
-        pts = np.array([k.pt for k in kps])
-        resp = np.array([k.response for k in kps])
+        pts = cv2.KeyPoint_convert(kps).astype(np.float64)  # the float32 coordinates, as k.pt holds them
+        resp = np.fromiter((k.response for k in kps), np.float64, len(kps))
         cell = (np.minimum((pts[:, 0] * gx / w).astype(int), gx - 1)
                 + gx * np.minimum((pts[:, 1] * gy / h).astype(int), gy - 1))
         order = np.lexsort((-resp, cell))  # by cell, strongest first
@@ -40,7 +40,7 @@ def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = 
         extra = n_features - int(chosen.sum())
         if extra > 0 and len(rest):
             chosen[rest[np.argsort(-resp[rest])[:extra]]] = True
-        kps = [k for k, c in zip(kps, chosen, strict=True) if c]
+        kps = [kps[i] for i in np.flatnonzero(chosen).tolist()]
     kps, desc = orb.compute(img, kps)
     if desc is None:
         return [], np.zeros((0, 32), np.uint8)

@@ -50,8 +50,8 @@ class StereoFeatures:
 def keypoint_arrays(kps: list[cv2.KeyPoint]) -> tuple[np.ndarray, np.ndarray]:
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.int8)
-    pts = np.array([k.pt for k in kps], dtype=np.float32)
-    octs = np.array([k.octave for k in kps], dtype=np.int8)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False)
+    octs = np.fromiter((k.octave for k in kps), np.int8, len(kps))
     return pts, octs
 
 
@@ -80,13 +80,17 @@ def match_stereo(pl: np.ndarray, ol: np.ndarray, dl: np.ndarray, pr: np.ndarray,
     if len(li) == 0:
         return out
     d = np.bitwise_count(dl.view(np.uint64)[li] ^ dr.view(np.uint64)[ri]).sum(1, dtype=np.int32)
-    srt = np.lexsort((d, li))
-    li, ri, d = li[srt], ri[srt], d[srt]
-    first = np.flatnonzero(np.r_[True, li[1:] != li[:-1]])
-    best_l, best_r, best_d = li[first], ri[first], d[first]
-    second = np.full(len(first), 1 << 20)
-    has2 = np.r_[first[1:], len(li)] - first > 1
-    second[has2] = d[first[has2] + 1]
+    # per left keypoint (li is sorted): the first right candidate with the smallest distance (a stable sort's
+    # pick) and the smallest distance among the others, without sorting
+    start = np.flatnonzero(np.r_[True, li[1:] != li[:-1]])
+    size = np.diff(np.r_[start, len(li)])
+    low = np.minimum.reduceat(d, start)
+    at_min = np.flatnonzero(d == np.repeat(low, size))
+    pick = at_min[np.r_[True, li[at_min[1:]] != li[at_min[:-1]]]]
+    best_l, best_r, best_d = li[pick], ri[pick], low
+    rest = d.copy()
+    rest[pick] = 1 << 20
+    second = np.minimum.reduceat(rest, start)  # 1 << 20 where there is no other candidate
     good = (best_d <= max_hamming) & (best_d < ratio * second)
     out[best_l[good]] = best_r[good]
     return out
@@ -108,27 +112,42 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, pl: np.ndarray, xr: np
     idx = np.flatnonzero(valid)
     if len(idx) == 0:
         return out, valid
-    # integer SADs (exact in any order): the left patch, and one strip of the right row band per point that
-    # holds every shifted patch (a sliding window over it), instead of one gather per shift
-    work = np.int16 if left.dtype == np.uint8 and right.dtype == np.uint8 else np.float64
-    offs = np.arange(-half, half + 1)
-    rows = vl[idx, None, None] + offs[None, :, None]  # (k, 11, 1)
-    patch_l = left[rows, ul[idx, None, None] + offs[None, None, :]].astype(work)  # (k, 11, 11)
-    patch_l -= patch_l[:, half:half + 1, half:half + 1]  # ORB-SLAM: subtract the centre value
-    shifts = np.arange(-search - 1, search + 2)  # one extra on each side for the parabola at the ends
+    # integer SADs (exact in any order) for 8-bit images. The left patch (centre value subtracted, as
+    # ORB-SLAM) and the right row band that holds every shifted patch are gathered once with the points on the
+    # LAST axis, so that each shift's difference, absolute value and sum run over long contiguous rows
+    exact = left.dtype == np.uint8 and right.dtype == np.uint8
+    work = np.int16 if exact else np.float64
+    size = 2 * half + 1
+    nsh = 2 * search + 3  # the shifts -search-1..search+1: one extra on each side for the parabola at the ends
     reach = half + search + 1
-    strip = right[rows, ur[idx, None, None] + np.arange(-reach, reach + 1)[None, None, :]].astype(work)
-    win = np.lib.stride_tricks.sliding_window_view(strip, 2 * half + 1, axis=2)  # (k, 11, shifts, 11)
-    centre = strip[:, half, half:half + len(shifts)]  # (k, shifts): each shifted patch's centre value
-    diff = patch_l[:, :, None, :] - (win - centre[:, None, :, None])
-    sad = np.abs(diff).sum(axis=(1, 3), dtype=np.int32 if work is np.int16 else np.float64).astype(np.float32)
-    inner = sad[:, 1:-1]
-    best = inner.argmin(axis=1) + 1
-    d1, d2, d3 = sad[np.arange(len(idx)), best - 1], sad[np.arange(len(idx)), best], sad[np.arange(len(idx)), best + 1]
+    k = len(idx)
+    v0, u0, r0 = vl[idx] - half, ul[idx] - half, ur[idx] - reach
+    win = np.lib.stride_tricks.sliding_window_view
+    patch_l = np.ascontiguousarray(win(left, (size, size))[v0, u0].transpose(1, 2, 0), dtype=work)  # (11, 11, k)
+    patch_l -= patch_l[half, half]
+    strip = np.ascontiguousarray(win(right, (size, size + nsh - 1))[v0, r0].transpose(1, 2, 0), dtype=work)
+    centre = strip[half, half:half + nsh]  # (nsh, k): each shifted patch's centre value
+    buf = np.empty((size, size, k), work)
+    # 8-bit: |difference| <= 510, so a patch's SAD (<= 121 x 510 < 2^16) sums exactly in uint16
+    flat = buf.reshape(size * size, k)
+    acc = np.int32 if exact else np.float64
+    if exact and size * size * 510 < 1 << 16:
+        flat, acc = flat.view(np.uint16), np.uint16
+    sad = np.empty((nsh, k), np.float32)
+    for s in range(nsh):
+        np.subtract(strip[:, s:s + size], centre[s], out=buf)
+        np.subtract(patch_l, buf, out=buf)
+        np.abs(buf, out=buf)
+        sad[s] = flat.sum(axis=0, dtype=acc)
+    sad = sad.T
+    shifts = np.arange(-search - 1, search + 2)
+    best = sad[:, 1:-1].argmin(axis=1) + 1
+    ar = np.arange(k)
+    d1, d2, d3 = sad[ar, best - 1], sad[ar, best], sad[ar, best + 1]
     den = 2.0 * (d1 + d3 - 2.0 * d2)
     with np.errstate(divide="ignore", invalid="ignore"):
         delta = np.where(den > 0, (d1 - d3) / den, 0.0)
-    good = (np.abs(delta) < 1.0) & (best > 1) & (best < len(shifts) - 2)
+    good = (np.abs(delta) < 1.0) & (best > 1) & (best < nsh - 2)
     out[idx[good]] = (ur[idx[good]] + shifts[best[good]] + delta[good]).astype(np.float32)
     valid[idx[~good]] = False
     return out, valid

@@ -55,6 +55,13 @@ class _MapKF:
     Z: np.ndarray  # (M,) stereo depth where the point was triangulated (m)
 
 
+def _image_std(img: np.ndarray) -> float:
+    """The image's standard deviation (OpenCV's one pass; numpy's std builds float64 copies of the image)."""
+    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16, np.float32, np.float64):
+        return float(cv2.meanStdDev(img)[1][0, 0])
+    return float(img.std())
+
+
 def _rot_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
 
@@ -92,16 +99,18 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     cnt = np.fromiter(map(len, lists), np.int64, len(lists))
     if cnt.sum() == 0:
         return none
-    mi = np.repeat(vis, cnt)
+    mi = np.repeat(vis, cnt)  # sorted, as vis is
     fi = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
     ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
     mi, fi = mi[ok], fi[ok]
     if len(mi) == 0:
         return none
-    ham = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64)).sum(1)
-    order = np.lexsort((ham, mi))
-    mi, fi, ham = mi[order], fi[order], ham[order]
-    first = np.r_[True, mi[1:] != mi[:-1]]
+    ham = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64)).sum(1, dtype=np.int32)
+    # per map point, its first candidate (in the tree's order) with the smallest distance: a stable sort's
+    # pick, without sorting
+    start = np.flatnonzero(np.r_[True, mi[1:] != mi[:-1]])
+    at_min = np.flatnonzero(ham == np.repeat(np.minimum.reduceat(ham, start), np.diff(np.r_[start, len(mi)])))
+    first = at_min[np.r_[True, mi[at_min[1:]] != mi[at_min[:-1]]]]
     mi, fi, ham = mi[first], fi[first], ham[first]
     good = ham <= max_hamming
     mi, fi, ham = mi[good], fi[good], ham[good]
@@ -324,7 +333,7 @@ class StereoVO(TimedVO):
 
     def _process(self, frame: StereoFrame) -> FrameResult:
         c = self.cfg
-        if frame.left is None or frame.left.std() < 2.0:
+        if frame.left is None or _image_std(frame.left) < 2.0:
             return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
         sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, c.max_disparity,
                              c.fast_threshold)

@@ -1,0 +1,72 @@
+"""The stereo VO's vectorised kernels against plain per-point references (the same definition, written as loops)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from mrslam.vo.features import detect_orb
+from mrslam.vo.stereo import keypoint_arrays, refine_disparity
+
+
+def _images(dtype, seed=0):
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.integers(0, 256, (120, 400)).astype(np.float32), (0, 0), 1.2)
+    left = np.clip(big[:, :300] * 1.5 - 60, 0, 255)
+    right = np.clip(np.roll(big, -7, axis=1)[:, :300] * 1.5 - 60, 0, 255)  # shifted 7 px, clipped: flat spots
+    return left.astype(dtype), right.astype(dtype)
+
+
+def _refine_reference(left, right, pl, xr, half=5, search=5):
+    """ORB-SLAM's SAD search written point by point: the patches minus their centre values, shifts
+    -search-1..search+1, the best inner shift, a parabola through its neighbours."""
+    h, w = left.shape
+    out, valid = xr.astype(np.float32).copy(), np.zeros(len(pl), bool)
+    L, R = left.astype(np.float64), right.astype(np.float64)
+    for i, ((x, y), r) in enumerate(zip(pl, xr, strict=True)):
+        ul, vl, ur = int(np.round(x)), int(np.round(y)), int(np.round(r))
+        if not (ul - half >= 0 and ul + half < w and vl - half >= 0 and vl + half < h
+                and ur - half - search - 1 >= 0 and ur + half + search + 1 < w):
+            continue
+        pa = L[vl - half:vl + half + 1, ul - half:ul + half + 1]
+        pa = pa - pa[half, half]
+        sad = []
+        for s in range(-search - 1, search + 2):
+            pb = R[vl - half:vl + half + 1, ur + s - half:ur + s + half + 1]
+            sad.append(np.abs(pa - (pb - pb[half, half])).sum())
+        sad = np.float32(sad)
+        b = int(np.argmin(sad[1:-1])) + 1
+        d1, d2, d3 = sad[b - 1], sad[b], sad[b + 1]
+        den = 2.0 * (d1 + d3 - 2.0 * d2)
+        delta = (d1 - d3) / den if den > 0 else 0.0
+        if abs(delta) < 1.0 and 1 < b < len(sad) - 2:
+            out[i], valid[i] = np.float32(ur + (b - search - 1) + delta), True
+    return out, valid
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_refine_disparity_equals_the_point_by_point_search(dtype):
+    left, right = _images(dtype)
+    rng = np.random.default_rng(1)
+    n = 400
+    pl = np.c_[rng.uniform(-3, 303, n), rng.uniform(-3, 123, n)].astype(np.float32)  # some off the borders
+    xr = (pl[:, 0] - 7 + rng.uniform(-4, 4, n)).astype(np.float32)
+    got, ok = refine_disparity(left, right, pl, xr)
+    want, ok_want = _refine_reference(left, right, pl, xr)
+    assert ok.sum() > 200 and (~ok).sum() > 20  # both outcomes exercised
+    np.testing.assert_array_equal(ok, ok_want)
+    if dtype is np.uint8:
+        np.testing.assert_array_equal(got, want)  # integer SADs: exactly the same
+    else:
+        np.testing.assert_allclose(got, want, atol=1e-4)
+    assert np.median(np.abs(got[ok] - (pl[ok, 0] - 7))) < 0.5  # and it finds the 7 px shift (start: up to 4 off)
+
+
+def test_keypoint_arrays_hold_the_keypoints_fields():
+    left, _ = _images(np.uint8, seed=3)
+    img = cv2.resize(left, (900, 360))
+    kps, desc = detect_orb(img, 500)
+    pts, octs = keypoint_arrays(kps)
+    assert len(kps) == len(desc) == len(pts) > 100 and pts.dtype == np.float32 and octs.dtype == np.int8
+    np.testing.assert_array_equal(pts, np.array([k.pt for k in kps], np.float32))
+    np.testing.assert_array_equal(octs, np.array([k.octave for k in kps], np.int8))
+    assert len(set(octs.tolist())) > 2
