@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mrslam.vo.features import detect_orb
-from mrslam.vo.stereo import keypoint_arrays, refine_disparity
+from mrslam.vo.stereo import keypoint_arrays, match_stereo, refine_disparity
 
 
 def _images(dtype, seed=0):
@@ -70,3 +70,43 @@ def test_keypoint_arrays_hold_the_keypoints_fields():
     np.testing.assert_array_equal(pts, np.array([k.pt for k in kps], np.float32))
     np.testing.assert_array_equal(octs, np.array([k.octave for k in kps], np.int8))
     assert len(set(octs.tolist())) > 2
+
+
+def _match_stereo_reference(pl, ol, dl, pr, orr, dr, min_disp, max_disp, max_hamming=75, ratio=0.9, row_tol=2.0):
+    """Per left keypoint: the right ones within the row band (row_tol x octave scale), the disparity range and
+    one octave; the smallest Hamming distance wins (among equal ones the first by row, np.argsort's order) if it
+    is under max_hamming and under ratio x the next smallest."""
+    rank = np.empty(len(pr), int)
+    rank[np.argsort(pr[:, 1])] = np.arange(len(pr))
+    bits = np.unpackbits(dl, axis=1), np.unpackbits(dr, axis=1)
+    out = np.full(len(pl), -1)
+    for i in range(len(pl)):
+        band = row_tol * 1.2 ** float(ol[i])
+        disp = pl[i, 0] - pr[:, 0]
+        cand = np.flatnonzero((np.abs(pr[:, 1] - pl[i, 1]) <= band) & (disp >= min_disp) & (disp <= max_disp)
+                              & (np.abs(orr.astype(int) - int(ol[i])) <= 1))
+        if len(cand) == 0:
+            continue
+        ham = (bits[0][i] != bits[1][cand]).sum(axis=1)
+        cand, ham = cand[np.lexsort((rank[cand], ham))], np.sort(ham)
+        second = ham[1] if len(ham) > 1 else 1 << 20
+        if ham[0] <= max_hamming and ham[0] < ratio * second:
+            out[i] = cand[0]
+    return out
+
+
+def test_match_stereo_equals_the_per_keypoint_search():
+    left, right = _images(np.uint8, seed=5)
+    left, right = cv2.resize(left, (900, 360)), cv2.resize(right, (900, 360))
+    kl, dl = detect_orb(left, 600)
+    kr, dr = detect_orb(right, 900)
+    pl, ol = keypoint_arrays(kl)
+    pr, orr = keypoint_arrays(kr)
+    rng = np.random.default_rng(2)
+    dr = dr.copy()
+    dr[rng.random(len(dr)) < 0.2] = dr[0]  # repeated descriptors: ties to break
+    for args in ((0.5, 300.0), (-4.0, 40.0, 50, 0.8)):
+        got = match_stereo(pl, ol, dl, pr, orr, dr, *args)
+        want = _match_stereo_reference(pl, ol, dl, pr, orr, dr, *args)
+        np.testing.assert_array_equal(got, want)
+        assert (got >= 0).sum() > 100

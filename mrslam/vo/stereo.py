@@ -63,34 +63,51 @@ def match_stereo(pl: np.ndarray, ol: np.ndarray, dl: np.ndarray, pr: np.ndarray,
     out = np.full(n, -1, np.int64)
     if n == 0 or len(pr) == 0:
         return out
-    order = np.argsort(pr[:, 1])
-    ry = pr[order, 1]
+    order = np.argsort(pr[:, 1])  # the right keypoints by row; ties between equal distances go to the first
+    rank = np.empty(len(pr), np.int64)
+    rank[order] = np.arange(len(pr))
+    o_l, o_r = ol.astype(np.int8, copy=False), orr.astype(np.int8, copy=False)
     band = row_tol * SCALE_FACTOR ** ol.astype(np.float64)
-    lo = np.searchsorted(ry, pl[:, 1] - band, "left")
-    hi = np.searchsorted(ry, pl[:, 1] + band, "right")
-    cnt = hi - lo
-    tot = int(cnt.sum())
-    if tot == 0:
+    xl = np.ascontiguousarray(pl[:, 0])
+    # candidates per right octave: its keypoints by row, the left keypoints at most one octave away
+    parts_l, parts_r = [], []
+    for o in np.unique(o_r):
+        grp = order[o_r[order] == o]  # this octave's right keypoints, by row
+        left = np.flatnonzero(np.abs(o_l - o) <= 1)
+        if len(left) == 0:
+            continue
+        ry = pr[grp, 1]
+        lo = np.searchsorted(ry, pl[left, 1] - band[left], "left")
+        hi = np.searchsorted(ry, pl[left, 1] + band[left], "right")
+        cnt = hi - lo
+        tot = int(cnt.sum())
+        if tot == 0:
+            continue
+        li = np.repeat(left, cnt)
+        ri = grp[np.repeat(lo - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(tot)]
+        disp = xl[li] - pr[ri, 0]
+        ok = (disp >= min_disp) & (disp <= max_disp)
+        parts_l.append(li[ok])
+        parts_r.append(ri[ok])
+    if not parts_l:
         return out
-    li = np.repeat(np.arange(n), cnt)
-    ri = order[np.repeat(lo - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(tot)]
-    disp = pl[li, 0] - pr[ri, 0]
-    ok = (disp >= min_disp) & (disp <= max_disp) & (np.abs(ol[li].astype(int) - orr[ri].astype(int)) <= 1)
-    li, ri = li[ok], ri[ok]
+    li, ri = np.concatenate(parts_l), np.concatenate(parts_r)
     if len(li) == 0:
         return out
-    d = np.bitwise_count(dl.view(np.uint64)[li] ^ dr.view(np.uint64)[ri]).sum(1, dtype=np.int32)
-    # per left keypoint (li is sorted): the first right candidate with the smallest distance (a stable sort's
-    # pick) and the smallest distance among the others, without sorting
-    start = np.flatnonzero(np.r_[True, li[1:] != li[:-1]])
-    size = np.diff(np.r_[start, len(li)])
-    low = np.minimum.reduceat(d, start)
-    at_min = np.flatnonzero(d == np.repeat(low, size))
-    pick = at_min[np.r_[True, li[at_min[1:]] != li[at_min[:-1]]]]
-    best_l, best_r, best_d = li[pick], ri[pick], low
-    rest = d.copy()
-    rest[pick] = 1 << 20
-    second = np.minimum.reduceat(rest, start)  # 1 << 20 where there is no other candidate
+    c = np.bitwise_count(dl.view(np.uint64)[li] ^ dr.view(np.uint64)[ri])
+    d = c[:, 0].astype(np.int64) + c[:, 1] + c[:, 2] + c[:, 3]
+    # per left keypoint: the smallest distance, the first in row order among equal ones (a stable sort's pick:
+    # the smallest key distance x m + row rank, unique per pair), and the smallest distance among the others
+    m = len(pr)
+    key = d * m + rank[ri]
+    none = np.iinfo(np.int64).max
+    best = np.full(n, none, np.int64)
+    np.minimum.at(best, li, key)
+    second = np.full(n, 1 << 20, np.int64)  # where there is no other candidate
+    np.minimum.at(second, li, np.where(key == best[li], 1 << 20, d))
+    best_l = np.flatnonzero(best != none)
+    best_d, best_r = best[best_l] // m, order[best[best_l] % m]
+    second = second[best_l]
     good = (best_d <= max_hamming) & (best_d < ratio * second)
     out[best_l[good]] = best_r[good]
     return out
