@@ -110,3 +110,43 @@ def test_match_stereo_equals_the_per_keypoint_search():
         want = _match_stereo_reference(pl, ol, dl, pr, orr, dr, *args)
         np.testing.assert_array_equal(got, want)
         assert (got >= 0).sum() > 100
+
+
+def test_match_by_projection_equals_the_per_point_search():
+    from scipy.spatial import cKDTree
+
+    from mrslam.vo.tracker import match_by_projection
+
+    rng = np.random.default_rng(4)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 120], [0, 0, 1]])
+    w, h = 640, 240
+    kp = np.c_[rng.uniform(0, w, 1500), rng.uniform(0, h, 1500)].astype(np.float32)
+    octv = rng.integers(0, 8, 1500).astype(np.int8)
+    desc = rng.integers(0, 256, (1500, 32)).astype(np.uint8)
+    desc[rng.random(1500) < 0.3] = desc[0]  # repeated descriptors: equal distances to break
+    n = 1200
+    src = rng.integers(0, 1500, n)  # each point seen near a feature, some off the image or behind
+    uvz = np.c_[kp[src] + rng.normal(0, 4, (n, 2)), rng.uniform(-1, 30, n)]
+    P = np.c_[(uvz[:, 0] - 320) * uvz[:, 2] / 500, (uvz[:, 1] - 120) * uvz[:, 2] / 500, uvz[:, 2]]
+    D = desc[src] ^ (rng.random((n, 32)) < 0.02).astype(np.uint8)
+    O = rng.integers(0, 8, n).astype(np.int8)
+    mi, fi = match_by_projection(P, D, O, np.eye(4), K, w, h, kp, octv, desc, 8.0, 70, 0.3)
+    # the reference: per visible point, the features a k-d tree's ball query lists (its order), the first
+    # with the smallest Hamming distance; then per feature the point with the smallest distance
+    tree = cKDTree(kp.astype(np.float64))
+    bits, fbits = np.unpackbits(D, axis=1), np.unpackbits(desc, axis=1)
+    best = {}
+    for i in range(n):
+        if not (uvz[i, 2] > 0.3 and 0 <= uvz[i, 0] < w and 0 <= uvz[i, 1] < h):
+            continue
+        u, v = K[0, 0] * P[i, 0] / P[i, 2] + K[0, 2], K[1, 1] * P[i, 1] / P[i, 2] + K[1, 2]
+        c = [j for j in tree.query_ball_point([u, v], 8.0 * 1.2 ** float(O[i])) if abs(int(O[i]) - int(octv[j])) <= 1]
+        if not c:
+            continue
+        ham = (bits[i] != fbits[c]).sum(axis=1)
+        j = c[int(np.argmin(ham))]
+        if ham.min() <= 70 and (j not in best or ham.min() < best[j][1]):
+            best[j] = (i, int(ham.min()))
+    want = sorted((i, j) for j, (i, _) in best.items())
+    assert len(want) > 200
+    assert sorted(zip(mi.tolist(), fi.tolist())) == want

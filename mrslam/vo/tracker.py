@@ -170,19 +170,31 @@ def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, 
     s = SCALE_FACTOR ** np.asarray(octv, np.float64)
     fx, fy = K[0, 0], K[1, 1]
     n = len(Z)
+    nearf = near.astype(np.float64)
+    J = np.empty((2 * n, 6))
+    Ju, Jv = J[:n], J[n:]
+    r = np.empty(2 * n)
     for _ in range(iterations):
         X = P @ R.T + t
         x, y, z = X[:, 0], X[:, 1], X[:, 2]
         if np.any(z <= 0.1):
             return T
-        r = np.r_[(fx * x / z + K[0, 2] - uv[:, 0]) / s, (fy * y / z + K[1, 2] - uv[:, 1]) / s]
-        # d(u, v)/dX; X = exp(omega) R P + t: dX/d(omega) = -[R P]x, dX/dt = I
-        du = np.c_[fx / z, np.zeros(n), -fx * x / z ** 2] / s[:, None]
-        dv = np.c_[np.zeros(n), fy / z, -fy * y / z ** 2] / s[:, None]
+        r[:n] = (fx * x / z + K[0, 2] - uv[:, 0]) / s
+        r[n:] = (fy * y / z + K[1, 2] - uv[:, 1]) / s
+        # d(u, v)/dX; X = exp(omega) R P + t: dX/d(omega) = -[R P]x, dX/dt = I; d . (omega x Y) = omega . (Y x d)
+        du0, du2 = fx / z / s, -fx * x / z ** 2 / s  # du/dX = (du0, 0, du2)
+        dv1, dv2 = fy / z / s, -fy * y / z ** 2 / s  # dv/dX = (0, dv1, dv2)
         Y = X - t
-        def rot(d):
-            return np.cross(Y, d)  # d . (omega x Y) = omega . (Y x d)
-        J = np.r_[np.c_[rot(du), du * near[:, None]], np.c_[rot(dv), dv * near[:, None]]]
+        Y0, Y1, Y2 = Y[:, 0], Y[:, 1], Y[:, 2]
+        # the cross products Y x d written out, term by term as np.cross computes them
+        Ju[:, 0] = Y1 * du2 - Y2 * 0.0
+        Ju[:, 1] = Y2 * du0 - Y0 * du2
+        Ju[:, 2] = Y0 * 0.0 - Y1 * du0
+        Ju[:, 3], Ju[:, 4], Ju[:, 5] = du0 * nearf, 0.0 * nearf, du2 * nearf
+        Jv[:, 0] = Y1 * dv2 - Y2 * dv1
+        Jv[:, 1] = Y2 * 0.0 - Y0 * dv2
+        Jv[:, 2] = Y0 * dv1 - Y1 * 0.0
+        Jv[:, 3], Jv[:, 4], Jv[:, 5] = 0.0 * nearf, dv1 * nearf, dv2 * nearf
         a = np.abs(r)
         w = np.where(a < 1.0, 1.0, 1.0 / np.maximum(a, 1e-9))
         H = J.T @ (J * w[:, None])
