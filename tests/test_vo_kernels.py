@@ -150,3 +150,30 @@ def test_match_by_projection_equals_the_per_point_search():
     want = sorted((i, j) for j, (i, _) in best.items())
     assert len(want) > 200
     assert sorted(zip(mi.tolist(), fi.tolist())) == want
+
+
+def test_stereo_vo_adds_depth_only_where_needed_and_keyframes_match_the_eager_features(kitti_root, monkeypatch):
+    """Tracking uses the left image's features; the right image is matched only for a keyframe (or a loss):
+    each keyframe's points are those stereo_features computes for its frame from scratch, and frames that
+    stay non-keyframes never run the stereo matching."""
+    import mrslam.vo.tracker as tracker
+    from mrslam.io import KittiSequence
+    from mrslam.vo.stereo import stereo_features
+
+    seq = KittiSequence.open(kitti_root, "01")
+    frames = list(seq.frames(0, 14))
+    stereo_frames = []
+    real = tracker.stereo_features
+    monkeypatch.setattr(tracker, "stereo_features",
+                        lambda left, *a, **k: stereo_frames.append(left) or real(left, *a, **k))
+    vo = tracker.StereoVO(seq.calib)
+    res = [vo.process(f) for f in frames]
+    kf_frames = [r.frame for r in res if r.status == "keyframe"]
+    assert 3 <= len(kf_frames) < len(frames) and all(r.status in ("ok", "keyframe") for r in res)
+    assert len(stereo_frames) == len(kf_frames)  # only the keyframes' right images were matched
+    for kf in vo.keyframes:
+        f = frames[kf.frame]
+        sf = stereo_features(f.left, f.right, seq.calib)
+        np.testing.assert_array_equal(kf.points_cam, sf.points)
+        np.testing.assert_array_equal(kf.right_x, sf.right_x)
+        np.testing.assert_array_equal(kf.descriptors, sf.descriptors)

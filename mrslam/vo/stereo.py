@@ -170,13 +170,25 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, pl: np.ndarray, xr: np
     return out, valid
 
 
+def left_features(left: np.ndarray, n_features: int = 2000, fast_threshold: int = 20) -> StereoFeatures:
+    """ORB features of the left image alone, no depth yet (``right_x``, ``points``, ``depth_sigma`` NaN):
+    what tracking a frame needs; ``stereo_features(..., features=)`` adds the depth when a keyframe needs it."""
+    kl, dl = detect_orb(left, n_features, fast_threshold=fast_threshold)
+    pl, ol = keypoint_arrays(kl)
+    n = len(pl)
+    return StereoFeatures(pl, ol, dl, np.full(n, np.nan, np.float32), np.full((n, 3), np.nan, np.float32),
+                          np.full(n, np.nan, np.float32))
+
+
 def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_features: int = 2000,
                     min_disp: float = 0.5, max_disp: float | None = None, fast_threshold: int = 20,
-                    max_depth_baselines: float = 160.0) -> StereoFeatures:
-    """ORB features of the left image with stereo depth from the right image."""
-    kl, dl = detect_orb(left, n_features, fast_threshold=fast_threshold)
+                    max_depth_baselines: float = 160.0, features: StereoFeatures | None = None) -> StereoFeatures:
+    """ORB features of the left image with stereo depth from the right image (``features``: the left image's
+    from :func:`left_features`, with the same ``n_features`` and ``fast_threshold``, not detected again)."""
+    if features is None:
+        features = left_features(left, n_features, fast_threshold)
+    pl, ol, dl = features.keypoints, features.octaves, features.descriptors
     kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
-    pl, ol = keypoint_arrays(kl)
     pr, orr = keypoint_arrays(kr)
     if not max_disp:
         max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
@@ -199,5 +211,4 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
     # depth std from the disparity std (half a pixel, times the octave's scale): sigma_Z = Z^2 sigma_d / (f b)
     sig_d = DISPARITY_SIGMA_PX * SCALE_FACTOR ** ol.astype(np.float32)
     depth_sigma = np.where(ok, points[:, 2] ** 2 * sig_d / (calib.fx * calib.baseline), np.nan).astype(np.float32)
-    return StereoFeatures(pl, ol, dl if dl is not None else np.zeros((0, 32), np.uint8), right_x, points,
-                          depth_sigma)
+    return StereoFeatures(pl, ol, dl, right_x, points, depth_sigma)

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, stereo_features
+from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, left_features, stereo_features
 
 KeyframeHook = Callable[[Keyframe], None]
 
@@ -343,21 +343,33 @@ class StereoVO(TimedVO):
             self.stats.lost += 1
         return FrameResult(frame.index, frame.t, None, "lost", 0, self.segment, msg)
 
+    def _stereo(self, frame: StereoFrame, lf: StereoFeatures) -> tuple[StereoFeatures, FrameResult | None]:
+        """The frame's stereo depth added to its left features; with a loss when there are too few."""
+        c = self.cfg
+        sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, c.max_disparity,
+                             c.fast_threshold, features=lf)
+        n_depth = int(sf.has_depth.sum())
+        if len(sf) < 100 or n_depth < 30:
+            return sf, self._lose(frame, f"frame {frame.index}: {len(sf)} features, {n_depth} with depth; "
+                                         "tracking lost")
+        return sf, None
+
     def _process(self, frame: StereoFrame) -> FrameResult:
         c = self.cfg
         if frame.left is None or _image_std(frame.left) < 2.0:
             return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
-        sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, c.max_disparity,
-                             c.fast_threshold)
-        n_depth = int(sf.has_depth.sum())
-        if len(sf) < 100 or n_depth < 30:
-            return self._lose(frame, f"frame {frame.index}: {len(sf)} features, {n_depth} with depth; "
-                                     "tracking lost")
-        if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
-            res = self._relocalise(frame, sf)
-            if res is not None:
-                return res
-        if not self.local or self.lost:
+        # tracking needs only the left image's features; the right image's (stereo matching, depth) only a frame
+        # that starts, re-finds or extends the map: a keyframe, or one about to be lost (its message says which)
+        lf = left_features(frame.left, c.n_features, c.fast_threshold)
+        if len(lf) < 100 or self.lost or not self.local:
+            sf, lost = self._stereo(frame, lf)
+            if lost is not None:
+                return lost
+            n_depth = int(sf.has_depth.sum())
+            if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
+                res = self._relocalise(frame, sf)
+                if res is not None:
+                    return res
             starting_new = bool(self.keyframes)
             if starting_new:
                 self.segment += 1
@@ -376,33 +388,40 @@ class StereoVO(TimedVO):
             # finds the wrong neighbours when the camera moved far (a car at 1 m and 2.5 deg per frame moves
             # the image 30 px); match by descriptor, then search around that pose (ORB-SLAM's reference
             # keyframe tracking)
-            mi, fi = self._match_global(sf)
-            T0, n0 = self._pnp(sf, mi, fi, self.T_last)
+            mi, fi = self._match_global(lf)
+            T0, n0 = self._pnp(lf, mi, fi, self.T_last)
             T_pred = T0 if T0 is not None and n0 >= self.min_inliers else self.T_last
         else:
             T_pred = self.T_last @ (np.linalg.inv(self.T_prev) @ self.T_last)
-        mi, fi = self._match_projected(sf, T_pred, 8.0)
-        T, n_in = self._pnp(sf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
+        mi, fi = self._match_projected(lf, T_pred, 8.0)
+        T, n_in = self._pnp(lf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
         if T is None or n_in < self.min_inliers:
-            mi, fi = self._match_global(sf)
-            T, n_in = self._pnp(sf, mi, fi, self.T_last)
+            mi, fi = self._match_global(lf)
+            T, n_in = self._pnp(lf, mi, fi, self.T_last)
         if T is None or n_in < self.min_inliers:
-            return self._lose(frame, f"frame {frame.index}: {n_in} PnP inliers (< {self.min_inliers}); "
-                                     "tracking lost")
+            lost = self._stereo(frame, lf)[1]
+            return lost or self._lose(frame, f"frame {frame.index}: {n_in} PnP inliers (< {self.min_inliers}); "
+                                             "tracking lost")
         step = np.linalg.inv(self.T_last) @ T
         if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
-            return self._lose(frame, f"frame {frame.index}: implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
-                                     f"{_rot_deg(step[:3, :3]):.1f} deg); tracking lost")
-        self.T_prev, self.T_last = self.T_last, T
+            lost = self._stereo(frame, lf)[1]
+            return lost or self._lose(frame, f"frame {frame.index}: implausible jump "
+                                             f"({np.linalg.norm(step[:3, 3]):.1f} m, {_rot_deg(step[:3, :3]):.1f} "
+                                             "deg); tracking lost")
         ref = self.local[-1]
         off = sum(len(x.desc) for x in self.local[:-1])
         tracked = int(np.count_nonzero(mi >= off)) if len(mi) else 0
         rel = np.linalg.inv(ref.kf.T_odom_cam) @ T
-        if self.ref_tracked0 is None:
-            self.ref_tracked0 = tracked
-        need = (tracked < c.keyframe_min_tracked_ratio * self.ref_tracked0
+        ref_tracked0 = tracked if self.ref_tracked0 is None else self.ref_tracked0
+        need = (tracked < c.keyframe_min_tracked_ratio * ref_tracked0
                 or np.linalg.norm(rel[:3, 3]) > c.keyframe_max_translation_m
                 or _rot_deg(rel[:3, :3]) > c.keyframe_max_rotation_deg)
+        if need:
+            sf, lost = self._stereo(frame, lf)
+            if lost is not None:
+                return lost
+        self.T_prev, self.T_last = self.T_last, T
+        self.ref_tracked0 = ref_tracked0
         if need:
             self._make_keyframe(frame, sf, T)
             return FrameResult(frame.index, frame.t, T.copy(), "keyframe", n_in, self.segment)
