@@ -37,7 +37,8 @@ from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import keypoint_arrays
-from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, match_by_projection, pnp_pose
+from mrslam.vo.tracker import (FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection,
+                               pnp_pose)
 from place_recognition.verification import SCALE_FACTOR, match_descriptors
 
 CHI2_1, CHI2_2 = 3.841, 5.991
@@ -245,11 +246,14 @@ class MonoVO(TimedVO):
         kp, octv = keypoint_arrays(kps)
         return kp, octv, (desc if desc is not None else np.zeros((0, 32), np.uint8))
 
+    def _alive_of(self, kfs: list[_KF]) -> np.ndarray:
+        """The alive map points these keyframes observe, sorted."""
+        ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in kfs] or [np.zeros(0, np.int64)]))
+        alive = self.map.alive
+        return ids[np.fromiter((alive[i] for i in ids.tolist()), bool, len(ids))].astype(np.int64)
+
     def _local_points(self) -> np.ndarray:
-        ids = set()
-        for k in self.kfs[-self.local_n:]:
-            ids.update(int(i) for i in k.pid[k.pid >= 0])
-        return np.array(sorted(i for i in ids if self.map.alive[i]), np.int64)
+        return self._alive_of(self.kfs[-self.local_n:])
 
     def _match_projected(self, ids, kp, octv, desc, T_pred, radius=10.0):
         if len(ids) == 0:
@@ -337,19 +341,29 @@ class MonoVO(TimedVO):
                   for o in range(8)}
         used_kf = set()
         fixed = set()
+        cameras: dict = {}
+        kp64: dict = {}  # per keyframe: its keypoints as float64 and its octaves' noise models
         for pi in pts:
             obs = [(ki, fi) for ki, fi in self.map.obs[pi] if self.kfs[ki].index >= self.seg_start]
             if len(obs) < 2:
                 continue
-            values.insert(L(pi), gtsam.Point3(*self.map.P[pi]))
+            values.insert(L(pi), np.asarray(self.map.P[pi], np.float64))
             for ki, fi in obs:
                 k = self.kfs[ki]
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*k.kp[fi].astype(np.float64)),
-                                                               noises[int(k.octv[fi]) % 8], X(ki), L(pi), cal))
-                used_kf.add(ki)
+                if ki not in kp64:
+                    kp64[ki] = (k.kp.astype(np.float64), [noises[o % 8] for o in k.octv.tolist()])
+                uv, noise = kp64[ki][0][fi], kp64[ki][1][fi]
                 if ki not in win_ids or k.emitted:  # handed out (before a loss it relocalised from): final
+                    # a fixed keyframe is a constant camera, not a variable held by an equality constraint
+                    # (the same problem; a constrained factor makes GTSAM eliminate with QR, several times slower)
                     fixed.add(ki)
-        if not used_kf:
+                    if ki not in cameras:
+                        cameras[ki] = gtsam.PinholeCameraCal3_S2(gtsam.Pose3(k.T), cal)
+                    graph.add(gtsam.TriangulationFactorCal3_S2(cameras[ki], uv, noise, L(pi)))
+                else:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(ki), L(pi), cal))
+                    used_kf.add(ki)
+        if not used_kf and not fixed:
             return
         # the gauge: keyframes outside the window fixed; at the segment's start, its first keyframe and its distance
         # to the second (a monocular map's 7 degrees of freedom: the second's rotation and direction stay free, so
@@ -545,10 +559,7 @@ class MonoVO(TimedVO):
 
     def _local_points_around(self, ref: _KF) -> np.ndarray:
         """The alive map points seen by ``ref`` and the keyframes just before it in its segment."""
-        ids = set()
-        for k in [k for k in self.kfs[:ref.index + 1] if k.segment == ref.segment][-self.local_n:]:
-            ids.update(int(i) for i in k.pid[k.pid >= 0])
-        return np.array(sorted(i for i in ids if self.map.alive[i]), np.int64)
+        return self._alive_of([k for k in self.kfs[:ref.index + 1] if k.segment == ref.segment][-self.local_n:])
 
     def _backfill(self, ka: _KF) -> None:
         """The frames seen between the two initialisation views, localised on the new map by PnP."""
@@ -563,7 +574,7 @@ class MonoVO(TimedVO):
 
     def _process(self, frame) -> FrameResult:
         img = frame.left
-        if img is None or img.std() < 2.0:
+        if img is None or _image_std(img) < 2.0:
             return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
         kp, octv, desc = self._features(img)
         if len(kp) < 100:
