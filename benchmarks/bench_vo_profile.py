@@ -1,0 +1,128 @@
+"""Stereo VO per stage (ms per frame, cProfile's cumulative times) on one core, for this code and optionally an
+older copy (``--baseline-code DIR``: mrslam, place_recognition, backend), each in a process of its own, the
+two alternating (``--repeat``): the machine's load hits both alike; the unprofiled frames/s is the best round.
+
+    python benchmarks/bench_vo_profile.py --kitti ../shared/data/kitti --sequence 01 --frames 51 \\
+        --baseline-code /tmp/old
+
+Stages: ORB detection and description (both images), the keypoint arrays, the stereo matching and its
+sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM) and the
+translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
+the stages written in Python; the frames/s is measured without it. Images are decoded first (VO time only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+if "--code" in sys.argv:  # a baseline's own copy of the code, before anything imports mrslam
+    sys.path.insert(0, sys.argv[sys.argv.index("--code") + 1])
+from _common import ROOT, save  # noqa: E402
+
+if "--code" in sys.argv:
+    sys.path.insert(0, sys.argv[sys.argv.index("--code") + 1])
+
+STAGES = [  # (label, function name as cProfile records it)
+    ("ORB detect", "<method 'detect' of 'cv2.Feature2D' objects>"),
+    ("ORB compute", "<method 'compute' of 'cv2.Feature2D' objects>"),
+    ("detect_orb (all)", "detect_orb"),
+    ("keypoint_arrays", "keypoint_arrays"),
+    ("match_stereo", "match_stereo"),
+    ("refine_disparity", "refine_disparity"),
+    ("stereo (all)", "stereo_features"),
+    ("match_by_projection", "match_by_projection"),
+    ("match_global", "_match_global"),
+    ("PnP (pnp_pose)", "pnp_pose"),
+    ("near-point refinement", "rotation_all_translation_near"),
+    ("blank check (std)", "<method 'std' of 'numpy.ndarray' objects>"),
+    ("blank check (meanStdDev)", "_image_std"),
+    ("keyframe insertion", "_make_keyframe"),
+    ("frame total", "_process"),
+]
+
+
+def measure(root: str, sequence: str, n: int) -> dict:
+    import cProfile
+    import pstats
+    import time
+
+    import cv2
+
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.vo.tracker import StereoVO
+
+    cv2.setNumThreads(1)
+    seq = KittiSequence.open(root, sequence)
+    frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    vo = StereoVO(seq.calib, Config().vo)
+    t0 = time.perf_counter()
+    for f in frames:
+        vo.process(f)
+    fps = len(frames) / (time.perf_counter() - t0)
+    vo = StereoVO(seq.calib, Config().vo)
+    prof = cProfile.Profile()
+    prof.enable()
+    for f in frames:
+        vo.process(f)
+    prof.disable()
+    cum: dict[str, float] = {}
+    for (_file, _line, func), (_cc, _nc, _tt, ct, _callers) in pstats.Stats(prof).stats.items():
+        cum[func] = cum.get(func, 0.0) + ct
+    return {"fps": fps, "frames": len(frames), "keyframes": vo.stats.keyframes,
+            "ms_per_frame": {label: 1000 * cum[f] / len(frames) for label, f in STAGES if f in cum}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--kitti", required=True, help="a KITTI-format root")
+    ap.add_argument("--sequence", default="00")
+    ap.add_argument("--frames", type=int, default=51)
+    ap.add_argument("--baseline-code", help="also profile this copy of the code")
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--name", help="results file name (benchmarks/out/<name>.json)")
+    ap.add_argument("--code", help=argparse.SUPPRESS)
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    if args.json:
+        print(json.dumps(measure(args.kitti, args.sequence, args.frames)))
+        return
+
+    def child(code: str) -> dict:
+        out = subprocess.run([sys.executable, __file__, "--kitti", args.kitti, "--sequence", args.sequence,
+                              "--frames", str(args.frames), "--json", "--code", code],
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    runs: dict[str, list[dict]] = {"current": [], "baseline": []}
+    for _ in range(args.repeat):
+        runs["current"].append(child(str(ROOT)))
+        if args.baseline_code:
+            runs["baseline"].append(child(args.baseline_code))
+    res = {}
+    for key, rs in runs.items():
+        if rs:  # per stage the smallest of the rounds (the least disturbed), frames/s the best
+            res[key] = {"fps": max(r["fps"] for r in rs), "frames": rs[0]["frames"], "keyframes": rs[0]["keyframes"],
+                        "ms_per_frame": {s: min(r["ms_per_frame"].get(s, 0.0) for r in rs)
+                                         for s in rs[0]["ms_per_frame"]}}
+    labels = [label for label, _f in STAGES if any(label in r["ms_per_frame"] for r in res.values())]
+    head = f"{'stage (ms/frame, profiled)':28s}" + "".join(f"{k:>12s}" for k in res)
+    print(f"{args.kitti} sequence {args.sequence}, {args.frames} frames, one core")
+    print(head)
+    for label in labels:
+        print(f"{label:28s}" + "".join(f"{r['ms_per_frame'].get(label, 0.0):12.2f}" for r in res.values()))
+    print(f"{'frames/s (unprofiled)':28s}" + "".join(f"{r['fps']:12.1f}" for r in res.values()))
+    if "baseline" in res:
+        res["speed_ratio"] = res["current"]["fps"] / res["baseline"]["fps"]
+        print(f"speed current/baseline: {res['speed_ratio']:.2f}")
+    save(args.name or f"vo_profile_{args.sequence}", {"root": args.kitti, "sequence": args.sequence, **res})
+
+
+if __name__ == "__main__":
+    main()
