@@ -16,7 +16,6 @@ data (word ids, BoW) without this module depending on place_recognition.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from collections.abc import Callable
@@ -94,24 +93,31 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     if len(vis) == 0 or len(kp) == 0:
         return none
     tree = cKDTree(np.asarray(kp, np.float64))
-    rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
-    lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
-    cnt = np.fromiter(map(len, lists), np.int64, len(lists))
-    if cnt.sum() == 0:
-        return none
-    mi = np.repeat(vis, cnt)  # sorted, as vis is
-    fi = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
-    ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
+    uv, ov = np.c_[u[vis], v[vis]], O[vis]
+    parts_m, parts_f = [], []
+    for o in np.unique(ov):  # one radius per octave: its points' pairs within it as arrays (no Python lists)
+        sel = np.flatnonzero(ov == o)
+        pairs = cKDTree(uv[sel]).sparse_distance_matrix(tree, radius * SCALE_FACTOR ** float(o),
+                                                        output_type="ndarray")
+        parts_m.append(vis[sel[pairs["i"]]])
+        parts_f.append(pairs["j"])
+    mi, fi = np.concatenate(parts_m), np.concatenate(parts_f).astype(np.int64)
+    ok = np.abs(O[mi].astype(np.int8) - octv[fi].astype(np.int8)) <= 1
     mi, fi = mi[ok], fi[ok]
     if len(mi) == 0:
         return none
-    ham = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64)).sum(1, dtype=np.int32)
-    # per map point, its first candidate (in the tree's order) with the smallest distance: a stable sort's
-    # pick, without sorting
-    start = np.flatnonzero(np.r_[True, mi[1:] != mi[:-1]])
-    at_min = np.flatnonzero(ham == np.repeat(np.minimum.reduceat(ham, start), np.diff(np.r_[start, len(mi)])))
-    first = at_min[np.r_[True, mi[at_min[1:]] != mi[at_min[:-1]]]]
-    mi, fi, ham = mi[first], fi[first], ham[first]
+    c = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64))
+    ham = c[:, 0].astype(np.int64) + c[:, 1] + c[:, 2] + c[:, 3]
+    # per map point its smallest distance; among equal ones the feature the tree's ball query lists first
+    # (its leaves' order, tree.indices): the smallest key distance x n + position in the tree, unique per pair
+    n = len(kp)
+    tpos = np.empty(n, np.int64)
+    tpos[tree.indices] = np.arange(n)
+    none_key = np.iinfo(np.int64).max
+    best = np.full(len(P), none_key, np.int64)
+    np.minimum.at(best, mi, ham * n + tpos[fi])
+    mi = np.flatnonzero(best != none_key)
+    ham, fi = best[mi] // n, tree.indices[best[mi] % n].astype(np.int64)
     good = ham <= max_hamming
     mi, fi, ham = mi[good], fi[good], ham[good]
     if len(mi) == 0:
