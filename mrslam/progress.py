@@ -32,6 +32,7 @@ class ProgressBar:
         self.t0 = time.monotonic()
         self.last_line = self.t0
         self.done = 0
+        self.note = ""  # shown after the rate, e.g. a robot's lag behind its camera
         self.p = None
         is_tty = self.stream.isatty() if tty is None else tty
         self.plain = not is_tty
@@ -61,14 +62,16 @@ class ProgressBar:
         tot = self.total or 0
         eta = f", ETA {_clock((tot - self.done) / r)}" if r > 0 and tot > self.done else ""
         unit = f" {self.unit}" if self.unit else ""
-        return f"{self.desc}: {self.done}/{tot or '?'}{unit}, {r:.1f}/s{eta}"
+        note = f", {self.note}" if self.note else ""
+        return f"{self.desc}: {self.done}/{tot or '?'}{unit}, {r:.1f}/s{note}{eta}"
 
     def update(self, done: int, total: int | None = None) -> None:
         self.done = done
         if total:
             self.total = total
         if self.p is not None:
-            self.p.update(self.task, completed=done, total=self.total, rate=f"{self.rate():.1f}/s")
+            note = f" {self.note}" if self.note else ""
+            self.p.update(self.task, completed=done, total=self.total, rate=f"{self.rate():.1f}/s{note}")
         elif self.plain and time.monotonic() - self.last_line >= self.every_s:
             self.last_line = time.monotonic()
             print(self.line(), file=self.stream, flush=True)

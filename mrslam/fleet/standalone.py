@@ -8,7 +8,9 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    declares its liveliness token and waits until the fleet's ``robots`` members are up (or
    ``startup_timeout_s``);
 2. runs VO on its frames at the camera's rate (``rate_hz``; 0 = as fast as it can), add-querying each
-   keyframe as it is made (a worker thread: the VO does not wait for the network);
+   keyframe as it is made (a worker thread: the VO does not wait for the network); behind the camera it
+   drops no frame, shows its lag in its progress line, says once when it is a second behind, and reports
+   the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
 3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
    outputs atomically: incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
    stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC); every
@@ -53,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.fleet.node import GraphCollector, RobotNode
+from mrslam.fleet.pace import CameraPace
 from mrslam.keyframes import payload_of, selection_params, verification_params
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
@@ -158,6 +161,7 @@ class StandaloneRobot:
         self.ep.subscribe(ALL_STATUS, self._on_status)
         self.ep.serve(robot_key(self.robot, "info"), self._on_info)
         self.vo_state = "starting"
+        self.pace: CameraPace | None = None  # set by the VO at the camera's rate: its lag
         self.last_alignment: dict | None = None
         self.ep.watch_alive(self._on_alive)
         self.ep.declare_alive(member_name(self.robot))
@@ -221,7 +225,8 @@ class StandaloneRobot:
                     "add_queries": len(self.queries), "closures_found": len(self.node.closures),
                     "closures_heard": len(self.closure_seen), "members": sorted(self.alive),
                     "replicas": self.opts.replicas, "settled": self.node.settled is self.node.ownership,
-                    "alignment": self.last_alignment}
+                    "alignment": self.last_alignment,
+                    "camera_pace": self.pace.to_dict() if self.pace is not None else None}
         return MsgType.CONTROL, dict(text=json.dumps(info))
 
     def _announce(self) -> None:
@@ -327,6 +332,7 @@ class StandaloneRobot:
             rate = 1.0 / float(np.median(dts)) if len(dts) and np.median(dts) > 0 else 0.0
         wall0 = time.monotonic()
         bar = ProgressBar(f"robot {self.robot}: VO", len(self.frames), "frames")
+        self.pace = CameraPace(rate, wall0) if rate > 0 else None
 
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)
@@ -340,13 +346,17 @@ class StandaloneRobot:
                            data_s=kf.t - t0)
 
         def on_frame(i: int, _f: int, msg: str | None) -> None:
+            wait, late = 0.0, None
+            if self.pace is not None:  # at the camera's pace: frame i is due i / rate seconds after the first
+                wait, late = self.pace.after_frame(i + 1, time.monotonic())
+                bar.note = self.pace.note()
             bar.update(i + 1)
             if msg:
                 self.log(f"robot {self.robot}: {msg}")
-            if rate > 0:  # at the camera's pace: frame i is due i / rate seconds after the first
-                wait = wall0 + (i + 1) / rate - time.monotonic()
-                if wait > 0:
-                    self.stop.wait(wait)
+            if late:  # once: the robot is a second behind its camera
+                self.log(f"robot {self.robot}: {late}")
+            if wait > 0:
+                self.stop.wait(wait)
 
         try:
             return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
@@ -475,7 +485,8 @@ class StandaloneRobot:
                              "accepted": sum(1 for r in res.closures if r.status == "accepted"),
                              "found_by_this_robot": len(self.node.closures)},
                 "alignments": al, "alignment_latency_s_median": float(np.median(lat)) if lat else None,
-                "world_scale": res.world_scale, "backend": res.summary(), "wall_s": self._now()}
+                "world_scale": res.world_scale, "backend": res.summary(), "wall_s": self._now(),
+                "camera_pace": self.pace.to_dict() if self.pace is not None else None}
 
     # ----------------------------------------------------------------- the whole life
     def run(self) -> dict:

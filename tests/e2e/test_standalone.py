@@ -95,6 +95,9 @@ def test_a_standalone_robot_alone_ends_on_sigterm_with_complete_outputs(world, t
     assert rep["robot"] == 0 and rep["fleet_size"] == 2 and rep["closures"]["heard"] == 0
     vo = json.loads((out / "robot_0" / "vo.json").read_text())
     assert vo["done"] is False and 0 < vo["tracked"] < 60  # stopped mid-way, and said so in complete outputs
+    pace = rep["camera_pace"]  # at the camera's rate: its lag behind the camera, no frame dropped
+    assert pace["rate_hz"] > 0 and pace["drop_policy"] == "none" and pace["frames"] > 0
+    assert pace["frames_behind_max"] >= 0 and pace["kept_up"] == ("cannot keep up" not in text)
     assert (out / "merged.kitti.txt").is_file() and (out / "closures.csv").read_text().startswith("query_robot,")
 
 

@@ -1,0 +1,46 @@
+"""A robot at its camera's rate: the wait when ahead, the lag when behind (no frame dropped), one warning."""
+
+from mrslam.fleet.pace import CameraPace
+from mrslam.progress import ProgressBar
+
+
+def test_ahead_of_the_camera_waits_for_the_next_frame():
+    p = CameraPace(10.0, t0=100.0)
+    wait, msg = p.after_frame(1, 100.03)  # frame 0 done 30 ms in; frame 1 is due at 100.1
+    assert abs(wait - 0.07) < 1e-9 and msg is None and p.behind == 0 and p.note() == ""
+    assert p.to_dict()["kept_up"] and p.to_dict()["frames_behind_max"] == 0
+
+
+def test_behind_the_camera_counts_the_frames_waiting_and_says_so_once():
+    p = CameraPace(10.0, t0=0.0, warn_s=1.0)
+    msgs = []
+    for done in range(1, 31):  # VO at 5 frames/s against a 10 Hz camera: 0.2 s per frame
+        wait, msg = p.after_frame(done, 0.2 * done + 0.01)
+        assert wait == 0.0
+        msgs.append(msg)
+    # at t = 6.01 s the camera has taken 61 frames, VO has processed 30
+    assert p.behind == 31 and p.behind_max == 31 and p.note() == "31 frames behind"
+    said = [m for m in msgs if m]
+    assert len(said) == 1 and "frames/s against 10.0" in said[0] and "none dropped" in said[0]
+    assert msgs.index(said[0]) == 8  # first >= 10 frames (1 s) behind: 9 done at t = 1.81 s, 19 taken
+    d = p.to_dict()
+    assert d["drop_policy"] == "none" and not d["kept_up"] and abs(d["vo_fps"] - 30 / 6.01) < 1e-9
+    assert d["seconds_behind_max"] == 3.1 and d["late_frames"] == 30
+
+
+def test_catching_up_clears_the_lag():
+    p = CameraPace(10.0, t0=0.0)
+    p.after_frame(5, 0.9)  # 10 taken, 5 done
+    assert p.behind == 5
+    wait, _ = p.after_frame(12, 1.15)  # frame 12 due at 1.2: ahead again
+    assert p.behind == 0 and abs(wait - 0.05) < 1e-9 and p.behind_max == 5
+
+
+def test_progress_line_shows_the_note():
+    import io
+
+    s = io.StringIO()
+    bar = ProgressBar("robot 0: VO", 100, "frames", stream=s, every_s=0.0, tty=False)
+    bar.note = "7 frames behind"
+    bar.update(40)
+    assert "40/100 frames" in s.getvalue() and "7 frames behind" in s.getvalue()
