@@ -37,8 +37,7 @@ from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.stereo import keypoint_arrays
-from mrslam.vo.tracker import (FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection,
-                               pnp_pose)
+from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection, pnp_pose
 from place_recognition.verification import SCALE_FACTOR, match_descriptors
 
 CHI2_1, CHI2_2 = 3.841, 5.991
