@@ -177,3 +177,11 @@ def test_stereo_vo_adds_depth_only_where_needed_and_keyframes_match_the_eager_fe
         np.testing.assert_array_equal(kf.points_cam, sf.points)
         np.testing.assert_array_equal(kf.right_x, sf.right_x)
         np.testing.assert_array_equal(kf.descriptors, sf.descriptors)
+
+
+def test_blank_check_std_equals_numpys_on_any_layout():
+    from mrslam.vo.tracker import _image_std
+
+    a = _images(np.uint8, seed=6)[0]
+    for img in (a, a[::2], a[:, ::3], a.T, a.astype(np.float32), a.astype(np.int16), np.zeros((40, 50), np.uint8)):
+        assert abs(_image_std(img) - float(img.astype(np.float64).std())) < 1e-6

@@ -56,7 +56,7 @@ class _MapKF:
 
 def _image_std(img: np.ndarray) -> float:
     """The image's standard deviation (OpenCV's one pass; numpy's std builds float64 copies of the image)."""
-    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16, np.float32, np.float64):
+    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16, np.float32, np.float64) and img.strides[1] == img.itemsize:
         return float(cv2.meanStdDev(img)[1][0, 0])
     return float(img.std())
 
