@@ -16,7 +16,6 @@ data (word ids, BoW) without this module depending on place_recognition.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from collections.abc import Callable
@@ -29,7 +28,7 @@ from scipy.spatial import cKDTree
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, stereo_features
+from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, left_features, stereo_features
 
 KeyframeHook = Callable[[Keyframe], None]
 
@@ -53,6 +52,13 @@ class _MapKF:
     desc: np.ndarray  # (M, 32)
     octaves: np.ndarray  # (M,)
     Z: np.ndarray  # (M,) stereo depth where the point was triangulated (m)
+
+
+def _image_std(img: np.ndarray) -> float:
+    """The image's standard deviation (OpenCV's one pass; numpy's std builds float64 copies of the image)."""
+    if img.ndim == 2 and img.dtype in (np.uint8, np.uint16, np.float32, np.float64) and img.strides[1] == img.itemsize:
+        return float(cv2.meanStdDev(img)[1][0, 0])
+    return float(img.std())
 
 
 def _rot_deg(R: np.ndarray) -> float:
@@ -87,22 +93,31 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     if len(vis) == 0 or len(kp) == 0:
         return none
     tree = cKDTree(np.asarray(kp, np.float64))
-    rad = radius * SCALE_FACTOR ** O[vis].astype(np.float64)
-    lists = tree.query_ball_point(np.c_[u[vis], v[vis]], rad, return_sorted=False)
-    cnt = np.fromiter(map(len, lists), np.int64, len(lists))
-    if cnt.sum() == 0:
-        return none
-    mi = np.repeat(vis, cnt)
-    fi = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
-    ok = np.abs(O[mi].astype(int) - octv[fi].astype(int)) <= 1
+    uv, ov = np.c_[u[vis], v[vis]], O[vis]
+    parts_m, parts_f = [], []
+    for o in np.unique(ov):  # one radius per octave: its points' pairs within it as arrays (no Python lists)
+        sel = np.flatnonzero(ov == o)
+        pairs = cKDTree(uv[sel]).sparse_distance_matrix(tree, radius * SCALE_FACTOR ** float(o),
+                                                        output_type="ndarray")
+        parts_m.append(vis[sel[pairs["i"]]])
+        parts_f.append(pairs["j"])
+    mi, fi = np.concatenate(parts_m), np.concatenate(parts_f).astype(np.int64)
+    ok = np.abs(O[mi].astype(np.int8) - octv[fi].astype(np.int8)) <= 1
     mi, fi = mi[ok], fi[ok]
     if len(mi) == 0:
         return none
-    ham = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64)).sum(1)
-    order = np.lexsort((ham, mi))
-    mi, fi, ham = mi[order], fi[order], ham[order]
-    first = np.r_[True, mi[1:] != mi[:-1]]
-    mi, fi, ham = mi[first], fi[first], ham[first]
+    c = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64))
+    ham = c[:, 0].astype(np.int64) + c[:, 1] + c[:, 2] + c[:, 3]
+    # per map point its smallest distance; among equal ones the feature the tree's ball query lists first
+    # (its leaves' order, tree.indices): the smallest key distance x n + position in the tree, unique per pair
+    n = len(kp)
+    tpos = np.empty(n, np.int64)
+    tpos[tree.indices] = np.arange(n)
+    none_key = np.iinfo(np.int64).max
+    best = np.full(len(P), none_key, np.int64)
+    np.minimum.at(best, mi, ham * n + tpos[fi])
+    mi = np.flatnonzero(best != none_key)
+    ham, fi = best[mi] // n, tree.indices[best[mi] % n].astype(np.int64)
     good = ham <= max_hamming
     mi, fi, ham = mi[good], fi[good], ham[good]
     if len(mi) == 0:
@@ -161,19 +176,31 @@ def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, 
     s = SCALE_FACTOR ** np.asarray(octv, np.float64)
     fx, fy = K[0, 0], K[1, 1]
     n = len(Z)
+    nearf = near.astype(np.float64)
+    J = np.empty((2 * n, 6))
+    Ju, Jv = J[:n], J[n:]
+    r = np.empty(2 * n)
     for _ in range(iterations):
         X = P @ R.T + t
         x, y, z = X[:, 0], X[:, 1], X[:, 2]
         if np.any(z <= 0.1):
             return T
-        r = np.r_[(fx * x / z + K[0, 2] - uv[:, 0]) / s, (fy * y / z + K[1, 2] - uv[:, 1]) / s]
-        # d(u, v)/dX; X = exp(omega) R P + t: dX/d(omega) = -[R P]x, dX/dt = I
-        du = np.c_[fx / z, np.zeros(n), -fx * x / z ** 2] / s[:, None]
-        dv = np.c_[np.zeros(n), fy / z, -fy * y / z ** 2] / s[:, None]
+        r[:n] = (fx * x / z + K[0, 2] - uv[:, 0]) / s
+        r[n:] = (fy * y / z + K[1, 2] - uv[:, 1]) / s
+        # d(u, v)/dX; X = exp(omega) R P + t: dX/d(omega) = -[R P]x, dX/dt = I; d . (omega x Y) = omega . (Y x d)
+        du0, du2 = fx / z / s, -fx * x / z ** 2 / s  # du/dX = (du0, 0, du2)
+        dv1, dv2 = fy / z / s, -fy * y / z ** 2 / s  # dv/dX = (0, dv1, dv2)
         Y = X - t
-        def rot(d):
-            return np.cross(Y, d)  # d . (omega x Y) = omega . (Y x d)
-        J = np.r_[np.c_[rot(du), du * near[:, None]], np.c_[rot(dv), dv * near[:, None]]]
+        Y0, Y1, Y2 = Y[:, 0], Y[:, 1], Y[:, 2]
+        # the cross products Y x d written out, term by term as np.cross computes them
+        Ju[:, 0] = Y1 * du2 - Y2 * 0.0
+        Ju[:, 1] = Y2 * du0 - Y0 * du2
+        Ju[:, 2] = Y0 * 0.0 - Y1 * du0
+        Ju[:, 3], Ju[:, 4], Ju[:, 5] = du0 * nearf, 0.0 * nearf, du2 * nearf
+        Jv[:, 0] = Y1 * dv2 - Y2 * dv1
+        Jv[:, 1] = Y2 * 0.0 - Y0 * dv2
+        Jv[:, 2] = Y0 * dv1 - Y1 * 0.0
+        Jv[:, 3], Jv[:, 4], Jv[:, 5] = 0.0 * nearf, dv1 * nearf, dv2 * nearf
         a = np.abs(r)
         w = np.where(a < 1.0, 1.0, 1.0 / np.maximum(a, 1e-9))
         H = J.T @ (J * w[:, None])
@@ -326,21 +353,33 @@ class StereoVO(TimedVO):
             self.stats.lost += 1
         return FrameResult(frame.index, frame.t, None, "lost", 0, self.segment, msg)
 
-    def _process(self, frame: StereoFrame) -> FrameResult:
+    def _stereo(self, frame: StereoFrame, lf: StereoFeatures) -> tuple[StereoFeatures, FrameResult | None]:
+        """The frame's stereo depth added to its left features; with a loss when there are too few."""
         c = self.cfg
-        if frame.left is None or frame.left.std() < 2.0:
-            return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
         sf = stereo_features(frame.left, frame.right, self.calib, c.n_features, c.min_disparity, c.max_disparity,
-                             c.fast_threshold)
+                             c.fast_threshold, features=lf)
         n_depth = int(sf.has_depth.sum())
         if len(sf) < 100 or n_depth < 30:
-            return self._lose(frame, f"frame {frame.index}: {len(sf)} features, {n_depth} with depth; "
-                                     "tracking lost")
-        if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
-            res = self._relocalise(frame, sf)
-            if res is not None:
-                return res
-        if not self.local or self.lost:
+            return sf, self._lose(frame, f"frame {frame.index}: {len(sf)} features, {n_depth} with depth; "
+                                         "tracking lost")
+        return sf, None
+
+    def _process(self, frame: StereoFrame) -> FrameResult:
+        c = self.cfg
+        if frame.left is None or _image_std(frame.left) < 2.0:
+            return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
+        # tracking needs only the left image's features; the right image's (stereo matching, depth) only a frame
+        # that starts, re-finds or extends the map: a keyframe, or one about to be lost (its message says which)
+        lf = left_features(frame.left, c.n_features, c.fast_threshold)
+        if len(lf) < 100 or self.lost or not self.local:
+            sf, lost = self._stereo(frame, lf)
+            if lost is not None:
+                return lost
+            n_depth = int(sf.has_depth.sum())
+            if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
+                res = self._relocalise(frame, sf)
+                if res is not None:
+                    return res
             starting_new = bool(self.keyframes)
             if starting_new:
                 self.segment += 1
@@ -359,16 +398,16 @@ class StereoVO(TimedVO):
             # finds the wrong neighbours when the camera moved far (a car at 1 m and 2.5 deg per frame moves
             # the image 30 px); match by descriptor, then search around that pose (ORB-SLAM's reference
             # keyframe tracking)
-            mi, fi = self._match_global(sf)
-            T0, n0 = self._pnp(sf, mi, fi, self.T_last)
+            mi, fi = self._match_global(lf)
+            T0, n0 = self._pnp(lf, mi, fi, self.T_last)
             T_pred = T0 if T0 is not None and n0 >= self.min_inliers else self.T_last
         else:
             T_pred = self.T_last @ (np.linalg.inv(self.T_prev) @ self.T_last)
-        mi, fi = self._match_projected(sf, T_pred, 8.0)
-        T, n_in = self._pnp(sf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
+        mi, fi = self._match_projected(lf, T_pred, 8.0)
+        T, n_in = self._pnp(lf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
         if T is None or n_in < self.min_inliers:
-            mi, fi = self._match_global(sf)
-            T, n_in = self._pnp(sf, mi, fi, self.T_last)
+            mi, fi = self._match_global(lf)
+            T, n_in = self._pnp(lf, mi, fi, self.T_last)
         why = ""
         if T is None or n_in < self.min_inliers:
             why = f"{n_in} PnP inliers (< {self.min_inliers})"
@@ -377,6 +416,9 @@ class StereoVO(TimedVO):
             if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
                 why = f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, {_rot_deg(step[:3, :3]):.1f} deg)"
         if why:
+            sf, lost = self._stereo(frame, lf)  # (too little depth: lost for that, as every frame checked first)
+            if lost is not None:
+                return lost
             # the local map's projection and the newest keyframe failed: the same frame is tried on the segment's
             # recent keyframes first (a sharp turn that outran the motion model is often found there), and only
             # then is tracking lost
@@ -385,16 +427,20 @@ class StereoVO(TimedVO):
                 if res is not None:
                     return res
             return self._lose(frame, f"frame {frame.index}: {why}; tracking lost")
-        self.T_prev, self.T_last = self.T_last, T
         ref = self.local[-1]
         off = sum(len(x.desc) for x in self.local[:-1])
         tracked = int(np.count_nonzero(mi >= off)) if len(mi) else 0
         rel = np.linalg.inv(ref.kf.T_odom_cam) @ T
-        if self.ref_tracked0 is None:
-            self.ref_tracked0 = tracked
-        need = (tracked < c.keyframe_min_tracked_ratio * self.ref_tracked0
+        ref_tracked0 = tracked if self.ref_tracked0 is None else self.ref_tracked0
+        need = (tracked < c.keyframe_min_tracked_ratio * ref_tracked0
                 or np.linalg.norm(rel[:3, 3]) > c.keyframe_max_translation_m
                 or _rot_deg(rel[:3, :3]) > c.keyframe_max_rotation_deg)
+        if need:
+            sf, lost = self._stereo(frame, lf)
+            if lost is not None:
+                return lost
+        self.T_prev, self.T_last = self.T_last, T
+        self.ref_tracked0 = ref_tracked0
         if need:
             self._make_keyframe(frame, sf, T)
             return FrameResult(frame.index, frame.t, T.copy(), "keyframe", n_in, self.segment)
