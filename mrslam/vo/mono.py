@@ -221,7 +221,7 @@ class MonoVO(TimedVO):
         self.window, self.local_n, self.min_inliers = window, local_keyframes, min_inliers
         self.max_kf_gap, self.ba_iterations = max_kf_gap, ba_iterations
         # new points need this much parallax (the initialisation 1 deg): in sharp turns a stricter gate starves
-        # the tracking of points (real KITTI 00 frame 764 was lost with 1 deg)
+        # the tracking of points (measured on real KITTI 00: docs/results.md, "Figures moved out of code comments")
         self.new_point_parallax_deg = new_point_parallax_deg
         self.kfs: list[_KF] = []
         self.keyframes: list[Keyframe] = []  # handed out (refined)
