@@ -33,6 +33,8 @@ def add(sub, common) -> None:
     ro.add_argument("--replicas", type=int, default=1, metavar="R",
                     help="1: the paper's DII (w mod n); >= 2: each word on R live members, handed off when members "
                          "die or join (default 1)")
+    ro.add_argument("--keys", metavar="DIR", help="sign every message with this robot's key in DIR and accept only "
+                    "messages signed by the fleet's members (their certificates and ca.pem in DIR); --tls signs too")
     ro.add_argument("--tls", metavar="DIR", help="every link over TLS with the fleet's certificates (mrslam fleet "
                     "certs): ca.pem, robot_<id>.cert.pem, robot_<id>.key.pem")
     ro.add_argument("--alignment", choices=("online", "batch"), default="online",
@@ -60,7 +62,8 @@ def robot(args: argparse.Namespace) -> int:
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
-                        mono=True if args.mono else None, tls=args.tls or "", replicas=args.replicas,
+                        mono=True if args.mono else None, tls=args.tls or "", keys=args.keys or "",
+                        replicas=args.replicas,
                         online=args.alignment == "online", view=args.view, record=args.record or "",
                         drop_frames=[(a, b) for r, a, b in drop_ranges(args.drop_frames) if r in (-1, args.id)])
     rb = StandaloneRobot(opts, cfg, log=functools.partial(print, flush=True))  # (live lines in a log file)

@@ -6,6 +6,7 @@ stays for the paper's protocol: ``mrslam run`` without ``--live``). This module 
 one or starts one late (fault injection), waits for them and collects their outputs into the run directory::
 
     RUNDIR/fleet.secret           the run's fleet secret
+    RUNDIR/.keys/                 every robot's message-signing key, certified by a CA made for the run (0700)
     RUNDIR/robot_<r>/             robot r's own outputs (its map, report.json, queries.jsonl, its alignment)
     RUNDIR/robot_<r>.log          its log
     RUNDIR/merged.kitti.txt       the alignment of the lowest surviving robot (every robot keeps its own)
@@ -54,12 +55,13 @@ class LocalFleet:
     robot_data: list[list[str]] = field(default_factory=list)
 
 
-def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int]) -> list[str]:
+def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int], keys: Path) -> list[str]:
     a, b = f.parts[r]
     data = f.robot_data[r] if f.robot_data else ["--kitti", f.root, "--sequence", f.sequence, "--frames", f"{a}:{b}"]
     cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(f.parts)), *data,
            "--vocabulary", f.vocabulary, "--fleet", f.fleet,
-           "--secret", str(secret), "--listen", f"127.0.0.1:{ports[r]}", "--linger", str(f.linger_s),
+           "--secret", str(secret), "--keys", str(keys), "--listen", f"127.0.0.1:{ports[r]}",
+           "--linger", str(f.linger_s),
            "--out", str(Path(f.out) / f"robot_{r}"), "--replicas", str(f.replicas), "--alignment", f.alignment,
            "--startup-timeout", "10" if f.late else "60", *[x for kv in f.sets for x in ("--set", kv)]]
     cmd += ["--fast"] if f.rate_hz == 0 else ([] if f.rate_hz is None else ["--rate", str(f.rate_hz)])
@@ -88,6 +90,10 @@ def run_local_fleet(f: LocalFleet, log=print) -> dict:
             raise FleetError(f"{what} robot {x[0]}: there is no such robot (robots 0..{n - 1})")
     secret = out / "fleet.secret"
     write_auth(secret)
+    from mrslam.net.certs import make_signing_keys
+
+    keys = out / ".keys"  # every robot's messages signed with a key of the run's own CA (its key never written)
+    make_signing_keys(keys, list(range(n)))
     if f.view == "spawn":  # one viewer for the whole fleet, every robot streams to it
         from mrslam.viz import spawn_viewer
 
@@ -103,7 +109,7 @@ def run_local_fleet(f: LocalFleet, log=print) -> dict:
             if f.late and r == f.late[0]:
                 while time.perf_counter() - t0 < f.late[1]:
                     time.sleep(0.1)
-            procs[r] = subprocess.Popen(_command(f, r, ports, secret, order[:i]), stdout=logs[r],
+            procs[r] = subprocess.Popen(_command(f, r, ports, secret, order[:i], keys), stdout=logs[r],
                                         stderr=subprocess.STDOUT)
         log(f"{n} robots started (ports {ports[0]}..): logs in {out}/robot_<r>.log")
         while any(p.poll() is None for p in procs.values()):

@@ -84,6 +84,9 @@ class RobotOptions:
     align_every_s: float = 1.0
     startup_timeout_s: float = 60.0
     mono: bool | None = None
+    # message signing keys without TLS (a directory of <member>.sign.{cert,key}.pem and the CA's ca.pem, e.g. a
+    # run's own from mrslam.net.certs.make_signing_keys): every message signed and verified; --tls signs too
+    keys: str = ""
     tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
     replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
     handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
@@ -138,7 +141,12 @@ class StandaloneRobot:
         tls = TlsFiles.of(opts.tls, self.robot) if opts.tls else None
         from mrslam.net.certs import signing_keys_of
 
-        keys = signing_keys_of(opts.tls, self.robot) if opts.tls else None  # (every message signed, verified)
+        kdir = opts.keys or opts.tls
+        keys = signing_keys_of(kdir, self.robot) if kdir else None  # (every message signed, verified)
+        if opts.keys and keys is None:
+            from mrslam.net.certs import CertError
+
+            raise CertError(f"{opts.keys}: no signing key of robot {self.robot} (robot_{self.robot}.sign.key.pem)")
         self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
                            set(range(self.n)), auth_file=opts.secret, host=host, tls=tls,
                            adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s,
@@ -500,6 +508,7 @@ class StandaloneRobot:
                                                             "postings_lost": self.node.handoff_lost},
                 "add_queries": len(qs), "bytes_per_add_query": {**by_type, "total": float(sum(by_type.values()))},
                 "sent": self.ep.sent.to_dict(), "received": self.ep.received.to_dict(),
+                "signed": self.ep.keys is not None,  # (every message sent signed, every one received verified)
                 "net": dict(self.ep.stats) | {"worker_errors": self.worker_errors},
                 "closures": {"heard": len(self.graph.closures),
                              "accepted": sum(1 for r in res.closures if r.status == "accepted"),

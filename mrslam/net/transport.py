@@ -371,6 +371,7 @@ class Endpoint:
         self._seq = int(time.time() * 1000) & 0xFFFFFFFF if keys is not None else 0
         self._seq_lock = threading.Lock()
         self._keep: list = []
+        self._handlers: dict[str, list] = {}  # topic -> its subscribers' handlers (one zenoh subscriber each)
 
     def close(self) -> None:
         for x in self._keep:
@@ -469,14 +470,23 @@ class Endpoint:
             self.session.put(k, data)
 
     def subscribe(self, topic: str, handler: Callable[[Message], None]) -> None:
+        """Call ``handler`` with every message published on ``topic``. Several handlers of one topic share one
+        subscriber: a message is decoded (and, signed, checked for replay) once, then given to each in turn."""
+        handlers = self._handlers.get(topic)
+        if handlers is not None:
+            handlers.append(handler)
+            return
+        handlers = self._handlers[topic] = [handler]
+
         def cb(sample) -> None:
             m = self._decode(sample.payload.to_bytes(), sample.key_expr)
             if m is None:
                 return
-            try:
-                handler(m)
-            except Exception as e:  # noqa: BLE001 - a bad publication must not take the subscriber down
-                self._failed(str(sample.key_expr), m, e)
+            for h in list(handlers):
+                try:
+                    h(m)
+                except Exception as e:  # noqa: BLE001 - a bad publication must not take the subscriber down
+                    self._failed(str(sample.key_expr), m, e)
 
         self._keep.append(self.session.declare_subscriber(key(self.fleet, *topic.split("/")), cb))
 

@@ -227,6 +227,10 @@ def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
     for k in ("0", "1"):
         assert rep["per_robot"][k]["closures"]["accepted"] >= 10 and rep["per_robot"][k]["aligned_robots"] == [0, 1]
         assert (out / f"robot_{k}" / "merged.kitti.txt").is_file()
+        # every message signed with a key of the run's own CA, none rejected
+        own = json.loads((out / f"robot_{k}" / "report.json").read_text())
+        assert own["signed"] and not own["received"].get("rejected"), own["received"]
+    assert (out / ".keys" / "robot_1.sign.key.pem").is_file() and not list((out / ".keys").glob("ca.key*"))
     assert (out / "merged.kitti.txt").read_text() == (out / "robot_0" / "merged.kitti.txt").read_text()
     assert len(np.loadtxt(out / "merged.kitti.txt")) == len(np.loadtxt(out / "merged.frames.txt", ndmin=2))
     from mrslam.eval.run_eval import evaluate_run  # the live RUNDIR is a run directory too (every robot's map)

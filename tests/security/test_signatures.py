@@ -90,3 +90,24 @@ def test_the_observer_signs_its_queries_and_keys_are_checked_at_load(certs, tmp_
     shutil.copy(tmp_path / "other" / "robot_0.sign.cert.pem", mixed / "robot_7.sign.cert.pem")
     with pytest.raises(CertError, match="robot_7.sign.cert.pem: not a certificate of this fleet's CA"):
         SigningKeys.load(mixed, 0)
+
+
+def test_two_handlers_of_one_topic_both_get_every_signed_message(monkeypatch, tmp_path):
+    """A robot subscribes to the closures twice (its collector and the standalone robot): a signed message is
+    decoded and checked for replay once, then given to both, none rejected as a replay of itself (each
+    subscriber decoding it on its own had the second one drop every message as "replayed message"); and a run's
+    own signing keys (make_signing_keys: a CA for the run, its key never written) are enough to sign."""
+    from mrslam.net.certs import make_signing_keys
+
+    make_signing_keys(tmp_path / "keys", [0, 1])
+    assert not list((tmp_path / "keys").glob("ca.key*"))
+    Bus().install(monkeypatch)
+    keys = {r: SigningKeys.load(tmp_path / "keys", r) for r in (0, 1)}
+    eps = {r: Endpoint(FLEET, r, None, [], members={0, 1}, keys=keys[r]) for r in (0, 1)}
+    a, b = [], []
+    eps[0].subscribe("robot/*/closure", a.append)
+    eps[0].subscribe("robot/*/closure", b.append)
+    for _ in range(5):
+        eps[1].publish("robot/1/closure", MsgType.CLOSURE, **_closure_fields())
+    assert len(a) == len(b) == 5 and [m.seq for m in a] == [m.seq for m in b]
+    assert dict(eps[0].received.rejected) == {}
