@@ -55,12 +55,13 @@ class LocalFleet:
     robot_data: list[list[str]] = field(default_factory=list)
 
 
-def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int], keys: Path) -> list[str]:
+def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int],
+             keys: Path | None = None) -> list[str]:
     a, b = f.parts[r]
     data = f.robot_data[r] if f.robot_data else ["--kitti", f.root, "--sequence", f.sequence, "--frames", f"{a}:{b}"]
     cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", str(len(f.parts)), *data,
            "--vocabulary", f.vocabulary, "--fleet", f.fleet,
-           "--secret", str(secret), "--keys", str(keys), "--listen", f"127.0.0.1:{ports[r]}",
+           "--secret", str(secret), *(["--keys", str(keys)] if keys else []), "--listen", f"127.0.0.1:{ports[r]}",
            "--linger", str(f.linger_s),
            "--out", str(Path(f.out) / f"robot_{r}"), "--replicas", str(f.replicas), "--alignment", f.alignment,
            "--startup-timeout", "10" if f.late else "60", *[x for kv in f.sets for x in ("--set", kv)]]
