@@ -25,10 +25,30 @@ def timeit(fn, repeat: int = 20, warmup: int = 2) -> dict:
     return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeat": repeat}
 
 
+def portable(obj, prefixes: dict[str, str] | None = None):
+    """``obj`` (JSON-like) with this machine's absolute paths in its strings made portable: the real data folder
+    (MRSLAM_DATA, default ../shared/data) as ``../shared/data`` and the project's root as ``.``."""
+    import os
+
+    if prefixes is None:
+        data = Path(os.environ.get("MRSLAM_DATA", ROOT.parent / "shared" / "data")).resolve()
+        prefixes = {str(data): "../shared/data", str(ROOT.parent / "shared" / "data"): "../shared/data",
+                    str(ROOT): "."}
+    if isinstance(obj, str):
+        for a, b in prefixes.items():
+            obj = obj.replace(a, b)
+        return obj
+    if isinstance(obj, dict):
+        return {k: portable(v, prefixes) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [portable(v, prefixes) for v in obj]
+    return obj
+
+
 def save(name: str, data: dict) -> Path:
     from mrslam.io.atomic import write_json_atomic
 
-    data = {"benchmark": name, "python": platform.python_version(), "machine": platform.machine(), **data}
+    data = portable({"benchmark": name, "python": platform.python_version(), "machine": platform.machine(), **data})
     path = OUT / f"{name}.json"
     write_json_atomic(path, data)
     print(f"wrote {path}")
