@@ -89,3 +89,12 @@ def parse_frame_range(text: str | None, n: int) -> tuple[int, int]:
     if a < 0 or b < a:
         raise DatasetError(f"frame range {text!r}: need 0 <= a <= b")
     return a, b
+
+
+def ids_between(ids: np.ndarray, start: int | None, stop: int | None) -> np.ndarray:
+    """The frame numbers of ``ids`` (sorted, possibly with gaps) with start <= id < stop (either end open)."""
+    if start is not None:
+        ids = ids[ids >= start]
+    if stop is not None:
+        ids = ids[ids < stop]
+    return ids

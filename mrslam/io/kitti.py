@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.errors import CalibrationError, DatasetError
-from mrslam.io.common import StereoCalib, StereoFrame, read_grey
+from mrslam.io.common import StereoCalib, StereoFrame, ids_between, read_grey
 from mrslam.io.trajectory import Trajectory, read_kitti
 
 
@@ -166,12 +166,7 @@ class KittiSequence:
 
     def ids_in(self, start: int | None = None, stop: int | None = None) -> np.ndarray:
         """Frame numbers present with start <= id < stop."""
-        ids = self.frame_ids
-        if start is not None:
-            ids = ids[ids >= start]
-        if stop is not None:
-            ids = ids[ids < stop]
-        return ids
+        return ids_between(self.frame_ids, start, stop)
 
     @property
     def monocular(self) -> bool:

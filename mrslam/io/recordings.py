@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.errors import DatasetError
-from mrslam.io.common import StereoFrame
+from mrslam.io.common import StereoFrame, ids_between
 from mrslam.io.trajectory import Trajectory
 
 
@@ -271,12 +271,7 @@ class MultiSequence:
         return self.root
 
     def ids_in(self, start: int | None = None, stop: int | None = None) -> np.ndarray:
-        ids = self.frame_ids
-        if start is not None:
-            ids = ids[ids >= start]
-        if stop is not None:
-            ids = ids[ids < stop]
-        return ids
+        return ids_between(self.frame_ids, start, stop)
 
     def keep(self, frames) -> np.ndarray:
         f = np.asarray(frames, np.int64)
