@@ -12,6 +12,9 @@ Fleets:
 * ``kitti_bag_mono``: the real KITTI 00 folder (stereo, frames 0-10) and a bag of the same left images only (PNG
   CompressedImage, CameraInfo): a stereo and a monocular robot; printed too: how far apart the two aligned
   trajectories put the same images (no ground truth for the bag, but the same images are the same poses).
+* ``kitti_other_camera``: the real KITTI 00 folder (frames 0-10) and the same frames through another camera (both
+  images resized by 0.8 and 40 columns cropped: fx, fy, cx, cy differ, the rays do not), a KITTI folder with its
+  calib.txt: robots of different cameras; the same images are the same poses.
 * ``kitti_mono`` (``--slow``): the real KITTI 00 left images, frames 500-639 and 560-699, as two recordings of
   one root (monocular robots; ground truth shared).
 
@@ -70,6 +73,36 @@ def _kitti_bag(work: Path, mono: bool = False) -> str:
                                 for f in seq.frames()], kind="png" if mono else "mono8",
                   infos=(P["P0"], None if mono else P["P1"], 1241, 376))
     return f"kitti:{DATA / 'kitti'}:00,bag:{bag}"
+
+
+def _kitti_other_camera(work: Path, scale: float = 0.8, crop: int = 40) -> str:
+    """The real KITTI 00 folder and a copy of it through another camera: both images resized by ``scale`` and
+    ``crop`` columns cut off the left (fx, fy, cx, cy all change, the rays do not), its calib.txt to match."""
+    import cv2
+    import numpy as np
+
+    from mrslam.io import KittiSequence
+
+    seq = KittiSequence.open(DATA / "kitti", "00")
+    root = work / f"kitti00_camera_{scale}_{crop}"
+    d = root / "sequences" / "00"
+    if not (d / "calib.txt").is_file():
+        for cam in ("image_0", "image_1"):
+            (d / cam).mkdir(parents=True, exist_ok=True)
+        for f in seq.frames():
+            for cam, im in (("image_0", f.left), ("image_1", f.right)):
+                small = cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)[:, crop:]
+                cv2.imwrite(str(d / cam / f"{f.index:06d}.png"), small)
+        lines = []
+        for name in ("P0", "P1"):
+            P = seq.projections[name].copy()
+            P[:2] *= scale
+            P[0, 2] -= crop * P[2, 2]
+            P[0, 3] -= crop * P[2, 3]
+            lines.append(f"{name}: " + " ".join(f"{v:.12e}" for v in P.ravel()))
+        (d / "calib.txt").write_text("\n".join(lines) + "\n")
+        shutil.copy(DATA / "kitti" / "sequences" / "00" / "times.txt", d / "times.txt")
+    return f"kitti:{DATA / 'kitti'}:00,kitti:{root}:00"
 
 
 def _same_image_gap(out: Path) -> dict:
@@ -132,7 +165,8 @@ def main() -> None:
                "kitti_bag": _run("kitti_bag", _kitti_bag(work), work, BAG_FLAGS),
                "kitti_bag_mono": _run("kitti_bag_mono", _kitti_bag(work, mono=True), work,
                                       BAG_FLAGS[:2] + BAG_FLAGS[4:])}
-    for name in ("kitti_bag", "kitti_bag_mono"):
+    results["kitti_other_camera"] = _run("kitti_other_camera", _kitti_other_camera(work), work)
+    for name in ("kitti_bag", "kitti_bag_mono", "kitti_other_camera"):
         results[name].update(_same_image_gap(work / f"run_{name}"))
         print(f"{name}: the same images {results[name]['same_image_gap_m_median']:.3f} m apart (median), "
               f"{results[name]['same_image_gap_m_max']:.3f} m at most", flush=True)

@@ -10,6 +10,7 @@ queries' features exactly as a receiving robot rebuilds them, and counts every m
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 from collections import OrderedDict
@@ -45,7 +46,9 @@ def _digest(f: FrameFeatures) -> bytes:
     h = hashlib.blake2b(digest_size=16)
     for a in (f.keypoints, f.octaves, f.descriptors, f.points):
         h.update(np.ascontiguousarray(a).tobytes())
-    h.update(repr((f.fb, f.subset)).encode())
+    h.update(repr((f.fb, f.subset, f.px_scale)).encode())
+    if f.camera is not None:
+        h.update(np.ascontiguousarray(f.camera, np.float64).tobytes())
     return h.digest()
 
 
@@ -158,8 +161,9 @@ class _Replay:
     def __init__(self, maps: dict[int, list[Keyframe]], scheme: str | Scheme, cfg: Config, K: np.ndarray, fb: float,
                  verify_candidates: bool, top_k: int | None, payload: Payload,
                  cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int = 0,
-                 signed: bool = False):
+                 signed: bool = False, cameras: dict[int, tuple[np.ndarray, float]] | None = None):
         self.robots = sorted(maps)
+        self.cameras = cameras  # robot -> (K, fb) of its own camera (robots with different cameras)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.fb, self.payload, self.K, self.strategy = fb, payload, K, scheme_of(scheme)
         self.results: list[QueryResult] = []
@@ -182,7 +186,7 @@ class _Replay:
 
         n, sel = len(self.robots), selection_params(cfg)
         self.services: dict[int, RobotServices] = {
-            i: RobotServices(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], fb)), check, top_k=top_k,
+            i: RobotServices(i, n, (lambda f, r=r: self.own_features(r, f)), check, top_k=top_k,
                              selection=sel) for i, r in enumerate(self.robots)}
         if self.strategy.central:
             self.services[SERVER_ID] = CentralServices(check, selection=sel)
@@ -203,12 +207,24 @@ class _Replay:
         if central:
             self.services[SERVER_ID].index = SweepIndex(sweep, parts)
 
+    def camera(self, r: int) -> tuple[np.ndarray, float]:
+        """Robot r's camera matrix and stereo constant fx * baseline."""
+        return self.cameras[r] if self.cameras and r in self.cameras else (self.K, self.fb)
+
+    def own_features(self, r: int, ki: int) -> FrameFeatures:
+        """Robot r's keyframe ki as its own robot verifies it (in its own camera when robots differ)."""
+        if not self.cameras:
+            return features_of(self.kfs[(r, ki)], self.fb)
+        K, fb = self.camera(r)
+        return dataclasses.replace(features_of(self.kfs[(r, ki)], fb), camera=np.asarray(K, np.float64))
+
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)
         bow = keyframe_bow(kf)
+        K, fb = self.camera(r)
         return self.engines[r].add_query(ki, dt, bow, lambda ref, room: full_query_of(
-            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
-            self.payload, self.K, kf.extra.get("words"), room))
+            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, fb), bow,
+            self.payload, K, kf.extra.get("words"), room))
 
     def memory_per_robot(self) -> list[int]:
         return self.strategy.memory_per_robot(self.services, len(self.robots))
@@ -232,20 +248,21 @@ def record_of(robots: list[int], r: int, q: QueryResult) -> dict:
 def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str | Scheme, cfg: Config, K: np.ndarray,
            fb: float, verify_candidates: bool = True, top_k: int | None = None, payload: Payload | None = None,
            cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int | None = None,
-           signed: bool = False):
+           signed: bool = False, cameras: dict[int, tuple[np.ndarray, float]] | None = None):
     """Add-query every keyframe in dataset-time order (time since its robot's start, ties by robot).
 
     ``maps``: robot -> its keyframes; ``payload``: the full query's (default: the configuration's);
     ``budget``: a lean payload's byte budget per add-query (default: the configuration's; 0: none);
     ``cache``: verifications to reuse (one parameter set per cache); ``sweep``: scores to reuse
     (:class:`SweepScores`, over keyframes that include these); ``signed``: count each message's signature, as a
-    signed fleet's wire does (``mrslam run``'s). Returns (the replay: its services, memory
+    signed fleet's wire does (``mrslam run``'s); ``cameras``: robot -> (K, fb) of robots whose camera is not
+    ``K``, ``fb`` (a recording per robot). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
     payload = payload or payload_of(cfg)
     budget = cfg.place_recognition.byte_budget if budget is None else budget
     rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload, cache, sweep,
-                 budget if payload.kind == "lean" else 0, signed)
+                 budget if payload.kind == "lean" else 0, signed, cameras)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

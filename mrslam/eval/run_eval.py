@@ -85,7 +85,8 @@ def evaluate_run(run_dir, reference=None) -> dict:
 
         t0 = {r: float(seq.times_all[a]) for r, (a, _b) in rd.parts.items()}
         c = seq.calib
-        _f, ref_q, _t = replay(maps, t0, "centralized", cfg, c.K, c.fx * c.baseline, payload=FULL)
+        cams = seq.robot_cameras(rd.parts) if hasattr(seq, "robot_cameras") else None
+        _f, ref_q, _t = replay(maps, t0, "centralized", cfg, c.K, c.fx * c.baseline, payload=FULL, cameras=cams)
         out["reference"], ref_time = "centralized, replayed from the run's keyframes", kf_time
     else:
         out["reference"] = (f"none: the maps of robots {sorted(set(range(n)) - set(maps))} are not in this "

@@ -419,9 +419,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
         opts.robot_frames = seq.parts()
         opts.robots = len(opts.robot_frames)
     if len(set(getattr(seq, "cameras", list)())) > 1:
-        log("warning: the recordings' cameras differ (" + "; ".join(seq.cameras()) + "): a robot verifies the "
-            "full queries it receives through its own camera, so closures between robots of different cameras "
-            "are estimated with the receiver's intrinsics")
+        log("cameras: " + "; ".join(seq.cameras()) + " (each full query carries its sender's camera)")
     out = Path(opts.out)
     if (out / "robots").is_dir() and any((out / "robots").iterdir()) and not opts.resume:
         raise FleetError(f"{out} already holds a run; pass --resume to continue it (robots with a complete map "

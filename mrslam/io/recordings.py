@@ -327,6 +327,18 @@ class MultiSequence:
             return None, f"the recordings' ground truth is in {len(worlds)} world frames ({', '.join(worlds)})"
         return self.gt_own, ""
 
+    def robot_cameras(self, parts: dict) -> dict[int, tuple[np.ndarray, float]] | None:
+        """robot -> (K, fx * baseline) of the recording holding its first frame (``parts``: robot -> (a, b)),
+        for robots whose camera differs from the first recording's; None when every robot's is that one."""
+        first = self._opened[0].calib
+        out = {}
+        for r, (a, _b) in parts.items():
+            s = self.seqs[self.recording_of(a)]
+            c = first if s is None else s.calib
+            if not (np.array_equal(c.K, first.K) and c.baseline == first.baseline):
+                out[int(r)] = (np.asarray(c.K, np.float64), float(c.fx * c.baseline))
+        return out or None
+
     def cameras(self) -> list[str]:
         """Each opened recording's camera (fx fy cx cy, baseline), as text: a fleet's differ when they differ."""
         return [f"{c.fx:.3f} {c.fy:.3f} {c.cx:.3f} {c.cy:.3f} {c.baseline:.4f}"

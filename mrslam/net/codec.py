@@ -31,8 +31,8 @@ from mrslam.errors import MrslamError
 MAGIC = b"MRSL"
 # 2: ERROR messages, ODOMETRY says whether the robot is monocular; 3: POSTINGS (hand-off); 4: the full queries'
 # keypoints in fixed point, lean full queries (float16 depths); 5: partial queries' words and counts as varints,
-# ODOMETRY names its robot (a member relays others')
-VERSION = 5
+# ODOMETRY names its robot (a member relays others'); 6: a full query carries its sender's camera
+VERSION = 6
 HEADER = struct.Struct("<4sBBHIHHII")
 FLAG_SIGNED = 0x1  # the header's flags: an Ed25519 signature of header + payload follows the payload
 SIG_BYTES = 64
@@ -170,7 +170,10 @@ FIELDS: dict[MsgType, tuple[Field, ...]] = {
     # receiver derives the BoW vector (the fleet shares the vocabulary) and the depth std (from fb)
     MsgType.VERIFICATION_QUERY: (
         _f("query_robot", "<u2"), _f("query_kf", "<u4"), _f("t", "<f8"), _f("ref_score", "<f8"),
-        _f("fb", "<f8", lo=0, hi=1e7), _f("kp_scale", "u1", lo=1, hi=16),
+        _f("fb", "<f8", lo=0, hi=1e7),
+        # the sender's pinhole camera (rectified): its keypoints' pixels; all 0: the receiver's (one camera)
+        _f("cam_fx", "<f8", lo=0, hi=1e7), _f("cam_fy", "<f8", lo=0, hi=1e7), _f("cam_cx", "<f8", lo=-1e7, hi=1e7),
+        _f("cam_cy", "<f8", lo=-1e7, hi=1e7), _f("kp_scale", "u1", lo=1, hi=16),
         _f("keypoints", "<u2", ("N", 2)), _f("octaves", "u1", "N", hi=31), _f("descriptors", "u1", ("N", 32)),
         _f("points", "<f4", ("P", 3), lo=-POINT_MAX, hi=POINT_MAX), _f("depths", "<f2", "D", lo=0)),
     MsgType.VERIFICATION_RESPONSE: (

@@ -158,11 +158,11 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
             kp = quantized_keypoints(kp0[sel], s).astype(np.float32) / s
             z = pc[sel, 2].astype(np.float16).astype(np.float32)
             feats = features_from_arrays(kp, np.asarray(octaves)[sel], np.asarray(descriptors)[sel],
-                                         backproject(kp, z, K), fb, subset=True)
+                                         backproject(kp, z, K), fb, subset=True, camera=K)
             sub = subset_bow(bow, words, sel) if words is not None and bow is not None else None
             return FullQuery(robot, frame, t, ref, feats, sub, lean=True)
 
-        complete = full_query_of(robot, frame, t, ref, keypoints, octaves, descriptors, points_cam, fb, bow)
+        complete = full_query_of(robot, frame, t, ref, keypoints, octaves, descriptors, points_cam, fb, bow, K=K)
         second = lean(payload.second_features) if payload.second_round and payload.second_features else None
         return dataclasses.replace(lean(budgeted_features(payload, room, len(pc))), complete=complete,
                                    second=second)
@@ -172,7 +172,7 @@ def full_query_of(robot: int, frame: int, t: float, ref: float, keypoints, octav
     kp = quantized_keypoints(kp0[order], s).astype(np.float32) / s
     octv, desc = np.asarray(octaves)[order], np.asarray(descriptors)[order]
     pts = pc[order[:m]].astype(np.float32)
-    return FullQuery(robot, frame, t, ref, features_from_arrays(kp, octv, desc, pts, fb), bow)
+    return FullQuery(robot, frame, t, ref, features_from_arrays(kp, octv, desc, pts, fb, camera=K), bow)
 
 
 def budgeted_features(payload: Payload, room: float | None, available: int) -> int:
@@ -208,10 +208,10 @@ def lean_features_within(nbytes: float) -> int:
 
 
 def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts3: np.ndarray,
-                         fb: float, subset: bool = False) -> FrameFeatures:
+                         fb: float, subset: bool = False, camera=None) -> FrameFeatures:
     """The features a receiver rebuilds from a full query: NaN points past the ones with depth, each
     depth's std from the disparity model (sigma_Z = Z^2 sigma_d / (f b)), or, from a monocular sender
-    (fb = 0), the mono map's model (a share of the depth)."""
+    (fb = 0), the mono map's model (a share of the depth); ``camera``: the sender's (None: the receiver's)."""
     octv = np.asarray(octv).astype(np.int8)
     n, k = len(kp), len(pts3)
     pts = np.full((n, 3), np.nan, np.float32)
@@ -222,8 +222,9 @@ def features_from_arrays(kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, pts
     elif k:
         sig[:k] = MONO_DEPTH_SIGMA_REL * np.abs(pts3[:, 2])
     pts[:k][~(pts3[:, 2] > 0)] = np.nan  # (the codec admits no NaN; a sender never puts z <= 0 here)
+    cam = None if camera is None else np.asarray(camera, np.float64)
     return FrameFeatures(np.asarray(kp, np.float32), octv, np.asarray(desc, np.uint8), pts, depth_sigma=sig,
-                         fb=float(fb) if fb > 0 else None, subset=subset)
+                         fb=float(fb) if fb > 0 else None, subset=subset, camera=cam)
 
 
 def _depth_count(f: FrameFeatures) -> int:
@@ -235,14 +236,28 @@ def full_query_fields(fq: FullQuery) -> dict:
     m = _depth_count(f)
     s = kp_scale(f.keypoints)
     pts, z = (np.zeros((0, 3), np.float32), f.points[:, 2]) if fq.lean else (f.points[:m], np.zeros(0))
+    cam = (0.0,) * 4 if f.camera is None else tuple(float(f.camera[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
     return dict(query_robot=fq.robot, query_kf=fq.frame, t=fq.t, ref_score=fq.ref_score, fb=f.fb or 0.0,
-                kp_scale=s, keypoints=quantized_keypoints(f.keypoints, s), octaves=f.octaves.astype(np.uint8),
+                cam_fx=cam[0], cam_fy=cam[1], cam_cx=cam[2], cam_cy=cam[3], kp_scale=s, keypoints=quantized_keypoints(f.keypoints, s), octaves=f.octaves.astype(np.uint8),
                 descriptors=f.descriptors, points=pts, depths=z)
 
 
+def sender_camera(m: Message) -> np.ndarray | None:
+    """A full query's camera (3x3), None when it names none (all 0: the receiver's); WireError when it names
+    a camera without a positive focal length."""
+    fx, fy, cx, cy = (float(m.scalar(k)) for k in ("cam_fx", "cam_fy", "cam_cx", "cam_cy"))
+    if fx == fy == cx == cy == 0.0:
+        return None
+    if not (fx >= 1.0 and fy >= 1.0):  # (a focal length under a pixel is no camera)
+        raise WireError("bad value", f"VERIFICATION_QUERY camera: fx {fx}, fy {fy} (both >= 1 px, or all 0)")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
 def full_query_from(m: Message, K=None) -> FullQuery:
-    """The full query of a wire message; a lean one (depths instead of points) needs the receiver's camera
-    ``K``."""
+    """The full query of a wire message, its features in its sender's camera (when it names one): the
+    verification re-expresses them in the receiver's (:func:`place_recognition.verification.in_camera`). A
+    lean one (depths instead of points) is back-projected through the sender's camera, or the receiver's
+    ``K`` when it names none."""
     if int(m.scalar("query_robot")) != m.sender:
         raise WireError("query_robot is not the sender", f"query_robot {m.scalar('query_robot')}, "
                                                          f"sender {m.sender}")
@@ -252,13 +267,14 @@ def full_query_from(m: Message, K=None) -> FullQuery:
     kp = m["keypoints"].astype(np.float32) / s
     z = m["depths"].astype(np.float32)
     lean = len(z) > 0
+    cam = sender_camera(m)
     if lean:
-        if K is None:
+        if K is None and cam is None:
             raise ValueError("a lean full query (depths, not points) and no camera to back-project it")
-        pts = backproject(kp, z, K)
+        pts = backproject(kp, z, K if cam is None else cam)
     else:
         pts = m["points"]
-    feats = features_from_arrays(kp, m["octaves"], m["descriptors"], pts, m.scalar("fb"), subset=lean)
+    feats = features_from_arrays(kp, m["octaves"], m["descriptors"], pts, m.scalar("fb"), subset=lean, camera=cam)
     return FullQuery(m.scalar("query_robot"), m.scalar("query_kf"), m.scalar("t"), m.scalar("ref_score"), feats,
                      lean=lean)
 

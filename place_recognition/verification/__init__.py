@@ -50,11 +50,13 @@ from place_recognition.verification.records import (
     FrameFeatures,
     VerificationParams,
     VerificationResult,
+    in_camera,
+    same_camera,
 )
 from place_recognition.verification.sim3 import _information, sim3_refine
 from place_recognition.verification.stereo_ba import stereo_pose_information, stereo_two_view_ba
 
 __all__ = ["CHI2_2_95", "DISPARITY_SIGMA_PX", "GUIDED_K", "MONO_DEPTH_SIGMA_REL", "POORLY_CONSTRAINED",
            "SCALE_FACTOR", "FrameFeatures", "VerificationParams",
-           "VerificationResult", "_information", "guided_pairs", "match_descriptors", "sim3_refine",
+           "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "match_descriptors", "sim3_refine",
            "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify"]

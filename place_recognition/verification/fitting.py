@@ -134,6 +134,10 @@ class Correspondences:
         kb = b.keypoints[pairs[:, 1]].astype(np.float64)
         sa = SCALE_FACTOR ** a.octaves[pairs[:, 0]].astype(np.float64)
         sb = SCALE_FACTOR ** b.octaves[pairs[:, 1]].astype(np.float64)
+        if a.px_scale != 1.0:  # (a frame re-expressed in another camera: its pixel noise scaled)
+            sa = sa * a.px_scale
+        if b.px_scale != 1.0:
+            sb = sb * b.px_scale
         rel_a = rel_b = None
         if a.depth_sigma is not None:
             rel_a = a.depth_sigma[pairs[:, 0]].astype(np.float64) / a.points[pairs[:, 0], 2].astype(np.float64)

@@ -3,6 +3,7 @@ docstring); :func:`verify` is the entry point."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -13,7 +14,8 @@ from place_recognition.verification.checks import (coverage, floored_information
                                                    visibility)
 from place_recognition.verification.fitting import Correspondences, Fit, _ransac, _refit, _symmetric_scale
 from place_recognition.verification.matching import _candidate_pairs, guided_pairs
-from place_recognition.verification.records import FrameFeatures, VerificationParams, VerificationResult
+from place_recognition.verification.records import (FrameFeatures, VerificationParams, VerificationResult, in_camera,
+                                                    same_camera)
 from place_recognition.verification.sim3 import _information, _sim3_finish
 from place_recognition.verification.stereo_ba import _stereo_finish
 
@@ -50,6 +52,7 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
     p = params or VerificationParams()
     t0 = time.perf_counter()
     K = np.asarray(K, dtype=np.float64)
+    a, b, K = _one_camera(a, b, K)
     da_ok = np.flatnonzero(np.isfinite(a.points).all(1))
     pairs = _candidate_pairs(a, b, p, da_ok, pairs)
     M = len(pairs)
@@ -70,6 +73,16 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
             return again
         res.iterations, res.time_s = res.iterations + again.iterations, again.time_s
     return res
+
+
+def _one_camera(a: FrameFeatures, b: FrameFeatures, K: np.ndarray) -> tuple[FrameFeatures, FrameFeatures, np.ndarray]:
+    """Both frames in one camera: a's own (``K`` when it has none), b re-expressed in it when b's differs
+    (robots with different cameras); a frame without a camera is in ``K``."""
+    Ka = K if a.camera is None else np.asarray(a.camera, np.float64)
+    Kb = K if b.camera is None else b.camera
+    if not same_camera(Ka, Kb):
+        b = in_camera(dataclasses.replace(b, camera=Kb), Ka)
+    return a, b, Ka
 
 
 def _estimate(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams, pairs: np.ndarray,

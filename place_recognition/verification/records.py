@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,6 +27,35 @@ class FrameFeatures:
     # a selection of the image's features (a lean full query): descriptors are matched from it into the other
     # frame, whose complete set makes the ratio test meaningful (into a subset, its second neighbour is far)
     subset: bool = False
+    # the pinhole camera (3x3) the keypoints are in; None: the camera the verification is given (one fleet, one
+    # camera). :func:`in_camera` re-expresses a frame in another camera.
+    camera: np.ndarray | None = None
+    # a keypoint's std in these pixels, per unit of its octave's scale (1: the camera's own pixels; a frame
+    # re-expressed in a finer camera has proportionally larger pixel noise)
+    px_scale: float = 1.0
+
+
+def same_camera(K1: np.ndarray | None, K2: np.ndarray | None) -> bool:
+    """Whether two pinhole cameras (3x3, or None for 'the verification's') have the same fx, fy, cx, cy."""
+    if K1 is None or K2 is None:
+        return K1 is None and K2 is None
+    i = ([0, 1, 0, 1], [0, 1, 2, 2])
+    return bool(np.array_equal(np.asarray(K1, np.float64)[i], np.asarray(K2, np.float64)[i]))
+
+
+def in_camera(f: FrameFeatures, K: np.ndarray) -> FrameFeatures:
+    """Frame ``f`` as seen through pinhole camera ``K``: the same rays (its 3-D points unchanged, in its camera
+    frame), its keypoints moved to K's pixels (u' = fx' (u - cx) / fx + cx'), its stereo constant fx * baseline
+    and its pixel noise scaled by fx' / fx. ``f`` itself when it has no camera of its own or has K's.
+    Both cameras must be undistorted pinholes (the readers rectify)."""
+    if f.camera is None or same_camera(f.camera, K):
+        return f
+    Ks, Kt = np.asarray(f.camera, np.float64), np.asarray(K, np.float64)
+    rx, ry = Kt[0, 0] / Ks[0, 0], Kt[1, 1] / Ks[1, 1]
+    kp = np.asarray(f.keypoints, np.float64)
+    moved = np.stack([(kp[:, 0] - Ks[0, 2]) * rx + Kt[0, 2], (kp[:, 1] - Ks[1, 2]) * ry + Kt[1, 2]], 1)
+    return replace(f, keypoints=moved.astype(np.float32), fb=None if f.fb is None else f.fb * rx,
+                   camera=Kt.copy(), px_scale=f.px_scale * 0.5 * (rx + ry))
 
 
 @dataclass

@@ -36,7 +36,8 @@ def test_roundtrip_and_exact_size():
     assert m["words"].tolist() == list(range(0, 300, 3)) and m.scalar("query_kf") == 40
     assert m["words"].dtype == np.uint32 and m["counts"].tolist() == [1] * 100
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
-               fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
+               fb=386.0, cam_fx=718.9, cam_fy=718.9, cam_cx=607.2, cam_cy=185.2,
+               kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
                descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
     back = decode(v, FLEET)
     assert back["descriptors"].shape == (10, 32) and back["descriptors"].dtype == np.uint8
@@ -117,7 +118,8 @@ def test_message_size_is_the_encoded_length():
 
     assert message_size(MsgType.PARTIAL_QUERY, words=(37,), counts=(37,)) == len(_pq(37))  # (1 B per varint)
     v = encode(MsgType.VERIFICATION_QUERY, FLEET, 0, 3, 1, query_robot=0, query_kf=9, t=1.0, ref_score=0.5,
-               fb=386.0, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
+               fb=386.0, cam_fx=718.9, cam_fy=718.9, cam_cx=607.2, cam_cy=185.2,
+               kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
                descriptors=np.zeros((10, 32)), points=np.ones((7, 3)), depths=np.zeros(0))
     assert message_size(MsgType.VERIFICATION_QUERY, keypoints=(10, 2), octaves=(10,), descriptors=(10, 32),
                         points=(7, 3), depths=(0,)) == len(v)
@@ -252,14 +254,15 @@ def test_lengths_a_message_shares_must_agree():
               counts=[1, 2])
     with pytest.raises(WireError, match="bad length.*counts"):  # (3 words, 2 counts: the values, not bytes)
         decode(raw_encode(MsgType.PARTIAL_QUERY, pq, FLEET), FLEET)
-    vq = dict(query_robot=0, query_kf=9, t=1.0, ref_score=0.5, fb=386.0, kp_scale=16,
-              keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
+    vq = dict(query_robot=0, query_kf=9, t=1.0, ref_score=0.5, fb=386.0, cam_fx=718.9, cam_fy=718.9, cam_cx=607.2,
+              cam_cy=185.2, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
               points=np.ones((7, 3)), depths=np.zeros(0))
     assert decode(raw_encode(MsgType.VERIFICATION_QUERY, vq, FLEET), FLEET)["points"].shape == (7, 3)
     for over, why in ((dict(octaves=np.zeros(9)), "bad length"), (dict(descriptors=np.zeros((11, 32))), "bad length"),
                       (dict(points=np.ones((11, 3))), "11 points for 10"),
                       (dict(depths=np.ones(4)), "lean"), (dict(depths=np.ones(10)), "lean"),  # (and 7 points)
                       (dict(kp_scale=0), "bad value"), (dict(octaves=np.full(10, 40)), "bad value"),
+                      (dict(cam_fx=-1.0), "bad value"), (dict(cam_cy=np.nan), "non-finite"),
                       (dict(points=np.zeros((0, 3)), depths=-np.ones(10)), "bad value")):
         with pytest.raises(WireError, match=why):
             decode(raw_encode(MsgType.VERIFICATION_QUERY, vq | over, FLEET), FLEET)

@@ -84,13 +84,35 @@ def test_the_lean_subset_is_spread_over_the_image_and_only_has_depth():
     assert np.array_equal(lean_subset(kp, octv, z, 5000), np.flatnonzero(np.isfinite(z)))
 
 
-def test_a_lean_query_needs_the_receivers_camera():
+def test_a_full_query_travels_with_its_senders_camera_and_a_lean_one_is_back_projected_through_it():
+    """The receiver rebuilds a lean query's points through the SENDER's camera, whatever its own; a sender
+    naming no camera (all 0 on the wire) is taken in the receiver's, and then a lean query needs one."""
+    import dataclasses
+
+    from place_recognition.verification import same_camera
+
     kp, octv, desc, pts, words, idf = _frame(50)
     lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, Payload("lean", 20), K, words)
+    K2 = np.array([[458.0, 0, 367.2], [0, 457.0, 248.4], [0, 0, 1]])  # another robot's (EuRoC-like) camera
+    for rx in (None, K, K2):
+        _d, back = _wire(lean, rx)
+        assert same_camera(back.features.camera, K)
+        assert np.array_equal(back.features.points, lean.features.points, equal_nan=True)
+    anon = dataclasses.replace(lean, features=dataclasses.replace(lean.features, camera=None))
     with pytest.raises(ValueError, match="camera"):
-        _wire(lean, None)
+        _wire(anon, None)
+    _d, back = _wire(anon, K2)
+    assert back.features.camera is None
+    assert not np.allclose(back.features.points, lean.features.points)  # (through K2: other rays)
     _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL), None)
-    assert len(back.features.keypoints) == 50
+    assert len(back.features.keypoints) == 50 and back.features.camera is None
+    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL, K2), None)
+    assert same_camera(back.features.camera, K2)
+    from mrslam.net.codec import WireError
+
+    bad = full_query_fields(lean) | {"cam_fx": 0.5}
+    with pytest.raises(WireError, match="camera"):
+        full_query_from(decode(encode(MsgType.VERIFICATION_QUERY, 1, 0, 1, 0, **bad), 1), K)
     with pytest.raises(ValueError, match="payload"):
         Payload("tiny", 10)
 

@@ -549,3 +549,47 @@ def test_a_far_point_pose_is_searched_again_near_first():
             assert r.accepted and np.array_equal(r.T_ab, f.T_ab)
         if r.accepted:
             assert np.linalg.norm(r.T_ab[:3, 3] - t) < 0.1
+
+
+def test_a_query_from_another_camera_verifies_as_from_the_same_one_on_real_kitti(kitti_root):
+    """A robot of another camera: real KITTI 00 frames 3 and 5 resized and cropped (other fx, fy, cx, cy: a
+    new camera, same rays), their features from those images, sent through the wire with their camera
+    (every feature and the default lean payload), verified by frame 0's robot in its own camera: accepted,
+    within 5 cm / 0.15 deg of the same-camera verification. Taken in the receiver's camera instead (what a
+    query naming no camera gets) the same features are rejected."""
+    import dataclasses
+
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.io.common import StereoCalib
+    from mrslam.keyframes import frame_features, payload_of
+    from mrslam.net.codec import MsgType, decode, encode
+    from mrslam.net.messages import FULL, full_query_fields, full_query_from, full_query_of
+    from mrslam.vo.stereo import stereo_features
+
+    seq = KittiSequence.open(kitti_root, "00")
+    cfg, K = Config(), seq.calib.K
+    a = frame_features(seq, 0, cfg)
+    for j in (3, 5):
+        ref = verify(a, frame_features(seq, j, cfg), K)
+        assert ref.accepted, ref.reason
+        f = seq.read(j)
+        for s, crop in ((0.8, 40), (1.0, 60)):
+            left, right = (cv2.resize(im, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)[:, crop:]
+                           for im in (f.left, f.right))
+            K2 = K.copy()
+            K2[:2] *= s
+            K2[0, 2] -= crop
+            cal = StereoCalib(K2, seq.calib.baseline, left.shape[1], left.shape[0])
+            sf = stereo_features(left, right, cal, cfg.vo.n_features, cfg.vo.min_disparity, cfg.vo.max_disparity,
+                                 cfg.vo.fast_threshold)
+            for pay in (FULL, payload_of(cfg)):
+                fq = full_query_of(1, j, 0.0, 0.0, sf.keypoints, sf.octaves, sf.descriptors, sf.points,
+                                   cal.fx * cal.baseline, None, pay, K2)
+                m = decode(encode(MsgType.VERIFICATION_QUERY, 1, 1, 0, 0, **full_query_fields(fq)), 1)
+                r = verify(a, full_query_from(m, K).features, K)
+                assert r.accepted, (j, s, crop, pay.kind, r.reason)
+                E = np.linalg.inv(ref.T_ab) @ r.T_ab
+                assert np.linalg.norm(E[:3, 3]) < 0.05 and _rot_deg(E) < 0.15, (j, s, crop, pay.kind, E)
+                blind = dataclasses.replace(full_query_from(m, K2).features, camera=None)
+                assert not verify(a, blind, K).accepted, (j, s, crop, pay.kind)
