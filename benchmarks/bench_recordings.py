@@ -12,9 +12,10 @@ Fleets:
 * ``kitti_bag_mono``: the real KITTI 00 folder (stereo, frames 0-10) and a bag of the same left images only (PNG
   CompressedImage, CameraInfo): a stereo and a monocular robot; printed too: how far apart the two aligned
   trajectories put the same images (no ground truth for the bag, but the same images are the same poses).
-* ``kitti_other_camera``: the real KITTI 00 folder (frames 0-10) and the same frames through another camera (both
-  images resized by 0.8 and 40 columns cropped: fx, fy, cx, cy differ, the rays do not), a KITTI folder with its
-  calib.txt: robots of different cameras; the same images are the same poses.
+* ``three_cameras``: three robots, three cameras: the real KITTI 00 folder (frames 0-10), the real EuRoC V1_01
+  micro set (95 frames, another room: no place in common), and KITTI's frames through another camera (both images
+  resized by 0.8 and 40 columns cropped: fx, fy, cx, cy differ, the rays do not; a KITTI folder with its
+  calib.txt); robots 0 and 2 drove the same images, so the same poses.
 * ``kitti_mono`` (``--slow``): the real KITTI 00 left images, frames 500-639 and 560-699, as two recordings of
   one root (monocular robots; ground truth shared).
 
@@ -102,15 +103,15 @@ def _kitti_other_camera(work: Path, scale: float = 0.8, crop: int = 40) -> str:
             lines.append(f"{name}: " + " ".join(f"{v:.12e}" for v in P.ravel()))
         (d / "calib.txt").write_text("\n".join(lines) + "\n")
         shutil.copy(DATA / "kitti" / "sequences" / "00" / "times.txt", d / "times.txt")
-    return f"kitti:{DATA / 'kitti'}:00,kitti:{root}:00"
+    return f"kitti:{DATA / 'kitti'}:00,euroc:{DATA / 'euroc' / 'V1_01_micro'},kitti:{root}:00"
 
 
-def _same_image_gap(out: Path) -> dict:
-    """Robots 0 and 1 drove the same images: the distance between their aligned positions of each."""
+def _same_image_gap(out: Path, other: str = "b") -> dict:
+    """Robots a and ``other`` drove the same images: the distance between their aligned positions of each."""
     import numpy as np
 
     a = np.loadtxt(out / "robot_a.kitti.txt").reshape(-1, 3, 4)[:, :, 3]
-    b = np.loadtxt(out / "robot_b.kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+    b = np.loadtxt(out / f"robot_{other}.kitti.txt").reshape(-1, 3, 4)[:, :, 3]
     d = np.linalg.norm(a - b, axis=1)
     return {"same_image_gap_m_median": float(np.median(d)), "same_image_gap_m_max": float(d.max()),
             "images": int(len(d))}
@@ -165,9 +166,9 @@ def main() -> None:
                "kitti_bag": _run("kitti_bag", _kitti_bag(work), work, BAG_FLAGS),
                "kitti_bag_mono": _run("kitti_bag_mono", _kitti_bag(work, mono=True), work,
                                       BAG_FLAGS[:2] + BAG_FLAGS[4:])}
-    results["kitti_other_camera"] = _run("kitti_other_camera", _kitti_other_camera(work), work)
-    for name in ("kitti_bag", "kitti_bag_mono", "kitti_other_camera"):
-        results[name].update(_same_image_gap(work / f"run_{name}"))
+    results["three_cameras"] = _run("three_cameras", _kitti_other_camera(work), work)
+    for name, other in (("kitti_bag", "b"), ("kitti_bag_mono", "b"), ("three_cameras", "c")):
+        results[name].update(_same_image_gap(work / f"run_{name}", other))
         print(f"{name}: the same images {results[name]['same_image_gap_m_median']:.3f} m apart (median), "
               f"{results[name]['same_image_gap_m_max']:.3f} m at most", flush=True)
     if args.slow:
