@@ -135,7 +135,9 @@ class NetConfig:
     fleet: str = "mrslam"
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
     verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
-    retries: int = field(default=1, metadata=_range(0, 100))  # re-sends of a query that got no reply
+    # re-sends of a query that got no reply (3: at 10 % loss each way a query is lost on all 4 attempts about
+    # once in 800, against once in 28 on 2; see benchmarks/results, the runner's lossy run)
+    retries: int = field(default=3, metadata=_range(0, 100))
     # once a query of a type went unanswered (or with injected faults), its first attempts wait a measured round
     # trip (srtt + 4 rttvar of that type, at least min_timeout_s), its last the full timeout: a lost message then
     # costs about a round trip instead of the fixed timeout. On clean links nothing is lost and every attempt

@@ -1,0 +1,68 @@
+"""The runner's lossy run (issue 37): ``mrslam run`` with its VO live, fault-free against loss + delay on every
+link, on the same robots' frames, in one invocation (the machine's load is shared alike). Prints each run's fleet
+time (VO and add-queries), accepted closures, retries and final timeouts, and the ratios to the fault-free run.
+
+    mrslam simulate --trajectory ../shared/data/kitti/poses/00.txt --out ROOT --frames 0:450
+    python benchmarks/bench_lossy_run.py --kitti ROOT --robot-frames 0:150,100:250,200:350,300:450
+        [--drop-rate 0.1] [--delay 50] [--retries 1,3]
+
+The replay scheduler issues the fleet's add-queries one at a time in dataset-time order (deterministic, the
+replay's bytes), so every lost message's wait adds to the run; ``--retries`` compares re-send counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import ROOT, save
+
+
+def _run(args, out: Path, sets: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "mrslam", "run", "--kitti", args.kitti, "--sequence", args.sequence,
+           "--robot-frames", args.robot_frames, "--out", str(out)]
+    for s in sets:
+        cmd += ["--set", s]
+    t = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t
+    if p.returncode:
+        raise SystemExit(f"mrslam run failed ({p.returncode}): {p.stderr[-2000:]}")
+    rep = json.loads((out / "report.json").read_text())
+    return {"sets": sets, "wall_s": round(wall, 1), "fleet_s": round(rep["wall_s"], 1),
+            "accepted": rep["closures"]["accepted"], "verified": rep["closures"]["verified"],
+            "retries": rep["faults"].get("retries"), "final_timeouts": rep.get("query_timeouts")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--kitti", required=True)
+    ap.add_argument("--sequence", default="00")
+    ap.add_argument("--robot-frames", required=True)
+    ap.add_argument("--drop-rate", type=float, default=0.1)
+    ap.add_argument("--delay", type=float, default=50.0)
+    ap.add_argument("--retries", default="1,3")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="mrslam-lossy-run-"))
+    loss = [f"net.drop_rate={a.drop_rate}", f"net.delay_ms={a.delay}"]
+    res = {"free": _run(a, tmp / "free", [])}
+    print("free", res["free"], flush=True)
+    for r in a.retries.split(","):
+        name = f"loss_retries{r}"
+        res[name] = _run(a, tmp / name, [*loss, f"net.retries={r}"])
+        f = res["free"]
+        res[name]["fleet_ratio"] = round(res[name]["fleet_s"] / f["fleet_s"], 2)
+        res[name]["wall_ratio"] = round(res[name]["wall_s"] / f["wall_s"], 2)
+        res[name]["closures_ratio"] = round(res[name]["accepted"] / max(1, f["accepted"]), 3)
+        print(name, res[name], flush=True)
+    save("lossy_run", {"kitti": a.kitti, "robot_frames": a.robot_frames, "drop_rate": a.drop_rate,
+                       "delay_ms": a.delay, "runs": res})
+
+
+if __name__ == "__main__":
+    main()
