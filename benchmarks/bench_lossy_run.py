@@ -50,6 +50,7 @@ def main() -> None:
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="mrslam-lossy-run-"))
     loss = [f"net.drop_rate={a.drop_rate}", f"net.delay_ms={a.delay}"]
+    _run(a, tmp / "warmup", [])  # (the first run of a root pays for caches: the vocabulary, the OS's files)
     res = {"free": _run(a, tmp / "free", [])}
     print("free", res["free"], flush=True)
     for r in a.retries.split(","):

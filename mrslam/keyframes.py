@@ -78,10 +78,12 @@ def as_received(f: FrameFeatures, K: np.ndarray, payload: Payload) -> FrameFeatu
                          payload=payload, K=K).features
 
 
-def selection_params(cfg) -> Selection:
-    """The configuration's candidate selection (at the receiver of a full query)."""
+def selection_params(cfg, ordered: bool = False) -> Selection:
+    """The configuration's candidate selection (at the receiver of a full query); ``ordered``: a runner's
+    robot in replay order, whose next add-queries may start while full queries are out (Selection.ordered)."""
     pr = cfg.place_recognition
-    return Selection(min_score=pr.min_score, intra_robot=pr.intra_robot, intra_exclusion_s=pr.intra_exclusion_s)
+    return Selection(min_score=pr.min_score, intra_robot=pr.intra_robot, intra_exclusion_s=pr.intra_exclusion_s,
+                     ordered=ordered)
 
 
 def frame_features(seq, i: int, cfg):

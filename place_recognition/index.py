@@ -30,6 +30,9 @@ class Exclusion:
     t: float = 0.0
     radius_s: float = 0.0
     same_robot: bool = False
+    # only frames before (t, robot) in a fleet's add-query order (time below t, or equal and a lower robot id):
+    # what a runner's one-at-a-time order has indexed when a query arrives, however many are under way
+    ordered: bool = False
 
 
 #: runs with at least this many postings get a dense word -> offset table
@@ -225,6 +228,9 @@ class InvertedIndex:
             ok &= ~same
         elif excl.radius_s > 0:
             ok &= ~(same & (np.abs(self.times[: self._n] - excl.t) < excl.radius_s))
+        if excl.ordered:
+            t = self.times[: self._n]
+            ok &= (t < excl.t) | ((t == excl.t) & (self.robots[: self._n] < excl.robot))
         return ok
 
     def query(self, words: np.ndarray, weights: np.ndarray, top_k: int = 1,

@@ -34,11 +34,14 @@ class Selection:
     # the query (the paper's Fig. 4 scores all frames outside a radius of 50 keyframes)
     intra_robot: bool = False
     intra_exclusion_s: float = 20.0
+    # only frames before the query in the fleet's add-query order (Exclusion.ordered): a runner that starts
+    # the next add-query while full queries are out (mrslam.fleet.scheduler) keeps the one-at-a-time results
+    ordered: bool = False
 
     def exclusion(self, robot: int, t: float) -> Exclusion:
-        if self.intra_robot:
-            return Exclusion(robot=robot, t=t, radius_s=self.intra_exclusion_s)
-        return Exclusion(robot=robot, same_robot=True)
+        if self.intra_robot:  # (at least the query frame itself: it is in its robot's index when it verifies)
+            return Exclusion(robot=robot, t=t, radius_s=max(self.intra_exclusion_s, 1e-9), ordered=self.ordered)
+        return Exclusion(robot=robot, t=t, same_robot=True, ordered=self.ordered)
 
 
 @dataclass

@@ -150,16 +150,23 @@ class SchemeEngine:
 
     def add_query(self, frame: int, t: float, bow: BowVector,
                   full_query: Callable[[float, float | None], FullQuery],
-                  counts: np.ndarray | None = None, norm: float = 0.0) -> QueryResult:
+                  counts: np.ndarray | None = None, norm: float = 0.0,
+                  on_lookup: Callable[[list[int]], None] | None = None) -> QueryResult:
         """Add-query keyframe ``frame`` (time ``t``, vector ``bow``; word occurrence ``counts`` aligned with
         ``bow.words`` and the vector's ``norm`` for the wire's exact encoding); ``full_query(ref_score, room)``
         builds the verification query when one is sent, ``room`` the bytes the byte budget leaves for each
         destination's full query and its reply (None: no budget, or no remote destination). The keyframe joins
-        this robot's own index afterwards."""
+        this robot's own index once the lookup (the partial queries, or the whole-vector ones) is done, before
+        the full queries. ``on_lookup(robots)``: called then with the robots the full queries go to, when what
+        is left reads no index but theirs (not in a centralized scheme, whose server indexes what it
+        verifies): a runner may start the fleet's next add-query then (:mod:`mrslam.fleet.scheduler`)."""
         t_start = time.perf_counter()
         ref = sum_score(bow, self.prev_bow) if self.prev_bow is not None else 0.0
         res = QueryResult(self.robot, frame, t)
         dests = self.strategy.destinations(self, frame, t, bow, ref, counts, norm, res)
+        self.own.add_own(frame, t, bow)
+        if on_lookup is not None and not self.strategy.central:
+            on_lookup([int(d) for d in dests or () if d != self.robot])
         if dests:
             res.contacted = [d for d in dests if d != self.robot]
             fq = self._subset_ref(full_query(ref, self._room(res)))
@@ -178,7 +185,6 @@ class SchemeEngine:
                 if v.candidate:
                     res.times["t_rgv"] = res.times.get("t_rgv", 0.0) + v.t_gv
                     res.verifications.append(v)
-        self.own.add_own(frame, t, bow)
         self.prev_bow = bow
         if self.byte_budget:
             spent = float(res.total_bytes)

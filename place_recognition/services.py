@@ -100,23 +100,32 @@ class RobotServices:
             raise PlaceRecognitionError("a full query without its BoW vector, and no vocabulary to derive it")
         return self.bow_of(fq.features.descriptors)
 
-    def _select_and_verify(self, index: InvertedIndex, fq: FullQuery, lookup) -> VerificationReply:
+    def _select(self, index: InvertedIndex, fq: FullQuery) -> tuple[list, float]:
+        """(the candidates of a full query in ``index``, the selection's time)."""
         t0 = time.perf_counter()
         s = self.selection
         cands = select_candidates(index, self._bow(fq), fq.ref_score, s.exclusion(fq.robot, fq.t),
                                   alpha=s.alpha, min_score=s.min_score, island_gap_s=s.island_gap_s,
                                   max_candidates=s.max_candidates, rank=s.rank)
-        t_cs = time.perf_counter() - t0
+        return cands, time.perf_counter() - t0
+
+    def _verify_best(self, cands: list, t_cs: float, fq: FullQuery, lookup) -> VerificationReply:
         if not cands:
             return _reply(None, None, t_cs, 0.0)
         t1 = time.perf_counter()
         res = self.verify(lookup(cands[0]), fq.features)
         return _reply(cands[0], res, t_cs, time.perf_counter() - t1)
 
+    def _select_and_verify(self, index: InvertedIndex, fq: FullQuery, lookup) -> VerificationReply:
+        return self._verify_best(*self._select(index, fq), fq, lookup)
+
     def on_full(self, fq: FullQuery) -> VerificationReply:
+        """Candidate selection among this robot's own keyframes (under the lock: the index may be growing),
+        then the verification of the best one outside it (partial queries on the shard are not held up)."""
         self.served[VQ] += 1
         with self.lock:
-            return self._select_and_verify(self.local, fq, lambda c: self.lookup(c.frame))
+            cands, t_cs = self._select(self.local, fq)
+        return self._verify_best(cands, t_cs, fq, lambda c: self.lookup(c.frame))
 
     def memory_bytes(self) -> int:
         return int(self.shard.memory_bytes())

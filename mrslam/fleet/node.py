@@ -211,7 +211,9 @@ class RobotNode:
             self.keyframes[kf.index] = kf
             self.dts[kf.index] = dt
 
-    def add_query(self, kf: Keyframe, dt: float) -> QueryResult:
+    def add_query(self, kf: Keyframe, dt: float, on_lookup=None) -> QueryResult:
+        """Add-query keyframe ``kf`` (``dt``: its time since the robot's start); ``on_lookup``: see
+        :meth:`place_recognition.schemes.SchemeEngine.add_query`."""
         self.add_keyframe(kf, dt)
         bow = keyframe_bow(kf)
         counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
@@ -220,7 +222,7 @@ class RobotNode:
                                                                kf.octaves, kf.descriptors, kf.points_cam,
                                                                stereo_fb(kf, self.fb), bow, self.payload, self.K,
                                                                kf.extra.get("words"), room),
-            counts, norm)
+            counts, norm, on_lookup)
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
         with self.lock:

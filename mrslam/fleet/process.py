@@ -65,7 +65,8 @@ class RobotProcess:
         self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
                               self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
                               verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(self.cfg), payload=payload_of(self.cfg),
+                              selection=selection_params(self.cfg, ordered=not spec.get("realtime", False)),
+                              payload=payload_of(self.cfg),
                               byte_budget=self.cfg.place_recognition.byte_budget)
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)
@@ -129,7 +130,8 @@ class RobotProcess:
             try:
                 if job[0] == "add":
                     kf = self.node.keyframes[job[1]]
-                    r = self.node.add_query(kf, self.node.dts[job[1]])
+                    r = self.node.add_query(kf, self.node.dts[job[1]], on_lookup=lambda to, k=job[1]: self.status(
+                        ev="lookup", kf=k, dests=to))
                     self.adds += 1
                     self.status(ev="add", **r.to_dict())
                 elif job[0] == "finish":

@@ -63,3 +63,55 @@ def test_realtime_only_follows():
     s.on_event(0, {"ev": "add", "kf": 0})
     s.on_event(0, {"ev": "vo_done"})
     assert s.finished and s.progress() == (3, 3)
+
+
+def test_the_next_lookup_starts_while_the_full_queries_are_out_unless_it_is_the_same_robots():
+    """Pipelined: after robot 0's lookup (its full query goes to robot 1), robots 2 and 1 start theirs in
+    order, each after the previous lookup; robot 2's second keyframe waits for its first add-query to finish,
+    and nothing overtakes a waiting add-query (robot 0's next, later in dataset time, waits behind it)."""
+    s = ReplayScheduler({0: 10, 1: 10, 2: 10})
+    for r in range(3):
+        _progress(s, r, 5.0, 5)
+    _kf(s, 0, 0, 0.1)
+    _kf(s, 2, 0, 0.2)
+    _kf(s, 1, 0, 0.3)
+    _kf(s, 2, 1, 0.4)
+    _kf(s, 0, 1, 0.5)
+    assert s.step(0.0) == [Command("add", 0, 0)]
+    assert s.step(0.0) == []  # its lookup is under way
+    s.on_event(0, {"ev": "lookup", "kf": 0, "dests": [1]})
+    assert s.step(0.1) == [Command("add", 2, 0)]
+    s.on_event(2, {"ev": "lookup", "kf": 0, "dests": [0]})
+    assert s.step(0.2) == [Command("add", 1, 0)]  # (robot 1 is read by robot 0's full query: ordered selection)
+    s.on_event(1, {"ev": "lookup", "kf": 0, "dests": []})
+    s.on_event(0, {"ev": "add", "kf": 0})
+    assert s.step(0.3) == []  # robot 2's own add-query is still out; robot 0's keyframe 1 waits behind it
+    s.on_event(2, {"ev": "add", "kf": 0})
+    assert s.step(0.4) == [Command("add", 2, 1)]
+    s.on_event(2, {"ev": "add", "kf": 1})  # (no lookup event: a centralized scheme's engine sends none)
+    assert s.step(0.5) == [Command("add", 0, 1)]
+    s.on_event(1, {"ev": "add", "kf": 0})
+    s.on_event(0, {"ev": "add", "kf": 1})
+    for r in range(3):
+        s.on_event(r, {"ev": "vo_done"})
+    assert s.finished and len(s.results) == 5
+
+
+def test_full_queries_that_never_report_time_out_and_a_dead_robots_are_dropped():
+    s = ReplayScheduler({0: 10, 1: 10, 2: 10}, deadline_s=5.0)
+    for r in range(3):
+        _progress(s, r, 5.0, 5)
+    _kf(s, 0, 0, 0.1)
+    _kf(s, 1, 0, 0.2)
+    _kf(s, 2, 0, 0.3)
+    assert s.step(0.0) == [Command("add", 0, 0)]
+    s.on_event(0, {"ev": "lookup", "kf": 0, "dests": [2]})
+    assert s.step(1.0) == [Command("add", 1, 0)]
+    s.on_event(1, {"ev": "lookup", "kf": 0, "dests": [0]})
+    s.on_exit(1, "status -9", "killed")  # its full queries will not report
+    assert s.step(2.0) == [Command("add", 2, 0)]
+    s.on_event(2, {"ev": "lookup", "kf": 0, "dests": []})
+    assert not s.finished and s.step(6.0) == [] and s.timeouts == 1  # robot 0's never reported
+    assert "robot 0 keyframe 0 got no result" in s.warnings[-1]
+    s.on_event(2, {"ev": "add", "kf": 0})
+    assert not s.verifying and s.in_flight is None

@@ -152,3 +152,16 @@ def test_candidate_selection_islands_and_threshold():
     best = select_candidates(ix, q, ref_score=0.5, alpha=0.3, island_gap_s=0.15, max_candidates=3, rank="max")
     assert [c.frame for c in best] == [30, 11]
     assert len(select_candidates(ix, q, ref_score=0.5, alpha=0.3, island_gap_s=10.0)) == 1  # one island
+
+
+def test_an_ordered_exclusion_keeps_only_frames_before_the_query_in_the_fleets_order():
+    """(time, robot) before the query's: an earlier time, or the same time and a lower robot id."""
+    from place_recognition.index import Exclusion, InvertedIndex
+
+    idx = InvertedIndex()
+    for r, f, t in ((0, 0, 1.0), (1, 0, 1.0), (2, 0, 1.0), (1, 1, 0.5), (1, 2, 1.5)):
+        idx.add(r, f, t, np.array([3, 7]), np.array([0.5, 0.5], np.float32))
+    got = {(r, f) for r, f, _s in idx.query(np.array([3, 7]), np.array([0.5, 0.5]), 10,
+                                            Exclusion(robot=1, t=1.0, ordered=True))}
+    assert got == {(0, 0), (1, 1)}
+    assert len(idx.query(np.array([3, 7]), np.array([0.5, 0.5]), 10, Exclusion(robot=9))) == 5
