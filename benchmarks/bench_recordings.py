@@ -80,7 +80,6 @@ def _kitti_other_camera(work: Path, scale: float = 0.8, crop: int = 40) -> str:
     """The real KITTI 00 folder and a copy of it through another camera: both images resized by ``scale`` and
     ``crop`` columns cut off the left (fx, fy, cx, cy all change, the rays do not), its calib.txt to match."""
     import cv2
-    import numpy as np
 
     from mrslam.io import KittiSequence
 

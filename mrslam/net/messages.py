@@ -238,7 +238,8 @@ def full_query_fields(fq: FullQuery) -> dict:
     pts, z = (np.zeros((0, 3), np.float32), f.points[:, 2]) if fq.lean else (f.points[:m], np.zeros(0))
     cam = (0.0,) * 4 if f.camera is None else tuple(float(f.camera[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
     return dict(query_robot=fq.robot, query_kf=fq.frame, t=fq.t, ref_score=fq.ref_score, fb=f.fb or 0.0,
-                cam_fx=cam[0], cam_fy=cam[1], cam_cx=cam[2], cam_cy=cam[3], kp_scale=s, keypoints=quantized_keypoints(f.keypoints, s), octaves=f.octaves.astype(np.uint8),
+                cam_fx=cam[0], cam_fy=cam[1], cam_cx=cam[2], cam_cy=cam[3], kp_scale=s,
+                keypoints=quantized_keypoints(f.keypoints, s), octaves=f.octaves.astype(np.uint8),
                 descriptors=f.descriptors, points=pts, depths=z)
 
 

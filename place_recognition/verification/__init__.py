@@ -58,5 +58,6 @@ from place_recognition.verification.stereo_ba import stereo_pose_information, st
 
 __all__ = ["CHI2_2_95", "DISPARITY_SIGMA_PX", "GUIDED_K", "MONO_DEPTH_SIGMA_REL", "POORLY_CONSTRAINED",
            "SCALE_FACTOR", "FrameFeatures", "VerificationParams",
-           "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "match_descriptors", "sim3_refine",
+           "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "match_descriptors",
+           "sim3_refine",
            "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify"]

@@ -10,12 +10,22 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from place_recognition.verification.checks import (coverage, floored_information, second_hypothesis, split_check,
-                                                   visibility)
+from place_recognition.verification.checks import (
+    coverage,
+    floored_information,
+    second_hypothesis,
+    split_check,
+    visibility,
+)
 from place_recognition.verification.fitting import Correspondences, Fit, _ransac, _refit, _symmetric_scale
 from place_recognition.verification.matching import _candidate_pairs, guided_pairs
-from place_recognition.verification.records import (FrameFeatures, VerificationParams, VerificationResult, in_camera,
-                                                    same_camera)
+from place_recognition.verification.records import (
+    FrameFeatures,
+    VerificationParams,
+    VerificationResult,
+    in_camera,
+    same_camera,
+)
 from place_recognition.verification.sim3 import _information, _sim3_finish
 from place_recognition.verification.stereo_ba import _stereo_finish
 

@@ -255,7 +255,8 @@ def test_lengths_a_message_shares_must_agree():
     with pytest.raises(WireError, match="bad length.*counts"):  # (3 words, 2 counts: the values, not bytes)
         decode(raw_encode(MsgType.PARTIAL_QUERY, pq, FLEET), FLEET)
     vq = dict(query_robot=0, query_kf=9, t=1.0, ref_score=0.5, fb=386.0, cam_fx=718.9, cam_fy=718.9, cam_cx=607.2,
-              cam_cy=185.2, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10), descriptors=np.zeros((10, 32)),
+              cam_cy=185.2, kp_scale=16, keypoints=np.zeros((10, 2)), octaves=np.zeros(10),
+              descriptors=np.zeros((10, 32)),
               points=np.ones((7, 3)), depths=np.zeros(0))
     assert decode(raw_encode(MsgType.VERIFICATION_QUERY, vq, FLEET), FLEET)["points"].shape == (7, 3)
     for over, why in ((dict(octaves=np.zeros(9)), "bad length"), (dict(descriptors=np.zeros((11, 32))), "bad length"),

@@ -556,9 +556,7 @@ def test_a_query_from_another_camera_verifies_as_from_the_same_one_on_real_kitti
     new camera, same rays), their features from those images, sent through the wire with their camera
     (every feature and the default lean payload), verified by frame 0's robot in its own camera: accepted,
     within 5 cm / 0.15 deg of the same-camera verification. Taken in the receiver's camera instead (what a
-    query naming no camera gets) the same features are rejected."""
-    import dataclasses
-
+    query naming no camera gets, what every query got before the camera travelled) they are rejected."""
     from mrslam.config import Config
     from mrslam.io import KittiSequence
     from mrslam.io.common import StereoCalib
@@ -591,5 +589,9 @@ def test_a_query_from_another_camera_verifies_as_from_the_same_one_on_real_kitti
                 assert r.accepted, (j, s, crop, pay.kind, r.reason)
                 E = np.linalg.inv(ref.T_ab) @ r.T_ab
                 assert np.linalg.norm(E[:3, 3]) < 0.05 and _rot_deg(E) < 0.15, (j, s, crop, pay.kind, E)
-                blind = dataclasses.replace(full_query_from(m, K2).features, camera=None)
-                assert not verify(a, blind, K).accepted, (j, s, crop, pay.kind)
+                # what a receiver made of it before the camera travelled: its depths back-projected through
+                # the receiver's camera, its keypoints taken in the receiver's pixels
+                fields = full_query_fields(fq) | dict(cam_fx=0.0, cam_fy=0.0, cam_cx=0.0, cam_cy=0.0)
+                blind = full_query_from(decode(encode(MsgType.VERIFICATION_QUERY, 1, 1, 0, 0, **fields), 1), K)
+                assert blind.features.camera is None
+                assert not verify(a, blind.features, K).accepted, (j, s, crop, pay.kind)
