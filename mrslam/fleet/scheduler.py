@@ -11,7 +11,8 @@ order (``Selection.ordered``: a robot's own index may already hold its next keyf
 full query reaches it), so every add-query reads what the one-at-a-time order gives it, and the closures and
 bytes are the replay's (:mod:`mrslam.replay`). ``realtime``: robots add-query their own keyframes as they make
 them; the scheduler only follows. Fault injection (``kills``: robot r at fraction f of the run's frames) comes
-out as commands too. No process, clock or network here: :mod:`mrslam.fleet.launcher` feeds it and carries out what it says.
+out as commands too. No process, clock or network here: :mod:`mrslam.fleet.launcher` feeds it and carries out
+what it says.
 """
 
 from __future__ import annotations
