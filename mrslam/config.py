@@ -48,6 +48,12 @@ class VOConfig:
     # (80: a monocular relocalisation on 50 inliers in a real turn, KITTI 00 frame 591 after a 10-frame gap, lost
     # track again on the next frame; the right ones seen here had 144-1159)
     relocalise_min_inliers: int = field(default=80, metadata=_range(6, 100000))
+    # stereo: a local bundle adjustment (GTSAM) after each keyframe over the segment's last this many keyframes
+    # (the oldest held) and the points they observe; 0 = off. Measured: docs/results.md
+    local_ba_keyframes: int = field(default=0, metadata=_range(0, 100))
+    local_ba_iterations: int = field(default=5, metadata=_range(1, 100))
+    # ... far points (far_point_baselines) enter with their bearings only (projection factors, no disparity)
+    local_ba_far_bearing_only: bool = True
 
 
 @dataclass

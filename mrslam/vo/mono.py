@@ -24,154 +24,29 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   segment's unit; ``extra["mono"]`` marks it.
 """
 
+
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
+from mrslam.vo.mono_ba import bundle_adjust
+from mrslam.vo.mono_init import CHI2_1, CHI2_2, _score_f, _score_h, refine_relative_pose, triangulate, two_view
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection, pnp_pose
-from place_recognition.verification import MONO_DEPTH_SIGMA_REL, SCALE_FACTOR, match_descriptors
+from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
-CHI2_1, CHI2_2 = 3.841, 5.991
+__all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]
 
 
 def _rot_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
 
-
-def _score_h(H: np.ndarray, pa: np.ndarray, pb: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
-    """ORB-SLAM's homography score: symmetric transfer errors under the 2-dof gate."""
-    def transfer(M, p):
-        q = np.c_[p, np.ones(len(p))] @ M.T
-        return q[:, :2] / q[:, 2:3]
-    try:
-        Hi = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        return 0.0, np.zeros(len(pa), bool)
-    e1 = ((transfer(H, pa) - pb) ** 2).sum(1) / sigma ** 2
-    e2 = ((transfer(Hi, pb) - pa) ** 2).sum(1) / sigma ** 2
-    ok = (e1 < CHI2_2) & (e2 < CHI2_2)
-    return float(((CHI2_2 - e1) * ok + (CHI2_2 - e2) * ok).sum()), ok
-
-
-def _score_f(F: np.ndarray, pa: np.ndarray, pb: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
-    """ORB-SLAM's fundamental score: point-to-epipolar-line distances under the 1-dof gate (scored as 2 dof)."""
-    ha, hb = np.c_[pa, np.ones(len(pa))], np.c_[pb, np.ones(len(pb))]
-    l2 = ha @ F.T  # lines in b
-    l1 = hb @ F  # lines in a
-    d2 = (hb * l2).sum(1) ** 2 / np.maximum((l2[:, :2] ** 2).sum(1), 1e-12) / sigma ** 2
-    d1 = (ha * l1).sum(1) ** 2 / np.maximum((l1[:, :2] ** 2).sum(1), 1e-12) / sigma ** 2
-    ok = (d1 < CHI2_1) & (d2 < CHI2_1)
-    return float(((CHI2_2 - d1) * ok + (CHI2_2 - d2) * ok).sum()), ok
-
-
-def triangulate(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray, pa: np.ndarray, pb: np.ndarray,
-                min_parallax_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Points (odometry frame) from two views with poses T_odom_cam; and a mask of the good ones: in front
-    of both cameras, reprojection within 2 px in both, parallax over ``min_parallax_deg``."""
-    Pa = K @ np.linalg.inv(T_a)[:3]
-    Pb = K @ np.linalg.inv(T_b)[:3]
-    X = cv2.triangulatePoints(Pa, Pb, pa.T.astype(np.float64), pb.T.astype(np.float64))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = (X[:3] / X[3]).T
-    ok = np.all(np.isfinite(X), axis=1)
-    good = np.zeros(len(X), bool)
-    if not ok.any():
-        return X, good
-    Xh = np.c_[X, np.ones(len(X))]
-    ca, cb = (np.linalg.inv(T_a) @ Xh.T).T, (np.linalg.inv(T_b) @ Xh.T).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ua = (ca[:, :3] @ K.T)
-        ua = ua[:, :2] / ua[:, 2:3]
-        ub = (cb[:, :3] @ K.T)
-        ub = ub[:, :2] / ub[:, 2:3]
-    ra, rb = X - T_a[:3, 3], X - T_b[:3, 3]
-    cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
-    good = (ok & (ca[:, 2] > 0) & (cb[:, 2] > 0) & (np.linalg.norm(ua - pa, axis=1) < 2.0)
-            & (np.linalg.norm(ub - pb, axis=1) < 2.0) & (cos < math.cos(math.radians(min_parallax_deg))))
-    return X, good
-
-
-def refine_relative_pose(K: np.ndarray, R: np.ndarray, t: np.ndarray, pa: np.ndarray, pb: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of X_b = R X_a + t, |t| = 1, refined on inlier pixels by minimising their Sampson distances
-    (robust loss), 5 degrees of freedom: a rotation vector and the direction of t."""
-    from scipy.optimize import least_squares
-
-    Ki = np.linalg.inv(K)
-    ha, hb = np.c_[pa, np.ones(len(pa))] @ Ki.T, np.c_[pb, np.ones(len(pb))] @ Ki.T
-    t = t / np.linalg.norm(t)
-    # t = Rt @ (sin a cos b, sin a sin b, cos a): Rt's third column is the initial direction
-    u = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(t, u)
-    e1 /= np.linalg.norm(e1)
-    Rt = np.c_[e1, np.cross(t, e1), t]
-    f = K[0, 0]
-
-    def unpack(x):
-        Rx = cv2.Rodrigues(x[:3])[0] @ R
-        a, b = x[3], x[4]
-        tx = Rt @ np.array([math.sin(a) * math.cos(b), math.sin(a) * math.sin(b), math.cos(a)])
-        return Rx, tx
-
-    def resid(x):
-        Rx, tx = unpack(x)
-        E = np.array([[0, -tx[2], tx[1]], [tx[2], 0, -tx[0]], [-tx[1], tx[0], 0]]) @ Rx
-        Ea, Etb = ha @ E.T, hb @ E
-        num = (hb * Ea).sum(1)
-        den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
-        return f * num / np.sqrt(np.maximum(den, 1e-18))  # in pixels
-
-    x = least_squares(resid, np.zeros(5), loss="huber", f_scale=1.0, max_nfev=50).x
-    return unpack(x)
-
-
-def two_view(K: np.ndarray, pa: np.ndarray, pb: np.ndarray, min_points: int = 80):
-    """Relative pose of view b (T_a_b, unit translation) from matched pixels, by homography or essential
-    matrix (whichever scores better); returns (T_a_b, model, inlier mask of the triangulated points) or
-    None."""
-    if len(pa) < min_points:
-        return None
-    E, me = cv2.findEssentialMat(pa, pb, K, cv2.RANSAC, 0.999, 1.0)
-    H, mh = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0)
-    if E is None or E.shape != (3, 3):
-        return None
-    Ki = np.linalg.inv(K)
-    F = Ki.T @ E @ Ki
-    s_f, ok_f = _score_f(F, pa, pb)
-    s_h, ok_h = _score_h(H, pa, pb) if H is not None else (0.0, np.zeros(len(pa), bool))
-    r_h = s_h / max(s_h + s_f, 1e-12)
-    cands = []
-    if r_h > 0.45:
-        n, Rs, ts, _ = cv2.decomposeHomographyMat(H, K)
-        cands = [(Rs[i], ts[i].ravel()) for i in range(n)]
-        model, mask = "homography", ok_h
-    else:
-        _n, R, t, _m = cv2.recoverPose(E, pa, pb, K, mask=(ok_f.astype(np.uint8) * 255).reshape(-1, 1))
-        cands = [refine_relative_pose(K, R, t.ravel(), pa[ok_f], pb[ok_f])]
-        model, mask = "essential", ok_f
-    best = None
-    for R, t in cands:  # R, t map a's camera into b's: X_b = R X_a + t
-        if np.linalg.norm(t) < 1e-9:
-            continue
-        T_b_a = np.eye(4)
-        T_b_a[:3, :3], T_b_a[:3, 3] = R, t / np.linalg.norm(t)
-        T_a_b = np.linalg.inv(T_b_a)
-        _X, good = triangulate(K, np.eye(4), T_a_b, pa, pb)
-        good &= mask
-        if best is None or good.sum() > best[2].sum():
-            best = (T_a_b, model, good)
-    if best is None or best[2].sum() < min_points:
-        return None
-    return best
 
 
 @dataclass
@@ -318,109 +193,8 @@ class MonoVO(TimedVO):
         return added
 
     def _bundle_adjust(self) -> None:
-        """Windowed BA (see the module docstring)."""
-        import gtsam
-        from gtsam.symbol_shorthand import L, X
-
-        t0 = time.perf_counter()
-        seg = [k for k in self.kfs if k.index >= self.seg_start]
-        win = seg[-self.window:]
-        if len(seg) < 3:
-            return
-        win_ids = {k.index for k in win}
-        pts = set()
-        for k in win:
-            pts.update(int(i) for i in k.pid[k.pid >= 0] if self.map.alive[int(i)])
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        cal = gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2])
-        huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(CHI2_2))
-        noises = {o: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, SCALE_FACTOR ** o))
-                  for o in range(8)}
-        used_kf = set()
-        fixed = set()
-        cameras: dict = {}
-        kp64: dict = {}  # per keyframe: its keypoints as float64 and its octaves' noise models
-        for pi in pts:
-            obs = [(ki, fi) for ki, fi in self.map.obs[pi] if self.kfs[ki].index >= self.seg_start]
-            if len(obs) < 2:
-                continue
-            values.insert(L(pi), np.asarray(self.map.P[pi], np.float64))
-            for ki, fi in obs:
-                k = self.kfs[ki]
-                if ki not in kp64:
-                    kp64[ki] = (k.kp.astype(np.float64), [noises[o % 8] for o in k.octv.tolist()])
-                uv, noise = kp64[ki][0][fi], kp64[ki][1][fi]
-                if ki not in win_ids or k.emitted:  # handed out (before a loss it relocalised from): final
-                    # a fixed keyframe is a constant camera, not a variable held by an equality constraint
-                    # (the same problem; a constrained factor makes GTSAM eliminate with QR, several times slower)
-                    fixed.add(ki)
-                    if ki not in cameras:
-                        cameras[ki] = gtsam.PinholeCameraCal3_S2(gtsam.Pose3(k.T), cal)
-                    graph.add(gtsam.TriangulationFactorCal3_S2(cameras[ki], uv, noise, L(pi)))
-                else:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(ki), L(pi), cal))
-                    used_kf.add(ki)
-        if not used_kf and not fixed:
-            return
-        # the gauge: keyframes outside the window fixed; at the segment's start, its first keyframe and its distance
-        # to the second (a monocular map's 7 degrees of freedom: the second's rotation and direction stay free, so
-        # the two-view initialisation's errors are refined away instead of frozen into the segment)
-        if not fixed:
-            a, b = seg[0].index, seg[1].index
-            fixed = {a}
-            used_kf.update((a, b))
-            graph.add(gtsam.RangeFactorPose3(X(a), X(b), float(np.linalg.norm(self.kfs[b].T[:3, 3]
-                                                                               - self.kfs[a].T[:3, 3])),
-                                             gtsam.noiseModel.Isotropic.Sigma(1, 1e-4)))
-        for ki in used_kf:
-            values.insert(X(ki), gtsam.Pose3(self.kfs[ki].T))
-            if ki in fixed:
-                graph.add(gtsam.NonlinearEqualityPose3(X(ki), gtsam.Pose3(self.kfs[ki].T)))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.ba_iterations)
-        try:
-            res = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        except RuntimeError:  # an indeterminate system (a point seen along one ray): keep the estimates
-            return
-        for ki in used_kf:
-            if ki not in fixed:
-                self.kfs[ki].T = res.atPose3(X(ki)).matrix()
-        for pi in pts:
-            if res.exists(L(pi)):
-                self.map.P[pi] = np.asarray(res.atPoint3(L(pi)))
-        self._cull(pts)
-        self.t_ba += time.perf_counter() - t0
-
-    def _cull(self, pts) -> None:
-        """Drop observations over the gate after BA; points left with fewer than two die. Every observation is
-        projected at once, each keyframe's inverse pose computed once."""
-        pts = [int(p) for p in pts]
-        counts = np.array([len(self.map.obs[p]) for p in pts])
-        flat = [o for p in pts for o in self.map.obs[p]]
-        if not flat:
-            return
-        ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
-        P = np.array([self.map.P[p] for p in pts])[np.repeat(np.arange(len(pts)), counts)]
-        uks, inv = np.unique(ki, return_inverse=True)
-        Tcw = np.linalg.inv(np.array([self.kfs[k].T for k in uks]))[inv]  # (M, 4, 4)
-        Pc = np.einsum("mij,mj->mi", Tcw[:, :3, :3], P) + Tcw[:, :3, 3]
-        kp = np.array([self.kfs[k].kp[f] for k, f in flat], np.float64).reshape(-1, 2)
-        octv = np.array([self.kfs[k].octv[f] for k, f in flat], np.int64)
-        z = Pc[:, 2]
-        uv = (Pc @ self.K.T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
-        e2 = ((uv - kp) ** 2).sum(axis=1) / SCALE_FACTOR ** (2 * octv)
-        good = (z > 0) & (e2 < CHI2_2 * 2)
-        for k, f in zip(ki[~good].tolist(), fi[~good].tolist(), strict=True):
-            self.kfs[k].pid[f] = -1
-        start = 0
-        for p, c in zip(pts, counts.tolist(), strict=True):
-            keep = [o for o, g in zip(flat[start:start + c], good[start:start + c].tolist(), strict=True) if g]
-            start += c
-            self.map.obs[p] = keep
-            if len(keep) < 2:
-                self.map.alive[p] = False
-                for k, f in keep:
-                    self.kfs[k].pid[f] = -1
+        """Windowed BA (see the module docstring and ``mrslam.vo.mono_ba``)."""
+        bundle_adjust(self)
 
     def _emit(self, k: _KF) -> None:
         if k.emitted:

@@ -28,7 +28,9 @@ from scipy.spatial import cKDTree
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
+from mrslam.vo.pose import pnp_pose, rotation_all_translation_near  # noqa: F401 (pnp_pose: also for mono)
 from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, left_features, stereo_features
+from mrslam.vo.stereo_ba import local_bundle_adjust
 
 KeyframeHook = Callable[[Keyframe], None]
 
@@ -52,6 +54,14 @@ class _MapKF:
     desc: np.ndarray  # (M, 32)
     octaves: np.ndarray  # (M,)
     Z: np.ndarray  # (M,) stereo depth where the point was triangulated (m)
+    feat: np.ndarray | None = None  # (M,) each point's feature index in kf
+    T: np.ndarray | None = None  # T_odom_cam as the map holds it (refined by the local BA; kf's is as tracked)
+    # the earlier keyframes' points this keyframe tracked when it was made: [(owner, point idx, feature idx)]
+    seen: list = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.T is None:
+            self.T = self.kf.T_odom_cam.copy()
 
 
 def _image_std(img: np.ndarray) -> float:
@@ -73,6 +83,8 @@ class VOStats:
     segments: int = 0
     relocalisations: int = 0
     seconds: float = 0.0
+    ba_runs: int = 0
+    ba_seconds: float = 0.0
     events: list = field(default_factory=list)
 
 
@@ -127,92 +139,6 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     return mi[o][keep], fi[o][keep]
 
 
-def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,
-             iterations: int, reprojection_px: float) -> tuple[np.ndarray | None, np.ndarray]:
-    """T_odom_cam from 3-D points P and their pixels kp (octaves octv): PnP RANSAC from T_guess, LM on its
-    inliers, inliers re-selected with the refined pose (2.45 px x octave scale), LM once more. Returns
-    (pose or None, the re-selected inliers' indices)."""
-    uv = np.asarray(kp, np.float64)
-    Tcw = np.linalg.inv(T_guess)
-    rvec = cv2.Rodrigues(Tcw[:3, :3])[0]
-    tvec = Tcw[:3, 3].reshape(3, 1).copy()
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
-                                             iterationsCount=iterations, reprojectionError=reprojection_px,
-                                             confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok or inl is None or len(inl) < 6:
-        return None, np.zeros(0, np.int64)
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], K, None, rvec, tvec)
-    proj, _ = cv2.projectPoints(P, rvec, tvec, K, None)
-    err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
-    inl2 = np.flatnonzero(err < 2.45 * SCALE_FACTOR ** np.asarray(octv).astype(np.float64))
-    if len(inl2) >= 6:
-        rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], K, None, rvec, tvec)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-    return np.linalg.inv(T), inl2
-
-
-def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, octv: np.ndarray, Z: np.ndarray,
-                                  K: np.ndarray, far_m: float, min_near: int, iterations: int = 6) -> np.ndarray:
-    """The pose T_odom_cam refined so that every point's bearing fixes the rotation and only the near points
-    (stereo depth Z, measured where each was triangulated, under ``far_m``) fix the translation: a far
-    point's depth error (a disparity off by a fraction of a pixel is several per cent of its depth) scales
-    the translation it implies, its bearing still constrains the rotation well (ORB-SLAM2's close and far
-    points). Gauss-Newton on the reprojection errors (whitened by the octave scale, Huber at 1 px) in which
-    the far points' rows do not move the translation; with fewer than ``min_near`` near points the
-    ``min_near`` nearest count as near."""
-    near = Z < far_m
-    if near.sum() < min_near:
-        if len(Z) <= min_near:
-            return T
-        near = np.zeros(len(Z), bool)
-        near[np.argsort(Z)[:min_near]] = True
-    if near.all():
-        return T
-    Tcw = np.linalg.inv(T)
-    R, t = Tcw[:3, :3].copy(), Tcw[:3, 3].copy()
-    uv = np.asarray(kp, np.float64)
-    s = SCALE_FACTOR ** np.asarray(octv, np.float64)
-    fx, fy = K[0, 0], K[1, 1]
-    n = len(Z)
-    nearf = near.astype(np.float64)
-    J = np.empty((2 * n, 6))
-    Ju, Jv = J[:n], J[n:]
-    r = np.empty(2 * n)
-    for _ in range(iterations):
-        X = P @ R.T + t
-        x, y, z = X[:, 0], X[:, 1], X[:, 2]
-        if np.any(z <= 0.1):
-            return T
-        r[:n] = (fx * x / z + K[0, 2] - uv[:, 0]) / s
-        r[n:] = (fy * y / z + K[1, 2] - uv[:, 1]) / s
-        # d(u, v)/dX; X = exp(omega) R P + t: dX/d(omega) = -[R P]x, dX/dt = I; d . (omega x Y) = omega . (Y x d)
-        du0, du2 = fx / z / s, -fx * x / z ** 2 / s  # du/dX = (du0, 0, du2)
-        dv1, dv2 = fy / z / s, -fy * y / z ** 2 / s  # dv/dX = (0, dv1, dv2)
-        Y = X - t
-        Y0, Y1, Y2 = Y[:, 0], Y[:, 1], Y[:, 2]
-        # the cross products Y x d written out, term by term as np.cross computes them
-        Ju[:, 0] = Y1 * du2 - Y2 * 0.0
-        Ju[:, 1] = Y2 * du0 - Y0 * du2
-        Ju[:, 2] = Y0 * 0.0 - Y1 * du0
-        Ju[:, 3], Ju[:, 4], Ju[:, 5] = du0 * nearf, 0.0 * nearf, du2 * nearf
-        Jv[:, 0] = Y1 * dv2 - Y2 * dv1
-        Jv[:, 1] = Y2 * 0.0 - Y0 * dv2
-        Jv[:, 2] = Y0 * dv1 - Y1 * 0.0
-        Jv[:, 3], Jv[:, 4], Jv[:, 5] = 0.0 * nearf, dv1 * nearf, dv2 * nearf
-        a = np.abs(r)
-        w = np.where(a < 1.0, 1.0, 1.0 / np.maximum(a, 1e-9))
-        H = J.T @ (J * w[:, None])
-        dx = np.linalg.solve(H + 1e-9 * np.eye(6), -J.T @ (w * r))
-        R = cv2.Rodrigues(dx[:3])[0] @ R
-        t = t + dx[3:]
-        if np.linalg.norm(dx) < 1e-7:
-            break
-    Tcw[:3, :3], Tcw[:3, 3] = R, t
-    return np.linalg.inv(Tcw)
-
-
 class TimedVO:
     """Per-frame bookkeeping shared by the stereo and monocular trackers: ``process`` times ``_process``
     and records losses and new segments in ``stats.events``."""
@@ -252,10 +178,16 @@ class StereoVO(TimedVO):
         self.lost = False
         self.pose_at_loss = np.eye(4)
         self.ref_tracked0: int | None = None
+        self.ba_window: list[_MapKF] = []  # the segment's last keyframes: the local BA's window
+        self.ba_log: list = []  # each local BA's BAResult
+        self.inliers: tuple[np.ndarray, np.ndarray] | None = None  # the last PnP's (map index, feature index)
         self.stats = VOStats()
 
     # ------------------------------------------------------------------ keyframes
-    def _make_keyframe(self, frame: StereoFrame, sf: StereoFeatures, T: np.ndarray) -> Keyframe:
+    def _make_keyframe(self, frame: StereoFrame, sf: StereoFeatures, T: np.ndarray,
+                       tracked: tuple[np.ndarray, np.ndarray] | None = None) -> Keyframe:
+        """A keyframe at ``frame`` with pose T; ``tracked``: the local-map points (indices into the local
+        map's concatenation) and this frame's features that PnP took as inliers (the local BA's observations)."""
         kf = Keyframe(self.robot, len(self.keyframes), frame.index, frame.t, T.copy(), sf.keypoints, sf.octaves,
                       sf.descriptors, sf.points, sf.depth_sigma, sf.right_x, self.segment)
         for h in self.hooks:
@@ -263,14 +195,48 @@ class StereoVO(TimedVO):
         self.keyframes.append(kf)
         ok = sf.has_depth
         P = sf.points[ok].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-        mk = _MapKF(kf, P, sf.descriptors[ok], sf.octaves[ok], sf.points[ok, 2].astype(np.float64))
+        mk = _MapKF(kf, P, sf.descriptors[ok], sf.octaves[ok], sf.points[ok, 2].astype(np.float64),
+                    np.flatnonzero(ok))
+        if tracked is not None and self.cfg.local_ba_keyframes > 0:
+            mk.seen = self._seen(*tracked)
         self.local.append(mk)
         self.local = self.local[-self.local_n:]
         self.recent.append(mk)
         self.recent = self.recent[-max(self.cfg.relocalise_keyframes, 1):]
+        self.ba_window = (self.ba_window + [mk])[-max(self.cfg.local_ba_keyframes, 1):]
         self.stats.keyframes += 1
         self.ref_tracked0 = None  # set by the first frame tracked against this keyframe
         return kf
+
+    def _seen(self, mi: np.ndarray, fi: np.ndarray) -> list:
+        """Local-map indices mi (tracked by features fi) grouped by the keyframe that owns each point."""
+        out, off = [], 0
+        for m in self.local:
+            n = len(m.P_odom)
+            sel = (mi >= off) & (mi < off + n)
+            if sel.any():
+                out.append((m, mi[sel] - off, fi[sel]))
+            off += n
+        return out
+
+    def _local_ba(self) -> None:
+        """The local BA over the segment's last ``local_ba_keyframes`` keyframes (the newest is this frame),
+        and the motion model moved with the newest keyframe's correction."""
+        mk = self.ba_window[-1]
+        T_old = mk.T.copy()
+        t0 = time.perf_counter()
+        r = local_bundle_adjust(self.ba_window, self.calib, self.far_baselines * self.calib.baseline
+                                if self.far_baselines > 0 else np.inf, self.cfg.local_ba_far_bearing_only,
+                                self.cfg.local_ba_iterations)
+        self.stats.ba_seconds += time.perf_counter() - t0
+        if r is None:
+            return
+        self.stats.ba_runs += 1
+        self.ba_log.append(r)
+        D = mk.T @ np.linalg.inv(T_old)
+        self.T_last = mk.T.copy()
+        if self.T_prev is not None:
+            self.T_prev = D @ self.T_prev
 
     # ------------------------------------------------------------------ matching
     def _match_projected(self, sf: StereoFeatures, T_pred: np.ndarray, radius: float):
@@ -296,10 +262,12 @@ class StereoVO(TimedVO):
         return p[:, 0] + off, p[:, 1]
 
     def _pnp(self, sf, mi, fi, T_guess):
+        self.inliers = None
         if len(mi) < 6:
             return None, 0
         P = np.concatenate([m.P_odom for m in self.local])[mi]
         T, inl = pnp_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, iterations=200, reprojection_px=2.0)
+        self.inliers = (mi[inl], fi[inl])
         if T is not None and self.far_baselines > 0:
             Z = np.concatenate([m.Z for m in self.local])[mi][inl]
             T = rotation_all_translation_near(T, P[inl], sf.keypoints[fi][inl], sf.octaves[fi][inl], Z, self.K,
@@ -322,22 +290,24 @@ class StereoVO(TimedVO):
             if len(m) < need:
                 continue
             T, inl = pnp_pose(mk.P_odom[m[:, 0]], sf.keypoints[m[:, 1]], sf.octaves[m[:, 1]], self.K,
-                              mk.kf.T_odom_cam, iterations=300, reprojection_px=2.0)
+                              mk.T, iterations=300, reprojection_px=2.0)
             if T is None or len(inl) < need:
                 continue
-            step = np.linalg.inv(mk.kf.T_odom_cam) @ T
+            step = np.linalg.inv(mk.T) @ T
             if np.linalg.norm(step[:3, 3]) > self.max_step_m * 10:
                 continue
             self.local = [x for x in self.recent if x is not mk][-(self.local_n - 1):] + [mk]
             # refined as tracking does: the local map's points projected with that pose, PnP on them
             mi, fi = self._match_projected(sf, T, 8.0)
             T2, n2 = self._pnp(sf, mi, fi, T)
+            tracked = None
             if T2 is not None and n2 >= len(inl):
-                T, inl = T2, np.arange(n2)
+                T, inl, tracked = T2, np.arange(n2), self.inliers
             self.lost = False
             self.T_prev, self.T_last = None, T.copy()
             self.stats.relocalisations += 1
-            self._make_keyframe(frame, sf, T)
+            self._make_keyframe(frame, sf, T, tracked)
+            self._maybe_ba()
             why = f"tracking failed ({failed}); " if failed else ""
             return FrameResult(frame.index, frame.t, T.copy(), "keyframe", int(len(inl)), self.segment,
                                f"frame {frame.index}: {why}relocalised on keyframe {mk.kf.index} (frame "
@@ -364,35 +334,37 @@ class StereoVO(TimedVO):
                                          "tracking lost")
         return sf, None
 
-    def _process(self, frame: StereoFrame) -> FrameResult:
-        c = self.cfg
-        if frame.left is None or _image_std(frame.left) < 2.0:
-            return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
-        # tracking needs only the left image's features; the right image's (stereo matching, depth) only a frame
-        # that starts, re-finds or extends the map: a keyframe, or one about to be lost (its message says which)
-        lf = left_features(frame.left, c.n_features, c.fast_threshold)
-        if len(lf) < 100 or self.lost or not self.local:
-            sf, lost = self._stereo(frame, lf)
-            if lost is not None:
-                return lost
-            n_depth = int(sf.has_depth.sum())
-            if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
-                res = self._relocalise(frame, sf)
-                if res is not None:
-                    return res
-            starting_new = bool(self.keyframes)
-            if starting_new:
-                self.segment += 1
-                self.stats.segments = self.segment
-            T = self.pose_at_loss if self.lost else np.eye(4)
-            self.lost = False
-            self.local, self.recent = [], []
-            self.T_prev, self.T_last = None, T.copy()
-            self._make_keyframe(frame, sf, T)
-            msg = (f"frame {frame.index}: new map segment {self.segment} (tracking was lost; its frame is "
-                   "unknown relative to the previous segment)") if starting_new else ""
-            return FrameResult(frame.index, frame.t, T.copy(), "new_segment" if starting_new else "keyframe",
-                               n_depth, self.segment, msg)
+    def _maybe_ba(self) -> None:
+        if self.cfg.local_ba_keyframes > 1 and len(self.ba_window) > 1:
+            self._local_ba()
+
+    def _start(self, frame: StereoFrame, lf: StereoFeatures) -> FrameResult:
+        """A frame with no map to track against (the first, or after a loss): relocalised on the segment's
+        recent keyframes, or the first keyframe of a new segment."""
+        sf, lost = self._stereo(frame, lf)
+        if lost is not None:
+            return lost
+        n_depth = int(sf.has_depth.sum())
+        if self.lost and self.recent and self.cfg.relocalise_keyframes > 0:
+            res = self._relocalise(frame, sf)
+            if res is not None:
+                return res
+        starting_new = bool(self.keyframes)
+        if starting_new:
+            self.segment += 1
+            self.stats.segments = self.segment
+        T = self.pose_at_loss if self.lost else np.eye(4)
+        self.lost = False
+        self.local, self.recent, self.ba_window = [], [], []
+        self.T_prev, self.T_last = None, T.copy()
+        self._make_keyframe(frame, sf, T)
+        msg = (f"frame {frame.index}: new map segment {self.segment} (tracking was lost; its frame is "
+               "unknown relative to the previous segment)") if starting_new else ""
+        return FrameResult(frame.index, frame.t, T.copy(), "new_segment" if starting_new else "keyframe",
+                           n_depth, self.segment, msg)
+
+    def _track(self, lf: StereoFeatures) -> tuple[np.ndarray | None, int, np.ndarray, str]:
+        """The frame's pose on the local map: (T, PnP inliers, the matched map indices, why it failed or "")."""
         if self.T_prev is None:
             # no motion known yet (the segment's second frame): a projection search around the last pose
             # finds the wrong neighbours when the camera moved far (a car at 1 m and 2.5 deg per frame moves
@@ -408,13 +380,25 @@ class StereoVO(TimedVO):
         if T is None or n_in < self.min_inliers:
             mi, fi = self._match_global(lf)
             T, n_in = self._pnp(lf, mi, fi, self.T_last)
-        why = ""
         if T is None or n_in < self.min_inliers:
-            why = f"{n_in} PnP inliers (< {self.min_inliers})"
-        else:
-            step = np.linalg.inv(self.T_last) @ T
-            if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
-                why = f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, {_rot_deg(step[:3, :3]):.1f} deg)"
+            return T, n_in, mi, f"{n_in} PnP inliers (< {self.min_inliers})"
+        step = np.linalg.inv(self.T_last) @ T
+        if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
+            return T, n_in, mi, (f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
+                                 f"{_rot_deg(step[:3, :3]):.1f} deg)")
+        return T, n_in, mi, ""
+
+    def _process(self, frame: StereoFrame) -> FrameResult:
+        c = self.cfg
+        if frame.left is None or _image_std(frame.left) < 2.0:
+            return self._lose(frame, f"frame {frame.index}: blank image (no texture), tracking lost")
+        # tracking needs only the left image's features; the right image's (stereo matching, depth) only a frame
+        # that starts, re-finds or extends the map: a keyframe, or one about to be lost (its message says which)
+        lf = left_features(frame.left, c.n_features, c.fast_threshold)
+        if len(lf) < 100 or self.lost or not self.local:
+            return self._start(frame, lf)
+        T, n_in, mi, why = self._track(lf)
+        tracked_pairs = self.inliers
         if why:
             sf, lost = self._stereo(frame, lf)  # (too little depth: lost for that, as every frame checked first)
             if lost is not None:
@@ -430,7 +414,7 @@ class StereoVO(TimedVO):
         ref = self.local[-1]
         off = sum(len(x.desc) for x in self.local[:-1])
         tracked = int(np.count_nonzero(mi >= off)) if len(mi) else 0
-        rel = np.linalg.inv(ref.kf.T_odom_cam) @ T
+        rel = np.linalg.inv(ref.T) @ T
         ref_tracked0 = tracked if self.ref_tracked0 is None else self.ref_tracked0
         need = (tracked < c.keyframe_min_tracked_ratio * ref_tracked0
                 or np.linalg.norm(rel[:3, 3]) > c.keyframe_max_translation_m
@@ -442,6 +426,7 @@ class StereoVO(TimedVO):
         self.T_prev, self.T_last = self.T_last, T
         self.ref_tracked0 = ref_tracked0
         if need:
-            self._make_keyframe(frame, sf, T)
+            self._make_keyframe(frame, sf, T, tracked_pairs)
+            self._maybe_ba()
             return FrameResult(frame.index, frame.t, T.copy(), "keyframe", n_in, self.segment)
         return FrameResult(frame.index, frame.t, T.copy(), "ok", n_in, self.segment)
