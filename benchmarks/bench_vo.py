@@ -56,6 +56,43 @@ def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: 
             "fps": n / min(secs), "keyframes": vo.stats.keyframes, "losses": vo.stats.lost}
 
 
+def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: float = 0.6) -> dict:
+    """Why the scale runs long: per keyframe pair along the stretch, the estimated step over the ground truth's,
+    for each local-BA window (0 = off): as tracked (the frames' poses) and as the map holds it after the BA
+    (the keyframes' refined poses); beside it the ratio a disparity ``offset_px`` short would give the near
+    points (depth under far_point_baselines, the ones that set the translation) that keyframe tracked:
+    d / (d - offset), at their median disparity d."""
+    seq = KittiSequence.open(root, name)
+    frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    G = seq.groundtruth(np.arange(n)).poses
+    G = np.linalg.inv(G[0]) @ G
+    out = {}
+    for w in windows:
+        cfg = Config().vo
+        cfg.local_ba_keyframes = w
+        vo = StereoVO(seq.calib, cfg)
+        vo.cfg.relocalise_keyframes = n  # (every keyframe kept in vo.recent: the map's refined poses)
+        P = np.array([vo.process(f).T_odom_cam for f in frames])
+        mks = vo.recent
+        fb = seq.calib.fx * seq.calib.baseline
+        far = cfg.far_point_baselines * seq.calib.baseline
+        rows = []
+        for a, b in zip(mks[:-1], mks[1:], strict=True):
+            g = np.linalg.norm(G[b.kf.frame, :3, 3] - G[a.kf.frame, :3, 3])
+            Z = np.concatenate([o.Z[j] for o, j, _f in b.seen] or [np.zeros(0)])
+            d = fb / Z[Z < far] if len(Z) else np.zeros(0)
+            rows.append({"frames": [a.kf.frame, b.kf.frame],
+                         "tracked": float(np.linalg.norm(P[b.kf.frame, :3, 3] - P[a.kf.frame, :3, 3]) / g),
+                         "map": float(np.linalg.norm(b.T[:3, 3] - a.T[:3, 3]) / g),
+                         "near_median_disparity_px": float(np.median(d)) if len(d) else None})
+        out[f"window_{w}"] = {"pairs": rows, "tracked_mean": float(np.mean([r["tracked"] for r in rows])),
+                              "map_mean": float(np.mean([r["map"] for r in rows]))}
+    ds = [r["near_median_disparity_px"] for r in out[f"window_{windows[-1]}"]["pairs"] if r["near_median_disparity_px"]]
+    out["offset_px"] = offset_px
+    out["offset_predicted_mean"] = float(np.mean([d / (d - offset_px) for d in ds])) if ds else None
+    return out
+
+
 def disparity_offset(root: str, name: str, n: int, reference: str | None = None, gap: int = 2) -> dict:
     """The cause of a stereo scale error: the disparity offset delta (px) that makes the stereo points of
     frames k and k+gap agree with the reference motion (measured disparity + delta = f b / Z), fitted over
@@ -131,11 +168,20 @@ def disparity_offset(root: str, name: str, n: int, reference: str | None = None,
     return out
 
 
-def real(data: str, repeat: int, vo_cfg=None) -> dict:
+def real(data: str, repeat: int, vo_cfg=None, renders: str | None = None) -> dict:
+    """The two real stretches; ``renders``: "ROOT00,ROOT01", ``mrslam simulate`` roots of 00 (150 frames)
+    and 01 (51 frames) measured alike."""
     k = os.path.join(data, "kitti")
-    return {"01_0_50": stretch(k, "01", 51, repeat=repeat, vo_cfg=vo_cfg),
-            "00_0_10": stretch(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"), repeat=repeat,
-                               vo_cfg=vo_cfg)}
+    out = {"01_0_50": stretch(k, "01", 51, repeat=repeat, vo_cfg=vo_cfg),
+           "00_0_10": stretch(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"), repeat=repeat,
+                              vo_cfg=vo_cfg)}
+    return {**out, **render_stretches(renders, vo_cfg)} if renders else out
+
+
+def render_stretches(renders: str, vo_cfg=None) -> dict:
+    r00, r01 = renders.split(",")
+    return {"render_00_0_149": stretch(r00, "00", 150, vo_cfg=vo_cfg),
+            "render_01_0_50": stretch(r01, "01", 51, vo_cfg=vo_cfg)}
 
 
 def show(label: str, r: dict) -> None:
@@ -156,6 +202,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="--real: rounds (speed: the fastest of each)")
     ap.add_argument("--render", help="--real: also the disparity offset on this render root of 01 0-50 "
                     "(mrslam simulate --trajectory poses/01.txt --frames 0:51 --sequence 01 --out ROOT)")
+    ap.add_argument("--renders", help="--real: also the default and the local BA on these renders, ROOT00,ROOT01 "
+                    "(mrslam simulate --trajectory poses/00.txt --frames 0:150 --sequence 00 --out ROOT00; "
+                    "01 with --frames 0:51)")
+    ap.add_argument("--local-ba", type=int, default=5, help="--real: the local BA's window for the 'BA on' row")
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -184,12 +234,24 @@ def main() -> None:
             return r
 
         res = {"current": best(rounds)}
+        if args.renders:
+            res["current"].update(render_stretches(args.renders))
         show("current", res["current"])
         far = Config().vo
         far.far_point_baselines = 0.0
         res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
         show("far off", res["far_point_baselines_off"])
+        ba = Config().vo
+        ba.local_ba_keyframes = args.local_ba
+        res["local_ba_on"] = real(args.data, 1, ba, args.renders)  # the default with the stereo local BA
+        res["local_ba_on"]["window"] = args.local_ba
+        show("BA on", {k: v for k, v in res["local_ba_on"].items() if k != "window"})
         k = os.path.join(args.data, "kitti")
+        res["keyframe_scale_01"] = ks = keyframe_scale(k, "01", 51, (0, args.local_ba))
+        print("01 keyframe steps over the ground truth's, mean: " + ", ".join(
+            f"window {w}: tracked {ks[f'window_{w}']['tracked_mean']:.3f}, map {ks[f'window_{w}']['map_mean']:.3f}"
+            for w in (0, args.local_ba)) + f"; a {ks['offset_px']} px disparity offset at the tracked near points' "
+            f"median disparity predicts {ks['offset_predicted_mean']:.3f}")
         res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
                                    "00_0_10": disparity_offset(k, "00", 11,
                                                                os.path.join(k, "estimates", "00_orbslam.txt"))}

@@ -41,30 +41,42 @@ STAGES = [  # (label, function name as cProfile records it)
     ("blank check (std)", "<method 'std' of 'numpy.ndarray' objects>"),
     ("blank check (meanStdDev)", "_image_std"),
     ("keyframe insertion", "_make_keyframe"),
+    ("local BA (vo.local_ba_keyframes)", "local_bundle_adjust"),
     ("frame total", "_process"),
 ]
 
 
-def measure(root: str, sequence: str, n: int) -> dict:
+def _vo_config(settings: list[str]):
+    """Config().vo with ``KEY=VALUE`` settings (``--vo``)."""
+    from mrslam.config import Config
+
+    cfg = Config().vo
+    for kv in settings:
+        k, v = kv.split("=", 1)
+        t = type(getattr(cfg, k))
+        setattr(cfg, k, v.lower() in ("1", "true") if t is bool else t(v))
+    return cfg
+
+
+def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     import cProfile
     import pstats
     import time
 
     import cv2
 
-    from mrslam.config import Config
     from mrslam.io import KittiSequence
     from mrslam.vo.tracker import StereoVO
 
     cv2.setNumThreads(1)
     seq = KittiSequence.open(root, sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
-    vo = StereoVO(seq.calib, Config().vo)
+    vo = StereoVO(seq.calib, _vo_config(settings))
     t0 = time.perf_counter()
     for f in frames:
         vo.process(f)
     fps = len(frames) / (time.perf_counter() - t0)
-    vo = StereoVO(seq.calib, Config().vo)
+    vo = StereoVO(seq.calib, _vo_config(settings))
     prof = cProfile.Profile()
     prof.enable()
     for f in frames:
@@ -85,24 +97,28 @@ def main() -> None:
     ap.add_argument("--baseline-code", help="also profile this copy of the code")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--name", help="results file name (benchmarks/out/<name>.json)")
+    ap.add_argument("--vo", action="append", default=[], metavar="KEY=VALUE",
+                    help="a vo setting for this code only (e.g. local_ba_keyframes=5 with --baseline-code "
+                         "pointing at this same code: the setting on against off in one run)")
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     if args.json:
-        print(json.dumps(measure(args.kitti, args.sequence, args.frames)))
+        print(json.dumps(measure(args.kitti, args.sequence, args.frames, args.vo)))
         return
 
-    def child(code: str) -> dict:
+    def child(code: str, settings: list[str] = ()) -> dict:
         out = subprocess.run([sys.executable, __file__, "--kitti", args.kitti, "--sequence", args.sequence,
-                              "--frames", str(args.frames), "--json", "--code", code],
+                              "--frames", str(args.frames), "--json", "--code", code]
+                             + [x for kv in settings for x in ("--vo", kv)],
                              capture_output=True, text=True, check=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
 
     runs: dict[str, list[dict]] = {"current": [], "baseline": []}
     for _ in range(args.repeat):
-        runs["current"].append(child(str(ROOT)))
+        runs["current"].append(child(str(ROOT), args.vo))
         if args.baseline_code:
             runs["baseline"].append(child(args.baseline_code))
     res = {}
@@ -121,7 +137,8 @@ def main() -> None:
     if "baseline" in res:
         res["speed_ratio"] = res["current"]["fps"] / res["baseline"]["fps"]
         print(f"speed current/baseline: {res['speed_ratio']:.2f}")
-    save(args.name or f"vo_profile_{args.sequence}", {"root": args.kitti, "sequence": args.sequence, **res})
+    save(args.name or f"vo_profile_{args.sequence}", {"root": args.kitti, "sequence": args.sequence, "vo": args.vo,
+                                                       **res})
 
 
 if __name__ == "__main__":
