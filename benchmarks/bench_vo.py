@@ -87,9 +87,40 @@ def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: floa
                          "near_median_disparity_px": float(np.median(d)) if len(d) else None})
         out[f"window_{w}"] = {"pairs": rows, "tracked_mean": float(np.mean([r["tracked"] for r in rows])),
                               "map_mean": float(np.mean([r["map"] for r in rows]))}
+        if w:
+            out[f"window_{w}"]["near_depth_vs_ground_truth"] = near_depth_check(mks, G, seq.calib, far)
     ds = [r["near_median_disparity_px"] for r in out[f"window_{windows[-1]}"]["pairs"] if r["near_median_disparity_px"]]
     out["offset_px"] = offset_px
     out["offset_predicted_mean"] = float(np.mean([d / (d - offset_px) for d in ds])) if ds else None
+    return out
+
+
+def near_depth_check(mks: list, G: np.ndarray, calib, far_m: float, min_parallax_deg: float = 2.0) -> dict:
+    """The near points the keyframes tracked (their owners' stereo depth under ``far_m``), triangulated again
+    from their two keyframes' pixels with the ground-truth motion between them (over ``min_parallax_deg`` of
+    parallax): the stereo depth over that depth (median), per disparity range, with the disparity offset
+    that ratio implies (d (1 - 1 / ratio))."""
+    K, fb = calib.K, calib.fx * calib.baseline
+    ratio, disp = [], []
+    for b in mks:
+        for a, j, fk in b.seen:
+            T_ab = np.linalg.inv(G[a.kf.frame]) @ G[b.kf.frame]
+            X = cv2.triangulatePoints(K @ np.eye(4)[:3], K @ np.linalg.inv(T_ab)[:3],
+                                      a.kf.keypoints[a.feat[j]].T.astype(np.float64),
+                                      b.kf.keypoints[fk].T.astype(np.float64))
+            X = (X[:3] / X[3]).T
+            rb = X - T_ab[:3, 3]
+            cos = (X * rb).sum(1) / np.maximum(np.linalg.norm(X, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+            ok = (X[:, 2] > 0) & (a.Z[j] < far_m) & (cos < np.cos(np.radians(min_parallax_deg)))
+            ratio.append(a.Z[j][ok] / X[ok, 2])
+            disp.append(fb / a.Z[j][ok])
+    r, d = np.concatenate(ratio), np.concatenate(disp)
+    out = {"points": len(r), "median_ratio": float(np.median(r)), "by_disparity_px": {}}
+    for lo, hi in ((18, 25), (25, 35), (35, 60)):
+        m = (d >= lo) & (d < hi)
+        if m.sum() >= 20:
+            out["by_disparity_px"][f"{lo}-{hi}"] = {"points": int(m.sum()), "median_ratio": float(np.median(r[m])),
+                                                    "implied_offset_px": float(np.median(d[m] * (1 - 1 / r[m])))}
     return out
 
 
@@ -191,7 +222,7 @@ def show(label: str, r: dict) -> None:
               f"ATE {s['ate_m']:.3f} m, {s['fps']:.1f} frames/s, {s['keyframes']} keyframes, {s['losses']} losses")
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--kitti", help="renders: a KITTI-format root")
     ap.add_argument("--sequence", default="00")
@@ -208,67 +239,100 @@ def main() -> None:
     ap.add_argument("--local-ba", type=int, default=5, help="--real: the local BA's window for the 'BA on' row")
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def _rounds(args) -> tuple[dict, dict | None]:
+    """The default's real figures, and the baseline code's, each in fresh processes, alternating (the machine's
+    load hits both alike); frames/s the best round's."""
+    def child(code: str) -> dict:
+        out = subprocess.run([sys.executable, __file__, "--real", "--json", "--data", args.data, "--code", code],
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    def best(rs):
+        r = rs[0]
+        for key in r:
+            r[key]["fps"] = max(x[key]["fps"] for x in rs)
+        return r
+
+    rounds, base = [], []
+    for _ in range(args.repeat):
+        rounds.append(child(str(ROOT)))
+        if args.baseline_code:
+            base.append(child(args.baseline_code))
+    return best(rounds), (best(base) if base else None)
+
+
+def _variants(args, res: dict) -> None:
+    """Far points off, and the local BA on (with the renders), beside the default."""
+    far = Config().vo
+    far.far_point_baselines = 0.0
+    res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
+    show("far off", res["far_point_baselines_off"])
+    ba = Config().vo
+    ba.local_ba_keyframes = args.local_ba
+    res["local_ba_on"] = real(args.data, 1, ba, args.renders)  # the default with the stereo local BA
+    show("BA on", res["local_ba_on"])
+    res["local_ba_on"]["window"] = args.local_ba
+
+
+def _scale(args, res: dict) -> None:
+    """Why 01's scale runs long: the keyframe steps with and without the BA, the near points' depths."""
+    k = os.path.join(args.data, "kitti")
+    res["keyframe_scale_01"] = ks = keyframe_scale(k, "01", 51, (0, args.local_ba))
+    print("01 keyframe steps over the ground truth's, mean: " + ", ".join(
+        f"window {w}: tracked {ks[f'window_{w}']['tracked_mean']:.3f}, map {ks[f'window_{w}']['map_mean']:.3f}"
+        for w in (0, args.local_ba)) + f"; a {ks['offset_px']} px disparity offset at the tracked near points' "
+        f"median disparity predicts {ks['offset_predicted_mean']:.3f}")
+    nd = ks[f"window_{args.local_ba}"]["near_depth_vs_ground_truth"]
+    print(f"01 tracked near points' stereo depth over their depth from two keyframes and the ground-truth motion: "
+          f"median {nd['median_ratio']:.4f} over {nd['points']} points; by disparity " + ", ".join(
+              f"{r} px: {v['median_ratio']:.4f} (offset {v['implied_offset_px']:.2f} px)"
+              for r, v in nd["by_disparity_px"].items()))
+
+
+def _offsets(args, res: dict) -> None:
+    k = os.path.join(args.data, "kitti")
+    res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
+                               "00_0_10": disparity_offset(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"))}
+    if args.render:
+        res["disparity_offset"]["render_01_0_50"] = disparity_offset(args.render, "01", 51)
+    for key, d in res["disparity_offset"].items():
+        print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
+              f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "
+              f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px; per frame pair "
+              f"{min(p['offset_px'] for p in d['by_pair']):+.2f}..{max(p['offset_px'] for p in d['by_pair']):+.2f}"
+              f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
+
+
+def real_main(args) -> None:
+    if args.json:  # a round's child process
+        print(json.dumps(real(args.data, 1)))
+        return
+    current, base = _rounds(args)
+    res = {"current": current}
+    if args.renders:
+        res["current"].update(render_stretches(args.renders))
+    show("current", res["current"])
+    _variants(args, res)
+    _scale(args, res)
+    _offsets(args, res)
+    if base:
+        res["baseline"] = base
+        show("baseline", base)
+        res["speed_ratio"] = {k: res["current"][k]["fps"] / base[k]["fps"] for k in base}
+        print("speed current/baseline:", {k: round(v, 3) for k, v in res["speed_ratio"].items()})
+    save("vo_real_kitti", res)
+
+
+def main() -> None:
+    args = _args()
     cv2.setNumThreads(1)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     if args.real:
-        if args.json:  # a baseline's child process
-            print(json.dumps(real(args.data, 1)))
-            return
-        def child(code: str) -> dict:  # each code in a fresh process of its own, alike
-            out = subprocess.run([sys.executable, __file__, "--real", "--json", "--data", args.data, "--code", code],
-                                 capture_output=True, text=True, check=True)
-            return json.loads(out.stdout.strip().splitlines()[-1])
-
-        rounds, base = [], []
-        for _ in range(args.repeat):  # alternate the two codes: the machine's load hits both alike
-            rounds.append(child(str(ROOT)))
-            if args.baseline_code:
-                base.append(child(args.baseline_code))
-
-        def best(rs):
-            r = rs[0]
-            for key in r:
-                r[key]["fps"] = max(x[key]["fps"] for x in rs)
-            return r
-
-        res = {"current": best(rounds)}
-        if args.renders:
-            res["current"].update(render_stretches(args.renders))
-        show("current", res["current"])
-        far = Config().vo
-        far.far_point_baselines = 0.0
-        res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
-        show("far off", res["far_point_baselines_off"])
-        ba = Config().vo
-        ba.local_ba_keyframes = args.local_ba
-        res["local_ba_on"] = real(args.data, 1, ba, args.renders)  # the default with the stereo local BA
-        res["local_ba_on"]["window"] = args.local_ba
-        show("BA on", {k: v for k, v in res["local_ba_on"].items() if k != "window"})
-        k = os.path.join(args.data, "kitti")
-        res["keyframe_scale_01"] = ks = keyframe_scale(k, "01", 51, (0, args.local_ba))
-        print("01 keyframe steps over the ground truth's, mean: " + ", ".join(
-            f"window {w}: tracked {ks[f'window_{w}']['tracked_mean']:.3f}, map {ks[f'window_{w}']['map_mean']:.3f}"
-            for w in (0, args.local_ba)) + f"; a {ks['offset_px']} px disparity offset at the tracked near points' "
-            f"median disparity predicts {ks['offset_predicted_mean']:.3f}")
-        res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
-                                   "00_0_10": disparity_offset(k, "00", 11,
-                                                               os.path.join(k, "estimates", "00_orbslam.txt"))}
-        if args.render:
-            res["disparity_offset"]["render_01_0_50"] = disparity_offset(args.render, "01", 51)
-        for key, d in res["disparity_offset"].items():
-            print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
-                  f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "
-                  f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px; per frame pair "
-                  f"{min(p['offset_px'] for p in d['by_pair']):+.2f}..{max(p['offset_px'] for p in d['by_pair']):+.2f}"
-                  f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
-        if base:
-            res["baseline"] = best(base)
-            show("baseline", res["baseline"])
-            res["speed_ratio"] = {k: res["current"][k]["fps"] / res["baseline"][k]["fps"] for k in res["current"]}
-            print("speed current/baseline:", {k: round(v, 3) for k, v in res["speed_ratio"].items()})
-        save("vo_real_kitti", res)
+        real_main(args)
         return
     seq = KittiSequence.open(args.kitti, args.sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[: args.frames]]  # decode first: VO time only
