@@ -72,14 +72,19 @@ def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: floa
         cfg.local_ba_keyframes = w
         vo = StereoVO(seq.calib, cfg)
         vo.cfg.relocalise_keyframes = n  # (every keyframe kept in vo.recent: the map's refined poses)
-        P = np.array([vo.process(f).T_odom_cam for f in frames])
+        P, seen = [], {}  # seen: each keyframe's tracked points as it was made (the window drops them later)
+        for f in frames:
+            P.append(vo.process(f).T_odom_cam)
+            if vo.ba_window and id(vo.ba_window[-1]) not in seen:
+                seen[id(vo.ba_window[-1])] = list(vo.ba_window[-1].seen)
+        P = np.array(P)
         mks = vo.recent
         fb = seq.calib.fx * seq.calib.baseline
         far = cfg.far_point_baselines * seq.calib.baseline
         rows = []
         for a, b in zip(mks[:-1], mks[1:], strict=True):
             g = np.linalg.norm(G[b.kf.frame, :3, 3] - G[a.kf.frame, :3, 3])
-            Z = np.concatenate([o.Z[j] for o, j, _f in b.seen] or [np.zeros(0)])
+            Z = np.concatenate([o.Z[j] for o, j, _f in seen[id(b)]] or [np.zeros(0)])
             d = fb / Z[Z < far] if len(Z) else np.zeros(0)
             rows.append({"frames": [a.kf.frame, b.kf.frame],
                          "tracked": float(np.linalg.norm(P[b.kf.frame, :3, 3] - P[a.kf.frame, :3, 3]) / g),
@@ -88,22 +93,23 @@ def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: floa
         out[f"window_{w}"] = {"pairs": rows, "tracked_mean": float(np.mean([r["tracked"] for r in rows])),
                               "map_mean": float(np.mean([r["map"] for r in rows]))}
         if w:
-            out[f"window_{w}"]["near_depth_vs_ground_truth"] = near_depth_check(mks, G, seq.calib, far)
+            out[f"window_{w}"]["near_depth_vs_ground_truth"] = near_depth_check([(b, seen[id(b)]) for b in mks], G,
+                                                                                seq.calib, far)
     ds = [r["near_median_disparity_px"] for r in out[f"window_{windows[-1]}"]["pairs"] if r["near_median_disparity_px"]]
     out["offset_px"] = offset_px
     out["offset_predicted_mean"] = float(np.mean([d / (d - offset_px) for d in ds])) if ds else None
     return out
 
 
-def near_depth_check(mks: list, G: np.ndarray, calib, far_m: float, min_parallax_deg: float = 2.0) -> dict:
+def near_depth_check(tracked: list, G: np.ndarray, calib, far_m: float, min_parallax_deg: float = 2.0) -> dict:
     """The near points the keyframes tracked (their owners' stereo depth under ``far_m``), triangulated again
     from their two keyframes' pixels with the ground-truth motion between them (over ``min_parallax_deg`` of
     parallax): the stereo depth over that depth (median), per disparity range, with the disparity offset
     that ratio implies (d (1 - 1 / ratio))."""
     K, fb = calib.K, calib.fx * calib.baseline
     ratio, disp = [], []
-    for b in mks:
-        for a, j, fk in b.seen:
+    for b, seen in tracked:  # (keyframe, the earlier keyframes' points it tracked: [(owner, point, feature)])
+        for a, j, fk in seen:
             T_ab = np.linalg.inv(G[a.kf.frame]) @ G[b.kf.frame]
             X = cv2.triangulatePoints(K @ np.eye(4)[:3], K @ np.linalg.inv(T_ab)[:3],
                                       a.kf.keypoints[a.feat[j]].T.astype(np.float64),
@@ -121,6 +127,38 @@ def near_depth_check(mks: list, G: np.ndarray, calib, far_m: float, min_parallax
         if m.sum() >= 20:
             out["by_disparity_px"][f"{lo}-{hi}"] = {"points": int(m.sum()), "median_ratio": float(np.median(r[m])),
                                                     "implied_offset_px": float(np.median(d[m] * (1 - 1 / r[m])))}
+    return out
+
+
+def matcher_check(root: str, name: str, n: int, step: int = 5) -> dict:
+    """Our stereo disparities against an independent sub-pixel estimate of the same matches (OpenCV's
+    Lucas-Kanade, 11 x 11, from our right column; kept where it moved < 2 px): the median difference overall and
+    per disparity range, and the right image's vertical offset at those points (0 for a true rectification)."""
+    from mrslam.vo.stereo import stereo_features
+
+    seq = KittiSequence.open(root, name)
+    dd, dy, ds = [], [], []
+    for i in range(0, n, step):
+        f = seq.read(int(seq.frame_ids[i]))
+        sf = stereo_features(f.left, f.right, seq.calib)
+        pl = sf.keypoints[sf.has_depth].astype(np.float32)
+        pr0 = np.c_[sf.right_x[sf.has_depth], pl[:, 1]].astype(np.float32)
+        pr, st, _e = cv2.calcOpticalFlowPyrLK(f.left, f.right, pl.reshape(-1, 1, 2), pr0.reshape(-1, 1, 2).copy(),
+                                              winSize=(11, 11), maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        pr = pr.reshape(-1, 2)
+        ok = (st.ravel() == 1) & np.all(np.abs(pr - pr0) < 2, axis=1)
+        dd.append(pr0[ok, 0] - pr[ok, 0])  # LK's disparity minus ours
+        dy.append(pr[ok, 1] - pl[ok, 1])
+        ds.append(pl[ok, 0] - pr0[ok, 0])
+    dd, dy, ds = (np.concatenate(x) for x in (dd, dy, ds))
+    out = {"points": len(dd), "lk_minus_ours_px": float(np.median(dd)), "vertical_offset_px": float(np.median(dy)),
+           "by_disparity_px": {}}
+    for lo, hi in ((2, 8), (8, 18), (18, 35), (35, 100)):
+        m = (ds >= lo) & (ds < hi)
+        if m.sum() >= 30:
+            out["by_disparity_px"][f"{lo}-{hi}"] = {"points": int(m.sum()), "lk_minus_ours_px": float(np.median(dd[m])),
+                                                    "vertical_offset_px": float(np.median(dy[m]))}
     return out
 
 
@@ -298,6 +336,14 @@ def _offsets(args, res: dict) -> None:
                                "00_0_10": disparity_offset(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"))}
     if args.render:
         res["disparity_offset"]["render_01_0_50"] = disparity_offset(args.render, "01", 51)
+    res["matcher_vs_lk"] = {"01_0_50": matcher_check(k, "01", 51), "00_0_10": matcher_check(k, "00", 11)}
+    if args.renders:
+        res["matcher_vs_lk"]["render_01_0_50"] = matcher_check(args.renders.split(",")[1], "01", 51)
+    for key, d in res["matcher_vs_lk"].items():
+        print(f"stereo matcher {key}: Lucas-Kanade's disparity minus ours {d['lk_minus_ours_px']:+.3f} px over "
+              f"{d['points']} points (by disparity " + ", ".join(f"{r}: {v['lk_minus_ours_px']:+.3f}" for r, v in
+                                                             d["by_disparity_px"].items())
+              + f"); the right image's vertical offset {d['vertical_offset_px']:+.3f} px")
     for key, d in res["disparity_offset"].items():
         print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
               f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "

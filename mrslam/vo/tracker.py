@@ -203,7 +203,10 @@ class StereoVO(TimedVO):
         self.local = self.local[-self.local_n:]
         self.recent.append(mk)
         self.recent = self.recent[-max(self.cfg.relocalise_keyframes, 1):]
-        self.ba_window = (self.ba_window + [mk])[-max(self.cfg.local_ba_keyframes, 1):]
+        window = self.ba_window + [mk]
+        for old in window[:-max(self.cfg.local_ba_keyframes, 1)]:
+            old.seen = []  # out of the window for good: its records (and the older keyframes they hold) go
+        self.ba_window = window[-max(self.cfg.local_ba_keyframes, 1):]
         self.stats.keyframes += 1
         self.ref_tracked0 = None  # set by the first frame tracked against this keyframe
         return kf
