@@ -12,6 +12,9 @@ black, corrupt), PnP finds too few inliers, or the motion jumps beyond what
 the vehicle can do; the tracker then starts a new map segment at the next
 good frame and says so. A hook turns each new keyframe into place-recognition
 data (word ids, BoW) without this module depending on place_recognition.
+With ``vo.local_ba_keyframes`` a local bundle adjustment (``mrslam.vo.stereo_ba``) refines the last
+keyframes' poses and points after each keyframe, in the map tracking uses (off by default: docs/results.md);
+the keyframes already handed to the hooks keep the poses they were tracked with.
 """
 
 from __future__ import annotations
