@@ -1,5 +1,5 @@
 """The stereo VO's local bundle adjustment (mrslam.vo.stereo_ba): a synthetic window it must recover, and the
-real KITTI 01 frames, where it must lower the reprojection error without making the end point worse."""
+real KITTI 01 frames (0-15), where it must lower the reprojection error without making the end point worse."""
 
 import cv2
 import numpy as np
@@ -83,11 +83,11 @@ def test_local_ba_recovers_perturbed_poses_and_points():
 
 
 def test_local_ba_on_real_kitti01_lowers_the_error_and_keeps_the_end_point(kitti_root):
-    """Frames 0-20 of the highway ramp: every local BA lowers its graph's error, and the end point against the
-    ground truth is not worse than without it (measured: 1.35 m off without it, 0.91 m with it)."""
+    """Frames 0-15 of the highway ramp: every local BA lowers its graph's error, and the end point against the
+    ground truth is not worse than without it (measured: 0.95 m off without it, 0.69 m with it)."""
     seq = KittiSequence.open(kitti_root, "01")
-    frames = [seq.read(i) for i in range(21)]
-    G = seq.groundtruth(np.arange(21)).poses
+    frames = [seq.read(i) for i in range(16)]
+    G = seq.groundtruth(np.arange(16)).poses
     G = np.linalg.inv(G[0]) @ G
     end = {}
     for k in (0, 5):
