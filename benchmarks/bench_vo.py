@@ -56,6 +56,112 @@ def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: 
             "fps": n / min(secs), "keyframes": vo.stats.keyframes, "losses": vo.stats.lost}
 
 
+def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: float = 0.6) -> dict:
+    """Why the scale runs long: per keyframe pair along the stretch, the estimated step over the ground truth's,
+    for each local-BA window (0 = off): as tracked (the frames' poses) and as the map holds it after the BA
+    (the keyframes' refined poses); beside it the ratio a disparity ``offset_px`` short would give the near
+    points (depth under far_point_baselines, the ones that set the translation) that keyframe tracked:
+    d / (d - offset), at their median disparity d."""
+    seq = KittiSequence.open(root, name)
+    frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    G = seq.groundtruth(np.arange(n)).poses
+    G = np.linalg.inv(G[0]) @ G
+    out = {}
+    for w in windows:
+        cfg = Config().vo
+        cfg.local_ba_keyframes = w
+        vo = StereoVO(seq.calib, cfg)
+        vo.cfg.relocalise_keyframes = n  # (every keyframe kept in vo.recent: the map's refined poses)
+        P, seen = [], {}  # seen: each keyframe's tracked points as it was made (the window drops them later)
+        for f in frames:
+            P.append(vo.process(f).T_odom_cam)
+            if vo.ba_window and id(vo.ba_window[-1]) not in seen:
+                seen[id(vo.ba_window[-1])] = list(vo.ba_window[-1].seen)
+        P = np.array(P)
+        mks = vo.recent
+        fb = seq.calib.fx * seq.calib.baseline
+        far = cfg.far_point_baselines * seq.calib.baseline
+        rows = []
+        for a, b in zip(mks[:-1], mks[1:], strict=True):
+            g = np.linalg.norm(G[b.kf.frame, :3, 3] - G[a.kf.frame, :3, 3])
+            Z = np.concatenate([o.Z[j] for o, j, _f in seen[id(b)]] or [np.zeros(0)])
+            d = fb / Z[Z < far] if len(Z) else np.zeros(0)
+            rows.append({"frames": [a.kf.frame, b.kf.frame],
+                         "tracked": float(np.linalg.norm(P[b.kf.frame, :3, 3] - P[a.kf.frame, :3, 3]) / g),
+                         "map": float(np.linalg.norm(b.T[:3, 3] - a.T[:3, 3]) / g),
+                         "near_median_disparity_px": float(np.median(d)) if len(d) else None})
+        out[f"window_{w}"] = {"pairs": rows, "tracked_mean": float(np.mean([r["tracked"] for r in rows])),
+                              "map_mean": float(np.mean([r["map"] for r in rows]))}
+        if w:
+            out[f"window_{w}"]["near_depth_vs_ground_truth"] = near_depth_check([(b, seen[id(b)]) for b in mks], G,
+                                                                                seq.calib, far)
+    ds = [r["near_median_disparity_px"] for r in out[f"window_{windows[-1]}"]["pairs"] if r["near_median_disparity_px"]]
+    out["offset_px"] = offset_px
+    out["offset_predicted_mean"] = float(np.mean([d / (d - offset_px) for d in ds])) if ds else None
+    return out
+
+
+def near_depth_check(tracked: list, G: np.ndarray, calib, far_m: float, min_parallax_deg: float = 2.0) -> dict:
+    """The near points the keyframes tracked (their owners' stereo depth under ``far_m``), triangulated again
+    from their two keyframes' pixels with the ground-truth motion between them (over ``min_parallax_deg`` of
+    parallax): the stereo depth over that depth (median), per disparity range, with the disparity offset
+    that ratio implies (d (1 - 1 / ratio))."""
+    K, fb = calib.K, calib.fx * calib.baseline
+    ratio, disp = [], []
+    for b, seen in tracked:  # (keyframe, the earlier keyframes' points it tracked: [(owner, point, feature)])
+        for a, j, fk in seen:
+            T_ab = np.linalg.inv(G[a.kf.frame]) @ G[b.kf.frame]
+            X = cv2.triangulatePoints(K @ np.eye(4)[:3], K @ np.linalg.inv(T_ab)[:3],
+                                      a.kf.keypoints[a.feat[j]].T.astype(np.float64),
+                                      b.kf.keypoints[fk].T.astype(np.float64))
+            X = (X[:3] / X[3]).T
+            rb = X - T_ab[:3, 3]
+            cos = (X * rb).sum(1) / np.maximum(np.linalg.norm(X, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+            ok = (X[:, 2] > 0) & (a.Z[j] < far_m) & (cos < np.cos(np.radians(min_parallax_deg)))
+            ratio.append(a.Z[j][ok] / X[ok, 2])
+            disp.append(fb / a.Z[j][ok])
+    r, d = np.concatenate(ratio), np.concatenate(disp)
+    out = {"points": len(r), "median_ratio": float(np.median(r)), "by_disparity_px": {}}
+    for lo, hi in ((18, 25), (25, 35), (35, 60)):
+        m = (d >= lo) & (d < hi)
+        if m.sum() >= 20:
+            out["by_disparity_px"][f"{lo}-{hi}"] = {"points": int(m.sum()), "median_ratio": float(np.median(r[m])),
+                                                    "implied_offset_px": float(np.median(d[m] * (1 - 1 / r[m])))}
+    return out
+
+
+def matcher_check(root: str, name: str, n: int, step: int = 5) -> dict:
+    """Our stereo disparities against an independent sub-pixel estimate of the same matches (OpenCV's
+    Lucas-Kanade, 11 x 11, from our right column; kept where it moved < 2 px): the median difference overall and
+    per disparity range, and the right image's vertical offset at those points (0 for a true rectification)."""
+    from mrslam.vo.stereo import stereo_features
+
+    seq = KittiSequence.open(root, name)
+    dd, dy, ds = [], [], []
+    for i in range(0, n, step):
+        f = seq.read(int(seq.frame_ids[i]))
+        sf = stereo_features(f.left, f.right, seq.calib)
+        pl = sf.keypoints[sf.has_depth].astype(np.float32)
+        pr0 = np.c_[sf.right_x[sf.has_depth], pl[:, 1]].astype(np.float32)
+        pr, st, _e = cv2.calcOpticalFlowPyrLK(f.left, f.right, pl.reshape(-1, 1, 2), pr0.reshape(-1, 1, 2).copy(),
+                                              winSize=(11, 11), maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        pr = pr.reshape(-1, 2)
+        ok = (st.ravel() == 1) & np.all(np.abs(pr - pr0) < 2, axis=1)
+        dd.append(pr0[ok, 0] - pr[ok, 0])  # LK's disparity minus ours
+        dy.append(pr[ok, 1] - pl[ok, 1])
+        ds.append(pl[ok, 0] - pr0[ok, 0])
+    dd, dy, ds = (np.concatenate(x) for x in (dd, dy, ds))
+    out = {"points": len(dd), "lk_minus_ours_px": float(np.median(dd)), "vertical_offset_px": float(np.median(dy)),
+           "by_disparity_px": {}}
+    for lo, hi in ((2, 8), (8, 18), (18, 35), (35, 100)):
+        m = (ds >= lo) & (ds < hi)
+        if m.sum() >= 30:
+            out["by_disparity_px"][f"{lo}-{hi}"] = {"points": int(m.sum()), "lk_minus_ours_px": float(np.median(dd[m])),
+                                                    "vertical_offset_px": float(np.median(dy[m]))}
+    return out
+
+
 def disparity_offset(root: str, name: str, n: int, reference: str | None = None, gap: int = 2) -> dict:
     """The cause of a stereo scale error: the disparity offset delta (px) that makes the stereo points of
     frames k and k+gap agree with the reference motion (measured disparity + delta = f b / Z), fitted over
@@ -131,11 +237,20 @@ def disparity_offset(root: str, name: str, n: int, reference: str | None = None,
     return out
 
 
-def real(data: str, repeat: int, vo_cfg=None) -> dict:
+def real(data: str, repeat: int, vo_cfg=None, renders: str | None = None) -> dict:
+    """The two real stretches; ``renders``: "ROOT00,ROOT01", ``mrslam simulate`` roots of 00 (150 frames)
+    and 01 (51 frames) measured alike."""
     k = os.path.join(data, "kitti")
-    return {"01_0_50": stretch(k, "01", 51, repeat=repeat, vo_cfg=vo_cfg),
-            "00_0_10": stretch(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"), repeat=repeat,
-                               vo_cfg=vo_cfg)}
+    out = {"01_0_50": stretch(k, "01", 51, repeat=repeat, vo_cfg=vo_cfg),
+           "00_0_10": stretch(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"), repeat=repeat,
+                              vo_cfg=vo_cfg)}
+    return {**out, **render_stretches(renders, vo_cfg)} if renders else out
+
+
+def render_stretches(renders: str, vo_cfg=None) -> dict:
+    r00, r01 = renders.split(",")
+    return {"render_00_0_149": stretch(r00, "00", 150, vo_cfg=vo_cfg),
+            "render_01_0_50": stretch(r01, "01", 51, vo_cfg=vo_cfg)}
 
 
 def show(label: str, r: dict) -> None:
@@ -145,7 +260,7 @@ def show(label: str, r: dict) -> None:
               f"ATE {s['ate_m']:.3f} m, {s['fps']:.1f} frames/s, {s['keyframes']} keyframes, {s['losses']} losses")
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--kitti", help="renders: a KITTI-format root")
     ap.add_argument("--sequence", default="00")
@@ -156,57 +271,114 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="--real: rounds (speed: the fastest of each)")
     ap.add_argument("--render", help="--real: also the disparity offset on this render root of 01 0-50 "
                     "(mrslam simulate --trajectory poses/01.txt --frames 0:51 --sequence 01 --out ROOT)")
+    ap.add_argument("--renders", help="--real: also the default and the local BA on these renders, ROOT00,ROOT01 "
+                    "(mrslam simulate --trajectory poses/00.txt --frames 0:150 --sequence 00 --out ROOT00; "
+                    "01 with --frames 0:51)")
+    ap.add_argument("--local-ba", type=int, default=5, help="--real: the local BA's window for the 'BA on' row")
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def _rounds(args) -> tuple[dict, dict | None]:
+    """The default's real figures, and the baseline code's, each in fresh processes, alternating (the machine's
+    load hits both alike); frames/s the best round's."""
+    def child(code: str) -> dict:
+        out = subprocess.run([sys.executable, __file__, "--real", "--json", "--data", args.data, "--code", code],
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    def best(rs):
+        r = rs[0]
+        for key in r:
+            r[key]["fps"] = max(x[key]["fps"] for x in rs)
+        return r
+
+    rounds, base = [], []
+    for _ in range(args.repeat):
+        rounds.append(child(str(ROOT)))
+        if args.baseline_code:
+            base.append(child(args.baseline_code))
+    return best(rounds), (best(base) if base else None)
+
+
+def _variants(args, res: dict) -> None:
+    """Far points off, and the local BA on (with the renders), beside the default."""
+    far = Config().vo
+    far.far_point_baselines = 0.0
+    res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
+    show("far off", res["far_point_baselines_off"])
+    ba = Config().vo
+    ba.local_ba_keyframes = args.local_ba
+    res["local_ba_on"] = real(args.data, 1, ba, args.renders)  # the default with the stereo local BA
+    show("BA on", res["local_ba_on"])
+    res["local_ba_on"]["window"] = args.local_ba
+
+
+def _scale(args, res: dict) -> None:
+    """Why 01's scale runs long: the keyframe steps with and without the BA, the near points' depths."""
+    k = os.path.join(args.data, "kitti")
+    res["keyframe_scale_01"] = ks = keyframe_scale(k, "01", 51, (0, args.local_ba))
+    print("01 keyframe steps over the ground truth's, mean: " + ", ".join(
+        f"window {w}: tracked {ks[f'window_{w}']['tracked_mean']:.3f}, map {ks[f'window_{w}']['map_mean']:.3f}"
+        for w in (0, args.local_ba)) + f"; a {ks['offset_px']} px disparity offset at the tracked near points' "
+        f"median disparity predicts {ks['offset_predicted_mean']:.3f}")
+    nd = ks[f"window_{args.local_ba}"]["near_depth_vs_ground_truth"]
+    print(f"01 tracked near points' stereo depth over their depth from two keyframes and the ground-truth motion: "
+          f"median {nd['median_ratio']:.4f} over {nd['points']} points; by disparity " + ", ".join(
+              f"{r} px: {v['median_ratio']:.4f} (offset {v['implied_offset_px']:.2f} px)"
+              for r, v in nd["by_disparity_px"].items()))
+
+
+def _offsets(args, res: dict) -> None:
+    k = os.path.join(args.data, "kitti")
+    res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
+                               "00_0_10": disparity_offset(k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"))}
+    if args.render:
+        res["disparity_offset"]["render_01_0_50"] = disparity_offset(args.render, "01", 51)
+    res["matcher_vs_lk"] = {"01_0_50": matcher_check(k, "01", 51), "00_0_10": matcher_check(k, "00", 11)}
+    if args.renders:
+        res["matcher_vs_lk"]["render_01_0_50"] = matcher_check(args.renders.split(",")[1], "01", 51)
+    for key, d in res["matcher_vs_lk"].items():
+        print(f"stereo matcher {key}: Lucas-Kanade's disparity minus ours {d['lk_minus_ours_px']:+.3f} px over "
+              f"{d['points']} points (by disparity " + ", ".join(f"{r}: {v['lk_minus_ours_px']:+.3f}" for r, v in
+                                                             d["by_disparity_px"].items())
+              + f"); the right image's vertical offset {d['vertical_offset_px']:+.3f} px")
+    for key, d in res["disparity_offset"].items():
+        print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
+              f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "
+              f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px; per frame pair "
+              f"{min(p['offset_px'] for p in d['by_pair']):+.2f}..{max(p['offset_px'] for p in d['by_pair']):+.2f}"
+              f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
+
+
+def real_main(args) -> None:
+    if args.json:  # a round's child process
+        print(json.dumps(real(args.data, 1)))
+        return
+    current, base = _rounds(args)
+    res = {"current": current}
+    if args.renders:
+        res["current"].update(render_stretches(args.renders))
+    show("current", res["current"])
+    _variants(args, res)
+    _scale(args, res)
+    _offsets(args, res)
+    if base:
+        res["baseline"] = base
+        show("baseline", base)
+        res["speed_ratio"] = {k: res["current"][k]["fps"] / base[k]["fps"] for k in base}
+        print("speed current/baseline:", {k: round(v, 3) for k, v in res["speed_ratio"].items()})
+    save("vo_real_kitti", res)
+
+
+def main() -> None:
+    args = _args()
     cv2.setNumThreads(1)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     if args.real:
-        if args.json:  # a baseline's child process
-            print(json.dumps(real(args.data, 1)))
-            return
-        def child(code: str) -> dict:  # each code in a fresh process of its own, alike
-            out = subprocess.run([sys.executable, __file__, "--real", "--json", "--data", args.data, "--code", code],
-                                 capture_output=True, text=True, check=True)
-            return json.loads(out.stdout.strip().splitlines()[-1])
-
-        rounds, base = [], []
-        for _ in range(args.repeat):  # alternate the two codes: the machine's load hits both alike
-            rounds.append(child(str(ROOT)))
-            if args.baseline_code:
-                base.append(child(args.baseline_code))
-
-        def best(rs):
-            r = rs[0]
-            for key in r:
-                r[key]["fps"] = max(x[key]["fps"] for x in rs)
-            return r
-
-        res = {"current": best(rounds)}
-        show("current", res["current"])
-        far = Config().vo
-        far.far_point_baselines = 0.0
-        res["far_point_baselines_off"] = real(args.data, 1, far)  # the default without ORB-SLAM2's far points
-        show("far off", res["far_point_baselines_off"])
-        k = os.path.join(args.data, "kitti")
-        res["disparity_offset"] = {"01_0_50": disparity_offset(k, "01", 51),
-                                   "00_0_10": disparity_offset(k, "00", 11,
-                                                               os.path.join(k, "estimates", "00_orbslam.txt"))}
-        if args.render:
-            res["disparity_offset"]["render_01_0_50"] = disparity_offset(args.render, "01", 51)
-        for key, d in res["disparity_offset"].items():
-            print(f"disparity offset {key} (vs {d['reference']}): {d['offset_px']:+.3f} px over {d['points']} points; "
-                  f"by disparity {({r: round(v, 3) for r, v in d['by_disparity_px'].items()})}; "
-                  f"{100 * d['negative_disparity_share']:.2f} % of stereo matches below -0.25 px; per frame pair "
-                  f"{min(p['offset_px'] for p in d['by_pair']):+.2f}..{max(p['offset_px'] for p in d['by_pair']):+.2f}"
-                  f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
-        if base:
-            res["baseline"] = best(base)
-            show("baseline", res["baseline"])
-            res["speed_ratio"] = {k: res["current"][k]["fps"] / res["baseline"][k]["fps"] for k in res["current"]}
-            print("speed current/baseline:", {k: round(v, 3) for k, v in res["speed_ratio"].items()})
-        save("vo_real_kitti", res)
+        real_main(args)
         return
     seq = KittiSequence.open(args.kitti, args.sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[: args.frames]]  # decode first: VO time only
