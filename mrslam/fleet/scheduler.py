@@ -17,6 +17,7 @@ what it says.
 
 from __future__ import annotations
 
+import bisect
 import heapq
 from dataclasses import dataclass, field
 
@@ -50,7 +51,9 @@ class ReplayScheduler:
         self.in_flight: tuple[int, int, float] | None = None  # the add-query whose lookup is under way
         # add-queries past their lookup, their full queries out: (robot, kf) -> (robots they read, start time)
         self.verifying: dict[tuple[int, int], tuple[frozenset, float]] = {}
-        self.results: list[dict] = []
+        self.results: list[dict] = []  # add-query results, in the order they were issued (replay: dataset time)
+        self.issued: dict[tuple[int, int], int] = {}
+        self._order: list[float] = []  # each result's issue number
         self.warnings: list[str] = []
         self.timeouts = 0
 
@@ -75,7 +78,11 @@ class ReplayScheduler:
                 self.in_flight = None
         elif kind == "add":
             s.adds += 1
-            self.results.append(ev)
+            # (pipelined add-queries finish out of order; one never issued, realtime's, goes last)
+            order = self.issued.get((r, int(ev["kf"])), float("inf"))
+            at = bisect.bisect_right(self._order, order)
+            self._order.insert(at, order)
+            self.results.insert(at, ev)
             self.verifying.pop((r, int(ev["kf"])), None)
             if self.in_flight and self.in_flight[0] == r and self.in_flight[1] == ev["kf"]:
                 self.in_flight = None
@@ -134,6 +141,7 @@ class ReplayScheduler:
             if all(s.dead or s.progress_dt >= dt for s in self.st.values()):
                 heapq.heappop(self.pending)
                 self.in_flight = (r, k, now)
+                self.issued[(r, k)] = len(self.issued)
                 out.append(Command("add", r, k))
             break
         return out

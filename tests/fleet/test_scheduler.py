@@ -115,3 +115,18 @@ def test_full_queries_that_never_report_time_out_and_a_dead_robots_are_dropped()
     assert "robot 0 keyframe 0 got no result" in s.warnings[-1]
     s.on_event(2, {"ev": "add", "kf": 0})
     assert not s.verifying and s.in_flight is None
+
+
+def test_results_are_kept_in_the_order_the_add_queries_were_issued():
+    """Pipelined add-queries finish out of order; the run's records (queries.jsonl) stay in issue order."""
+    s = ReplayScheduler({0: 10, 1: 10})
+    for r in range(2):
+        _progress(s, r, 5.0, 5)
+    _kf(s, 0, 0, 0.1)
+    _kf(s, 1, 0, 0.2)
+    assert s.step(0.0) == [Command("add", 0, 0)]
+    s.on_event(0, {"ev": "lookup", "kf": 0, "dests": [1]})
+    assert s.step(0.1) == [Command("add", 1, 0)]
+    s.on_event(1, {"ev": "add", "kf": 0, "tag": "second"})
+    s.on_event(0, {"ev": "add", "kf": 0, "tag": "first"})
+    assert [e["tag"] for e in s.results] == ["first", "second"]

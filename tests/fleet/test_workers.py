@@ -18,9 +18,11 @@ class _Node:
         self.dts = {k: 0.1 * k for k in range(4)}
         self.done = []
 
-    def add_query(self, kf, dt):
+    def add_query(self, kf, dt, on_lookup=None):
         if kf.index == 1:
             raise IndexError("a reply the querier could not use")
+        if on_lookup is not None:
+            on_lookup([])
         self.done.append(kf.index)
         return QueryResult(0, kf.index, dt)
 
@@ -55,4 +57,4 @@ def test_the_robot_process_worker_survives_a_failing_item_and_counts_it():
             break
         t.join(0.05)
     assert proc.node.done == [0, 2] and proc.adds == 2 and proc.worker_errors == 1
-    assert [e["ev"] for e in sent] == ["add", "error", "add"]
+    assert [e["ev"] for e in sent] == ["lookup", "add", "error", "lookup", "add"]
