@@ -29,7 +29,7 @@ from mrslam.config import Config
 from mrslam.eval.report import gt_error
 from mrslam.io import KittiSequence
 from mrslam.keyframes import as_received, features_of, payload_of, verification_params, verify_pair
-from mrslam.net.messages import FULL, Payload
+from mrslam.query import FULL, Payload
 from mrslam.vo.keyframe import MapStore
 from place_recognition.schemes import second_round_due
 

@@ -53,6 +53,7 @@ def _keyframe(voc, robot, index, T_world_cam, P, D, features, rng):
 
 
 def _fleet(bus_cls, voc, keys, maps):
+    from mrslam.assembly import RobotAssembly
     from mrslam.config import Config
     from mrslam.fleet.node import RobotNode
     from mrslam.keyframes import payload_of
@@ -65,8 +66,8 @@ def _fleet(bus_cls, voc, keys, maps):
     tr.open_session = bus.open
     for r in range(3):
         ep = Endpoint("bench", r, None, [], members={0, 1, 2}, keys=keys[r] if keys else None)
-        nodes[r] = RobotNode(r, 3, ep, K, voc, 386.1448, timeout_s=5.0, verify_timeout_s=5.0, retries=0,
-                             payload=payload_of(Config()))
+        nodes[r] = RobotNode(r, 3, ep, voc, RobotAssembly(K, 386.1448, payload_of(Config()), query_timeout_s=5.0,
+                                                             verify_timeout_s=5.0, retries=0))
     for r in (1, 2):
         for kf in maps[r]:
             nodes[r].add_query(kf, kf.t)

@@ -26,7 +26,7 @@ from mrslam.eval.matches import matches_of, relative_recall
 from mrslam.fleet.launcher import RunOptions, choose_parts
 from mrslam.fleet.local import LocalFleet, run_local_fleet
 from mrslam.io import KittiSequence
-from mrslam.net.messages import FULL
+from mrslam.query import FULL
 from mrslam.replay import replay
 from mrslam.vo.keyframe import MapStore
 

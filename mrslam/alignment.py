@@ -9,7 +9,6 @@ import numpy as np
 
 from backend.graph import Closure, GraphResult, PoseGraph
 
-
 #: the largest information entry taken from a verification (1e12: a sigma of 1e-6 m or rad)
 MAX_INFORMATION = 1e12
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mrslam.net.messages import Payload
+from mrslam.query import Payload
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.schemes import Selection
@@ -61,18 +61,22 @@ def verification_params(cfg) -> VerificationParams:
                               floor_t_m=v.floor_t_m, floor_deg=v.floor_deg)
 
 
-def payload_of(cfg) -> Payload:
-    """The configuration's full-query payload."""
+def payload_of(cfg, *, kind: str | None = None, features: int | None = None,
+               second_round: int | None = None) -> Payload:
+    """The configuration's full-query payload (``kind``, ``features``, ``second_round``: a protocol variant's
+    own instead of the configuration's). The progressive second round is a lean query's only."""
     pr = cfg.place_recognition
-    lean = pr.full_query == "lean"
-    return Payload(pr.full_query, pr.full_query_features, pr.second_round_min_inliers if lean else 0,
+    kind = pr.full_query if kind is None else kind
+    lean = kind == "lean"
+    second = pr.second_round_min_inliers if second_round is None else second_round
+    return Payload(kind, pr.full_query_features if features is None else features, second if lean else 0,
                    pr.second_round_features if lean else 0)
 
 
 def as_received(f: FrameFeatures, K: np.ndarray, payload: Payload) -> FrameFeatures:
     """A query keyframe's features as the receiver of its full query rebuilds them under ``payload`` (the
     lean subset, float16 depths, 1/16 px keypoints): what the candidate's robot verifies against."""
-    from mrslam.net.messages import full_query_of
+    from mrslam.query import full_query_of
 
     return full_query_of(0, 0, 0.0, 0.0, f.keypoints, f.octaves, f.descriptors, f.points, f.fb or 0.0,
                          payload=payload, K=K).features

@@ -16,26 +16,18 @@ from collections import OrderedDict
 
 import numpy as np
 
+from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
-from mrslam.keyframes import (
-    features_of,
-    keyframe_bow,
-    payload_of,
-    selection_params,
-    stereo_fb,
-    verification_params,
-    verify_pair,
-)
-from mrslam.net.messages import SERVER_ID, Payload, WireSizes, full_query_of
+from mrslam.keyframes import features_of, keyframe_bow
+from mrslam.net.messages import SERVER_ID, WireSizes
+from mrslam.query import Payload
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.index import InvertedIndex
 from place_recognition.schemes import (
-    CentralServices,
     LoopbackTransport,
     QueryResult,
     RobotServices,
     Scheme,
-    SchemeEngine,
     scheme_of,
 )
 from place_recognition.verification import FrameFeatures, VerificationResult
@@ -155,42 +147,38 @@ class SweepIndex(InvertedIndex):
 class _Replay:
     """Robots' services and engines over the loopback; ``timing`` collects each verification's time."""
 
-    def __init__(self, maps: dict[int, list[Keyframe]], scheme: str | Scheme, cfg: Config, K: np.ndarray, fb: float,
-                 verify_candidates: bool, top_k: int | None, payload: Payload,
-                 cache: VerificationCache | None = None, sweep: SweepScores | None = None, budget: int = 0,
+    def __init__(self, maps: dict[int, list[Keyframe]], scheme: str | Scheme, parts: RobotAssembly,
+                 verify_candidates: bool, cache: VerificationCache | None = None, sweep: SweepScores | None = None,
                  signed: bool = False):
         self.robots = sorted(maps)
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
-        self.fb, self.payload, self.K, self.strategy = fb, payload, K, scheme_of(scheme)
+        self.parts, self.strategy = parts, scheme_of(scheme)
         self.results: list[QueryResult] = []
         self.timing = {"t_rgv": [], "verifications": 0}
-        params = verification_params(cfg)
-        top_k = top_k or cfg.place_recognition.top_k
 
         def check(cand, query) -> VerificationResult:
             if not verify_candidates:
                 return VerificationResult(False, "not verified")
             if cache is not None:
-                res, dt = cache.verify(cand, query, lambda a, b: verify_pair(a, b, K, params))
+                res, dt = cache.verify(cand, query, parts.verify)
             else:
                 t = time.perf_counter()
-                res = verify_pair(cand, query, K, params)
+                res = parts.verify(cand, query)
                 dt = time.perf_counter() - t
             self.timing["t_rgv"].append(dt)
             self.timing["verifications"] += 1
             return res
 
-        n, sel = len(self.robots), selection_params(cfg)
+        n = len(self.robots)
         self.services: dict[int, RobotServices] = {
-            i: RobotServices(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], fb)), check, top_k=top_k,
-                             selection=sel) for i, r in enumerate(self.robots)}
+            i: parts.services(i, n, (lambda f, r=r: features_of(self.kfs[(r, f)], parts.fb)), check)
+            for i, r in enumerate(self.robots)}
         if self.strategy.central:
-            self.services[SERVER_ID] = CentralServices(check, selection=sel)
+            self.services[SERVER_ID] = parts.central_services(check)
         if sweep is not None:
-            self._sweep_indices(sweep, maps, self.strategy.central and payload.kind == "full")
+            self._sweep_indices(sweep, maps, self.strategy.central and parts.payload.kind == "full")
         self.transport = LoopbackTransport(self.services, WireSizes(signed))
-        self.engines = {r: SchemeEngine(i, n, self.strategy, self.transport, self.services[i], top_k=top_k,
-                                        second_round_min_inliers=payload.second_round, byte_budget=budget)
+        self.engines = {r: parts.engine(i, n, self.strategy, self.transport, self.services[i])
                         for i, r in enumerate(self.robots)}
 
     def _sweep_indices(self, sweep: SweepScores, maps: dict[int, list[Keyframe]], central: bool) -> None:
@@ -206,9 +194,7 @@ class _Replay:
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)
         bow = keyframe_bow(kf)
-        return self.engines[r].add_query(ki, dt, bow, lambda ref, room: full_query_of(
-            i, ki, dt, ref, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, stereo_fb(kf, self.fb), bow,
-            self.payload, self.K, kf.extra.get("words"), room))
+        return self.engines[r].add_query(ki, dt, bow, self.parts.full_query(kf, i, dt, bow))
 
     def memory_per_robot(self) -> list[int]:
         return self.strategy.memory_per_robot(self.services, len(self.robots))
@@ -242,10 +228,8 @@ def replay(maps: dict[int, list[Keyframe]], t0: dict[int, float], scheme: str | 
     signed fleet's wire does (``mrslam run``'s). Returns (the replay: its services, memory
     and timers; add-query records in the runtime's format; verification timings).
     """
-    payload = payload or payload_of(cfg)
-    budget = cfg.place_recognition.byte_budget if budget is None else budget
-    rp = _Replay(maps, scheme, cfg, K, fb, verify_candidates, top_k, payload, cache, sweep,
-                 budget if payload.kind == "lean" else 0, signed)
+    parts = RobotAssembly.of(cfg, K, fb, payload=payload, byte_budget=budget, top_k=top_k)
+    rp = _Replay(maps, scheme, parts, verify_candidates, cache, sweep, signed)
     records = []
     for dt, robot, ki in sorted((k.t - t0[r], r, k.index) for r in rp.robots for k in maps[r]):
         q = rp.add_query(robot, ki, dt)

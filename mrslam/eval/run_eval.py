@@ -80,7 +80,7 @@ def evaluate_run(run_dir, reference=None) -> dict:
         ref_time = _times(_maps(ref))  # the reference's own keyframes (a robot may be dead here)
         kf_time = {**ref_time, **kf_time}
     elif len(maps) == n and n:
-        from mrslam.net.messages import FULL
+        from mrslam.query import FULL
         from mrslam.replay import replay
 
         t0 = {r: float(seq.times_all[a]) for r, (a, _b) in rd.parts.items()}

@@ -19,16 +19,17 @@ import threading
 import numpy as np
 
 from backend.graph import Closure, PoseGraph
-from mrslam.keyframes import features_of, is_mono, keyframe_bow, stereo_fb, verify_pair
+from mrslam.assembly import RobotAssembly
+from mrslam.keyframes import features_of, is_mono, keyframe_bow
 from mrslam.net.codec import Message, MsgType, WireError
-from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, FULL, Payload, bow_counts, full_query_of, robot_key
-from mrslam.net.rpc import WireTransport, serve
+from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, robot_key
+from mrslam.net.rpc import serve
 from mrslam.net.transport import Endpoint
+from mrslam.query import bow_counts
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.ownership import HRW, Ownership, transitional_owners
-from place_recognition.schemes import VQ, CentralServices, QueryResult, RobotServices, SchemeEngine, Selection
-from place_recognition.verification import VerificationParams
+from place_recognition.schemes import VQ, QueryResult
 
 
 def closure_of(r: int, kf: int, v) -> Closure:
@@ -54,15 +55,11 @@ def _rigid(T: np.ndarray) -> bool:
 class RobotNode:
     """One robot's place-recognition state and handlers (see the module docstring)."""
 
-    def __init__(self, robot: int, n: int, endpoint: Endpoint, K: np.ndarray, voc, fb: float,
-                 scheme: str = "dii", top_k: int = 1, timeout_s: float = 0.5,
-                 params: VerificationParams | None = None, verify_timeout_s: float = 5.0, retries: int = 1,
-                 selection: Selection | None = None, replicas: int | None = None, payload: Payload = FULL,
-                 byte_budget: int = 0):
-        self.robot, self.n, self.ep, self.K = robot, n, endpoint, np.asarray(K, dtype=np.float64)
-        self.payload = payload
-        self.voc, self.fb, self.max_retries = voc, fb, retries
-        self.params = params or VerificationParams()
+    def __init__(self, robot: int, n: int, endpoint: Endpoint, voc, parts: RobotAssembly, scheme: str = "dii",
+                 replicas: int | None = None):
+        self.robot, self.n, self.ep, self.parts = robot, n, endpoint, parts
+        self.K, self.fb, self.payload, self.params = parts.K, parts.fb, parts.payload, parts.verification
+        self.voc, self.max_retries = voc, parts.retries
         self.keyframes: dict[int, Keyframe] = {}
         self.dts: dict[int, float] = {}
         self.closures: dict[tuple, Closure] = {}  # verified closures this robot found as the querier
@@ -73,16 +70,13 @@ class RobotNode:
         self.handoff_chunk = (HANDOFF_CHUNK_BYTES - 1024) // POSTING_BYTES  # postings a chunk (header's room)
         self.handoff_lost = 0  # postings of chunks never acknowledged (or refused) after every retry
         self.past: list[Ownership] = []  # the memberships before the current one (the last few): hand-offs
-        self.services = RobotServices(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
-                                      lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, top_k=top_k,
-                                      selection=selection, check_owner=self.ownership is None)
+        self.services = parts.services(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
+                                       bow_of=self.bow_of, check_owner=self.ownership is None)
         self.settled = self.ownership  # the membership whose hand-offs are complete (queries go by it)
         owners = None if self.ownership is None else self._owners
-        self.engine = SchemeEngine(robot, n, scheme, WireTransport(endpoint, voc.weights, top_k, timeout_s,
-                                                                   verify_timeout_s, retries), self.services,
-                                   top_k=top_k, owners=owners, second_round_min_inliers=payload.second_round,
-                                   byte_budget=byte_budget if payload.kind == "lean" else 0)
-        self.timeout_s = timeout_s
+        self.engine = parts.engine(robot, n, scheme, parts.wire_transport(endpoint, voc.weights), self.services,
+                                   owners=owners)
+        self.timeout_s = parts.query_timeout_s
         if self.services.shard is not None:  # its shard names no dead robot's frame as a candidate
             self.services.shard.gone = self.engine.gone
         serve(endpoint, self.services, voc.weights, K=self.K)
@@ -215,12 +209,7 @@ class RobotNode:
         self.add_keyframe(kf, dt)
         bow = keyframe_bow(kf)
         counts, norm = bow_counts(kf.extra.get("words", np.zeros(0)), bow, self.voc.weights)
-        res = self.engine.add_query(
-            kf.index, dt, bow, lambda ref, room: full_query_of(kf.robot, kf.index, dt, ref, kf.keypoints,
-                                                               kf.octaves, kf.descriptors, kf.points_cam,
-                                                               stereo_fb(kf, self.fb), bow, self.payload, self.K,
-                                                               kf.extra.get("words"), room),
-            counts, norm)
+        res = self.engine.add_query(kf.index, dt, bow, self.parts.full_query(kf, kf.robot, dt, bow), counts, norm)
         res.times["t_lp"] = float(np.asarray(kf.extra.get("t_bow", 0.0)))
         new = [closure_of(self.robot, kf.index, v) for v in res.verifications if v.accepted]
         with self.lock:
@@ -234,11 +223,9 @@ class RobotNode:
 class CentralNode:
     """The centralized scheme's server: every robot's full queries, one index over all frames."""
 
-    def __init__(self, endpoint: Endpoint, K: np.ndarray, voc, params: VerificationParams | None = None,
-                 selection: Selection | None = None):
-        self.ep, self.K, self.voc = endpoint, np.asarray(K, np.float64), voc
-        self.params = params or VerificationParams()
-        self.services = CentralServices(lambda a, b: verify_pair(a, b, self.K, self.params), self.bow_of, selection)
+    def __init__(self, endpoint: Endpoint, voc, parts: RobotAssembly):
+        self.ep, self.K, self.voc, self.params = endpoint, parts.K, voc, parts.verification
+        self.services = parts.central_services(bow_of=self.bow_of)
         serve(endpoint, self.services, voc.weights, kinds=(VQ,), K=self.K)
 
     def bow_of(self, descriptors: np.ndarray) -> BowVector:

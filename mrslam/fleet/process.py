@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mrslam.assembly import RobotAssembly
 from mrslam.fleet.node import CentralNode, GraphCollector, RobotNode
-from mrslam.keyframes import endpoint_limits, payload_of, selection_params, verification_params
+from mrslam.keyframes import endpoint_limits
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import RUNNER_ID, SERVER_ID, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults
@@ -62,11 +63,8 @@ class RobotProcess:
         self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
                            spec.get("auth_file"), adaptive_timeouts=net.adaptive_timeouts,
                            min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot), **endpoint_limits(net))
-        self.node = RobotNode(robot, self.n, self.ep, c.K, self.voc, self.fb, spec["scheme"],
-                              self.cfg.place_recognition.top_k, net.query_timeout_s, verification_params(self.cfg),
-                              verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(self.cfg), payload=payload_of(self.cfg),
-                              byte_budget=self.cfg.place_recognition.byte_budget)
+        self.node = RobotNode(robot, self.n, self.ep, self.voc, RobotAssembly.of(self.cfg, c.K, self.fb),
+                              spec["scheme"])
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)
         self.ep.watch_alive(self._on_alive)
@@ -260,7 +258,7 @@ def _serve_central(spec: dict) -> int:
                   spec.get("auth_file"), adaptive_timeouts=cfg.net.adaptive_timeouts,
                   min_timeout_s=cfg.net.min_timeout_s, keys=_keys(spec, "server"), **endpoint_limits(cfg.net))
     ep.declare_alive(member_name(SERVER_ID))
-    srv = CentralNode(ep, seq.calib.K, voc, verification_params(cfg), selection_params(cfg))
+    srv = CentralNode(ep, voc, RobotAssembly.of(cfg, seq.calib.K, 0.0))  # (fb: the server has no camera)
     quit_evt = threading.Event()
 
     def ctl(m: Message):

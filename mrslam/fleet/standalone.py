@@ -55,10 +55,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mrslam.assembly import RobotAssembly
 from mrslam.errors import DatasetError
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.fleet.pace import CameraPace
-from mrslam.keyframes import endpoint_limits, payload_of, selection_params, verification_params
+from mrslam.keyframes import endpoint_limits
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults, TlsFiles
@@ -152,11 +153,8 @@ class StandaloneRobot:
                            adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s,
                            faults=Faults(net.drop_rate, net.delay_ms, seed=self.robot), keys=keys,
                            **endpoint_limits(net))
-        self.node = RobotNode(self.robot, self.n, self.ep, c.K, self.voc, float(c.fx * c.baseline), "dii",
-                              cfg.place_recognition.top_k, net.query_timeout_s, verification_params(cfg),
-                              verify_timeout_s=net.verify_timeout_s, retries=net.retries,
-                              selection=selection_params(cfg), replicas=opts.replicas if opts.replicas > 1 else None,
-                              payload=payload_of(cfg), byte_budget=cfg.place_recognition.byte_budget)
+        self.node = RobotNode(self.robot, self.n, self.ep, self.voc, RobotAssembly.of(cfg, c.K, c.fx * c.baseline),
+                              "dii", replicas=opts.replicas if opts.replicas > 1 else None)
         self.graph = GraphCollector(self.node, cfg)
         # others' graphs relayed by a member: only where every holder of the secret may speak as any id anyway
         # (with --tls a robot's graph is taken from that robot alone)

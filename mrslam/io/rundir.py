@@ -35,10 +35,10 @@ run's maps and its back end's result), so this module imports nothing above :mod
 
 from __future__ import annotations
 
-import sys
 import csv
 import io
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 

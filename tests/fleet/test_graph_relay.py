@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from backend.graph import Closure
+from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.net.codec import MsgType
@@ -29,7 +30,7 @@ def _keyframe(r, i):
 class _Member:
     def __init__(self, r, port, connect, voc):
         self.ep = Endpoint("relay", r, port, connect)
-        self.node = RobotNode(r, 3, self.ep, K, voc, 50.0, timeout_s=0.3, verify_timeout_s=1.0)
+        self.node = RobotNode(r, 3, self.ep, voc, RobotAssembly(K, 50.0, query_timeout_s=0.3, verify_timeout_s=1.0))
         self.graph = GraphCollector(self.node, Config())
         for i in range(4):
             self.node.add_keyframe(_keyframe(r, i), 0.1 * i)

@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 
+from mrslam.assembly import RobotAssembly
 from mrslam.fleet.node import RobotNode
 from mrslam.net.codec import MsgType
 from mrslam.net.transport import Endpoint, Faults, free_port
@@ -23,8 +24,8 @@ def test_handoff_in_acknowledged_chunks_loses_no_posting_under_drops():
     e0 = Endpoint("ho", 0, p0, [], max_bytes=8192, members={0, 1}, faults=Faults(drop_rate=0.2, seed=3))
     e1 = Endpoint("ho", 1, p1, [p0], max_bytes=8192, members={0, 1}, faults=Faults(drop_rate=0.2, seed=4))
     try:
-        a = RobotNode(0, 2, e0, K, voc, 50.0, timeout_s=0.1, retries=1, replicas=1)
-        b = RobotNode(1, 2, e1, K, voc, 50.0, timeout_s=0.1, retries=1, replicas=1)
+        a = RobotNode(0, 2, e0, voc, RobotAssembly(K, 50.0, query_timeout_s=0.1, retries=1), replicas=1)
+        b = RobotNode(1, 2, e1, voc, RobotAssembly(K, 50.0, query_timeout_s=0.1, retries=1), replicas=1)
         e1.serve("robot/1/ping", lambda m: (MsgType.CONTROL, dict(text="pong")))
         for _ in range(100):  # (CONTROL is never dropped)
             if e0.request("robot/1/ping", 1, MsgType.CONTROL, 0.2, text="ping"):

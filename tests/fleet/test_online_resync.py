@@ -9,6 +9,7 @@ import numpy as np
 
 from backend.graph import Closure
 from mrslam.alignment import OnlineAligner, align_graph
+from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.net.codec import MsgType
@@ -51,7 +52,8 @@ def test_a_lost_first_keyframe_publication_is_resynced_and_aligned_online(monkey
     nodes, graphs = {}, {}
     for r in (0, 1):
         ep = Endpoint("resync", r, None, [], members={0, 1})
-        nodes[r] = RobotNode(r, 2, ep, K, voc, 50.0, timeout_s=0.01, verify_timeout_s=0.01, retries=0)
+        parts = RobotAssembly(K, 50.0, query_timeout_s=0.01, verify_timeout_s=0.01, retries=0)
+        nodes[r] = RobotNode(r, 2, ep, voc, parts)
         graphs[r] = GraphCollector(nodes[r], Config())
     closures = _closures(gt)
     for k, T in odo[0].items():

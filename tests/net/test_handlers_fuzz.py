@@ -13,20 +13,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.keyframes import bow_hook
 from mrslam.net.codec import FIELDS, MsgType, WireError, decode, encode, fleet_id
-from mrslam.net.messages import (
-    FULL,
-    Payload,
-    bow_counts,
-    full_query_fields,
-    full_query_of,
-    partial_query_fields,
-    reply_fields,
-)
+from mrslam.net.messages import full_query_fields, partial_query_fields, reply_fields
 from mrslam.net.transport import Endpoint
+from mrslam.query import FULL, Payload, bow_counts, full_query_of
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.dii import PartialQuery
 from place_recognition.schemes import VerificationReply
@@ -61,8 +55,8 @@ class Harness:
         self.voc = VocabularyTree.random(4, 3, seed=1)
         self.ep = Endpoint(FLEET, 0, None, [], members={0, 1})
         # (a replicated DII, so that hand-offs are merged: every word held by both robots)
-        self.node = RobotNode(0, 2, self.ep, K, self.voc, 50.0, timeout_s=0.01, verify_timeout_s=0.01, retries=0,
-                              replicas=2)
+        parts = RobotAssembly(K, 50.0, query_timeout_s=0.01, verify_timeout_s=0.01, retries=0)
+        self.node = RobotNode(0, 2, self.ep, self.voc, parts, replicas=2)
         self.graph = GraphCollector(self.node, Config())
         self.alignments = []
         self.ep.subscribe("robot/*/alignment", self.alignments.append)  # (what the runner does with one)
@@ -99,9 +93,10 @@ class Harness:
         counts, norm = bow_counts(kf.extra["words"], bow, self.voc.weights)
         mine = bow_words % 2 == 0  # robot 0's words
         pq = PartialQuery(1, 4, 0.4, 0, bow_words[mine], bow_w[mine], True, 0.2, counts[mine], norm)
-        full = full_query_of(1, 4, 0.4, 0.2, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, 50.0, bow, FULL)
-        lean = full_query_of(1, 4, 0.4, 0.2, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, 50.0, bow,
-                             Payload("lean", 60), K, kf.extra["words"])
+        full = full_query_of(1, 4, 0.4, 0.2, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, 50.0, bow=bow,
+                             payload=FULL)
+        lean = full_query_of(1, 4, 0.4, 0.2, kf.keypoints, kf.octaves, kf.descriptors, kf.points_cam, 50.0, bow=bow,
+                             payload=Payload("lean", 60), K=K, words=kf.extra["words"])
         T = np.eye(4)
         T[:3, 3] = [0.1, 0.2, 0.3]
         closures = dict(robot_a=[0, 0], kf_a=[1, 2], robot_b=[1, 1], kf_b=[0, 1], T_ab=np.stack([T, T]),

@@ -4,17 +4,8 @@ import numpy as np
 import pytest
 
 from mrslam.net.codec import MsgType, decode, encode
-from mrslam.net.messages import (
-    FULL,
-    LEAN_GRID,
-    Payload,
-    WireSizes,
-    full_query_fields,
-    full_query_from,
-    full_query_of,
-    lean_features_within,
-    lean_subset,
-)
+from mrslam.net.messages import WireSizes, full_query_fields, full_query_from
+from mrslam.query import FULL, LEAN_GRID, Payload, full_query_of, lean_features_within, lean_subset
 from place_recognition.bow import bow_from_words
 from place_recognition.schemes import FullQuery, VerificationReply
 from place_recognition.verification import FrameFeatures
@@ -43,8 +34,9 @@ def _wire(fq, K_rx=K):
 def test_the_lean_query_is_what_the_receiver_rebuilds_and_under_a_third_of_the_full_one():
     kp, octv, desc, pts, words, idf = _frame()
     bow = bow_from_words(words, idf)
-    full = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow)
-    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600), K, words)
+    full = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=Payload("lean", 600), K=K,
+                         words=words)
     for fq in (full, lean):
         data, back = _wire(fq)
         assert len(data) == WireSizes().full_query(fq)  # the replay's sizes are the wire's
@@ -86,10 +78,10 @@ def test_the_lean_subset_is_spread_over_the_image_and_only_has_depth():
 
 def test_a_lean_query_needs_the_receivers_camera():
     kp, octv, desc, pts, words, idf = _frame(50)
-    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, Payload("lean", 20), K, words)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, payload=Payload("lean", 20), K=K, words=words)
     with pytest.raises(ValueError, match="camera"):
         _wire(lean, None)
-    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL), None)
+    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, payload=FULL), None)
     assert len(back.features.keypoints) == 50
     with pytest.raises(ValueError, match="payload"):
         Payload("tiny", 10)
@@ -105,7 +97,8 @@ def test_a_byte_budgets_room_sizes_the_lean_query_to_the_byte_between_its_floor_
     sizes = WireSizes()
 
     def lean(room):
-        return full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, pay, K, words, room)
+        return full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=pay, K=K, words=words,
+                             room=room)
 
     reply = sizes.verification_response(VerificationReply(0, 0, True, np.eye(4), information=np.eye(6),
                                                           reason="x" * 300))
@@ -121,9 +114,10 @@ def test_a_byte_budgets_room_sizes_the_lean_query_to_the_byte_between_its_floor_
     assert len(lean(None).features.keypoints) == 600  # no budget
     assert len(lean(-5_000.0).features.keypoints) == 600  # in debt: the floor
     assert len(lean(1e9).features.keypoints) == 1100  # never past the second round's
-    assert len(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600, 10, 0), K,
-                             words, 1e9).features.keypoints) == int(np.isfinite(pts[:, 2]).sum())
-    assert full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, FULL, K, words, 1e3).features is not None
+    assert len(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=Payload("lean", 600, 10, 0),
+                             K=K, words=words, room=1e9).features.keypoints) == int(np.isfinite(pts[:, 2]).sum())
+    assert full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=FULL, K=K,
+                         words=words, room=1e3).features is not None
 
 
 def _size_of(n: int) -> int:

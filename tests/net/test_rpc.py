@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from mrslam.net.codec import MsgType
-from mrslam.net.messages import WireSizes, bow_counts, full_query_of
+from mrslam.net.messages import WireSizes
 from mrslam.net.rpc import WireTransport, serve
 from mrslam.net.transport import Endpoint, free_port
+from mrslam.query import bow_counts, full_query_of
 from place_recognition.bow import bow_from_words
 from place_recognition.schemes import (
     LoopbackTransport,
@@ -113,7 +114,7 @@ def test_a_failing_receiver_answers_with_its_reason(pair):
 def test_a_byte_budget_gives_the_same_room_over_the_wire_as_on_the_loopback(pair):
     """With a byte budget the engine sizes the lean full query from the bytes the wire counted for the partial
     messages: over zenoh the room, the feature count and every byte are the loopback's."""
-    from mrslam.net.messages import Payload, lean_features_within
+    from mrslam.query import Payload, lean_features_within
 
     a, b = pair
     rng = np.random.default_rng(2)
@@ -137,7 +138,8 @@ def test_a_byte_budget_gives_the_same_room_over_the_wire_as_on_the_loopback(pair
     rooms, sizes, results = [], [], []
     for eng in engines:
         def build(ref, room):
-            fq = full_query_of(0, 5, 1.0, ref, kp, octv, desc, pts, 300.0, bow, pay, K, words, room)
+            fq = full_query_of(0, 5, 1.0, ref, kp, octv, desc, pts, 300.0, bow=bow, payload=pay, K=K, words=words,
+                               room=room)
             rooms.append(room)
             sizes.append(len(fq.features.keypoints))
             return fq

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from backend.graph import Closure
+from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.net.codec import OBSERVER, MsgType, encode, fleet_id
@@ -58,7 +59,8 @@ class Fleet:
         self.nodes, self.graphs = {}, {}
         for r in (0, 1, 2):
             ep = Endpoint(FLEET, r, None, [], members={0, 1, 2})
-            self.nodes[r] = RobotNode(r, 3, ep, K, voc, 50.0, timeout_s=0.01, verify_timeout_s=0.01, retries=0,
+            self.nodes[r] = RobotNode(r, 3, ep, voc, RobotAssembly(K, 50.0, query_timeout_s=0.01,
+                                                                       verify_timeout_s=0.01, retries=0),
                                       replicas=replicas)
             self.graphs[r] = GraphCollector(self.nodes[r], Config())
         for r in (0, 2):

@@ -7,7 +7,8 @@ import re
 from dataclasses import dataclass
 
 from mrslam.config import Config
-from mrslam.net.messages import FULL, Payload
+from mrslam.keyframes import payload_of
+from mrslam.query import FULL, Payload
 from place_recognition.dii import SCHEMES
 
 #: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
@@ -24,13 +25,14 @@ _VARIANT = re.compile(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\
 @dataclass(frozen=True)
 class Run:
     """One replay of a trial: its name (a scheme or a variant), the scheme, the full query's payload, the
-    partial responses' top-K (None: the configured one) and the byte budget per add-query (0: none)."""
+    partial responses' top-K (None: the configured one) and the byte budget per add-query (0: none, None: the
+    configured one)."""
 
     name: str
     scheme: str
     payload: Payload
     top_k: int | None = None
-    budget: int = 0
+    budget: int | None = 0  # None: the configuration's
 
     @property
     def verified(self) -> bool:
@@ -52,11 +54,10 @@ def parse_variant(name: str, cfg: Config) -> Run:
                          f"{', '.join(VARIANT_EXAMPLES)})")
     if m.group(3):
         return Run(name, m.group(1), FULL, top_k=int(m.group(3)))
-    pr = cfg.place_recognition
-    n = int(m.group(4)) if m.group(4) else pr.full_query_features
-    second = int(m.group(5)) if m.group(5) is not None else pr.second_round_min_inliers
-    budget = int(m.group(6)) if m.group(6) is not None else pr.byte_budget
-    return Run(name, m.group(1), Payload("lean", n, second, pr.second_round_features), budget=budget)
+    n = int(m.group(4)) if m.group(4) else None
+    second = int(m.group(5)) if m.group(5) is not None else None
+    budget = int(m.group(6)) if m.group(6) is not None else None  # (None: the configuration's)
+    return Run(name, m.group(1), payload_of(cfg, kind="lean", features=n, second_round=second), budget=budget)
 
 
 def runs_of(schemes: tuple[str, ...], variants: tuple[str, ...], cfg: Config) -> list[Run]:
