@@ -4,6 +4,7 @@ GTSAM pose graph (:mod:`backend.graph`), used by the backend robot and by the ru
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -101,6 +102,59 @@ def sim3_poses(res: GraphResult, r: int) -> np.ndarray:
     out = P.copy()
     out[:, :3, :3] *= np.asarray(res.scales[r])[:, None, None]
     return out
+
+
+@dataclass
+class FleetAlignment:
+    """One alignment of the fleet (:meth:`mrslam.fleet.node.GraphCollector.align`): the back end's ``result``,
+    the ``robots`` it was given, every aligned keyframe's pose ([sR | t], ``kf_robot`` / ``kf_index`` /
+    ``poses`` in the back end's order) and the ``closures`` it used, each matched with its report in
+    ``result.closures`` (:meth:`verdicts`)."""
+
+    robots: list[int]
+    result: GraphResult
+    kf_robot: list[int]
+    kf_index: list[int]
+    poses: np.ndarray  # (N, 4, 4)
+    closures: list[Closure]
+
+    @classmethod
+    def of(cls, robots: list[int], usable: list[Closure], res: GraphResult) -> FleetAlignment:
+        kr, ki, P = [], [], []
+        for r in robots:
+            if r in res.poses:
+                fr, _poses = res.poses[r]
+                kr += [r] * len(fr)
+                ki += list(fr)
+                P.append(sim3_poses(res, r))  # [sR | t]: a monocular robot's keyframes carry their scale
+        return cls(list(robots), res, kr, ki, np.concatenate(P) if P else np.zeros((0, 4, 4)), list(usable))
+
+    @property
+    def aligned(self) -> list[int]:
+        """1 for each of ``robots`` with an aligned segment, else 0."""
+        return [int(self.result.aligned(r)) for r in self.robots]
+
+    def keyframe_poses(self) -> dict[int, dict[int, np.ndarray]]:
+        """robot -> keyframe -> its aligned pose."""
+        out: dict[int, dict[int, np.ndarray]] = {}
+        for r, k, T in zip(self.kf_robot, self.kf_index, self.poses, strict=True):
+            out.setdefault(int(r), {})[int(k)] = T
+        return out
+
+    def verdicts(self) -> list[tuple[tuple[int, int, int, int], object]]:
+        """Each closure the back end used, as its key (robot_a, kf_a, robot_b, kf_b), with its report."""
+        return [((int(c.robot_a), int(c.kf_a), int(c.robot_b), int(c.kf_b)), rep)
+                for c, rep in zip(self.closures, self.result.closures, strict=True)]
+
+    def fields(self) -> dict:
+        """The ALIGNMENT message's fields (:mod:`mrslam.net.codec`)."""
+        usable, res = self.closures, self.result
+        reasons = "\n".join(rep.reason or rep.status for rep in res.closures)
+        return dict(robots=self.robots, aligned=self.aligned, kf_robot=self.kf_robot, kf_index=self.kf_index,
+                    poses=self.poses, cl_robot_a=[c.robot_a for c in usable], cl_kf_a=[c.kf_a for c in usable],
+                    cl_robot_b=[c.robot_b for c in usable], cl_kf_b=[c.kf_b for c in usable],
+                    cl_accepted=[int(rep.status == "accepted") for rep in res.closures],
+                    cl_reasons=np.frombuffer(reasons.encode("utf-8"), np.uint8))
 
 
 class OnlineAligner:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,9 @@ from mrslam.eval.report import (
 )
 from mrslam.eval.segments import alignment_summary, frame_tracks, segments_of, world_chains
 from mrslam.io.rundir import RunOutputs, merged_of, write_run_dir
+
+if TYPE_CHECKING:
+    from mrslam.alignment import FleetAlignment
 
 
 def load_robot(map_root: Path, r: int, keyframes: bool = True) -> dict:
@@ -141,16 +145,15 @@ def with_keyframes(own: dict, kfs: list) -> dict:
     return out
 
 
-def robot_outputs(me: int, own: dict, odom: dict, mono: set, fields: dict, res, heard: dict, queries: list[dict],
+def robot_outputs(me: int, own: dict, odom: dict, mono: set, al: FleetAlignment, heard: dict, queries: list[dict],
                   seq, meta: dict, report: dict, frames_given: int, final: bool) -> RunOutputs:
     """``mrslam robot``'s run directory: ``own`` its own VO folder (:func:`load_robot`, or its keyframes while
-    mapping), ``odom`` every robot's keyframes heard, ``fields`` / ``res`` the alignment (GraphCollector.align),
+    mapping), ``odom`` every robot's keyframes heard, ``al`` the alignment (GraphCollector.align),
     ``heard`` the closures heard (key -> Closure), ``queries`` its add-queries; ``report`` its own figures, to
     which the segments, the headline and the accuracy are added. Plots and map.ply only when ``final``."""
     robots = {r: (own if r == me else heard_robot(d, r in mono)) for r, d in sorted(odom.items())}
-    poses: dict[int, dict[int, np.ndarray]] = {}
-    for r, k, T in zip(fields["kf_robot"], fields["kf_index"], fields["poses"], strict=True):
-        poses.setdefault(int(r), {})[int(k)] = T
+    res = al.result
+    poses = al.keyframe_poses()
     components = [[(int(r), int(s)) for r, s in comp] for comp in res.components]
     world = world_chains(components)
     tracks = frame_tracks(robots, poses, components, getattr(seq, "times_all", None))
@@ -161,9 +164,7 @@ def robot_outputs(me: int, own: dict, odom: dict, mono: set, fields: dict, res, 
     units = segment_units(maps, gt)
     kf_frame = {(r, k.index): int(k.frame) for r, ks in maps.items() for k in ks}
     verdict = {}
-    for i, rep in enumerate(res.closures):  # the closures the back end used, in its order
-        key = (int(fields["cl_robot_a"][i]), int(fields["cl_kf_a"][i]), int(fields["cl_robot_b"][i]),
-               int(fields["cl_kf_b"][i]))
+    for key, rep in al.verdicts():  # the closures the back end used, in its order
         verdict[key] = {"accepted": rep.status == "accepted", "reason": rep.reason}
     rows, _c = closure_rows(queries, kf_frame, verdict, gt, units)
     mine = {(v["cand_robot"], v["cand_kf"], a["robot"], a["kf"]) for a in queries for v in a["verifications"]}

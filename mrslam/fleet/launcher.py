@@ -33,6 +33,7 @@ from mrslam.config import Config
 from mrslam.errors import FleetError
 from mrslam.fleet.scheduler import ReplayScheduler, RobotState
 from mrslam.io.atomic import write_json_atomic
+from mrslam.io.fleetspec import FleetSpec
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import ALL_ALIGNMENTS, ALL_STATUS, RUNNER_ID, SERVER_ID, robot_key
 from mrslam.net.transport import Endpoint, NetError, free_port, port_in_use, write_auth
@@ -113,9 +114,9 @@ def choose_parts(seq, cfg: Config, opts: RunOptions) -> list[tuple[int, int]]:
 class Fleet:
     """The robot processes of one run and the runner's zenoh endpoint."""
 
-    def __init__(self, spec: dict, run_dir: Path, opts: RunOptions):
+    def __init__(self, spec: FleetSpec, run_dir: Path, opts: RunOptions):
         self.spec, self.dir, self.opts = spec, run_dir, opts
-        self.n = spec["robots"]
+        self.n = spec.robots
         self.procs: dict[int, subprocess.Popen] = {}
         self.logs: dict[int, Path] = {}
         self.events: queue.Queue = queue.Queue()
@@ -137,18 +138,17 @@ class Fleet:
     def launch(self) -> None:
         spec = self.spec
         spec_path = self.dir / "fleet.json"
-        write_json_atomic(spec_path, spec)
-        if spec.get("auth_file"):
-            write_auth(spec["auth_file"])
-        ids = list(range(self.n)) + ([SERVER_ID] if spec.get("server_port") else [])
+        write_json_atomic(spec_path, spec.to_json())
+        if spec.auth_file:
+            write_auth(spec.auth_file)
+        ids = list(range(self.n)) + ([SERVER_ID] if spec.server_port else [])
         keys = None
-        if spec.get("keys_dir"):
+        if spec.keys_dir:
             from mrslam.net.certs import make_signing_keys, signing_keys_of
 
-            make_signing_keys(spec["keys_dir"], [*range(self.n), "runner"] + (["server"] if SERVER_ID in ids else []))
-            keys = signing_keys_of(spec["keys_dir"], "runner")
-        self.ep = Endpoint(spec["fleet"], RUNNER_ID, spec["runner_port"], [], auth_file=spec.get("auth_file"),
-                           keys=keys)
+            make_signing_keys(spec.keys_dir, [*range(self.n), "runner"] + (["server"] if SERVER_ID in ids else []))
+            keys = signing_keys_of(spec.keys_dir, "runner")
+        self.ep = Endpoint(spec.fleet, RUNNER_ID, spec.runner_port, [], auth_file=spec.auth_file, keys=keys)
         self.ep.subscribe(ALL_STATUS, self._on_status)
         self.ep.subscribe(ALL_ALIGNMENTS, self._on_alignment)
         self.t_launch = time.perf_counter()
@@ -327,7 +327,7 @@ def _align(fleet: Fleet, sched: ReplayScheduler) -> dict | None:
 
 def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRun:
     """Start the robots, replay their add-queries (:class:`ReplayScheduler`), align, collect statistics."""
-    parts = fleet.spec["parts"]
+    parts = fleet.spec.parts
     sched = ReplayScheduler({r: parts[r][1] - parts[r][0] for r in range(fleet.n)}, realtime, opts.kill,
                             opts.query_deadline_s)
     t0 = time.perf_counter()
@@ -357,7 +357,7 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
             rep = fleet.control(r, 2.0, cmd="stats")
             if rep:
                 stats[str(r if r != SERVER_ID else "server")] = rep
-    run = SchemeRun(fleet.spec["scheme"], sched.results, stats, fleet.alignment, summary, sched.st, sched.warnings,
+    run = SchemeRun(fleet.spec.scheme, sched.results, stats, fleet.alignment, summary, sched.st, sched.warnings,
                     wall, interrupted, sched.timeouts, [r for r, s in sched.st.items() if s.dead])
     # both on the clock of the replay (seconds since the robots were told to start)
     run.killed, run.gone_at = killed, {k: v - (t0 - fleet.t_launch) for k, v in fleet.gone_at.items()}
@@ -365,7 +365,7 @@ def _drive(fleet: Fleet, opts: RunOptions, realtime: bool, log, bar) -> SchemeRu
 
 
 def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Path, scheme: str,
-               fleet_prefix: str = "mrslam", seq=None) -> dict:
+               fleet_prefix: str = "mrslam", seq=None) -> FleetSpec:
     import re
 
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", fleet_prefix):
@@ -385,17 +385,17 @@ def _make_spec(opts: RunOptions, cfg_path: Path, voc: Path, parts, map_root: Pat
     runner = free_port()
     server = free_port() if scheme_of(scheme).central else 0  # (the full queries go to a server)
     # the fleet's name (its key expressions' prefix and wire id): net.fleet, made unique per run and scheme
-    return {"fleet": f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", "robots": n, "ports": ports,
-            "runner_port": runner, "server_port": server, "scheme": scheme, "root": str(opts.root),
-            "sequence": str(opts.sequence), "recordings": list(opts.recordings),
-            "blocks": [vars(b) for b in getattr(seq, "blocks", [])],
-            "parts": [list(p) for p in parts], "vocabulary": str(voc), "config": str(cfg_path),
-            "map_root": str(map_root), "realtime": bool(opts.realtime), "seed": int(opts.seed), "mono": opts.mono,
-            "mono_robots": [int(r) for r in opts.mono_robots],
-            "drop_frames": [[int(r), int(a), int(b)] for r, a, b in opts.drop_frames],
-            "auth_file": str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else "",
-            # every member's messages signed with a key of this run's own (mrslam.net.certs.make_signing_keys)
-            "keys_dir": str(Path(cfg_path).parent / f".keys-{scheme}") if opts.authenticate else ""}
+    return FleetSpec(
+        fleet=f"{fleet_prefix}-{os.getpid()}-{scheme}-{runner}", robots=n, ports=ports, runner_port=runner,
+        server_port=server, scheme=scheme, root=str(opts.root), sequence=str(opts.sequence),
+        recordings=list(opts.recordings), blocks=[vars(b) for b in getattr(seq, "blocks", [])],
+        parts=[list(p) for p in parts], vocabulary=str(voc), config=str(cfg_path), map_root=str(map_root),
+        realtime=bool(opts.realtime), seed=int(opts.seed), mono=opts.mono,
+        mono_robots=[int(r) for r in opts.mono_robots],
+        drop_frames=[[int(r), int(a), int(b)] for r, a, b in opts.drop_frames],
+        auth_file=str(Path(cfg_path).parent / f".fleet-{scheme}.auth") if opts.authenticate else "",
+        # every member's messages signed with a key of this run's own (mrslam.net.certs.make_signing_keys)
+        keys_dir=str(Path(cfg_path).parent / f".keys-{scheme}") if opts.authenticate else "")
 
 
 def open_run_sequence(opts: RunOptions):
@@ -453,7 +453,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
         for i, scheme in enumerate([opts.scheme] + [s for s in opts.compare if s != opts.scheme]):
             spec = _make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet, seq)
             if i == 0:
-                feed = _open_feed(spec["fleet"], len(parts), seq, out, opts)
+                feed = _open_feed(spec.fleet, len(parts), seq, out, opts)
             if not _run_scheme(opts, spec, out, i, runs, feed, t_all, log):
                 break
         from mrslam.eval.outputs import write_run
@@ -473,11 +473,11 @@ def _open_feed(name: str, n: int, seq, out: Path, opts: RunOptions):
     return RunViewFeed(view, seq, out / "robots") if view is not None else None
 
 
-def _run_scheme(opts: RunOptions, spec: dict, out: Path, i: int, runs: dict, feed, t_all: float, log) -> bool:
+def _run_scheme(opts: RunOptions, spec: FleetSpec, out: Path, i: int, runs: dict, feed, t_all: float, log) -> bool:
     """One scheme's fleet from start to shutdown, into ``runs``; False when the run was interrupted."""
     from mrslam.progress import ProgressBar
 
-    scheme = spec["scheme"]
+    scheme = spec.scheme
     sdir = out if i == 0 else out / "compare" / scheme
     sdir.mkdir(parents=True, exist_ok=True)
     fleet = Fleet(spec, sdir, opts)
@@ -487,8 +487,8 @@ def _run_scheme(opts: RunOptions, spec: dict, out: Path, i: int, runs: dict, fee
         fleet.launch()
         fleet.wait_ready(opts.startup_timeout_s)
         if not opts.quiet:
-            log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {spec['robots']} robot processes up "
-                f"(ports {spec['ports']})")
+            log(f"[{time.perf_counter() - t_all:6.1f} s] {scheme}: {spec.robots} robot processes up "
+                f"(ports {spec.ports})")
         runs[scheme] = _drive(fleet, opts, opts.realtime, log, bar)
     except NetError as e:
         raise FleetError(str(e)) from None

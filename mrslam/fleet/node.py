@@ -15,6 +15,7 @@ A :class:`RobotNode` holds, for robot r of n:
 from __future__ import annotations
 
 import threading
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +31,9 @@ from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.ownership import HRW, Ownership, transitional_owners
 from place_recognition.schemes import VQ, QueryResult
+
+if TYPE_CHECKING:
+    from mrslam.alignment import FleetAlignment
 
 
 def closure_of(r: int, kf: int, v) -> Closure:
@@ -350,10 +354,10 @@ class GraphCollector:
                 d[int(k)] = (int(fr), int(s), float(t), T)
             self.closures.update(self.node.closures)
 
-    def align(self, online: bool = False) -> tuple[dict, object]:
+    def align(self, online: bool = False) -> FleetAlignment:
         """The fleet's alignment now: batch (PCM + GNC over everything heard), or, with ``online`` in a stereo
         fleet, the incremental one (iSAM2, fed only what is new since the last call)."""
-        from mrslam.alignment import OnlineAligner, align_graph, sim3_poses
+        from mrslam.alignment import FleetAlignment, OnlineAligner, align_graph
 
         with self.lock:
             odom = {r: dict(d) for r, d in self.odom.items()}
@@ -367,22 +371,7 @@ class GraphCollector:
             usable, res = self.online.update(odom, closures)
         else:
             usable, res = align_graph(odom, closures, self.cfg.backend, mono)
-        robots = sorted(odom)
-        kr, ki, P = [], [], []
-        for r in robots:
-            if r in res.poses:
-                fr, _poses = res.poses[r]
-                kr += [r] * len(fr)
-                ki += list(fr)
-                P.append(sim3_poses(res, r))  # [sR | t]: a monocular robot's keyframes carry their scale
-        reasons = "\n".join(rep.reason or rep.status for rep in res.closures)
-        fields = dict(robots=robots, aligned=[int(res.aligned(r)) for r in robots], kf_robot=kr, kf_index=ki,
-                      poses=np.concatenate(P) if P else np.zeros((0, 4, 4)),
-                      cl_robot_a=[c.robot_a for c in usable], cl_kf_a=[c.kf_a for c in usable],
-                      cl_robot_b=[c.robot_b for c in usable], cl_kf_b=[c.kf_b for c in usable],
-                      cl_accepted=[int(rep.status == "accepted") for rep in res.closures],
-                      cl_reasons=np.frombuffer(reasons.encode("utf-8"), np.uint8))
-        return fields, res
+        return FleetAlignment.of(sorted(odom), usable, res)
 
 
 __all__ = ["RobotNode", "CentralNode", "GraphCollector", "PoseGraph"]

@@ -19,6 +19,7 @@ import numpy as np
 
 from mrslam.assembly import RobotAssembly
 from mrslam.fleet.node import CentralNode, GraphCollector, RobotNode
+from mrslam.io.fleetspec import FleetSpec
 from mrslam.keyframes import endpoint_limits
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import RUNNER_ID, SERVER_ID, member_id, member_name, robot_key
@@ -41,30 +42,30 @@ def _die_with_parent() -> None:
 class RobotProcess:
     """State of one ``python -m mrslam.fleet.process`` process."""
 
-    def __init__(self, spec: dict, robot: int):
+    def __init__(self, spec: FleetSpec, robot: int):
         from mrslam.config import load_config
         from mrslam.io.recordings import open_fleet_sequence
         from place_recognition.vocabulary import VocabularyTree
 
-        self.spec, self.robot, self.n = spec, robot, spec["robots"]
-        self.cfg = load_config(spec["config"], [])
-        drop = [(a, b) for r, a, b in spec.get("drop_frames", ()) if r in (-1, robot)]  # (a forced gap)
+        self.spec, self.robot, self.n = spec, robot, spec.robots
+        self.cfg = load_config(spec.config, [])
+        drop = [(a, b) for r, a, b in spec.drop_frames if r in (-1, robot)]  # (a forced gap)
         self.seq = open_fleet_sequence(spec, robot, drop)  # (a recording per robot: its own only)
-        self.voc = VocabularyTree.load(spec["vocabulary"])
-        self.dir = Path(spec["map_root"]) / f"robot_{robot}"
-        self.frames = self.seq.keep(np.arange(*spec["parts"][robot])) if robot < self.n else np.zeros(0, int)
+        self.voc = VocabularyTree.load(spec.vocabulary)
+        self.dir = Path(spec.map_root) / f"robot_{robot}"
+        self.frames = self.seq.keep(np.arange(*spec.parts[robot])) if robot < self.n else np.zeros(0, int)
         c = self.seq.calib
         self.fb = float(c.fx * c.baseline)
-        ports = spec["ports"]
-        connect = [spec["runner_port"]] + ports[:robot] + ([spec["server_port"]] if spec.get("server_port") else [])
+        ports = spec.ports
+        connect = [spec.runner_port] + ports[:robot] + ([spec.server_port] if spec.server_port else [])
         net = self.cfg.net
         members = set(range(self.n)) | {RUNNER_ID, SERVER_ID}
-        faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + robot)
-        self.ep = Endpoint(spec["fleet"], robot, ports[robot], connect, net.max_message_bytes, members, faults,
-                           spec.get("auth_file"), adaptive_timeouts=net.adaptive_timeouts,
+        faults = Faults(net.drop_rate, net.delay_ms, seed=1000 * int(spec.seed) + robot)
+        self.ep = Endpoint(spec.fleet, robot, ports[robot], connect, net.max_message_bytes, members, faults,
+                           spec.auth_file, adaptive_timeouts=net.adaptive_timeouts,
                            min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot), **endpoint_limits(net))
         self.node = RobotNode(robot, self.n, self.ep, self.voc, RobotAssembly.of(self.cfg, c.K, self.fb),
-                              spec["scheme"])
+                              spec.scheme)
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)
         self.ep.watch_alive(self._on_alive)
@@ -141,9 +142,9 @@ class RobotProcess:
 
     def _finish(self, cmd: dict) -> None:
         missing = self.graph.sync(cmd.get("robots", list(range(self.n))), cmd.get("sync_timeout_s", 5.0))
-        fields, res = self.graph.align()
-        self.ep.publish(robot_key(self.robot, "alignment"), MsgType.ALIGNMENT, **fields)
-        self.status(ev="aligned", missing=missing, summary=res.summary())
+        al = self.graph.align()
+        self.ep.publish(robot_key(self.robot, "alignment"), MsgType.ALIGNMENT, **al.fields())
+        self.status(ev="aligned", missing=missing, summary=al.result.summary())
 
     # ----------------------------------------------------------------- VO or the persisted map
     def _load_map(self) -> bool:
@@ -163,7 +164,7 @@ class RobotProcess:
     def _run_vo(self) -> None:
         from mrslam.vo.run import run_vo
 
-        realtime = self.spec.get("realtime", False)
+        realtime = self.spec.realtime
 
         def on_keyframe(kf: Keyframe) -> None:
             dt = kf.t - self.t0
@@ -181,7 +182,7 @@ class RobotProcess:
 
         rep = run_vo(self.seq, self.dir, self.cfg, self.frames, self.robot, self.voc, on_keyframe, on_frame,
                      self.quit_evt.is_set, fresh=False,
-                     mono=True if self.robot in self.spec.get("mono_robots", []) else self.spec.get("mono"))
+                     mono=True if self.robot in self.spec.mono_robots else self.spec.mono)
         self.status(ev="vo_done", frames=rep["frames"], tracked=rep["tracked"], keyframes=rep["keyframes"],
                     vo_s=rep["vo_s"], loaded=False, events=rep["events"])
 
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import sys
 
-    from mrslam.errors import FleetError, MrslamError
+    from mrslam.errors import MrslamError
 
     _die_with_parent()
     ap = argparse.ArgumentParser(prog="mrslam.fleet.process")
@@ -217,10 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         import cv2
 
         cv2.setNumThreads(1)
-        try:
-            spec = json.loads(Path(a.spec).read_text())
-        except (OSError, ValueError) as e:
-            raise FleetError(f"{a.spec}: cannot read the fleet spec ({e})") from None
+        spec = FleetSpec.load(a.spec)
         if a.server:
             return _serve_central(spec)
         proc = RobotProcess(spec, a.robot)
@@ -235,27 +233,27 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _keys(spec: dict, member: int | str):
-    """This member's signing keys of the run (``spec["keys_dir"]``, made by the runner), or None (unsigned)."""
-    if not spec.get("keys_dir"):
+def _keys(spec: FleetSpec, member: int | str):
+    """This member's signing keys of the run (``spec.keys_dir``, made by the runner), or None (unsigned)."""
+    if not spec.keys_dir:
         return None
     from mrslam.net.certs import SigningKeys
 
-    return SigningKeys.load(spec["keys_dir"], member)
+    return SigningKeys.load(spec.keys_dir, member)
 
 
-def _serve_central(spec: dict) -> int:
+def _serve_central(spec: FleetSpec) -> int:
     from mrslam.config import load_config
     from mrslam.io.recordings import open_fleet_sequence
     from place_recognition.vocabulary import VocabularyTree
 
-    cfg = load_config(spec["config"], [])
+    cfg = load_config(spec.config, [])
     seq = open_fleet_sequence(spec)
-    voc = VocabularyTree.load(spec["vocabulary"])
-    members = set(range(spec["robots"])) | {RUNNER_ID}
-    ep = Endpoint(spec["fleet"], SERVER_ID, spec["server_port"], [spec["runner_port"]], cfg.net.max_message_bytes,
-                  members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.get("seed", 0)) + 999),
-                  spec.get("auth_file"), adaptive_timeouts=cfg.net.adaptive_timeouts,
+    voc = VocabularyTree.load(spec.vocabulary)
+    members = set(range(spec.robots)) | {RUNNER_ID}
+    ep = Endpoint(spec.fleet, SERVER_ID, spec.server_port, [spec.runner_port], cfg.net.max_message_bytes,
+                  members, Faults(cfg.net.drop_rate, cfg.net.delay_ms, seed=1000 * int(spec.seed) + 999),
+                  spec.auth_file, adaptive_timeouts=cfg.net.adaptive_timeouts,
                   min_timeout_s=cfg.net.min_timeout_s, keys=_keys(spec, "server"), **endpoint_limits(cfg.net))
     ep.declare_alive(member_name(SERVER_ID))
     srv = CentralNode(ep, voc, RobotAssembly.of(cfg, seq.calib.K, 0.0))  # (fb: the server has no camera)

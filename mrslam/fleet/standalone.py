@@ -52,6 +52,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -65,6 +66,9 @@ from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name
 from mrslam.net.transport import Endpoint, Faults, TlsFiles
 from mrslam.progress import ProgressBar
 from mrslam.vo.keyframe import Keyframe
+
+if TYPE_CHECKING:
+    from mrslam.alignment import FleetAlignment
 
 
 @dataclass
@@ -412,7 +416,7 @@ class StandaloneRobot:
         return info
 
     # ----------------------------------------------------------------- alignment and outputs
-    def align_and_write(self, sync: bool = False, final: bool = False) -> dict:
+    def align_and_write(self, sync: bool = False, final: bool = False) -> FleetAlignment:
         """Align the fleet and rewrite the outputs. ``sync``: first fetch every live member's odometry and
         closures (what lost publications missed); ``final``: with the batch back end (else online when set)."""
         if sync:
@@ -423,7 +427,8 @@ class StandaloneRobot:
         else:
             self.graph.add_local()
         t_begin = self._now()
-        fields, res = self.graph.align(online=not final and self.opts.online)
+        al = self.graph.align(online=not final and self.opts.online)
+        res = al.result
         t_done = self._now()
         used = set(self.graph.closures)
         with self.lock:  # latency: from a closure first heard to the first alignment that used it
@@ -436,15 +441,15 @@ class StandaloneRobot:
         with self.lock:
             self.last_alignment = {"t": t_done, "components": comps,
                                    "accepted": sum(1 for c in res.closures if c.status == "accepted")}
-        self._write(fields, res, final)
+        self._write(al, final)
         if self.view is not None:
-            self._show_alignment(fields, res)
-        return fields
+            self._show_alignment(al)
+        return al
 
-    def _show_alignment(self, fields: dict, res) -> None:
+    def _show_alignment(self, al: FleetAlignment) -> None:
         """The live view of an alignment: this robot's keyframes of its aligned segments moved to the back end's
         poses, the closures it found with the back end's verdicts."""
-        kr, ki, P = np.asarray(fields["kf_robot"], int), np.asarray(fields["kf_index"], int), fields["poses"]
+        kr, ki, P, res = np.asarray(al.kf_robot, int), np.asarray(al.kf_index, int), al.poses, al.result
         me = self.robot
         T = {}
         world = {(int(r), int(s)) for r, s in res.components[0]} if res.components else set()
@@ -457,14 +462,13 @@ class StandaloneRobot:
             if r != me:
                 self.view.place(int(r), int(k), p[:3, 3])
         verdict = {"accepted": [], "rejected": []}
-        for i, rep in enumerate(res.closures):
-            c = (fields["cl_robot_a"][i], fields["cl_kf_a"][i], fields["cl_robot_b"][i], fields["cl_kf_b"][i])
-            if int(c[2]) == me and int(c[0]) != me:  # found by this robot's add-queries (it is the query side)
+        for c, rep in al.verdicts():
+            if c[2] == me and c[0] != me:  # found by this robot's add-queries (it is the query side)
                 verdict["accepted" if rep.status == "accepted" else "rejected"].append(c)
         self._show("alignment", {r: t for r, t in T.items() if t is not None}, verdict["accepted"],
-                   verdict["rejected"], int(sum(fields["aligned"])))
+                   verdict["rejected"], int(sum(al.aligned)))
 
-    def _write(self, fields: dict, res, final: bool = False) -> None:
+    def _write(self, al: FleetAlignment, final: bool = False) -> None:
         """The run directory (:mod:`mrslam.io.rundir`, the schema of ``mrslam run``'s) from this alignment: this
         robot's every frame, the others' keyframes as heard; plots and map.ply at the final alignment."""
         from mrslam.eval.outputs import load_robot, robot_outputs, run_meta, with_keyframes
@@ -483,12 +487,12 @@ class StandaloneRobot:
         meta = run_meta("robot", self.seq_out, self.n, {self.robot: (a, b)}, "dii", ".", robot=self.robot,
                         fleet=self.opts.fleet, drop_frames=[list(x) for x in self.opts.drop_frames])
         frames_given = len(self.frames) + sum(len(d) for r, d in odom.items() if r != self.robot)
-        o = robot_outputs(self.robot, own, odom, mono, fields, res, heard, queries, self.seq_out, meta,
-                          self.report(fields, res), frames_given, final)
+        o = robot_outputs(self.robot, own, odom, mono, al, heard, queries, self.seq_out, meta,
+                          self.report(al.result), frames_given, final)
         self.merged_ate = o.report["ate_merged_keyframes"]
         write_run_dir(self.out, o)
 
-    def report(self, fields: dict, res) -> dict:
+    def report(self, res) -> dict:
         """This robot's own figures in report.json (:func:`mrslam.eval.outputs.robot_outputs` adds the segments,
         the headline, the accuracy and ``aligned_robots``: robots with an aligned segment)."""
         from mrslam.eval.report import MESSAGE_TYPES
@@ -551,8 +555,8 @@ class StandaloneRobot:
         self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL, text="leaving")
         self.membership_jobs.put(None)
         members.join(timeout=30)
-        fields = self.align_and_write(sync=True, final=True)
-        return json.loads((self.out / "report.json").read_text()) | {"vo": vo, "aligned": fields["aligned"]}
+        al = self.align_and_write(sync=True, final=True)
+        return json.loads((self.out / "report.json").read_text()) | {"vo": vo, "aligned": al.aligned}
 
     def _tick(self) -> None:
         while not self.stop.wait(self.opts.align_every_s):

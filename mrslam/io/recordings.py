@@ -33,6 +33,7 @@ import numpy as np
 
 from mrslam.errors import DatasetError
 from mrslam.io.common import StereoFrame, ids_between
+from mrslam.io.fleetspec import FleetSpec
 from mrslam.io.trajectory import Trajectory
 
 
@@ -353,19 +354,19 @@ def robot_flags(rec: Recording, frames: tuple[int, int] | None = None) -> list[s
     return out + ([] if a is None else ["--frames", f"{a}:{b}"])
 
 
-def open_fleet_sequence(spec: dict, robot: int | None = None, drop=()):
-    """The sequence of a run's fleet.json: its recordings (robot r's alone with ``robot``), else its KITTI
+def open_fleet_sequence(spec: FleetSpec, robot: int | None = None, drop=()):
+    """The sequence of a run's fleet spec: its recordings (robot r's alone with ``robot``), else its KITTI
     sequence (``root`` / ``sequence``)."""
-    if spec.get("recordings"):
-        recs = [Recording.from_dict(d) for d in spec["recordings"]]
-        blocks = [Block(**b) for b in spec["blocks"]]
+    if spec.recordings:
+        recs = [Recording.from_dict(d) for d in spec.recordings]
+        blocks = [Block(**b) for b in spec.blocks]
         only = None if robot is None or robot >= len(recs) else robot
         if robot is not None and len(recs) == 1:
             only = 0
         return MultiSequence.open(recs, blocks, only, drop)
     from mrslam.io.kitti import KittiSequence
 
-    return KittiSequence.open(spec["root"], spec["sequence"], drop)
+    return KittiSequence.open(spec.root, spec.sequence, drop)
 
 
 def run_sequence(run: dict):

@@ -47,6 +47,7 @@ import numpy as np
 from backend.keys import robot_char
 from mrslam.errors import DatasetError
 from mrslam.io.atomic import atomic_open, write_json_atomic, write_text_atomic
+from mrslam.io.fleetspec import FleetSpec
 from mrslam.io.html import write_report_html
 from mrslam.io.trajectory import Trajectory, read_kitti, write_kitti, write_tum
 
@@ -292,9 +293,9 @@ def _run_json(d: Path) -> dict:
                 raise DatasetError(f"{p}: not JSON ({e})") from None
             if name == RUN_JSON:
                 return spec
-            return {"kind": "fleet", "root": spec["root"], "sequence": spec["sequence"], "robots": spec["robots"],
-                    "scheme": spec["scheme"], "map_root": "robots",
-                    "parts": {str(r): p for r, p in enumerate(spec["parts"])}}
+            fs = FleetSpec.from_json(spec, str(p))
+            return {"kind": "fleet", "root": fs.root, "sequence": fs.sequence, "robots": fs.robots,
+                    "scheme": fs.scheme, "map_root": "robots", "parts": {str(r): p for r, p in enumerate(fs.parts)}}
     raise DatasetError(f"{d}: not a run directory (no {RUN_JSON})")
 
 

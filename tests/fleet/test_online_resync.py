@@ -66,14 +66,14 @@ def test_a_lost_first_keyframe_publication_is_resynced_and_aligned_online(monkey
         nodes[1].closures[(c.robot_a, c.kf_a, c.robot_b, c.kf_b)] = c
         nodes[1].ep.publish(robot_key(1, "closure"), MsgType.CLOSURE, **nodes[1].closure_fields([c]))
         graphs[0].add_local()
-        _fields, res = graphs[0].align(online=True)  # (raised "unknown keyframe (robot 1, frame 0)")
+        res = graphs[0].align(online=True).result  # (raised "unknown keyframe (robot 1, frame 0)")
     assert 0 not in graphs[0].odom[1] and len(graphs[0].odom[1]) == 39
     assert res.aligned(1)  # the closures that do not need keyframe 0 placed robot 1 already
     assert 0 not in res.poses[1][0]
 
     assert graphs[0].sync([1], 0.5) == []  # what the lost publication missed
     assert 0 in graphs[0].odom[1]
-    _fields, res = graphs[0].align(online=True)
+    res = graphs[0].align(online=True).result
     assert graphs[0].online.rebuilds == 1
     assert list(res.poses[1][0]) == list(range(40)) and res.aligned(1)
     assert all(rep.status == "accepted" for rep in res.closures) and len(res.closures) == len(closures)
@@ -84,7 +84,7 @@ def test_a_lost_first_keyframe_publication_is_resynced_and_aligned_online(monkey
     T = odo[1][39] @ pose((0, 0.05, 0), (0, 0, 0.9))
     nodes[1].add_keyframe(_keyframe(1, 40, T), 4.0)
     nodes[1].ep.publish(robot_key(1, "odom"), MsgType.ODOMETRY, **nodes[1].odometry_fields([40]))
-    _fields, res = graphs[0].align(online=True)
+    res = graphs[0].align(online=True).result
     assert graphs[0].online.rebuilds == 1 and list(res.poses[1][0]) == list(range(41))
 
 

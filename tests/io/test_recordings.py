@@ -10,6 +10,7 @@ import pytest
 
 from mrslam.errors import DatasetError
 from mrslam.io import EurocSequence, KittiSequence
+from mrslam.io.fleetspec import FleetSpec
 from mrslam.io.recordings import Block, MultiSequence, Recording, open_fleet_sequence, parse_robot_data
 from tests.conftest import need_data
 
@@ -103,7 +104,7 @@ def test_a_robot_process_opens_its_own_recording_only(tmp_path):
     kitti = need_data("kitti")
     recs = [Recording("kitti", str(kitti), "00"), Recording("kitti", str(tmp_path / "absent"), "07")]
     blocks = [Block(0, 0, 11), Block(11, 0, 160)]
-    spec = {"recordings": [r.to_dict() for r in recs], "blocks": [vars(b) for b in blocks]}
+    spec = FleetSpec(recordings=[r.to_dict() for r in recs], blocks=[vars(b) for b in blocks])
     mine = open_fleet_sequence(spec, robot=0, drop=[(3, 5)])  # robot 1's folder does not exist: not opened
     assert mine.seqs[1] is None
     np.testing.assert_array_equal(mine.frame_ids, [0, 1, 2, 5, 6, 7, 8, 9, 10])

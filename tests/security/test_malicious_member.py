@@ -83,7 +83,7 @@ class Fleet:
         g = self.graphs[r]
         g.sync([x for x in (0, 2) if x != r], 0.05)
         cl = {k: (c.T_ab.tobytes(), c.inliers) for k, c in g.closures.items()}
-        _f, res = g.align()
+        res = g.align().result
         return cl, {x: res.poses[x][1].tobytes() for x in (0, 2)}, [rep.status for rep in res.closures]
 
 
