@@ -100,8 +100,22 @@ def run_local_fleet(f: LocalFleet, log=print) -> dict:
 
         f.view = spawn_viewer()
     ports = [free_port() for _ in range(n)]
-    order = [r for r in range(n) if not f.late or r != f.late[0]] + ([f.late[0]] if f.late else [])
     t0 = time.perf_counter()
+    procs, killed = _run_processes(f, out, ports, secret, keys, t0, log)
+    wall = time.perf_counter() - t0
+    dead = {f.kill[0]} if killed else set()
+    bad = [r for r, p in procs.items() if p.returncode != 0 and r not in dead]
+    if bad:
+        tail = (out / f"robot_{bad[0]}.log").read_text().strip().splitlines()[-3:]
+        raise FleetError(f"robots {bad} failed (robot {bad[0]}: {' | '.join(tail)}); see {out}/robot_<r>.log")
+    return _collect(f, out, [r for r in range(n) if r not in dead], dead, wall)
+
+
+def _run_processes(f: LocalFleet, out: Path, ports: list[int], secret: Path, keys: Path, t0: float, log):
+    """Start the robots (a late one after its delay), kill the one to kill when due, wait for them all:
+    (the processes, whether one was killed)."""
+    n = len(f.parts)
+    order = [r for r in range(n) if not f.late or r != f.late[0]] + ([f.late[0]] if f.late else [])
     procs: dict[int, subprocess.Popen] = {}
     logs = {r: open(out / f"robot_{r}.log", "w") for r in range(n)}  # noqa: SIM115 - closed below
     killed = False
@@ -126,13 +140,12 @@ def run_local_fleet(f: LocalFleet, log=print) -> dict:
     finally:
         for fh in logs.values():
             fh.close()
-    wall = time.perf_counter() - t0
-    dead = {f.kill[0]} if killed else set()
-    bad = [r for r, p in procs.items() if p.returncode != 0 and r not in dead]
-    if bad:
-        tail = (out / f"robot_{bad[0]}.log").read_text().strip().splitlines()[-3:]
-        raise FleetError(f"robots {bad} failed (robot {bad[0]}: {' | '.join(tail)}); see {out}/robot_<r>.log")
-    alive = [r for r in range(n) if r not in dead]
+    return procs, killed
+
+
+def _collect(f: LocalFleet, out: Path, alive: list[int], dead: set[int], wall: float) -> dict:
+    """The fleet's run directory from its robots' (the lowest surviving robot's alignment), and its report."""
+    n = len(f.parts)
     reps = {r: json.loads((out / f"robot_{r}" / "report.json").read_text()) for r in alive}
     first = out / f"robot_{alive[0]}"
     names = ["merged.kitti.txt", "merged.frames.txt", "keyframes.csv", "closures.csv", "groundtruth.kitti.txt",

@@ -45,12 +45,10 @@ owners get insert-only copies (:func:`place_recognition.ownership.transitional_o
 
 from __future__ import annotations
 
-import copy
 import json
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -58,59 +56,23 @@ import numpy as np
 
 from mrslam.assembly import RobotAssembly
 from mrslam.errors import DatasetError
+from mrslam.fleet.membership import Membership
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.fleet.pace import CameraPace
-from mrslam.keyframes import endpoint_limits
+from mrslam.fleet.robot_setup import RobotOptions, open_endpoint, open_sequence
 from mrslam.net.codec import MsgType
 from mrslam.net.messages import ALL_CLOSURES, ALL_STATUS, member_id, member_name, robot_key
-from mrslam.net.transport import Endpoint, Faults, TlsFiles
 from mrslam.progress import ProgressBar
 from mrslam.vo.keyframe import Keyframe
 
 if TYPE_CHECKING:
     from mrslam.alignment import FleetAlignment
 
-
-@dataclass
-class RobotOptions:
-    robot: int
-    robots: int  # the fleet's size: ids 0..robots-1
-    root: str
-    sequence: str
-    fleet: str
-    secret: str  # the fleet's credentials file (``mrslam fleet secret``)
-    listen: str  # HOST:PORT
-    out: str
-    connect: list[str] = field(default_factory=list)  # HOST:PORT of other members
-    frames: tuple[int, int] | None = None
-    vocabulary: str = ""
-    rate_hz: float | None = None  # frames per second; None = the dataset's camera rate; 0 = as fast as it can
-    linger_s: float = 30.0
-    align_every_s: float = 1.0
-    startup_timeout_s: float = 60.0
-    mono: bool | None = None
-    # message signing keys without TLS (a directory of <member>.sign.{cert,key}.pem and the CA's ca.pem, e.g. a
-    # run's own from mrslam.net.certs.make_signing_keys): every message signed and verified; --tls signs too
-    keys: str = ""
-    tls: str = ""  # the fleet's TLS directory (mrslam fleet certs): every link TLS with mutual certificates
-    replicas: int = 1  # 1: the paper's DII (w mod n, fixed members); >= 2: replicated over the live members
-    handoff_settle_s: float = 30.0  # queries go to the previous owners at most this long after a change
-    online: bool = True  # while mapping: the incremental alignment (iSAM2; stereo fleets); at exit: batch
-    sync_every_s: float = 10.0  # fetch the live members' graphs this often (publications lost on the way)
-    view: str | None = None  # the live view (mrslam.viz): "spawn" rerun's viewer, or a viewer's gRPC URL
-    record: str = ""  # also save the live view's stream here (with --view or --record, OUT/run.rrd too)
-    drop_frames: list[tuple[int, int]] = field(default_factory=list)  # frames [a, b) left out (a forced gap)
-    # the robot's recording when it is not a KITTI root / sequence (an EuRoC folder, a ROS 2 bag): a
-    # mrslam.io.recordings.Recording dict, its frames numbered as its own
-    recording: dict | None = None
-
-
 class StandaloneRobot:
     """One robot of a fleet without a runner (see the module docstring)."""
 
     def __init__(self, opts: RobotOptions, cfg, log=print):
         from mrslam.errors import FleetError
-        from mrslam.io import KittiSequence
         from place_recognition.vocabulary import VocabularyTree
 
         if not 0 <= opts.robot < opts.robots:
@@ -118,18 +80,7 @@ class StandaloneRobot:
                              f"(0..{opts.robots - 1})")
         self.opts, self.cfg, self.log = opts, cfg, log
         self.robot, self.n = opts.robot, opts.robots
-        if opts.recording:
-            from mrslam.io.recordings import MultiSequence, Recording
-
-            self.seq = MultiSequence.open([Recording.from_dict(opts.recording)], drop=opts.drop_frames)
-            # its frames are numbered as its own recording's, the other members' as theirs: ground truth
-            # cannot be looked up across the fleet, so the fleet's outputs have none (its VO's report has its own)
-            self.seq_out = copy.copy(self.seq)
-            self.seq_out.gt, self.seq_out.gt_own = None, None
-            self.seq_out.gt_note = "a robot on its own recording: no ground truth across the fleet"
-        else:
-            self.seq = KittiSequence.open(opts.root, opts.sequence, opts.drop_frames)
-            self.seq_out = self.seq  # (every member numbers the frames of the one sequence alike)
+        self.seq, self.seq_out = open_sequence(opts)
         ids = self.seq.frame_ids
         a, b = opts.frames if opts.frames else (int(ids[0]), int(ids[-1]) + 1)
         self.frames = np.array([f for f in ids if a <= f < b], np.int64)
@@ -140,23 +91,8 @@ class StandaloneRobot:
         self.voc = VocabularyTree.load(opts.vocabulary)
         self.out = Path(opts.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        host, port = _host_port(opts.listen, "--listen")
         c = self.seq.calib
-        net = cfg.net
-        tls = TlsFiles.of(opts.tls, self.robot) if opts.tls else None
-        from mrslam.net.certs import signing_keys_of
-
-        kdir = opts.keys or opts.tls
-        keys = signing_keys_of(kdir, self.robot) if kdir else None  # (every message signed, verified)
-        if opts.keys and keys is None:
-            from mrslam.net.certs import CertError
-
-            raise CertError(f"{opts.keys}: no signing key of robot {self.robot} (robot_{self.robot}.sign.key.pem)")
-        self.ep = Endpoint(opts.fleet, self.robot, port, list(opts.connect), net.max_message_bytes,
-                           set(range(self.n)), auth_file=opts.secret, host=host, tls=tls,
-                           adaptive_timeouts=net.adaptive_timeouts, min_timeout_s=net.min_timeout_s,
-                           faults=Faults(net.drop_rate, net.delay_ms, seed=self.robot), keys=keys,
-                           **endpoint_limits(net))
+        self.ep, tls = open_endpoint(opts, cfg.net)
         self.node = RobotNode(self.robot, self.n, self.ep, self.voc, RobotAssembly.of(cfg, c.K, c.fx * c.baseline),
                               "dii", replicas=opts.replicas if opts.replicas > 1 else None)
         self.graph = GraphCollector(self.node, cfg)
@@ -166,8 +102,8 @@ class StandaloneRobot:
         self.membership_jobs: queue.Queue = queue.Queue()  # live-member sets to apply (replicated DII)
         self.handed_off = 0
         self.t_start = time.time()
-        self.events: list[dict] = []  # membership: joined / left, with times since this robot started
-        self.alive: set[int] = set()
+        # membership (joined / left, the hand-off), with times since this robot started
+        self.roster = Membership(self.robot, self.n, opts.replicas > 1, opts.handoff_settle_s)
         self.closure_seen: dict[tuple, float] = {}  # closure -> when this robot first heard of it
         self.alignments: list[dict] = []
         self.aligned_closures: set[tuple] = set()  # closures some alignment already used
@@ -177,12 +113,6 @@ class StandaloneRobot:
         self.worker_errors = 0  # add-queries that failed (the worker goes on with the next)
         self.stop = threading.Event()
         self.lock = threading.Lock()
-        self.started = False
-        self.leaving: set[int] = set()  # members that announced a graceful departure
-        # the hand-off: members -> who said its postings went to them; this robot's own applied members
-        self.handed: dict[tuple, set[int]] = {}
-        self.applied: tuple = ()
-        self.changed_at = 0.0
         self.last_sync = 0.0
         self.ep.subscribe(ALL_CLOSURES, self._on_closures)
         self.ep.subscribe(ALL_STATUS, self._on_status)
@@ -216,33 +146,21 @@ class StandaloneRobot:
 
     def _on_alive(self, name: str, alive: bool) -> None:
         r = member_id(name)
-        if r is None or not 0 <= r < self.n:
+        if r is None:
             return
         with self.lock:
-            if alive and r not in self.alive:
-                self.alive.add(r)
-                self.events.append({"t": self._now(), "robot": r, "event": "joined"})
-                self.node.gone.discard(r)
-            elif not alive and r in self.alive:
-                self.alive.discard(r)
-                self.events.append({"t": self._now(), "robot": r,
-                                    "event": "left" if r in self.leaving else "died"})
-                if r != self.robot:
-                    self.node.gone.add(r)
-            else:
-                return
-            if self.started and self.node.ownership is not None:  # (a leaver's words are not re-replicated)
-                self.membership_jobs.put((sorted(self.alive), not (not alive and r in self.leaving)))
+            back, gone, todo = self.roster.liveliness(r, alive, self._now())
+            for x in back:
+                self.node.gone.discard(x)
+            for x in gone:
+                self.node.gone.add(x)
+            if todo is not None:
+                self.membership_jobs.put((list(todo.live), todo.handoff))
 
     def _on_status(self, m) -> None:
-        text = m.text()
-        if text == "leaving":
-            with self.lock:
-                self.leaving.add(int(m.sender))
-        elif text.startswith("handed-off "):  # "handed-off 0,1,3": its hand-off to those members is done
-            members = tuple(int(x) for x in text.split()[1].split(","))
-            with self.lock:
-                self.handed[members] = self.handed.get(members, set()) | {int(m.sender)}
+        with self.lock:
+            due = self.roster.status(int(m.sender), m.text())
+        if due:
             self._settle()
 
     def _on_info(self, _m):
@@ -250,7 +168,7 @@ class StandaloneRobot:
         with self.lock:
             info = {"robot": self.robot, "t": self._now(), "vo": self.vo_state, "keyframes": len(self.node.keyframes),
                     "add_queries": len(self.queries), "closures_found": len(self.node.closures),
-                    "closures_heard": len(self.closure_seen), "members": sorted(self.alive),
+                    "closures_heard": len(self.closure_seen), "members": sorted(self.roster.alive),
                     "replicas": self.opts.replicas, "settled": self.node.settled is self.node.ownership,
                     "alignment": self.last_alignment,
                     "camera_pace": self.pace.to_dict() if self.pace is not None else None}
@@ -259,10 +177,9 @@ class StandaloneRobot:
     def _announce(self) -> None:
         """Say (again: publications are not kept) that this robot's hand-off to the current members is done."""
         with self.lock:
-            members = self.applied
-        if members:
-            self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL,
-                            text="handed-off " + ",".join(str(r) for r in members))
+            text = self.roster.announcement()
+        if text:
+            self.ep.publish(robot_key(self.robot, "status"), MsgType.CONTROL, text=text)
 
     def _settle(self, force: bool = False) -> None:
         """Queries go by the current owners once every current member handed its postings on to them (or
@@ -270,15 +187,10 @@ class StandaloneRobot:
         node = self.node
         if node.ownership is None or node.settled is node.ownership:
             return
-        cur = tuple(node.members)
         with self.lock:
-            done = set(self.handed.get(cur, set())) | ({self.robot} if self.applied == cur else set())
-            late = self._now() - self.changed_at > self.opts.handoff_settle_s
-        if done >= set(cur) or force or late:
+            due = self.roster.settle_due(tuple(node.members), self._now(), force)
+        if due:
             node.settle()
-            with self.lock:
-                self.events.append({"t": self._now(), "robot": self.robot, "event": "settled", "members": list(cur),
-                                    "waited_for": sorted(set(cur) - done)})
 
     def _membership(self) -> None:
         """Apply membership changes in order (not in zenoh's callback): owners move, postings are handed off."""
@@ -288,7 +200,7 @@ class StandaloneRobot:
                 return
             live, handoff = job
             with self.lock:
-                self.changed_at = self._now()
+                self.roster.applying(self._now())
             try:
                 lost = self.node.handoff_lost
                 n = self.node.set_members(live, handoff)
@@ -298,9 +210,7 @@ class StandaloneRobot:
                 continue
             with self.lock:
                 self.handed_off += n
-                self.applied = tuple(self.node.members)
-                self.events.append({"t": self._now(), "robot": self.robot, "event": "members",
-                                    "members": list(live), "postings_handed_off": n})
+                self.roster.applied(tuple(self.node.members), live, n, self._now())
             self.log(f"robot {self.robot}: members {list(live)} ({n} postings handed off"
                      + (f", {lost} of them never acknowledged after every retry)" if lost else ")"))
             self._announce()
@@ -318,11 +228,11 @@ class StandaloneRobot:
         deadline = time.monotonic() + self.opts.startup_timeout_s
         while time.monotonic() < deadline and not self.stop.is_set():
             with self.lock:
-                if len(self.alive) >= self.n:
+                if len(self.roster.alive) >= self.n:
                     return []
             time.sleep(0.1)
         with self.lock:
-            missing = sorted(set(range(self.n)) - self.alive)
+            missing = self.roster.missing()
         for r in missing:
             self.node.gone.add(r)
         return missing
@@ -411,7 +321,7 @@ class StandaloneRobot:
             self.jobs.put(kf.index)
         self.log(f"robot {self.robot}: reloaded its map from {d} ({info['keyframes']} keyframes)")
         with self.lock:
-            self.events.append({"t": self._now(), "robot": self.robot, "event": "reloaded map",
+            self.roster.events.append({"t": self._now(), "robot": self.robot, "event": "reloaded map",
                                 "keyframes": info["keyframes"]})
         return info
 
@@ -421,7 +331,7 @@ class StandaloneRobot:
         closures (what lost publications missed); ``final``: with the batch back end (else online when set)."""
         if sync:
             with self.lock:
-                live = sorted(self.alive - {self.robot})
+                live = sorted(self.roster.alive - {self.robot})
             self.graph.sync(live, self.cfg.net.verify_timeout_s, fleet=final and self.relays)
             self.last_sync = self._now()
         else:
@@ -499,7 +409,7 @@ class StandaloneRobot:
 
         with self.lock:
             qs = list(self.queries)
-            events = list(self.events)
+            events = list(self.roster.events)
             al = list(self.alignments)
         nq = max(1, len(qs))
         by_type = {t: sum(q["bytes"].get(t, 0) for q in qs) / nq for t in (*MESSAGE_TYPES, "replication")}
@@ -523,11 +433,11 @@ class StandaloneRobot:
     def run(self) -> dict:
         missing = self.wait_for_fleet()
         with self.lock:
-            self.started = True
-            live = sorted(self.alive)
+            self.roster.started = True
+            live = sorted(self.roster.alive)
         self.node.join(live)  # (nothing indexed yet: no hand-off; the others hand theirs to this robot)
         with self.lock:
-            self.applied = tuple(self.node.members)
+            self.roster.applied_members = tuple(self.node.members)
         self._announce()
         self._settle()
         # a late joiner: what the fleet mapped before it came (publications are not kept)
@@ -574,10 +484,4 @@ class StandaloneRobot:
             self.view = None
 
 
-def _host_port(s: str, flag: str) -> tuple[str, int]:
-    from mrslam.errors import FleetError
-
-    host, sep, port = s.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise FleetError(f"{flag} {s!r}: expected HOST:PORT, e.g. 127.0.0.1:7447")
-    return host, int(port)
+__all__ = ["RobotOptions", "StandaloneRobot"]

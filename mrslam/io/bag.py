@@ -126,6 +126,60 @@ def _undistort_map(cam, where: str):
     return StereoCalib(K=cam.K.copy(), baseline=0.0, width=w, height=h), (m[0], m[1])
 
 
+def _need(path: Path, reader, topics: dict, topic: str, types: tuple[str, ...], what: str) -> list:
+    """The bag's connections of ``topic``; BagError when it has none or of another type."""
+    if topic not in topics:
+        have = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+        raise BagError(f"{path}: no topic {topic} ({what}); the bag has: {have}")
+    if topics[topic] not in types:
+        raise BagError(f"{path}: topic {topic} is {topics[topic]}, expected {' or '.join(types)} ({what})")
+    return [c for c in reader.connections if c.topic == topic]
+
+
+def _stream(path: Path, reader, ts, topics: dict, topic: str, what: str) -> _Stream:
+    """An image topic's stream: its messages' header stamps (sorted, unique) and log times."""
+    conns = _need(path, reader, topics, topic, (IMAGE, COMPRESSED), what)
+    stamps, log = [], []
+    for conn, t, raw in reader.messages(connections=conns):
+        stamps.append(_stamp_ns(_deserialize(ts, raw, conn.msgtype, f"{path} {topic}")))
+        log.append(int(t))
+    if not stamps:
+        raise BagError(f"{path}: topic {topic} has no messages")
+    s, lg = np.asarray(stamps, np.int64), np.asarray(log, np.int64)
+    order = np.argsort(s, kind="stable")
+    s, lg = s[order], lg[order]
+    if np.any(np.diff(s) <= 0):
+        k = int(np.flatnonzero(np.diff(s) <= 0)[0])
+        raise BagError(f"{path}: topic {topic} has two images stamped {s[k] * 1e-9:.9f} s")
+    return _Stream(topic, topics[topic], conns, s, lg)
+
+
+def _first_info(path: Path, reader, ts, topics: dict, topic: str, what: str):
+    conns = _need(path, reader, topics, topic, (CAMERA_INFO,), what)
+    for conn, _t, raw in reader.messages(connections=conns):
+        return _deserialize(ts, raw, conn.msgtype, f"{path} {topic}")
+    raise BagError(f"{path}: topic {topic} ({what}) has no messages")
+
+
+def _calibration(path: Path, spec: BagSpec, reader, ts, topics: dict, stereo: bool):
+    """The bag's calibration: from files (``spec.calib``) or its CameraInfo topics; (calib, rectification maps)."""
+    if spec.calib:
+        return _calib_from_files(spec.calib, stereo)
+    if not spec.camera_info_topic:
+        raise CalibrationError(f"{path}: no calibration: give a CameraInfo topic (--camera-info-topic) or a "
+                               "file (--calib KITTI calib.txt, or EuRoC sensor.yaml files LEFT.yaml,RIGHT.yaml)")
+    li = _first_info(path, reader, ts, topics, spec.camera_info_topic, "the left camera's CameraInfo")
+    ri = None
+    if stereo:
+        rtopic = spec.right_camera_info_topic or f"{spec.right_topic.rsplit('/', 1)[0]}/camera_info"
+        if rtopic not in topics and not spec.right_camera_info_topic:
+            raise CalibrationError(
+                f"{path}: stereo needs the right camera's CameraInfo for the baseline: no {rtopic}; give "
+                "--right-camera-info-topic or --calib")
+        ri = _first_info(path, reader, ts, topics, rtopic, "the right camera's CameraInfo")
+    return _calib_from_info(li, ri, f"{path} {spec.camera_info_topic}"), None
+
+
 @dataclass
 class BagSequence:
     """A ROS 2 bag's camera(s) as a sequence (the KITTI/EuRoC readers' interface; lazy)."""
@@ -168,58 +222,10 @@ class BagSequence:
     @classmethod
     def _index(cls, path: Path, spec: BagSpec, reader, ts) -> BagSequence:
         topics = {c.topic: c.msgtype for c in reader.connections}
-
-        def need(topic: str, types: tuple[str, ...], what: str) -> list:
-            if topic not in topics:
-                have = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
-                raise BagError(f"{path}: no topic {topic} ({what}); the bag has: {have}")
-            if topics[topic] not in types:
-                raise BagError(f"{path}: topic {topic} is {topics[topic]}, expected {' or '.join(types)} ({what})")
-            return [c for c in reader.connections if c.topic == topic]
-
-        def stream(topic: str, what: str) -> _Stream:
-            conns = need(topic, (IMAGE, COMPRESSED), what)
-            stamps, log = [], []
-            for conn, t, raw in reader.messages(connections=conns):
-                stamps.append(_stamp_ns(_deserialize(ts, raw, conn.msgtype, f"{path} {topic}")))
-                log.append(int(t))
-            if not stamps:
-                raise BagError(f"{path}: topic {topic} has no messages")
-            s, lg = np.asarray(stamps, np.int64), np.asarray(log, np.int64)
-            order = np.argsort(s, kind="stable")
-            s, lg = s[order], lg[order]
-            if np.any(np.diff(s) <= 0):
-                k = int(np.flatnonzero(np.diff(s) <= 0)[0])
-                raise BagError(f"{path}: topic {topic} has two images stamped {s[k] * 1e-9:.9f} s")
-            return _Stream(topic, topics[topic], conns, s, lg)
-
-        left = stream(spec.left_topic, "the left camera")
-        right = stream(spec.right_topic, "the right camera") if spec.right_topic else None
+        left = _stream(path, reader, ts, topics, spec.left_topic, "the left camera")
+        right = _stream(path, reader, ts, topics, spec.right_topic, "the right camera") if spec.right_topic else None
         pairs, unpaired = cls._pair(path, spec, left, right)
-
-        def first_info(topic: str, what: str):
-            conns = need(topic, (CAMERA_INFO,), what)
-            for conn, _t, raw in reader.messages(connections=conns):
-                return _deserialize(ts, raw, conn.msgtype, f"{path} {topic}")
-            raise BagError(f"{path}: topic {topic} ({what}) has no messages")
-
-        maps = None
-        if spec.calib:
-            calib, maps = _calib_from_files(spec.calib, right is not None)
-        elif spec.camera_info_topic:
-            li = first_info(spec.camera_info_topic, "the left camera's CameraInfo")
-            ri = None
-            if right is not None:
-                rtopic = spec.right_camera_info_topic or f"{spec.right_topic.rsplit('/', 1)[0]}/camera_info"
-                if rtopic not in topics and not spec.right_camera_info_topic:
-                    raise CalibrationError(
-                        f"{path}: stereo needs the right camera's CameraInfo for the baseline: no {rtopic}; give "
-                        "--right-camera-info-topic or --calib")
-                ri = first_info(rtopic, "the right camera's CameraInfo")
-            calib = _calib_from_info(li, ri, f"{path} {spec.camera_info_topic}")
-        else:
-            raise CalibrationError(f"{path}: no calibration: give a CameraInfo topic (--camera-info-topic) or a "
-                                   "file (--calib KITTI calib.txt, or EuRoC sensor.yaml files LEFT.yaml,RIGHT.yaml)")
+        calib, maps = _calibration(path, spec, reader, ts, topics, right is not None)
         seq = cls(path, spec, calib, left, right, pairs, maps, unpaired, reader, ts)
         first = seq._image(left, int(pairs[0, 0]))
         if calib.width == 0:  # a KITTI calib.txt has no image size: the first image's

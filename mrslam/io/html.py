@@ -60,6 +60,14 @@ def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
                   _table([[s["robot"], s["segment"], f"{s['frames'][0]}-{s['frames'][1]}", s["tracked_frames"],
                            s["keyframes"], "yes" if s["aligned"] else "NO", s["component"]] for s in segs],
                          ["robot", "segment", "frames", "tracked", "keyframes", "aligned", "component"])]
+    parts += _network_sections(rep, rows) + _accuracy_and_after(out, rep)
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _network_sections(rep: dict, rows) -> list[str]:
+    """The page's sections on the schemes: bytes per add-query, the centralized reference, closures."""
+    parts = []
     schemes = rep.get("schemes", {})
     types = sorted({t for s in schemes.values() for t in s.get("bytes_per_query", {}) if t != "total"})
     if schemes:
@@ -80,6 +88,12 @@ def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
     if pairs:
         parts.append(_table([[f"{a} - {b}", n] for (a, b), n in sorted(pairs.items())],
                             ["robot pair", "accepted closures"]))
+    return parts
+
+
+def _accuracy_and_after(out: Path, rep: dict) -> list[str]:
+    """The page's sections from the accuracy on: accuracy, plots, VO, faults, warnings."""
+    parts = []
     acc = rep.get("accuracy") or {}
     if acc:
         flat = [[k, v] for k, v in acc.items() if isinstance(v, (int, float))]
@@ -105,8 +119,7 @@ def report_html(out: Path, rep: dict, rows: list[dict] = ()) -> str:
     warns = rep.get("warnings") or []
     parts.append("<h2>Warnings</h2>" + ("".join(f"<p class='warn'>{html.escape(str(w))}</p>" for w in warns)
                                         if warns else "<p class='ok'>none</p>"))
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    return parts
 
 
 PROTOCOL_FIGURES = (("fig1_bytes_per_query.png", "Fig. 1: bytes per add-query"),

@@ -24,7 +24,9 @@ def grid_route(
     turn_radius_m: float = 8.0,
     seed: int = 0,
 ) -> Trajectory:
-    """A route of ``legs`` street segments on a (blocks+1)^2 node grid."""
+    """A route of ``legs`` street segments on a (blocks+1)^2 node grid.
+
+    (Long: one sequential recipe, the walk over the grid and its poses; each step uses the state before it.)"""
     if blocks < 1 or legs < 1 or block_m <= 2 * turn_radius_m or speed_mps <= 0 or rate_hz <= 0:
         raise SplitError("grid route: need blocks >= 1, legs >= 1, block_m > 2 * turn radius, positive speed and rate")
     rng = np.random.default_rng(seed)

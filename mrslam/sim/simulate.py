@@ -109,7 +109,9 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
              seed: int = 0, calib: StereoCalib = KITTI00, depth: bool = False, workers: int = 2,
              threads_per_worker: int = 1, on_progress: Callable[[int, int], None] | None = None,
              replace_stale: bool = False) -> dict:
-    """Render ``frames`` of ``traj`` into a KITTI odometry root; returns a summary."""
+    """Render ``frames`` of ``traj`` into a KITTI odometry root; returns a summary.
+
+    (Long: one sequential recipe, the world, the calibration files, the workers' render and the summary.)"""
     import time
 
     root = Path(root)

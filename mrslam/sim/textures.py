@@ -45,7 +45,9 @@ def _rect(img: np.ndarray, x0: int, y0: int, x1: int, y1: int, val: float) -> No
 
 
 def facade(rng: np.random.Generator, size: int = TEX) -> np.ndarray:
-    """One facade texture: base + windows + ground-floor shops, uint8."""
+    """One facade texture: base + windows + ground-floor shops, uint8.
+
+    (Long: one sequential recipe drawing from one generator; splitting it would reorder its draws.)"""
     px_per_m = size / FACADE_M
     base = rng.uniform(90, 200)
     img = np.full((size, size), base, np.float32)

@@ -110,6 +110,7 @@ def _sensor_yaml(cam: CameraYaml, name: str) -> str:
 def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: list[float], seed: int = 0,
                            pairs_per_angle: int = 1) -> dict:
     """Write an ASL folder of raw stereo pairs seen ``angle`` degrees apart; returns pairs.json's content.
+    (Long: one sequential recipe, the cameras, each pair's render and pairs.json.)
 
     ``camera_dir``: a real EuRoC folder (holds mav0/cam0|cam1/sensor.yaml) whose cameras are used.
     """

@@ -118,7 +118,10 @@ def _resample(poses: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, n
 
 
 def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = None) -> World:
-    """The city around a trajectory of KITTI camera poses (N, 4, 4)."""
+    """The city around a trajectory of KITTI camera poses (N, 4, 4).
+
+    (Long: one sequential recipe, buildings, far row, clutter, ground, sharing the occupancy grid and the
+    generators' order: the rendered city of a seed stays the same.)"""
     p = params or WorldParams()
     path, tang, cam_y = _resample(np.asarray(poses, np.float64), 1.0)
     tree = cKDTree(path)

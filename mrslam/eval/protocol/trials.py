@@ -70,7 +70,7 @@ class _Draw:
 
     @classmethod
     def of(cls, seq, parts_dir: Path, chosen, bounds) -> _Draw:
-        from mrslam.eval.report import metric_units
+        from mrslam.eval.closures import metric_units
 
         maps = {i: _part_map(parts_dir / f"part_{p:02d}") for i, p in enumerate(chosen)}
         t0 = {i: float(seq.times_all[bounds[p][0]]) for i, p in enumerate(chosen)}
@@ -85,15 +85,9 @@ def timing_of(fleet) -> dict:
 
 def _replay_run(run: Run, d: _Draw, cfg, timed: bool, t_lp_ms: float) -> tuple[SchemeTrial, tuple]:
     """One run's replay of the trial: its result and (its matches, those right by ground truth)."""
+    from mrslam.eval.closures import closure_angle_bins, closure_errors, closure_scale_errors, correct_matches
     from mrslam.eval.matches import matches_of
-    from mrslam.eval.report import (
-        align_records,
-        bytes_summary,
-        closure_angle_bins,
-        closure_errors,
-        closure_scale_errors,
-        correct_matches,
-    )
+    from mrslam.eval.report import align_records, bytes_summary
     from mrslam.replay import replay
 
     seq, c = d.seq, d.seq.calib
