@@ -234,6 +234,9 @@ class Scheme:
 
     name: ClassVar[str]
     central: ClassVar[bool] = False  # the full query goes to the server (:data:`SERVER`), which indexes all
+    # its bytes depend on what the receivers answer (a replay that only measures bytes must verify)
+    bytes_follow_verification: ClassVar[bool] = True
+    standalone: ClassVar[bool] = False  # its robots need no runner nor server (``mrslam robot``)
 
     def destinations(self, e: SchemeEngine, frame: int, t: float, bow: BowVector, ref: float, counts,
                      norm: float, res: QueryResult) -> list[int]:
@@ -252,6 +255,7 @@ class Dii(Scheme):
     """Partial queries by word owner, minimal partial responses, eq. 7, the full query to one robot."""
 
     name = "dii"
+    standalone = True
 
     def destinations(self, e, frame, t, bow, ref, counts, norm, res):
         e.live_others(res)
@@ -293,6 +297,7 @@ class QueryAll(Scheme):
     """The full query to all n-1 live robots (and the querier itself with intra-robot candidates)."""
 
     name = "query_all"
+    bytes_follow_verification = False  # (the full query goes to every robot whatever they answer)
 
     def destinations(self, e, frame, t, bow, ref, counts, norm, res):
         return e.live_others(res) + ([e.robot] if e.own.selection.intra_robot else [])

@@ -191,3 +191,24 @@ def test_committed_trial_files_load_and_write_back_the_same_json():
     assert len(kinds) >= 3  # (older formats among them: without timing flags, without closure errors, copies)
     with pytest.raises(FleetError, match="x.json: not a protocol trial"):
         TrialRecord.from_dict({"n": 2}, "x.json")
+
+
+def test_variants_take_the_configuration_s_parameters_and_the_scheme_s_choices():
+    from mrslam.eval.protocol.variants import parse_variant, scheme_run
+    from mrslam.query import FULL, Payload
+
+    cfg = Config()
+    pr = cfg.place_recognition
+    lean = parse_variant("dii_lean", cfg)
+    assert lean.payload == Payload("lean", pr.full_query_features, pr.second_round_min_inliers,
+                                   pr.second_round_features) and lean.budget is None  # (None: the configured one)
+    assert parse_variant("dii_lean400_r0_b39000", cfg) == parse_variant("dii_lean400_r0_b39000", cfg)
+    v = parse_variant("centralized_lean400_r0_b39000", cfg)
+    assert (v.scheme, v.payload, v.budget) == ("centralized", Payload("lean", 400, 0, pr.second_round_features), 39000)
+    assert parse_variant("dii_k4", cfg).payload == FULL and parse_variant("dii_k4", cfg).top_k == 4
+    # query_all's bytes do not depend on what the receivers answer: replayed without verifying
+    assert [scheme_run(s).verified for s in ("dii", "centralized", "query_all", "query_all_gv1")] == \
+        [True, True, False, True]
+    assert not parse_variant("query_all_lean", cfg).verified
+    with pytest.raises(ValueError, match="unknown variant"):
+        parse_variant("dii_fast", cfg)

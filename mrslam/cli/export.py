@@ -16,9 +16,10 @@ def add(sub, _common) -> None:
 def export(args: argparse.Namespace) -> int:
     from mrslam.io.rosbag import export_rosbag2
     from mrslam.optional import require
+    from mrslam.vo.keyframe import MapStore
 
     require("rosbags.rosbag2", "mrslam export --rosbag2")
 
-    counts = export_rosbag2(args.rundir, args.rosbag2, args.storage)
+    counts = export_rosbag2(args.rundir, args.rosbag2, args.storage, keyframes=MapStore)
     print(f"wrote {args.rosbag2} ({args.storage}): " + ", ".join(f"{t} {n}" for t, n in sorted(counts.items())))
     return 0

@@ -144,13 +144,14 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     from mrslam.io import KittiSequence
     from mrslam.viz import available as viz_available
     from mrslam.vocab import default_vocabulary
+    from place_recognition.schemes import scheme_of
 
     for flag, used in (("--compare", opts.compare), ("--realtime", opts.realtime), ("--ports", opts.ports),
                        ("--resume", opts.resume), ("--kill", opts.kill), ("--mono", opts.mono),
                        ("--drop-frames", opts.drop_frames)):
         if used:
             raise FleetError(f"{flag} is an option of the runner's replay, not of --live")
-    if opts.scheme != "dii":
+    if not scheme_of(opts.scheme).standalone:
         raise FleetError(f"--live runs the DII (standalone robots); --scheme {opts.scheme} needs the runner")
     if opts.record:
         raise FleetError("--record is the runner's: with --live each robot records RUNDIR/robot_<r>/run.rrd")

@@ -72,16 +72,15 @@ class _Bag:
         self.put(self.connection(f"/robot_{r}/path", Path_.__msgtype__), t_last,
                  Path_(header=self.header(t_last, frame_id), poses=stamped))
 
-    def images(self, r: int, d: dict, seq, kdir: Path) -> None:
-        """/robot_<r>/keyframe/image/compressed: each keyframe's left image, JPEG, at most 640 px wide."""
+    def images(self, r: int, d: dict, seq, keyframes) -> None:
+        """/robot_<r>/keyframe/image/compressed: each keyframe's left image, JPEG, at most 640 px wide
+        (``keyframes``: the robot's keyframe map, anything with a ``frame`` and a time ``t`` each)."""
         import cv2
-
-        from mrslam.vo.keyframe import MapStore
 
         Image = self.T["sensor_msgs/msg/CompressedImage"]
         ci = self.connection(f"/robot_{r}/keyframe/image/compressed", Image.__msgtype__)
         times = dict(zip(d["frames"].tolist(), d["times"].tolist(), strict=True))
-        for kf in MapStore(kdir):
+        for kf in keyframes:
             img = seq.read(int(kf.frame)).left
             if img.shape[1] > 640:
                 img = cv2.resize(img, (640, int(img.shape[0] * 640 / img.shape[1])), interpolation=cv2.INTER_AREA)
@@ -126,8 +125,10 @@ def _sequence(rep: dict):
         return None
 
 
-def export_rosbag2(run, out, storage: str = "mcap") -> dict:
-    """Write the run directory ``run`` as a ROS 2 bag ``out`` (a new directory); returns message counts."""
+def export_rosbag2(run, out, storage: str = "mcap", keyframes=None) -> dict:
+    """Write the run directory ``run`` as a ROS 2 bag ``out`` (a new directory); returns message counts.
+    ``keyframes``: a reader of a robot's keyframe map folder (:class:`mrslam.vo.keyframe.MapStore`; the caller's,
+    io/ imports nothing above it) for the keyframes' images; None: no images."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -156,8 +157,8 @@ def export_rosbag2(run, out, storage: str = "mcap") -> dict:
             bag.trajectory(r, d)
             where.update({(r, int(f)): M[:3, 3] for f, M in zip(d["frames"], d["poses"], strict=True)})
             kdir = rd.map_dir(r) / "map"
-            if seq is not None and kdir.is_dir():
-                bag.images(r, d, seq, kdir)
+            if seq is not None and keyframes is not None and kdir.is_dir():
+                bag.images(r, d, seq, keyframes(kdir))
         rows = rd.closures
         t_end = max((float(d["times"][-1]) for d in robots.values() if len(d["times"])), default=0.0)
         bag.closures(rows, where, t_end)

@@ -104,6 +104,7 @@ def test_both_kinds_of_fleet_write_one_run_directory_and_a_lost_robot_stays_alig
         assert ("relative_recall" in ev) == (name == "fleet"), ev["reference"]
     # mrslam export on a standalone robot's directory, as on the runner's
     from mrslam.io.rosbag import export_rosbag2
+    from mrslam.vo.keyframe import MapStore
 
-    counts = export_rosbag2(tmp_path / "r0", tmp_path / "bag0")
+    counts = export_rosbag2(tmp_path / "r0", tmp_path / "bag0", keyframes=MapStore)
     assert counts["/robot_0/pose"] == len(read_run_dir(tmp_path / "r0").robots[0].frames)

@@ -11,6 +11,7 @@ from mrslam.eval.protocol.records import ProtocolSummary
 from mrslam.eval.protocol.summary import BANDWIDTH_MB_S, estimated_time_ms
 from mrslam.eval.protocol.variants import SCHEMES
 from mrslam.io.atomic import write_bytes_atomic
+from place_recognition.schemes import scheme_of
 
 
 def _finish(fig, ax, ylabel: str, title: str, path: Path) -> None:
@@ -47,8 +48,8 @@ def _fig1_bytes(plt, out: Path, s: ProtocolSummary) -> None:
 def _fig7_recall(plt, out: Path, s: ProtocolSummary) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, rows in s.schemes.items():
-        if name == "centralized" or name == "query_all":
-            continue
+        if name in SCHEMES and (scheme_of(name).central or not scheme_of(name).bytes_follow_verification):
+            continue  # (the reference itself, and a scheme replayed without verifying: no recall)
         ns = [n for n, v in rows.items() if v.relative_recall_mean is not None]
         if not ns:
             continue

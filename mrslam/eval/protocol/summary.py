@@ -18,6 +18,8 @@ from mrslam.eval.protocol.records import (
     SummaryRow,
     TrialRecord,
 )
+from place_recognition.dii import SCHEMES
+from place_recognition.schemes import scheme_of
 
 
 def _backend_summary(vs: list[SchemeTrial]) -> dict[str, BackendSummary]:
@@ -208,7 +210,8 @@ def estimated_time_ms(name: str, row: SummaryRow, n: int, bandwidth_mb_s: float 
     and verification at the receiver (t_rcs + verifications x t_rgv), and the add-query's bytes over one link
     at ``bandwidth_mb_s`` (our model: sequential steps summed). None for what was not verified (query_all is
     replayed without verifying) or without a timed trial."""
-    if row.t_rgv_ms is None or row.t_rcs_ms is None or name == "query_all":
+    if row.t_rgv_ms is None or row.t_rcs_ms is None or (name in SCHEMES and
+                                                         not scheme_of(name).bytes_follow_verification):
         return None  # (t_rcs None: no timed trial at this n)
     t_ld = (row.t_ld_ms or 0.0) / max(1, n) if name.startswith("dii") else 0.0
     per_ver = row.t_rgv_ms or 0.0

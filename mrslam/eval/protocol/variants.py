@@ -10,6 +10,7 @@ from mrslam.config import Config
 from mrslam.keyframes import payload_of
 from mrslam.query import FULL, Payload
 from place_recognition.dii import SCHEMES
+from place_recognition.schemes import scheme_of
 
 #: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
 #: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>][_r<M>][_b<B>] (the lean full query of at most N
@@ -38,7 +39,7 @@ class Run:
     def verified(self) -> bool:
         """query_all sends the full query to all n-1 robots whatever they answer, so its bytes do not depend
         on verification: it is replayed without verifying (and has no recall, no back end)."""
-        return self.scheme != "query_all"
+        return scheme_of(self.scheme).bytes_follow_verification
 
 
 def scheme_run(scheme: str) -> Run:
