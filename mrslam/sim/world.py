@@ -118,32 +118,46 @@ def _resample(poses: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, n
 
 
 def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = None) -> World:
-    """The city around a trajectory of KITTI camera poses (N, 4, 4).
-
-    (Long: one sequential recipe, buildings, far row, clutter, ground, sharing the occupancy grid and the
-    generators' order: the rendered city of a seed stays the same.)"""
+    """The city around a trajectory of KITTI camera poses (N, 4, 4): buildings along both sides of the street,
+    a far row of tall blocks, clutter at the kerb, the ground (each step draws from generators seeded by the
+    place, and the ground from the clutter's last one: the city of a seed stays the same)."""
     p = params or WorldParams()
     path, tang, cam_y = _resample(np.asarray(poses, np.float64), 1.0)
     tree = cKDTree(path)
-    ground_y = cam_y + p.camera_height
-    occ: set[tuple[int, int]] = set()
+    street = _Street(path, tang, cam_y + p.camera_height, tree, seed, p)
     B = _Builder()
+    nb = _street_buildings(B, street) + _far_row(B, street)
+    nc, rng = _kerb_clutter(B, street)
+    _ground(B, street, rng)
+    return B.build(nb, nc)
 
-    def clear(center: np.ndarray, fwd: np.ndarray, w: float, d: float, clearance: float) -> bool:
+
+class _Street:
+    """The path, its tangents and ground heights, and the lots taken so far (no two boxes overlap, none on the
+    road)."""
+
+    def __init__(self, path, tang, ground_y, tree, seed: int, p: WorldParams):
+        self.path, self.tang, self.ground_y, self.tree, self.seed, self.p = path, tang, ground_y, tree, seed, p
+        self.occ: set[tuple[int, int]] = set()
+
+    def clear(self, center: np.ndarray, fwd: np.ndarray, w: float, d: float, clearance: float) -> bool:
         right = np.array([fwd[1], -fwd[0]])
         us = np.linspace(-w / 2, w / 2, max(2, int(w) + 1))
         vs = np.linspace(-d / 2, d / 2, max(2, int(d) + 1))
         pts = center + us[:, None, None] * fwd + vs[None, :, None] * right
         pts = pts.reshape(-1, 2)
-        if np.any(tree.query(pts, distance_upper_bound=clearance)[0] < clearance):
+        if np.any(self.tree.query(pts, distance_upper_bound=clearance)[0] < clearance):
             return False
         cells = {(int(np.floor(q[0])), int(np.floor(q[1]))) for q in pts}
-        if cells & occ:
+        if cells & self.occ:
             return False
-        occ.update(cells)
+        self.occ.update(cells)
         return True
 
-    # buildings along both sides
+
+def _street_buildings(B: _Builder, st: _Street) -> int:
+    """Buildings along both sides; returns how many."""
+    p, path, tang, ground_y, seed = st.p, st.path, st.tang, st.ground_y, st.seed
     total = len(path)
     nb = 0
     for side in (1, -1):
@@ -162,7 +176,7 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
             # back, so that open areas still have facades in view
             for sb_try, w_try in ((sb, w), (rng.uniform(13.0, 22.0), w * 0.7), (rng.uniform(24.0, 40.0), w * 1.5)):
                 center = P + nrm * (sb_try + d / 2) + t * (w_try / 2)
-                if clear(center, t, w_try, d, p.road_clearance):
+                if st.clear(center, t, w_try, d, p.road_clearance):
                     front = N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES))
                     sides = [N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES)) for _ in range(3)]
                     B.box(center, float(ground_y[i]), t, w_try, d, h * (1.0 if sb_try == sb else 1.3),
@@ -173,21 +187,35 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
                     break
             if not placed:
                 s += 2.0
-    # a far row: tall blocks 30-55 m from the path where nothing stands yet, so that open squares and
-    # junctions still have a skyline (and the upper image rows keypoints)
+    return nb
+
+
+def _far_row(B: _Builder, st: _Street) -> int:
+    """A far row: tall blocks 30-55 m from the path where nothing stands yet, so that open squares and
+    junctions still have a skyline (and the upper image rows keypoints); returns how many."""
+    p, path, tang, ground_y, seed = st.p, st.path, st.tang, st.ground_y, st.seed
+    nb = 0
     for side in (1, -1):
-        for i in range(0, total - 1, 12):
+        for i in range(0, len(path) - 1, 12):
             rng = np.random.default_rng([seed, 5 if side > 0 else 6, i])
             P, t = path[i], tang[i]
             nrm = side * np.array([-t[1], t[0]])
             w, d, h = rng.uniform(15.0, 35.0), rng.uniform(12.0, 20.0), rng.uniform(15.0, 40.0)
             center = P + nrm * (rng.uniform(30.0, 55.0) + d / 2) + t * (w / 2)
-            if clear(center, t, w, d, p.road_clearance):
+            if st.clear(center, t, w, d, p.road_clearance):
                 layers = [N_GROUND + N_CLUTTER + int(rng.integers(N_FACADES)) for _ in range(4)]
                 B.box(center, float(ground_y[i]), t, w, d, h, layers, rng)
                 nb += 1
-    # clutter at the kerb: parked cars, poles, trees
+    return nb
+
+
+def _kerb_clutter(B: _Builder, st: _Street):
+    """Clutter at the kerb: parked cars, poles, trees; returns how many, and the last generator drawn from
+    (the ground's)."""
+    p, path, tang, ground_y, seed = st.p, st.path, st.tang, st.ground_y, st.seed
+    total = len(path)
     nc = 0
+    rng = None
     for side in (1, -1):
         s = 0.0
         k = 0
@@ -208,14 +236,19 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
                 s += rng.uniform(3, 10)
                 continue
             center = P + nrm * (off + d / 2) + t * (w / 2)
-            if clear(center, t, w, d, p.kerb_clearance):
+            if st.clear(center, t, w, d, p.kerb_clearance):
                 layer = N_GROUND + int(rng.integers(N_CLUTTER))
                 B.box(center, float(ground_y[i]), t, w, d, h, [layer], rng, tex_m=4.0)
                 if kind == "tree":  # a crown
                     B.box(center, float(ground_y[i]) - h, t, 3.0, 3.0, 2.5, [layer], rng, tex_m=3.0)
                 nc += 1
             s += w + rng.uniform(1.0, 12.0)
-    # ground: a grid of cells near the path, heights from the nearest path point
+    return nc, rng
+
+
+def _ground(B: _Builder, st: _Street, rng: np.random.Generator) -> None:
+    """The ground: a grid of cells near the path, heights from the nearest path point."""
+    p, path, ground_y, tree = st.p, st.path, st.ground_y, st.tree
     c = p.ground_cell
     lo, hi = path.min(0) - p.ground_radius, path.max(0) + p.ground_radius
     gx = np.arange(np.floor(lo[0] / c) * c, hi[0] + c, c)
@@ -239,4 +272,3 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
             if rng.random() < 0.5:
                 q[:, 0] = -q[:, 0]
             B.quad(P, q + rng.uniform(0, 1, 2), int(rng.integers(N_GROUND)), 1.0)
-    return B.build(nb, nc)
