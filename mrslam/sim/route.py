@@ -24,12 +24,15 @@ def grid_route(
     turn_radius_m: float = 8.0,
     seed: int = 0,
 ) -> Trajectory:
-    """A route of ``legs`` street segments on a (blocks+1)^2 node grid.
-
-    (Long: one sequential recipe, the walk over the grid and its poses; each step uses the state before it.)"""
+    """A route of ``legs`` street segments on a (blocks+1)^2 node grid."""
     if blocks < 1 or legs < 1 or block_m <= 2 * turn_radius_m or speed_mps <= 0 or rate_hz <= 0:
         raise SplitError("grid route: need blocks >= 1, legs >= 1, block_m > 2 * turn radius, positive speed and rate")
-    rng = np.random.default_rng(seed)
+    pts = _walk(blocks, legs, np.random.default_rng(seed)) * block_m  # (x, z) in the ground plane
+    return _poses_along(_rounded(pts, block_m, turn_radius_m), speed_mps, rate_hz)
+
+
+def _walk(blocks: int, legs: int, rng: np.random.Generator) -> np.ndarray:
+    """The grid nodes of a random walk of ``legs`` steps (straight, left or right, never a U-turn)."""
     dirs = np.array([(1, 0), (0, 1), (-1, 0), (0, -1)])
     node = np.array([0, 0])
     heading = 1  # +z (forward of the first camera)
@@ -44,8 +47,11 @@ def grid_route(
         heading = int(rng.choice(options))
         node = node + dirs[heading]
         nodes.append(node.copy())
-    pts = np.asarray(nodes, dtype=np.float64) * block_m  # (x, z) in the ground plane
-    # Dense polyline with rounded corners (quarter arcs of radius R at turns).
+    return np.asarray(nodes, dtype=np.float64)
+
+
+def _rounded(pts: np.ndarray, block_m: float, turn_radius_m: float) -> np.ndarray:
+    """A dense polyline through ``pts`` with rounded corners (quarter arcs of radius R at turns)."""
     step, R = 0.05, turn_radius_m
     path: list[np.ndarray] = [pts[0]]
     cur = pts[0]
@@ -67,7 +73,11 @@ def grid_route(
             path.extend(centre + R * np.array([np.cos(a0 + da * t), np.sin(a0 + da * t)])
                         for t in np.linspace(0, 1, m)[1:])
             cur = b + d_out * R
-    P = np.asarray(path)
+    return np.asarray(path)
+
+
+def _poses_along(P: np.ndarray, speed_mps: float, rate_hz: float) -> Trajectory:
+    """Camera poses along the polyline at ``speed_mps``, ``rate_hz`` frames a second, in the first one's frame."""
     seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     keep = np.concatenate([[True], seg > 1e-9])

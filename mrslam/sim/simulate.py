@@ -109,9 +109,7 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
              seed: int = 0, calib: StereoCalib = KITTI00, depth: bool = False, workers: int = 2,
              threads_per_worker: int = 1, on_progress: Callable[[int, int], None] | None = None,
              replace_stale: bool = False) -> dict:
-    """Render ``frames`` of ``traj`` into a KITTI odometry root; returns a summary.
-
-    (Long: one sequential recipe, the world, the calibration files, the workers' render and the summary.)"""
+    """Render ``frames`` of ``traj`` into a KITTI odometry root; returns a summary."""
     import time
 
     root = Path(root)
@@ -119,6 +117,26 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
     poses = traj.poses
     n = len(poses)
     frames = np.arange(n) if frames is None else np.asarray(frames, dtype=np.int64)
+    _write_sequence_files(traj, root, sequence, seed, calib, depth, replace_stale)
+    todo = [int(i) for i in frames if not (seq_dir / "image_0" / f"{int(i):06d}.png").is_file()
+            or not (seq_dir / "image_1" / f"{int(i):06d}.png").is_file()
+            or (depth and not (seq_dir / "depth_0" / f"{int(i):06d}.png").is_file())]
+    t0 = time.perf_counter()
+    workers = max(1, min(workers, len(todo))) if todo else 0
+    _render(poses, calib, seed, todo, seq_dir, depth, threads_per_worker, workers, on_progress)
+    dt = time.perf_counter() - t0
+    return {"root": str(root), "sequence": sequence, "frames_rendered": len(todo),
+            "frames_skipped": int(len(frames) - len(todo)), "seconds": dt,
+            "stereo_fps": len(todo) / dt if dt > 0 and todo else 0.0, "workers": workers}
+
+
+def _write_sequence_files(traj: Trajectory, root: Path, sequence: str, seed: int, calib: StereoCalib, depth: bool,
+                          replace_stale: bool) -> None:
+    """The sequence's folders, sim.json, calib.txt, times.txt and ground truth (a different rendering already
+    there: DatasetError, or its images deleted with ``replace_stale``)."""
+    seq_dir = root / "sequences" / sequence
+    poses = traj.poses
+    n = len(poses)
     digest = trajectory_digest(poses)
     meta = {"format": "mrslam-sim", "render_version": RENDER_VERSION, "seed": seed, "trajectory_sha": digest,
             "frames_total": n, "calib": calib.to_dict()}
@@ -140,11 +158,11 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
     write_text_atomic(seq_dir / "times.txt", "".join(f"{0.1 * i:.6e}\n" for i in range(n)))
     (root / "poses").mkdir(parents=True, exist_ok=True)
     write_text_atomic(root / "poses" / f"{sequence}.txt", format_kitti(traj))
-    todo = [int(i) for i in frames if not (seq_dir / "image_0" / f"{int(i):06d}.png").is_file()
-            or not (seq_dir / "image_1" / f"{int(i):06d}.png").is_file()
-            or (depth and not (seq_dir / "depth_0" / f"{int(i):06d}.png").is_file())]
-    t0 = time.perf_counter()
-    workers = max(1, min(workers, len(todo))) if todo else 0
+
+
+def _render(poses, calib: StereoCalib, seed: int, todo: list[int], seq_dir: Path, depth: bool,
+            threads_per_worker: int, workers: int, on_progress) -> None:
+    """Render the frames ``todo``: in this process (one worker) or in a pool of ``workers`` processes."""
     if workers == 1:
         class _Q:
             def __init__(self):
@@ -178,7 +196,3 @@ def simulate(traj: Trajectory, root: str | Path, sequence: str = "00", frames: n
                         if res.ready():
                             break
                 res.get()
-    dt = time.perf_counter() - t0
-    return {"root": str(root), "sequence": sequence, "frames_rendered": len(todo),
-            "frames_skipped": int(len(frames) - len(todo)), "seconds": dt,
-            "stereo_fps": len(todo) / dt if dt > 0 and todo else 0.0, "workers": workers}
