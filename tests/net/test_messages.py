@@ -4,17 +4,8 @@ import numpy as np
 import pytest
 
 from mrslam.net.codec import MsgType, decode, encode
-from mrslam.net.messages import (
-    FULL,
-    LEAN_GRID,
-    Payload,
-    WireSizes,
-    full_query_fields,
-    full_query_from,
-    full_query_of,
-    lean_features_within,
-    lean_subset,
-)
+from mrslam.net.messages import WireSizes, full_query_fields, full_query_from
+from mrslam.query import FULL, LEAN_GRID, Payload, full_query_of, lean_features_within, lean_subset
 from place_recognition.bow import bow_from_words
 from place_recognition.schemes import FullQuery, VerificationReply
 from place_recognition.verification import FrameFeatures
@@ -43,8 +34,9 @@ def _wire(fq, K_rx=K):
 def test_the_lean_query_is_what_the_receiver_rebuilds_and_under_a_third_of_the_full_one():
     kp, octv, desc, pts, words, idf = _frame()
     bow = bow_from_words(words, idf)
-    full = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow)
-    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600), K, words)
+    full = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=Payload("lean", 600), K=K,
+                         words=words)
     for fq in (full, lean):
         data, back = _wire(fq)
         assert len(data) == WireSizes().full_query(fq)  # the replay's sizes are the wire's
@@ -92,7 +84,7 @@ def test_a_full_query_travels_with_its_senders_camera_and_a_lean_one_is_back_pro
     from place_recognition.verification import same_camera
 
     kp, octv, desc, pts, words, idf = _frame(50)
-    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, Payload("lean", 20), K, words)
+    lean = full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, payload=Payload("lean", 20), K=K, words=words)
     K2 = np.array([[458.0, 0, 367.2], [0, 457.0, 248.4], [0, 0, 1]])  # another robot's (EuRoC-like) camera
     for rx in (None, K, K2):
         _d, back = _wire(lean, rx)
@@ -104,9 +96,9 @@ def test_a_full_query_travels_with_its_senders_camera_and_a_lean_one_is_back_pro
     _d, back = _wire(anon, K2)
     assert back.features.camera is None
     assert not np.allclose(back.features.points, lean.features.points)  # (through K2: other rays)
-    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL), None)
+    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, payload=FULL), None)
     assert len(back.features.keypoints) == 50 and back.features.camera is None
-    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, None, FULL, K2), None)
+    _data, back = _wire(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, payload=FULL, K=K2), None)
     assert same_camera(back.features.camera, K2)
     from mrslam.net.codec import WireError
 
@@ -127,7 +119,8 @@ def test_a_byte_budgets_room_sizes_the_lean_query_to_the_byte_between_its_floor_
     sizes = WireSizes()
 
     def lean(room):
-        return full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, pay, K, words, room)
+        return full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=pay, K=K, words=words,
+                             room=room)
 
     reply = sizes.verification_response(VerificationReply(0, 0, True, np.eye(4), information=np.eye(6),
                                                           reason="x" * 300))
@@ -143,9 +136,10 @@ def test_a_byte_budgets_room_sizes_the_lean_query_to_the_byte_between_its_floor_
     assert len(lean(None).features.keypoints) == 600  # no budget
     assert len(lean(-5_000.0).features.keypoints) == 600  # in debt: the floor
     assert len(lean(1e9).features.keypoints) == 1100  # never past the second round's
-    assert len(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, Payload("lean", 600, 10, 0), K,
-                             words, 1e9).features.keypoints) == int(np.isfinite(pts[:, 2]).sum())
-    assert full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow, FULL, K, words, 1e3).features is not None
+    assert len(full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=Payload("lean", 600, 10, 0),
+                             K=K, words=words, room=1e9).features.keypoints) == int(np.isfinite(pts[:, 2]).sum())
+    assert full_query_of(0, 5, 1.0, 0.2, kp, octv, desc, pts, 386.0, bow=bow, payload=FULL, K=K,
+                         words=words, room=1e3).features is not None
 
 
 def _size_of(n: int) -> int:

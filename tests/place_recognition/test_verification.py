@@ -562,7 +562,8 @@ def test_a_query_from_another_camera_verifies_as_from_the_same_one_on_real_kitti
     from mrslam.io.common import StereoCalib
     from mrslam.keyframes import frame_features, payload_of
     from mrslam.net.codec import MsgType, decode, encode
-    from mrslam.net.messages import FULL, full_query_fields, full_query_from, full_query_of
+    from mrslam.net.messages import full_query_fields, full_query_from
+    from mrslam.query import FULL, full_query_of
     from mrslam.vo.stereo import stereo_features
 
     seq = KittiSequence.open(kitti_root, "00")
@@ -583,7 +584,7 @@ def test_a_query_from_another_camera_verifies_as_from_the_same_one_on_real_kitti
                                  cfg.vo.fast_threshold)
             for pay in (FULL, payload_of(cfg)):
                 fq = full_query_of(1, j, 0.0, 0.0, sf.keypoints, sf.octaves, sf.descriptors, sf.points,
-                                   cal.fx * cal.baseline, None, pay, K2)
+                                   cal.fx * cal.baseline, payload=pay, K=K2)
                 m = decode(encode(MsgType.VERIFICATION_QUERY, 1, 1, 0, 0, **full_query_fields(fq)), 1)
                 r = verify(a, full_query_from(m, K).features, K)
                 assert r.accepted, (j, s, crop, pay.kind, r.reason)

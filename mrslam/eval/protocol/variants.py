@@ -7,8 +7,10 @@ import re
 from dataclasses import dataclass
 
 from mrslam.config import Config
-from mrslam.net.messages import FULL, Payload
+from mrslam.keyframes import payload_of
+from mrslam.query import FULL, Payload
 from place_recognition.dii import SCHEMES
+from place_recognition.schemes import scheme_of
 
 #: the paper's schemes run with the paper's full query (Table II); beyond the paper, variants named
 #: SCHEME_k<K> (top-K partial responses) or SCHEME_lean[<N>][_r<M>][_b<B>] (the lean full query of at most N
@@ -24,19 +26,20 @@ _VARIANT = re.compile(r"(dii|centralized|query_all_gv1|query_all)_(k(\d+)|lean(\
 @dataclass(frozen=True)
 class Run:
     """One replay of a trial: its name (a scheme or a variant), the scheme, the full query's payload, the
-    partial responses' top-K (None: the configured one) and the byte budget per add-query (0: none)."""
+    partial responses' top-K (None: the configured one) and the byte budget per add-query (0: none, None: the
+    configured one)."""
 
     name: str
     scheme: str
     payload: Payload
     top_k: int | None = None
-    budget: int = 0
+    budget: int | None = 0  # None: the configuration's
 
     @property
     def verified(self) -> bool:
         """query_all sends the full query to all n-1 robots whatever they answer, so its bytes do not depend
         on verification: it is replayed without verifying (and has no recall, no back end)."""
-        return self.scheme != "query_all"
+        return scheme_of(self.scheme).bytes_follow_verification
 
 
 def scheme_run(scheme: str) -> Run:
@@ -52,11 +55,10 @@ def parse_variant(name: str, cfg: Config) -> Run:
                          f"{', '.join(VARIANT_EXAMPLES)})")
     if m.group(3):
         return Run(name, m.group(1), FULL, top_k=int(m.group(3)))
-    pr = cfg.place_recognition
-    n = int(m.group(4)) if m.group(4) else pr.full_query_features
-    second = int(m.group(5)) if m.group(5) is not None else pr.second_round_min_inliers
-    budget = int(m.group(6)) if m.group(6) is not None else pr.byte_budget
-    return Run(name, m.group(1), Payload("lean", n, second, pr.second_round_features), budget=budget)
+    n = int(m.group(4)) if m.group(4) else None
+    second = int(m.group(5)) if m.group(5) is not None else None
+    budget = int(m.group(6)) if m.group(6) is not None else None  # (None: the configuration's)
+    return Run(name, m.group(1), payload_of(cfg, kind="lean", features=n, second_round=second), budget=budget)
 
 
 def runs_of(schemes: tuple[str, ...], variants: tuple[str, ...], cfg: Config) -> list[Run]:
