@@ -141,8 +141,7 @@ class NetConfig:
     fleet: str = "mrslam"
     query_timeout_s: float = field(default=0.5, metadata=_range(0.001, 600.0))
     verify_timeout_s: float = field(default=2.0, metadata=_range(0.001, 600.0))  # full queries (verification)
-    # re-sends of a query that got no reply (3: at 10 % loss each way a query is lost on all 4 attempts about
-    # once in 800, against once in 28 on 2; see benchmarks/results, the runner's lossy run)
+    # re-sends of a query that got no reply (the runner's lossy run: benchmarks/results/lossy_run.json)
     retries: int = field(default=3, metadata=_range(0, 100))
     # once a query of a type went unanswered (or with injected faults), its first attempts wait a measured round
     # trip (srtt + 4 rttvar of that type, at least min_timeout_s), its last the full timeout: a lost message then

@@ -119,14 +119,13 @@ class VerificationParams:
     # the visibility check: reject when of the candidate's (a's) points the pose puts inside the query's (b's)
     # image and in front of it, and of b's points in a's image, the larger share matched as inliers is under
     # min_visibility (0: off); the coverage check: reject when the inliers occupy under min_coverage of the
-    # grid cells a's keypoints occupy (0: off). Both set on the real EuRoC tuning half (benchmarks/results,
-    # issue 36): the largest 0.005 step at most 0.9x the smallest value among its right poses (lean and every
-    # feature, 0.15 m gate): visibility 0.042 -> 0.035, coverage 0.154 -> 0.135
+    # grid cells a's keypoints occupy (0: off). Both set on the real EuRoC tuning half (how, and the values
+    # behind them: benchmarks/results/README.md, issue 36's second pass)
     min_visibility: float = 0.035
     min_coverage: float = 0.135
     # a systematic floor added to every accepted pose's covariance (per axis, 1 sigma): what the measurement
     # model leaves out; the gate above applies to the covariance without it. From the tuning half (every
-    # feature, default gate): the mean excess of the squared error over the predicted variance, 0.85 cm /
-    # 0.16 deg per axis, rounded up
+    # feature, default gate): the mean excess of the squared error over the predicted variance, rounded up
+    # (benchmarks/results/README.md, issue 36's second pass)
     floor_t_m: float = 0.01
     floor_deg: float = 0.2
