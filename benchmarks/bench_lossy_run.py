@@ -6,8 +6,9 @@ time (VO and add-queries), accepted closures, retries and final timeouts, and th
     python benchmarks/bench_lossy_run.py --kitti ROOT --robot-frames 0:150,100:250,200:350,300:450
         [--drop-rate 0.1] [--delay 50] [--retries 1,3]
 
-The replay scheduler issues the fleet's add-queries one at a time in dataset-time order (deterministic, the
-replay's bytes), so every lost message's wait adds to the run; ``--retries`` compares re-send counts.
+The replay scheduler issues the fleet's add-queries in dataset-time order, their lookups (partial queries) one
+at a time and each one's full queries overlapping the next lookups (deterministic, the replay's bytes), so a
+lost partial query's wait adds to the run; ``--retries`` compares re-send counts.
 """
 
 from __future__ import annotations

@@ -45,13 +45,14 @@ class RobotAssembly:
 
     @classmethod
     def of(cls, cfg, K: np.ndarray, fb: float, *, payload: Payload | None = None, byte_budget: int | None = None,
-           top_k: int | None = None) -> RobotAssembly:
-        """The configuration's robot; ``payload``, ``byte_budget``, ``top_k``: a replay's own instead."""
+           top_k: int | None = None, ordered: bool = False) -> RobotAssembly:
+        """The configuration's robot; ``payload``, ``byte_budget``, ``top_k``: a replay's own instead;
+        ``ordered``: a runner's robot in replay order (``Selection.ordered``)."""
         pr, net = cfg.place_recognition, cfg.net
         payload = payload or payload_of(cfg)
         budget = pr.byte_budget if byte_budget is None else byte_budget
         return cls(K, float(fb), payload, budget if payload.kind == "lean" else 0, top_k or pr.top_k,
-                   verification_params(cfg), selection_params(cfg), net.query_timeout_s, net.verify_timeout_s,
+                   verification_params(cfg), selection_params(cfg, ordered), net.query_timeout_s, net.verify_timeout_s,
                    net.retries)
 
     def verify(self, cand: FrameFeatures, query: FrameFeatures):

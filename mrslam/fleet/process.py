@@ -20,7 +20,7 @@ import numpy as np
 from mrslam.assembly import RobotAssembly
 from mrslam.fleet.node import CentralNode, GraphCollector, RobotNode
 from mrslam.io.fleetspec import FleetSpec
-from mrslam.keyframes import endpoint_limits, selection_params
+from mrslam.keyframes import endpoint_limits
 from mrslam.net.codec import Message, MsgType
 from mrslam.net.messages import RUNNER_ID, SERVER_ID, member_id, member_name, robot_key
 from mrslam.net.transport import Endpoint, Faults
@@ -65,8 +65,7 @@ class RobotProcess:
                            spec.auth_file, adaptive_timeouts=net.adaptive_timeouts,
                            min_timeout_s=net.min_timeout_s, keys=_keys(spec, robot), **endpoint_limits(net))
         # (replay order: candidates only before the query in it, Selection.ordered; the runner pipelines)
-        parts = RobotAssembly.of(self.cfg, c.K, self.fb)
-        parts = parts.replace(selection=selection_params(self.cfg, ordered=not spec.realtime))
+        parts = RobotAssembly.of(self.cfg, c.K, self.fb, ordered=not spec.realtime)
         self.node = RobotNode(robot, self.n, self.ep, self.voc, parts, spec.scheme)
         # every robot can align the fleet from what it received; the runner asks the lowest live id
         self.graph = GraphCollector(self.node, self.cfg)

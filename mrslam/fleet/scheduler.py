@@ -49,8 +49,8 @@ class ReplayScheduler:
         self.kills = sorted(kills, key=lambda k: k[1])
         self.pending: list[tuple[float, int, int]] = []
         self.in_flight: tuple[int, int, float] | None = None  # the add-query whose lookup is under way
-        # add-queries past their lookup, their full queries out: (robot, kf) -> (robots they read, start time)
-        self.verifying: dict[tuple[int, int], tuple[frozenset, float]] = {}
+        # add-queries past their lookup, their full queries out: (robot, kf) -> when the add-query started
+        self.verifying: dict[tuple[int, int], float] = {}
         self.results: list[dict] = []  # add-query results, in the order they were issued (replay: dataset time)
         self.issued: dict[tuple[int, int], int] = {}
         self._order: list[float] = []  # each result's issue number
@@ -74,7 +74,7 @@ class ReplayScheduler:
             s.progress_dt = float("inf")
         elif kind == "lookup":
             if self.in_flight and self.in_flight[0] == r and self.in_flight[1] == ev["kf"]:
-                self.verifying[(r, int(ev["kf"]))] = (frozenset(int(d) for d in ev.get("dests", ())), self.in_flight[2])
+                self.verifying[(r, int(ev["kf"]))] = self.in_flight[2]
                 self.in_flight = None
         elif kind == "add":
             s.adds += 1
@@ -124,7 +124,7 @@ class ReplayScheduler:
             if r in self.st and not self.st[r].dead:
                 out.append(Command("kill", r, fraction=f))
         late = ([self.in_flight[:2]] if self.in_flight and now - self.in_flight[2] > self.deadline_s else []) + \
-            [k for k, (_reads, t) in self.verifying.items() if now - t > self.deadline_s]
+            [k for k, t in self.verifying.items() if now - t > self.deadline_s]
         for r, k in late:
             self.warnings.append(f"add-query of robot {r} keyframe {k} got no result within {self.deadline_s:.0f} s")
             self.timeouts += 1

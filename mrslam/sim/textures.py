@@ -185,8 +185,9 @@ def bank_path(seed: int, n_facades: int, n_ground: int, n_clutter: int, root: Pa
 
 def cached_texture_bank(seed: int, n_facades: int = 192, n_ground: int = 4, n_clutter: int = 32) -> np.ndarray:
     """:func:`texture_bank`, kept on disk because generating it is slow and every renderer of the same seed
-    (each simulate worker, each run) needs it: they load it instead (its time and size: docs/results.md). A file that does not load as the expected array is
-    generated again and replaced; a cache that cannot be written is only a slower start."""
+    (each simulate worker, each run) needs it: they load it instead (its time and size: docs/results.md). A
+    file that does not load as the expected array is generated again and replaced; a cache that cannot be
+    written is only a slower start."""
     root = cache_dir()
     if root is None:
         return texture_bank(seed, n_facades, n_ground, n_clutter)
