@@ -95,7 +95,9 @@ def test_members_join_die_and_leave_across_namespaces(world, tmp_path, hosts):
     try:
         for r in (0, 1):
             _wait_for(tmp_path, r, f"robot {r}: mapping, members [0, 1]", t0 + 5, "mapping without 2")
-        procs[2] = _robot(world, tmp_path, 2, hosts, secret, "--fast", "--linger", "14")
+        # (2 must outlive 0 to see it leave: 0 maps at the camera's rate, lingers, aligns and writes its outputs
+        # first; on a loaded machine that took longer than 2's 14 s linger once)
+        procs[2] = _robot(world, tmp_path, 2, hosts, secret, "--fast", "--linger", "30")
         for r in (0, 1):
             _wait_for(tmp_path, r, f"robot {r}: members [0, 1, 2]", t0 + 14, "2 taken in")
         time.sleep(1.0)
