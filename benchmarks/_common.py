@@ -55,5 +55,23 @@ def save(name: str, data: dict) -> Path:
     return path
 
 
+def mrslam_run(argv: list[str], out: Path, code: Path = ROOT, what: str = "mrslam run") -> tuple[dict, float]:
+    """``python -m mrslam run ARGV --out OUT`` from checkout ``code`` (its own package on PYTHONPATH), OUT emptied
+    first: (its report.json, the command's wall time in seconds); SystemExit with its stderr's tail if it fails."""
+    import os
+    import shutil
+    import subprocess
+
+    shutil.rmtree(out, ignore_errors=True)
+    env = dict(os.environ, PYTHONPATH=str(code))
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "mrslam", "run", *argv, "--out", str(out)], cwd=code, env=env,
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if p.returncode:
+        raise SystemExit(f"{what}: mrslam run failed ({p.returncode}):\n{p.stderr[-3000:]}")
+    return json.loads((Path(out) / "report.json").read_text()), wall
+
+
 def dump(obj) -> str:
     return json.dumps(obj, indent=2)

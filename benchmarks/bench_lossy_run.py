@@ -14,27 +14,15 @@ lost partial query's wait adds to the run; ``--retries`` compares re-send counts
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-from _common import ROOT, save
+from _common import mrslam_run, save
 
 
 def _run(args, out: Path, sets: list[str]) -> dict:
-    cmd = [sys.executable, "-m", "mrslam", "run", "--kitti", args.kitti, "--sequence", args.sequence,
-           "--robot-frames", args.robot_frames, "--out", str(out)]
-    for s in sets:
-        cmd += ["--set", s]
-    t = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    wall = time.perf_counter() - t
-    if p.returncode:
-        raise SystemExit(f"mrslam run failed ({p.returncode}): {p.stderr[-2000:]}")
-    rep = json.loads((out / "report.json").read_text())
+    argv = ["--kitti", args.kitti, "--sequence", args.sequence, "--robot-frames", args.robot_frames]
+    rep, wall = mrslam_run(argv + [x for s in sets for x in ("--set", s)], out)
     return {"sets": sets, "wall_s": round(wall, 1), "fleet_s": round(rep["wall_s"], 1),
             "accepted": rep["closures"]["accepted"], "verified": rep["closures"]["verified"],
             "retries": rep["faults"].get("retries"), "final_timeouts": rep.get("query_timeouts")}

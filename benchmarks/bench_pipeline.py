@@ -11,29 +11,15 @@ the accepted closures, and the mean fleet-time ratio this / baseline.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-from _common import ROOT, save
+from _common import ROOT, mrslam_run, save
 
 
 def _run(code: Path, args, out: Path) -> dict:
-    shutil.rmtree(out, ignore_errors=True)
-    env = dict(os.environ, PYTHONPATH=str(code))
-    t = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "mrslam", "run", "--kitti", args.kitti, "--sequence", args.sequence,
-                        "--robot-frames", args.robot_frames, "--out", str(out)], cwd=code, env=env,
-                       capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    if p.returncode:
-        raise SystemExit(f"{code}: mrslam run failed ({p.returncode}): {p.stderr[-2000:]}")
-    rep = json.loads((out / "report.json").read_text())
+    rep, wall = mrslam_run(["--kitti", args.kitti, "--sequence", args.sequence, "--robot-frames", args.robot_frames],
+                           out, code, what=str(code))
     return {"fleet_s": round(rep["wall_s"], 1), "wall_s": round(wall, 1), "accepted": rep["closures"]["accepted"]}
 
 

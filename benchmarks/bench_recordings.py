@@ -28,12 +28,10 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-from _common import ROOT, save
+from _common import ROOT, mrslam_run, save
 
 DATA = Path(os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
 
@@ -122,19 +120,12 @@ BAG_FLAGS = ["--left-topic", "/cam0/image_raw", "--right-topic", "/cam1/image_ra
 
 def _run(name: str, robot_data: str, work: Path, extra=()) -> dict:
     out = work / f"run_{name}"
-    shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "mrslam", "run", "--robot-data", robot_data, *extra, "--compare", "centralized",
-           "--out", str(out)]
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    wall = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise SystemExit(f"{name}: mrslam run failed ({p.returncode}):\n{p.stderr[-3000:]}")
-    rep = json.loads((out / "report.json").read_text())
+    argv = ["--robot-data", robot_data, *extra, "--compare", "centralized"]
+    rep, wall = mrslam_run(argv, out, what=name)
     run = json.loads((out / "run.json").read_text())
     acc = rep.get("accuracy") or {}
     c = rep["closures"]
-    res = {"command": " ".join(cmd[2:]), "wall_s": round(wall, 1),
+    res = {"command": " ".join(["mrslam", "run", *argv, "--out", str(out)]), "wall_s": round(wall, 1),
            "recordings": [x["label"] for x in run["recordings"]], "parts": run["parts"],
            "ground_truth": run["ground_truth"], "frames": rep["frames"], "keyframes": rep["keyframes"],
            "closures_accepted": c["accepted"], "closures_verified": c["verified"],
