@@ -155,6 +155,8 @@ class _Replay:
                  signed: bool = False, cameras: dict[int, tuple[np.ndarray, float]] | None = None):
         self.robots = sorted(maps)
         self.cameras = cameras  # robot -> (K, fb) of its own camera (robots with different cameras)
+        # each such robot's assembly in its own camera, made once
+        self._own_parts = {r: parts.replace(K=K, fb=float(fb)) for r, (K, fb) in (cameras or {}).items()}
         self.kfs = {(r, k.index): k for r in self.robots for k in maps[r]}
         self.parts, self.strategy = parts, scheme_of(scheme)
         self.results: list[QueryResult] = []
@@ -197,10 +199,7 @@ class _Replay:
 
     def robot_parts(self, r: int) -> RobotAssembly:
         """Robot r's assembly: the replay's, in r's own camera when robots differ (``cameras``)."""
-        if self.cameras and r in self.cameras:
-            K, fb = self.cameras[r]
-            return self.parts.replace(K=K, fb=float(fb))
-        return self.parts
+        return self._own_parts.get(r, self.parts)
 
     def own_features(self, r: int, ki: int) -> FrameFeatures:
         """Robot r's keyframe ki as its own robot verifies it (in its own camera when robots differ)."""
