@@ -4,7 +4,7 @@ time (VO and add-queries), accepted closures, retries and final timeouts, and th
 
     mrslam simulate --trajectory ../shared/data/kitti/poses/00.txt --out ROOT --frames 0:450
     python benchmarks/bench_lossy_run.py --kitti ROOT --robot-frames 0:150,100:250,200:350,300:450
-        [--drop-rate 0.1] [--delay 50] [--retries 1,3]
+        [--drop-rate 0.1] [--delay 50] [--retries 3] [--hedge 1,2]
 
 The replay scheduler issues the fleet's add-queries in dataset-time order, their lookups (partial queries) one
 at a time and each one's full queries overlapping the next lookups (deterministic, the replay's bytes), so a
@@ -14,6 +14,7 @@ lost partial query's wait adds to the run; ``--retries`` compares re-send counts
 from __future__ import annotations
 
 import argparse
+import itertools
 import tempfile
 from pathlib import Path
 
@@ -35,21 +36,28 @@ def main() -> None:
     ap.add_argument("--robot-frames", required=True)
     ap.add_argument("--drop-rate", type=float, default=0.1)
     ap.add_argument("--delay", type=float, default=50.0)
-    ap.add_argument("--retries", default="1,3")
+    ap.add_argument("--retries", default="3")
+    ap.add_argument("--hedge", default="1,2")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="mrslam-lossy-run-"))
     loss = [f"net.drop_rate={a.drop_rate}", f"net.delay_ms={a.delay}"]
     _run(a, tmp / "warmup", [])  # (the first run of a root pays for caches: the vocabulary, the OS's files)
     res = {"free": _run(a, tmp / "free", [])}
     print("free", res["free"], flush=True)
-    for r in a.retries.split(","):
-        name = f"loss_retries{r}"
-        res[name] = _run(a, tmp / name, [*loss, f"net.retries={r}"])
-        f = res["free"]
-        res[name]["fleet_ratio"] = round(res[name]["fleet_s"] / f["fleet_s"], 2)
-        res[name]["wall_ratio"] = round(res[name]["wall_s"] / f["wall_s"], 2)
-        res[name]["closures_ratio"] = round(res[name]["accepted"] / max(1, f["accepted"]), 3)
+    for r, h in itertools.product(a.retries.split(","), a.hedge.split(",")):
+        name = f"loss_retries{r}_hedge{h}"
+        res[name] = _run(a, tmp / name, [*loss, f"net.retries={r}", f"net.hedged_copies={h}"])
         print(name, res[name], flush=True)
+    # a second fault-free run last: the ratios are to the mean of the two (the machine's load drifts)
+    res["free_again"] = _run(a, tmp / "free_again", [])
+    print("free_again", res["free_again"], flush=True)
+    base = {k: (res["free"][k] + res["free_again"][k]) / 2 for k in ("fleet_s", "wall_s", "accepted")}
+    for name, x in res.items():
+        if name.startswith("loss"):
+            x["fleet_ratio"] = round(x["fleet_s"] / base["fleet_s"], 2)
+            x["wall_ratio"] = round(x["wall_s"] / base["wall_s"], 2)
+            x["closures_ratio"] = round(x["accepted"] / max(1, res["free"]["accepted"]), 3)
+            print(name, {k: x[k] for k in ("fleet_ratio", "wall_ratio", "closures_ratio")}, flush=True)
     save("lossy_run", {"kitti": a.kitti, "robot_frames": a.robot_frames, "drop_rate": a.drop_rate,
                        "delay_ms": a.delay, "runs": res})
 

@@ -120,6 +120,7 @@ def verify_pair(cand: FrameFeatures, query: FrameFeatures, K: np.ndarray, params
 
 
 def endpoint_limits(net) -> dict:
-    """:class:`~mrslam.net.transport.Endpoint`'s query rate limits from ``net`` (``net.*_rate_per_s``, ``*_burst``)."""
+    """:class:`~mrslam.net.transport.Endpoint`'s query rate limits from ``net`` (``net.*_rate_per_s``, ``*_burst``)
+    and its hedged copies (``net.hedged_copies``)."""
     return {"query_limit": (net.query_rate_per_s, net.query_burst),
-            "verify_limit": (net.verify_rate_per_s, net.verify_burst)}
+            "verify_limit": (net.verify_rate_per_s, net.verify_burst), "hedge": net.hedged_copies}

@@ -235,6 +235,10 @@ class Faults:
 #: the runner are the experiment harness's own channel and stay clean
 FAULTY = {MsgType.PARTIAL_QUERY, MsgType.PARTIAL_RESPONSE, MsgType.VERIFICATION_QUERY,
           MsgType.VERIFICATION_RESPONSE, MsgType.ODOMETRY, MsgType.CLOSURE, MsgType.POSTINGS}
+#: query types sent in several copies at once after their first loss (small, and on every add-query's path)
+HEDGED = {MsgType.PARTIAL_QUERY}
+#: replies sent in several copies by an endpoint whose links lost a query (small: a score list, a pose)
+HEDGED_REPLIES = {MsgType.PARTIAL_RESPONSE, MsgType.VERIFICATION_RESPONSE}
 #: queries whose replies are data traffic too, whatever their type (a hand-off chunk's acknowledgement)
 FAULTY_REPLIES = {MsgType.POSTINGS}
 

@@ -43,6 +43,8 @@ from mrslam.net.codec import (
 from mrslam.net.links import (
     FAULTY,
     FAULTY_REPLIES,
+    HEDGED,
+    HEDGED_REPLIES,
     REPLAY_WINDOW,
     Faults,
     NetError,
@@ -85,7 +87,7 @@ class Endpoint:
                  auth_file: str | None = None, host: str = "127.0.0.1", tls: TlsFiles | None = None,
                  adaptive_timeouts: bool = True, min_timeout_s: float = 0.05, client: bool = False,
                  keys=None, query_limit: tuple[float, float] = (50.0, 200.0),
-                 verify_limit: tuple[float, float] = (20.0, 60.0)):
+                 verify_limit: tuple[float, float] = (20.0, 60.0), hedge: int = 2):
         self.fleet, self.robot, self.fid = fleet, robot, fleet_id(fleet)
         # keys (mrslam.net.certs.SigningKeys): every message sent is signed, every one received must be signed by
         # its sender's key and not seen before (its seq within a window of the sender's latest)
@@ -96,6 +98,10 @@ class Endpoint:
         # timeout, so a lost message costs about a round trip instead of the fixed timeout (from the first
         # unanswered query of that type on, or at once with injected faults)
         self.adaptive, self.min_timeout_s = adaptive_timeouts, min_timeout_s
+        if hedge < 1:
+            raise NetError(f"hedged copies {hedge} < 1")
+        self.hedge = hedge  # copies of a hedged query type sent at once after its first loss (1: no hedging)
+        self._held: list = []  # (until, query): queries whose every reply was lost, kept open as on a real link
         self.rtt: dict[MsgType, RttEstimator] = {}
         self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls, fleet, members, client)
         self.sent, self.received = ByteCounter(), ByteCounter()
@@ -283,13 +289,20 @@ class Endpoint:
             replies, delayed = [], False
             lossy = m.type in FAULTY_REPLIES
             for mtype, data in encoded:
-                if not self._lost(mtype, lossy):
-                    replies.append(data)
-                    delayed |= mtype in FAULTY or lossy
+                # (a small reply on lossy links goes out in copies too; its asker keeps one)
+                for c in range(self.hedge if mtype in HEDGED_REPLIES and self._links_lose() else 1):
+                    if c:
+                        self.sent.add(mtype, len(data))  # (the copy is on the wire too)
+                    if not self._lost(mtype, lossy):
+                        replies.append(data)
+                        delayed |= mtype in FAULTY or lossy
 
             def send() -> None:
                 for data in replies:
                     query.reply(k, data)
+                if not replies and encoded:  # every reply lost on the way: the asker hears nothing, not an end
+                    self._hold(query)
+                    return
                 query.drop()  # the query's end: its asker stops waiting for more replies
 
             if delayed:
@@ -298,6 +311,18 @@ class Endpoint:
                 send()
 
         self._keep.append(self.session.declare_queryable(k, cb))
+
+    def _links_lose(self) -> bool:
+        """Whether this endpoint's links lost a message: one of its queries went unanswered (adaptive mode)."""
+        return self.adaptive and self.hedge > 1 and any(e.lost for e in list(self.rtt.values()))
+
+    def _hold(self, query) -> None:
+        """Keep a query whose replies were all lost open, so that its asker waits out its own timeout instead
+        of learning of the loss from the query's end; dropped a minute later."""
+        now = time.monotonic()
+        with self._seq_lock:
+            self._held = [(u, q) for u, q in self._held if u > now]
+            self._held.append((now + 60.0, query))
 
     def request(self, topic: str, receiver: int, mtype: MsgType, timeout_s: float, counter: ByteCounter | None = None,
                 **fields) -> list[Message]:
@@ -310,61 +335,144 @@ class Endpoint:
 
         ``counter`` (optional) also receives the bytes of these queries and of their replies, so that a
         caller can account the traffic of one operation while other traffic flows through the endpoint.
-        A query without a reply within ``timeout_s`` is sent again up to ``retries`` times.
+        A query without a reply within ``timeout_s`` is sent again up to ``retries`` times. Once a query of a
+        hedged type (:data:`HEDGED`: the partial queries, small and on every add-query's critical path) went
+        unanswered, each is sent ``hedge`` times at once and the first copy answered counts: a lost copy then
+        costs nothing instead of a timeout and a round trip (the bytes of that type grow ``hedge`` times; a
+        repeated add-query inserts nothing twice). Likewise an endpoint that lost a query sends its small
+        replies (:data:`HEDGED_REPLIES`) in ``hedge`` copies; the asker keeps one.
         """
         out: list[list[Message]] = [[] for _ in targets]
         todo = list(range(len(targets)))
         est = self.rtt.setdefault(mtype, RttEstimator())
-        for attempt in range(retries + 1):
-            if attempt:
-                self.stats["retries"] += len(todo)
-            pending = []
-            t_send = time.monotonic()
-            wait_s = timeout_s
-            # (once this type lost a query, or with injected faults: on clean links every attempt waits the
-            # full timeout, so a slow reply is not asked again and the bytes are the replay's)
-            if self.adaptive and attempt < retries and (est.lost or self.faults.active):
-                wait_s = est.timeout(timeout_s, self.min_timeout_s) * (2**attempt)
-                wait_s = min(wait_s, timeout_s)
-            if mtype in FAULTY:
-                self.faults.wait()  # the links' delay (concurrent on the n links)
-            for i in todo:
-                topic, receiver, fields = targets[i]
-                data = self._encode(mtype, receiver, **fields)
-                if counter is not None:
-                    counter.add(mtype, len(data))
-                k = key(self.fleet, *topic.split("/"))
-                if self._lost(mtype):  # the query never arrives: its get would time out
-                    pending.append((i, None))
-                    continue
-                # no consolidation: a queryable may answer with several messages on the same key
-                pending.append((i, self.session.get(k, payload=data, timeout=wait_s,
-                                                    consolidation=self._no_consolidation)))
-            t_end = time.monotonic() + wait_s
-            for i, replies in pending:
-                if replies is None:
-                    continue
-                for r in replies:
-                    if r.ok is not None:
-                        m = self._decode(r.ok.payload.to_bytes(), r.ok.key_expr)
-                        if m is not None:
-                            if not out[i]:
-                                est.sample(time.monotonic() - t_send)
-                            out[i].append(m)
-                            if counter is not None:
-                                counter.add(m.type, m.nbytes)
-            if any(r is None for _i, r in pending):  # a lost query costs its timeout, as on a real link
-                time.sleep(max(0.0, t_end - time.monotonic()))
-            todo = [i for i in todo if not out[i]]
-            if not todo:
-                break
-            est.lost = True
+        got = _Replies(self, len(targets), est, counter)
+        try:
+            for attempt in range(retries + 1):
+                if attempt:
+                    self.stats["retries"] += len(todo)
+                wait_s = timeout_s
+                # (once this type lost a query, or with injected faults: on clean links every attempt waits the
+                # full timeout, so a slow reply is not asked again and the bytes are the replay's)
+                if self.adaptive and attempt < retries and (est.lost or self.faults.active):
+                    wait_s = est.timeout(timeout_s, self.min_timeout_s) * (2**attempt)
+                    wait_s = min(wait_s, timeout_s)
+                copies = self.hedge if (self.adaptive and est.lost and mtype in HEDGED) else 1
+                if mtype in FAULTY:
+                    self.faults.wait()  # the links' delay (concurrent on the n links)
+                got.attempt()
+                for i in todo:
+                    topic, receiver, fields = targets[i]
+                    k = key(self.fleet, *topic.split("/"))
+                    for _c in range(copies):
+                        data = self._encode(mtype, receiver, **fields)
+                        if counter is not None:
+                            counter.add(mtype, len(data))
+                        if self._lost(mtype):  # the copy never arrives: its get would time out
+                            got.lost(i)
+                            continue
+                        # no consolidation: a queryable may answer with several messages on the same key
+                        self.session.get(k, payload=data, timeout=wait_s, consolidation=self._no_consolidation,
+                                         handler=got.handler(i))
+                got.wait(todo, time.monotonic() + wait_s)
+                for i in todo:
+                    out[i] = got.result(i)
+                todo = [i for i in todo if not out[i]]
+                if not todo:
+                    break
+                est.lost = True
+        finally:
+            got.close()
         self.stats["timeouts"] += len(todo)
         return out
 
     def peers(self) -> int:
         """How many zenoh peers this session is connected to now."""
         return sum(1 for _ in self.session.info.peers_zid())
+
+
+class _Replies:
+    """The replies of one :meth:`Endpoint.request_many`, collected by zenoh's callbacks: per target, the
+    decoded replies of its first copy that ended with a reply (a copy's query ends when its queryable drops
+    it, or at its timeout). A target is settled when one copy answered, or when every copy sent in this
+    attempt ended without a reply and none was lost on the way (a robot gone: no need to wait); a copy lost
+    on the way settles only at the attempt's deadline, as on a real link."""
+
+    def __init__(self, ep: Endpoint, n: int, est: RttEstimator, counter: ByteCounter | None):
+        self.ep, self.est, self.counter = ep, est, counter
+        self.cv = threading.Condition()
+        self.done: list[list[Message] | None] = [None] * n  # the answering copy's replies
+        self.open = [0] * n  # copies in flight in this attempt
+        self.lost_now = [False] * n
+        self.sampled = [False] * n
+        self.t_send = time.monotonic()
+        self.closed = False
+
+    def attempt(self) -> None:
+        with self.cv:
+            self.t_send = time.monotonic()
+            self.lost_now = [False] * len(self.done)
+            self.sampled = [False] * len(self.done)
+
+    def lost(self, i: int) -> None:
+        with self.cv:
+            self.lost_now[i] = True
+
+    def handler(self, i: int):
+        import zenoh
+
+        mine: list[Message] = []
+        seen: set[bytes] = set()
+        with self.cv:
+            self.open[i] += 1
+
+        def on_reply(r) -> None:
+            if r.ok is None:
+                return
+            data = r.ok.payload.to_bytes()
+            with self.cv:
+                if data in seen:  # (a reply's hedged copy: the same bytes again)
+                    return
+                seen.add(data)
+            m = self.ep._decode(data, r.ok.key_expr)
+            if m is None:
+                return
+            with self.cv:
+                if self.closed or self.done[i] is not None:
+                    return
+                if not self.sampled[i]:  # (the round trip of the target's first reply)
+                    self.sampled[i] = True
+                    self.est.sample(time.monotonic() - self.t_send)
+                mine.append(m)
+                if self.counter is not None:
+                    self.counter.add(m.type, m.nbytes)
+
+        def on_end() -> None:
+            with self.cv:
+                self.open[i] -= 1
+                if mine and self.done[i] is None and not self.closed:
+                    self.done[i] = list(mine)
+                self.cv.notify_all()
+
+        return zenoh.handlers.Callback(on_reply, on_end)
+
+    def _settled(self, i: int) -> bool:
+        return self.done[i] is not None or (self.open[i] == 0 and not self.lost_now[i])
+
+    def wait(self, todo: list[int], deadline: float) -> None:
+        with self.cv:
+            while not all(self._settled(i) for i in todo):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self.cv.wait(left)
+
+    def result(self, i: int) -> list[Message]:
+        with self.cv:
+            return list(self.done[i] or [])
+
+    def close(self) -> None:
+        with self.cv:
+            self.closed = True
 
 
 #: (what this module defines, and the links' names its callers import from it: one import for a fleet's net)

@@ -130,8 +130,15 @@ class Session:
         self.bus.queryables.append(d)
         return d
 
-    def get(self, key, payload=None, timeout=None, consolidation=None):
-        return self.bus.get(key, payload)
+    def get(self, key, payload=None, timeout=None, consolidation=None, handler=None):
+        replies = self.bus.get(key, payload)
+        if handler is None:
+            return replies
+        for r in replies:  # (a zenoh.handlers.Callback: each reply, then the query's end)
+            handler.callback(r)
+        if handler.drop is not None:
+            handler.drop()
+        return None
 
     def liveliness(self):
         return _Liveliness(self.bus)

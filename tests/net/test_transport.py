@@ -355,3 +355,118 @@ def test_adaptive_timeouts_on_a_clean_link_ask_a_slow_reply_once():
     finally:
         cli.close()
         srv.close()
+
+
+def _pq_fields():
+    import numpy as np
+
+    return dict(query_robot=0, query_kf=40, t=4.0, ref_score=0.3, insert=1, top_k=1, norm=2.5,
+                words=np.arange(5) * 3, counts=np.ones(5))
+
+
+def test_after_a_lost_partial_query_the_next_go_out_hedged_and_a_lost_copy_costs_no_retry():
+    """Once a partial query went unanswered, each one is sent twice at once (``hedge``): when one copy is lost
+    the other's answer counts (no retry, no timeout), when both arrive the asker gets one answer, not two."""
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, Faults
+
+    class Lose(Faults):
+        n = 0
+        lose = {11, 14}  # the 11th query (re-sent hedged: the 12th and 13th), the first copy of the next query
+
+        def drop(self) -> bool:
+            self.n += 1
+            return self.n in self.lose
+
+    seen = []
+    p0 = free_port()
+    srv = Endpoint("h", 1, p0, [])
+    srv.serve("robot/1/pq", lambda m: seen.append(m.seq) or (MsgType.CONTROL, dict(text="ok")))
+    cli = Endpoint("h", 0, free_port(), [p0], faults=Lose(drop_rate=0.5), adaptive_timeouts=True, hedge=2)
+    q = [("robot/1/pq", 1, _pq_fields())]
+    try:
+        time.sleep(1.0)
+        for _ in range(10):
+            assert len(cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0, retries=3)[0]) == 1
+        assert len(seen) == 10 and cli.stats["retries"] == 0
+        assert cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0, retries=3)[0]  # lost once, re-sent once
+        time.sleep(0.2)  # (the other copy's answer may come after the first)
+        assert cli.stats["retries"] == 1 and len(seen) == 12
+        t = time.monotonic()
+        got = cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0, retries=3)[0]  # two copies, the first lost
+        took = time.monotonic() - t
+        time.sleep(0.2)
+        assert len(got) == 1 and cli.stats["retries"] == 1 and len(seen) == 13 and took < 0.5, took
+        got = cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0, retries=3)[0]  # two copies, both answered
+        time.sleep(0.2)
+        assert len(got) == 1 and len(seen) == 15 and cli.stats["retries"] == 1
+    finally:
+        cli.close()
+        srv.close()
+
+
+def test_a_reply_lost_on_the_way_is_silence_until_the_askers_timeout():
+    """A server whose reply is lost (fault injection) does not end the query early: its asker hears nothing
+    and waits out its own timeout, as on a real link, instead of learning of the loss from the query's end."""
+    import time
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, Faults
+
+    class LoseFirst(Faults):
+        n = 0
+
+        def drop(self) -> bool:
+            self.n += 1
+            return self.n == 1
+
+    p0 = free_port()
+    srv = Endpoint("s", 1, p0, [], faults=LoseFirst(drop_rate=0.5))
+    srv.serve("robot/1/closure", lambda m: (MsgType.CLOSURE, _closure_fields()))
+    cli = Endpoint("s", 0, free_port(), [p0], adaptive_timeouts=False)
+    q = [("robot/1/closure", 1, _closure_fields())]
+    try:
+        time.sleep(1.0)
+        t = time.monotonic()
+        assert cli.request_many(q, MsgType.CLOSURE, 1.0, retries=0)[0] == []
+        assert time.monotonic() - t >= 0.9
+        t = time.monotonic()
+        assert cli.request_many(q, MsgType.CLOSURE, 1.0, retries=0)[0]  # the next reply arrives
+        assert time.monotonic() - t < 0.5
+    finally:
+        cli.close()
+        srv.close()
+
+
+def test_an_endpoint_that_lost_a_query_sends_its_small_replies_twice_and_the_asker_keeps_one():
+    """Reply hedging: once a robot's own query went unanswered, its partial responses go out in two copies
+    (counted as sent); its asker keeps one answer (the copy's bytes are dropped before decoding, so a signed
+    fleet does not count it as a replay)."""
+    import time
+
+    import numpy as np
+
+    from mrslam.net.codec import MsgType
+    from mrslam.net.transport import Endpoint, RttEstimator
+
+    resp = dict(query_robot=0, query_kf=40, robots=np.array([2]), frames=np.array([7]),
+                scores=np.array([0.5]))
+    p0 = free_port()
+    srv = Endpoint("r", 1, p0, [], hedge=2)
+    srv.serve("robot/1/pq", lambda m: (MsgType.PARTIAL_RESPONSE, resp))
+    cli = Endpoint("r", 0, free_port(), [p0])
+    q = [("robot/1/pq", 1, _pq_fields())]
+    try:
+        time.sleep(1.0)
+        assert len(cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0)[0]) == 1
+        assert srv.sent.messages["partial_response"] == 1
+        srv.rtt[MsgType.PARTIAL_QUERY] = RttEstimator()
+        srv.rtt[MsgType.PARTIAL_QUERY].lost = True  # (as after one of its own queries went unanswered)
+        got = cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0)[0]
+        assert len(got) == 1 and srv.sent.messages["partial_response"] == 3
+        assert cli.received.messages["partial_response"] == 2 and cli.received.rejected == {}
+    finally:
+        cli.close()
+        srv.close()
