@@ -421,7 +421,7 @@ class _Replies:
         import zenoh
 
         mine: list[Message] = []
-        seen: set[bytes] = set()
+        seen: dict[bytes, MsgType | None] = {}  # the replies' bytes so far, and their types
         with self.cv:
             self.open[i] += 1
 
@@ -430,13 +430,16 @@ class _Replies:
                 return
             data = r.ok.payload.to_bytes()
             with self.cv:
-                if data in seen:  # (a reply's hedged copy: the same bytes again)
+                if data in seen:  # (a reply's hedged copy: the same bytes again, counted, not decoded)
+                    if self.counter is not None and seen[data] is not None:
+                        self.counter.add(seen[data], len(data))
                     return
-                seen.add(data)
+                seen[data] = None
             m = self.ep._decode(data, r.ok.key_expr)
             if m is None:
                 return
             with self.cv:
+                seen[data] = m.type
                 if self.closed or self.done[i] is not None:
                     return
                 if not self.sampled[i]:  # (the round trip of the target's first reply)

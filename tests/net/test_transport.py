@@ -448,7 +448,7 @@ def test_an_endpoint_that_lost_a_query_sends_its_small_replies_twice_and_the_ask
 
     import numpy as np
 
-    from mrslam.net.codec import MsgType
+    from mrslam.net.codec import ByteCounter, MsgType
     from mrslam.net.transport import Endpoint, RttEstimator
 
     resp = dict(query_robot=0, query_kf=40, robots=np.array([2]), frames=np.array([7]),
@@ -464,8 +464,11 @@ def test_an_endpoint_that_lost_a_query_sends_its_small_replies_twice_and_the_ask
         assert srv.sent.messages["partial_response"] == 1
         srv.rtt[MsgType.PARTIAL_QUERY] = RttEstimator()
         srv.rtt[MsgType.PARTIAL_QUERY].lost = True  # (as after one of its own queries went unanswered)
-        got = cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0)[0]
+        counter = ByteCounter()
+        got = cli.request_many(q, MsgType.PARTIAL_QUERY, 2.0, counter)[0]
+        time.sleep(0.2)
         assert len(got) == 1 and srv.sent.messages["partial_response"] == 3
+        assert counter.messages["partial_response"] == 2  # (the copy was on the wire: in the query's bytes)
         assert cli.received.messages["partial_response"] == 2 and cli.received.rejected == {}
     finally:
         cli.close()
