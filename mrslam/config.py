@@ -151,7 +151,9 @@ class NetConfig:
     min_timeout_s: float = field(default=0.05, metadata=_range(0.001, 600.0))
     # once a partial query went unanswered, each partial query is sent this many times at once and the first
     # copy answered counts (a lost copy costs nothing instead of a timeout and a round trip; the partial queries'
-    # bytes grow as many times); 1 = one copy. Clean links never lose one, so their bytes stay the replay's
+    # bytes grow as many times); once any of its queries went unanswered, a robot also answers partial and full
+    # queries in this many copies (small replies; the asker keeps one). 1 = one copy. Clean links never lose a
+    # query, so their bytes stay the replay's
     hedged_copies: int = field(default=2, metadata=_range(1, 8))
     drop_rate: float = field(default=0.0, metadata=_range(0.0, 0.99))  # fault injection: message loss
     delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fault injection: link delay
