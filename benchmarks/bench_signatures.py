@@ -117,7 +117,11 @@ def main() -> None:
                      "messages_per_add_query": statistics.mean(o["messages"]), "closures_accepted": o["accepted"]}
     u, s = fig["unsigned"], fig["signed"]
     fig["overhead"] = {"bytes": s["bytes_per_add_query"] / u["bytes_per_add_query"] - 1,
-                       "time_median": s["median_s"] / u["median_s"] - 1, "time_mean": s["mean_s"] / u["mean_s"] - 1}
+                       "time_median": s["median_s"] / u["median_s"] - 1, "time_mean": s["mean_s"] / u["mean_s"] - 1,
+                       # paired: the same keyframe's add-query in both fleets, back to back (less of the noise
+                       # between keyframes, whose verification times differ 2x)
+                       "time_paired_median": statistics.median(
+                           b / a for a, b in zip(out["unsigned"]["s"], out["signed"]["s"], strict=True)) - 1}
     msg = b"x" * 30000
     k0 = keys[0]
     t = time.perf_counter()
