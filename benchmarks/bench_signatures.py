@@ -101,18 +101,20 @@ def main() -> None:
         make_fleet_certs(d, 3)
         keys = {r: SigningKeys.load(d, r) for r in range(3)}
     fleets = {"unsigned": _fleet(Bus, voc, None, maps), "signed": _fleet(Bus, voc, keys, maps)}
-    out = {k: {"s": [], "bytes": [], "messages": [], "accepted": 0} for k in fleets}
+    out = {k: {"s": [], "cpu": [], "bytes": [], "messages": [], "accepted": 0} for k in fleets}
     for kf in queries:
         for name, nodes in (fleets.items() if kf.index % 2 else reversed(fleets.items())):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = nodes[0].add_query(kf, kf.t)
             out[name]["s"].append(time.perf_counter() - t0)
+            out[name]["cpu"].append(time.process_time() - c0)
             out[name]["bytes"].append(res.total_bytes)
             out[name]["messages"].append(sum(res.messages.values()))
             out[name]["accepted"] += sum(v.accepted for v in res.verifications)
     fig = {}
     for name, o in out.items():
         fig[name] = {"add_queries": n, "median_s": statistics.median(o["s"]), "mean_s": statistics.mean(o["s"]),
+                     "cpu_median_s": statistics.median(o["cpu"]),
                      "bytes_per_add_query": statistics.mean(o["bytes"]),
                      "messages_per_add_query": statistics.mean(o["messages"]), "closures_accepted": o["accepted"]}
     u, s = fig["unsigned"], fig["signed"]
@@ -121,7 +123,12 @@ def main() -> None:
                        # paired: the same keyframe's add-query in both fleets, back to back (less of the noise
                        # between keyframes, whose verification times differ 2x)
                        "time_paired_median": statistics.median(
-                           b / a for a, b in zip(out["unsigned"]["s"], out["signed"]["s"], strict=True)) - 1}
+                           b / a for a, b in zip(out["unsigned"]["s"], out["signed"]["s"], strict=True)) - 1,
+                       # this process's CPU time (the in-process fleet runs in one thread): the other jobs on the
+                       # machine slow the wall clock of either fleet at random, much less its CPU time
+                       "cpu_total": sum(out["signed"]["cpu"]) / sum(out["unsigned"]["cpu"]) - 1,
+                       "cpu_paired_median": statistics.median(
+                           b / a for a, b in zip(out["unsigned"]["cpu"], out["signed"]["cpu"], strict=True)) - 1}
     msg = b"x" * 30000
     k0 = keys[0]
     t = time.perf_counter()

@@ -180,6 +180,11 @@ class SigningKeys:
 
     def __init__(self, me: int, key, public: dict[int, object]):
         self.me, self._key, self.public = me, key, public
+        # the same public keys for libsodium (PyNaCl), whose Ed25519 verification takes about 0.6x the time of
+        # OpenSSL's here (a signature is verified on every message received; RFC 8032 either way)
+        import nacl.signing
+
+        self._verify_keys = {m: nacl.signing.VerifyKey(pk.public_bytes_raw()) for m, pk in public.items()}
 
     @classmethod
     def load(cls, directory, member: int | str) -> SigningKeys:
@@ -220,16 +225,16 @@ class SigningKeys:
         return self._key.sign(data)
 
     def verify(self, sender: int, data: bytes, signature: bytes) -> None:
-        from cryptography.exceptions import InvalidSignature
+        from nacl.exceptions import BadSignatureError
 
         from mrslam.net.codec import WireError
 
-        pk = self.public.get(int(sender))
-        if pk is None:
+        vk = self._verify_keys.get(int(sender))
+        if vk is None:
             raise WireError("unknown signer", f"no certificate of member {sender}")
         try:
-            pk.verify(bytes(signature), bytes(data))
-        except InvalidSignature:
+            vk.verify(bytes(data), bytes(signature))
+        except (BadSignatureError, ValueError, TypeError):  # (ValueError: a signature of the wrong length)
             raise WireError("bad signature", f"from {sender}") from None
 
 
