@@ -8,7 +8,13 @@ prints, per angle, how many pairs were accepted, how many of those are within 5 
 1.5 deg of the ground truth, and the error percentiles; then the real EuRoC micro pairs
 with the widest baseline.
 
-    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 12] [--seeds 1,2] [--out DIR] [--set S.K=V] [--tag T]
+Issue 36's local map: each pair's candidate (its first view) also gets neighbour views ``--neighbours`` m
+along the street (its robot's adjacent keyframes); their poses relative to the candidate come from our own
+stereo verification (candidate against neighbour, not the ground truth), and every pair is verified twice in
+the same run: ``before`` without the local map, ``after`` with it (``FrameFeatures.local_map``).
+
+    .venv/bin/python benchmarks/bench_viewpoint.py [--pairs 12] [--seeds 1,2] [--angles 0,10,20,30,40]
+        [--neighbours -0.5,0.5] [--out DIR] [--set S.K=V] [--tag T]
 """
 
 from __future__ import annotations
@@ -26,47 +32,37 @@ from mrslam.io import EurocSequence
 from mrslam.keyframes import frame_features, verification_params
 from mrslam.metrics import rotation_angle_deg
 from mrslam.sim.viewpoint import load_pairs, render_viewpoint_pairs
-from place_recognition.verification import verify
+from place_recognition.verification import LocalMap, verify
 
 ANGLES = [0.0, 10.0, 20.0, 30.0, 40.0]
 
 
-def pair_error(seq, cfg, i: int, j: int):
+def local_map_of(seq, cfg, a, neighbours: list[int]) -> tuple[LocalMap, int]:
+    """The candidate ``a``'s local map from its neighbour frames, each placed by our own stereo verification
+    of a against it (a neighbour that does not verify is left out); (the map, the neighbours used)."""
+    views = []
+    for n in neighbours:
+        fn = frame_features(seq, n, cfg)
+        r = verify(a, fn, seq.calib.K, verification_params(cfg))
+        if r.accepted:
+            views.append((fn, r.T_ab))
+    return LocalMap.of(views), len(views)
+
+
+def pair_error(seq, cfg, i: int, j: int, local_map: LocalMap | None = None):
     gt = seq.groundtruth(np.array([i, j]))
     G = np.linalg.inv(gt.poses[0]) @ gt.poses[1]
-    r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K, verification_params(cfg))
+    r = verify(frame_features(seq, i, cfg), frame_features(seq, j, cfg), seq.calib.K, verification_params(cfg),
+               local_map=local_map)
     E = np.linalg.inv(G) @ r.T_ab
     return r, float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3]), rotation_angle_deg(G[:3, :3]), \
         float(np.linalg.norm(G[:3, 3]))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--pairs", type=int, default=12, help="pairs per angle and seed (2 seeds: 24 per angle)")
-    ap.add_argument("--seeds", default="1,2")
-    ap.add_argument("--out", help="keep the rendered ASL folders here (and reuse them)")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/viewpoint_TAG.json)")
-    args = ap.parse_args()
-    data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
-    cam_dir = Path(data) / "euroc" / "V1_01_micro"
-    cfg = load_config(None, args.set)
-    tmp = tempfile.TemporaryDirectory()
-    base = Path(args.out or tmp.name)
-    rows: dict[float, list] = {a: [] for a in ANGLES}
-    for seed in (int(s) for s in args.seeds.split(",")):
-        out = base / f"viewpoint_seed{seed}"
-        if not (out / "pairs.json").is_file():
-            render_viewpoint_pairs(out, cam_dir, ANGLES, seed=seed, pairs_per_angle=args.pairs)
-        seq = EurocSequence.open(out)
-        for p in load_pairs(out):
-            r, et, er, ga, gd = pair_error(seq, cfg, *p["frames"])
-            st = float(np.sqrt(np.trace(np.linalg.inv(r.information)[3:6, 3:6]))) if r.accepted else float("nan")
-            rows[p["angle_deg"]].append({"accepted": r.accepted, "reason": r.reason, "inliers": r.inliers,
-                                         "err_t_m": et, "err_r_deg": er, "gt_angle_deg": ga, "gt_dist_m": gd,
-                                         "sigma_m": st, "seed": seed, "checks": r.checks})
+def table(rows: dict[float, list]) -> dict:
+    """Print and return the per-angle figures of one run."""
     print("viewpoint  pairs  accepted  within 5cm+1.5deg  wrong  median err (accepted)   max err (accepted)   "
-          "gt distance  within 3 sigma (t)  err/sigma median")
+          "gt distance  within 3 sigma (t)  err/sigma median  sigma median")
     summary = {}
     for a, rs in rows.items():
         acc = [r for r in rs if r["accepted"]]
@@ -80,10 +76,54 @@ def main() -> None:
         z = np.array([r["err_t_m"] / r["sigma_m"] for r in acc])
         z3 = int((z <= 3).sum())
         zm = f"{np.median(z):.2f}" if len(z) else "-"
+        sm = f"{100 * np.median([r['sigma_m'] for r in acc]):.1f} cm" if acc else "-"
         print(f"{a:6.0f} deg  {len(rs):5d}  {len(acc):8d}  {len(good):17d}  {len(wrong):5d}  {med:>22}  {mx:>20}  "
-              f"{dist:8.2f} m  {z3:17d}  {zm:>16}")
+              f"{dist:8.2f} m  {z3:17d}  {zm:>16}  {sm:>12}")
         summary[f"{a:.0f}"] = {"pairs": len(rs), "accepted": len(acc), "within_5cm_1.5deg": len(good),
                                "wrong": len(wrong), "within_3_sigma_t": z3, "rows": rs}
+    t = [r["time_s"] for rs in rows.values() for r in rs]
+    print(f"verification median {1e3 * np.median(t):.1f} ms")
+    return summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pairs", type=int, default=12, help="pairs per angle and seed (2 seeds: 24 per angle)")
+    ap.add_argument("--seeds", default="1,2")
+    ap.add_argument("--angles", default=",".join(f"{a:g}" for a in ANGLES))
+    ap.add_argument("--neighbours", default="-0.5,0.5", help="the candidate's neighbour views, m along the street")
+    ap.add_argument("--out", help="keep the rendered ASL folders here (and reuse them)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/viewpoint_TAG.json)")
+    args = ap.parse_args()
+    data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
+    cam_dir = Path(data) / "euroc" / "V1_01_micro"
+    cfg = load_config(None, args.set)
+    tmp = tempfile.TemporaryDirectory()
+    base = Path(args.out or tmp.name)
+    angles = [float(a) for a in args.angles.split(",")]
+    offsets = tuple(float(x) for x in args.neighbours.split(",")) if args.neighbours else ()
+    runs = {"before": {a: [] for a in angles}, "after": {a: [] for a in angles}}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        out = base / f"viewpoint_seed{seed}_p{args.pairs}_a{'_'.join(f'{a:g}' for a in angles)}_n{args.neighbours}"
+        if not (out / "pairs.json").is_file():
+            render_viewpoint_pairs(out, cam_dir, angles, seed=seed, pairs_per_angle=args.pairs, neighbours=offsets)
+        seq = EurocSequence.open(out)
+        for p in load_pairs(out):
+            i, j = p["frames"]
+            lm, used = local_map_of(seq, cfg, frame_features(seq, i, cfg), p.get("neighbours", []))
+            for name, m in (("before", None), ("after", lm)):
+                r, et, er, ga, gd = pair_error(seq, cfg, i, j, m)
+                st = float(np.sqrt(np.trace(np.linalg.inv(r.information)[3:6, 3:6]))) if r.accepted else float("nan")
+                runs[name][p["angle_deg"]].append({"accepted": r.accepted, "reason": r.reason, "inliers": r.inliers,
+                                                   "err_t_m": et, "err_r_deg": er, "gt_angle_deg": ga,
+                                                   "gt_dist_m": gd, "sigma_m": st, "seed": seed,
+                                                   "time_s": r.time_s, "neighbours_used": used,
+                                                   "checks": r.checks})
+    summary = {}
+    for name, rows in runs.items():
+        print(f"{name} ({'with' if name == 'after' else 'without'} the candidate's local map):")
+        summary[name] = table(rows)
     # the real frames: the widest-baseline pairs the 95 EuRoC micro frames offer
     seq = EurocSequence.open(cam_dir)
     gt = seq.groundtruth()

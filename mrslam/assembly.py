@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mrslam.keyframes import payload_of, selection_params, stereo_fb, verification_params, verify_pair
+from mrslam.keyframes import (
+    features_with_local_map,
+    payload_of,
+    selection_params,
+    stereo_fb,
+    verification_params,
+    verify_pair,
+)
 from mrslam.query import FULL, Payload, full_query_of
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector
@@ -39,6 +46,7 @@ class RobotAssembly:
     query_timeout_s: float = 0.5
     verify_timeout_s: float = 5.0
     retries: int = 1
+    local_map_keyframes: int = 0  # the candidate's local map: its preceding keyframes (0: none)
 
     def __post_init__(self):
         object.__setattr__(self, "K", np.asarray(self.K, np.float64))
@@ -53,7 +61,12 @@ class RobotAssembly:
         budget = pr.byte_budget if byte_budget is None else byte_budget
         return cls(K, float(fb), payload, budget if payload.kind == "lean" else 0, top_k or pr.top_k,
                    verification_params(cfg), selection_params(cfg, ordered), net.query_timeout_s, net.verify_timeout_s,
-                   net.retries)
+                   net.retries, cfg.verification.local_map_keyframes)
+
+    def own_features(self, kf: Keyframe, get) -> FrameFeatures:
+        """One of this robot's own keyframes as it verifies it as a candidate: its features and, with
+        ``local_map_keyframes``, its local map from its own keyframe map (``get(index)``: a keyframe or None)."""
+        return features_with_local_map(kf, get, self.local_map_keyframes, self.fb)
 
     def verify(self, cand: FrameFeatures, query: FrameFeatures):
         """Geometric verification with this robot's camera and parameters."""

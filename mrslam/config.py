@@ -120,6 +120,13 @@ class VerificationConfig:
     # (the gate above applies without it; from the real tuning half: its mean unexplained error, rounded up)
     floor_t_m: float = field(default=0.01, metadata=_range(0.0, 1e6))
     floor_deg: float = field(default=0.2, metadata=_range(0.0, 180.0))
+    # the candidate's local map (issue 36, deliver 2): the points of the candidate keyframe's this many preceding
+    # keyframes of its segment in its robot's own map, placed by its VO poses, matched by projection after the
+    # first pose and refined on (0: off; nothing more on the wire); the alias test rejects when of the local
+    # map's points the pose puts in the query's view the share matched is under local_map_min_share x the
+    # candidate frame's own (0: off)
+    local_map_keyframes: int = field(default=0, metadata=_range(0, 100))
+    local_map_min_share: float = field(default=0.0, metadata=_range(0.0, 10.0))
 
 
 @dataclass

@@ -9,7 +9,7 @@ from mrslam.query import Payload
 from mrslam.vo.keyframe import Keyframe
 from place_recognition.bow import BowVector, bow_from_words
 from place_recognition.schemes import Selection
-from place_recognition.verification import FrameFeatures, VerificationParams
+from place_recognition.verification import FrameFeatures, LocalMap, VerificationParams
 from place_recognition.vocabulary import VocabularyTree
 
 
@@ -47,6 +47,29 @@ def features_of(kf: Keyframe, fb: float | None = None) -> FrameFeatures:
                          fb=stereo_fb(kf, fb) or None)
 
 
+def local_map_of(kf: Keyframe, get, k: int, fb: float | None = None) -> LocalMap | None:
+    """Keyframe ``kf``'s local map in its robot's own map: the points of its ``k`` preceding keyframes of the
+    same segment (``get(index)``: a keyframe of that map or None), moved into kf's camera frame by the VO poses
+    (a monocular segment's in its own unit). Only preceding keyframes: they exist wherever kf does, so a
+    networked robot and the replay build the same map. None when there are none (or ``k`` is 0)."""
+    views = []
+    inv = np.linalg.inv(np.asarray(kf.T_odom_cam, np.float64))
+    for i in range(kf.index - 1, kf.index - 1 - k, -1):
+        n = get(i) if i >= 0 else None
+        if n is None or n.segment != kf.segment or is_mono(n) != is_mono(kf):
+            break
+        views.append((features_of(n, fb), inv @ np.asarray(n.T_odom_cam, np.float64)))
+    return LocalMap.of(views) if views else None
+
+
+def features_with_local_map(kf: Keyframe, get, k: int, fb: float | None = None) -> FrameFeatures:
+    """:func:`features_of` with the keyframe's local map (:func:`local_map_of`) when ``k`` > 0."""
+    f = features_of(kf, fb)
+    if k > 0:
+        f.local_map = local_map_of(kf, get, k, fb)
+    return f
+
+
 def verification_params(cfg) -> VerificationParams:
     """The configuration's [verification] section as the library's parameters."""
     v = cfg.verification
@@ -58,7 +81,8 @@ def verification_params(cfg) -> VerificationParams:
                               second_ratio=v.second_ratio, second_min_t_m=v.second_min_t_m,
                               second_min_deg=v.second_min_deg, split_chi2=v.split_chi2,
                               min_visibility=v.min_visibility, min_coverage=v.min_coverage,
-                              floor_t_m=v.floor_t_m, floor_deg=v.floor_deg)
+                              floor_t_m=v.floor_t_m, floor_deg=v.floor_deg,
+                              local_map_min_share=v.local_map_min_share)
 
 
 def payload_of(cfg, *, kind: str | None = None, features: int | None = None,

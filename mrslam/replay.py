@@ -19,7 +19,7 @@ import numpy as np
 
 from mrslam.assembly import RobotAssembly
 from mrslam.config import Config
-from mrslam.keyframes import features_of, keyframe_bow
+from mrslam.keyframes import keyframe_bow
 from mrslam.net.messages import SERVER_ID, WireSizes
 from mrslam.query import Payload
 from mrslam.vo.keyframe import Keyframe
@@ -38,7 +38,10 @@ def _digest(f: FrameFeatures) -> bytes:
     h = hashlib.blake2b(digest_size=16)
     for a in (f.keypoints, f.octaves, f.descriptors, f.points):
         h.update(np.ascontiguousarray(a).tobytes())
-    h.update(repr((f.fb, f.subset, f.px_scale)).encode())
+    h.update(repr((f.fb, f.subset, f.px_scale, f.local_map is not None)).encode())
+    if f.local_map is not None:
+        for a in (f.local_map.points, f.local_map.descriptors, f.local_map.octaves):
+            h.update(np.ascontiguousarray(a).tobytes())
     if f.camera is not None:
         h.update(np.ascontiguousarray(f.camera, np.float64).tobytes())
     return h.digest()
@@ -203,10 +206,9 @@ class _Replay:
 
     def own_features(self, r: int, ki: int) -> FrameFeatures:
         """Robot r's keyframe ki as its own robot verifies it (in its own camera when robots differ)."""
-        if not self.cameras:
-            return features_of(self.kfs[(r, ki)], self.parts.fb)
         p = self.robot_parts(r)
-        return dataclasses.replace(features_of(self.kfs[(r, ki)], p.fb), camera=p.K)
+        f = p.own_features(self.kfs[(r, ki)], lambda i: self.kfs.get((r, i)))
+        return dataclasses.replace(f, camera=p.K) if self.cameras else f
 
     def add_query(self, r: int, ki: int, dt: float) -> QueryResult:
         kf, i = self.kfs[(r, ki)], self.robots.index(r)

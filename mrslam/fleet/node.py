@@ -21,7 +21,7 @@ import numpy as np
 
 from backend.graph import Closure, PoseGraph
 from mrslam.assembly import RobotAssembly
-from mrslam.keyframes import features_of, is_mono, keyframe_bow
+from mrslam.keyframes import is_mono, keyframe_bow
 from mrslam.net.codec import Message, MsgType, WireError
 from mrslam.net.messages import ALL_CLOSURES, ALL_ODOMETRY, robot_key
 from mrslam.net.rpc import serve
@@ -74,7 +74,7 @@ class RobotNode:
         self.handoff_chunk = (HANDOFF_CHUNK_BYTES - 1024) // POSTING_BYTES  # postings a chunk (header's room)
         self.handoff_lost = 0  # postings of chunks never acknowledged (or refused) after every retry
         self.past: list[Ownership] = []  # the memberships before the current one (the last few): hand-offs
-        self.services = parts.services(robot, n, lambda f: features_of(self.keyframes[f], self.fb),
+        self.services = parts.services(robot, n, lambda f: parts.own_features(self.keyframes[f], self.keyframes.get),
                                        bow_of=self.bow_of, check_owner=self.ownership is None)
         self.settled = self.ownership  # the membership whose hand-offs are complete (queries go by it)
         owners = None if self.ownership is None else self._owners

@@ -108,9 +108,13 @@ def _sensor_yaml(cam: CameraYaml, name: str) -> str:
 
 
 def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: list[float], seed: int = 0,
-                           pairs_per_angle: int = 1) -> dict:
+                           pairs_per_angle: int = 1, neighbours: tuple[float, ...] = ()) -> dict:
     """Write an ASL folder of raw stereo pairs seen ``angle`` degrees apart; returns pairs.json's content.
     (Long: one sequential recipe, the cameras, each pair's render and pairs.json.)
+
+    ``neighbours``: offsets (m) along the street of extra views of each pair's first camera (its robot's
+    neighbouring keyframes, a candidate's local map), rendered after every pair (the pairs' frames and images
+    stay those without them) and listed as the pair's ``neighbours``.
 
     ``camera_dir``: a real EuRoC folder (holds mav0/cam0|cam1/sensor.yaml) whose cameras are used.
     """
@@ -135,29 +139,42 @@ def render_viewpoint_pairs(out: str | Path, camera_dir: str | Path, angles_deg: 
     out = Path(out)
     mav = out / "mav0"
     t0_ns = 1_000_000_000_000
-    stamps, body, meta = [], [], []
+    stamps, body, meta, firsts = [], [], [], []
     try:
         frame = 0
+
+        def shoot(T):
+            nonlocal frame
+            T_world_body = T @ np.linalg.inv(cams[0].T_BS)
+            stamp = t0_ns + frame * 50_000_000
+            for ci, cam in enumerate(cams):
+                img = _render_camera(renderer, dmaps[ci], T_world_body @ cam.T_BS, (frame, ci))
+                ok, png = cv2.imencode(".png", img)
+                write_bytes_atomic(mav / f"cam{ci}" / "data" / f"{stamp}.png", png.tobytes())
+            stamps.append(stamp)
+            body.append(T_world_body)
+            frame += 1
+
         for k, angle in enumerate(a for a in angles_deg for _ in range(pairs_per_angle)):
             side = 1.0 if k % 2 == 0 else -1.0  # alternate the street side
             Ta, Tb = pair_poses(float(angle), rng, target_z=10.0 + 12.0 * k, target_x=TARGET_X)
-            for T in (Ta, Tb):
+            for j, T in enumerate((Ta, Tb)):
                 if side < 0:  # mirror to the other side: look at -x
                     M = np.diag([-1.0, 1.0, 1.0])
                     T = T.copy()
                     T[:3, 3] = M @ T[:3, 3]
                     T[:3, :3] = M @ T[:3, :3] @ M
-                T_world_body = T @ np.linalg.inv(cams[0].T_BS)
-                stamp = t0_ns + frame * 50_000_000
-                for ci, cam in enumerate(cams):
-                    T_world_cam = T_world_body @ cam.T_BS
-                    img = _render_camera(renderer, dmaps[ci], T_world_cam, (frame, ci))
-                    ok, png = cv2.imencode(".png", img)
-                    write_bytes_atomic(mav / f"cam{ci}" / "data" / f"{stamp}.png", png.tobytes())
-                stamps.append(stamp)
-                body.append(T_world_body)
-                frame += 1
+                if j == 0:
+                    firsts.append(T)
+                shoot(T)
             meta.append({"frames": [frame - 2, frame - 1], "angle_deg": float(angle)})
+        for m, T in zip(meta, firsts, strict=True):
+            m["neighbours"] = []
+            for off in neighbours:
+                Tn = T.copy()
+                Tn[2, 3] += float(off)
+                m["neighbours"].append(frame)
+                shoot(Tn)
     finally:
         renderer.release()
     for ci, cam in enumerate(cams):

@@ -30,6 +30,12 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    covariances (before step 4's bound); RANSAC again on the descriptor matches the pose does not explain
    rejects the place as ambiguous when a clearly different pose explains nearly as many.
 
+6. The candidate's local map (``FrameFeatures.local_map``, :class:`LocalMap`: its robot's neighbouring
+   keyframes' points in its coordinates; ORB-SLAM's loop-closing local map): after the first pose (RANSAC and
+   its refit) its points join the guided matching by projection, and the refinement, the information and the
+   checks run on a's own and the local map's inliers together; the alias test (``local_map_min_share``) rejects
+   a pose under which the local map's points in the query's view match far less often than a's own.
+
 ``T_ab`` maps points from frame b's camera into frame a's: x_a = T_ab x_b.
 Rejections carry a reason and never raise on degenerate data.
 
@@ -40,7 +46,7 @@ two-view stereo BA and its information), ``sim3`` (the Sim(3) refinement), ``pip
 
 from place_recognition.verification.fitting import umeyama_batch
 from place_recognition.verification.matching import guided_pairs, match_descriptors
-from place_recognition.verification.pipeline import POORLY_CONSTRAINED, verify
+from place_recognition.verification.pipeline import POORLY_CONSTRAINED, verify, with_local_map
 from place_recognition.verification.records import (
     CHI2_2_95,
     DISPARITY_SIGMA_PX,
@@ -48,6 +54,7 @@ from place_recognition.verification.records import (
     MONO_DEPTH_SIGMA_REL,
     SCALE_FACTOR,
     FrameFeatures,
+    LocalMap,
     VerificationParams,
     VerificationResult,
     in_camera,
@@ -57,7 +64,7 @@ from place_recognition.verification.sim3 import _information, sim3_refine
 from place_recognition.verification.stereo_ba import stereo_pose_information, stereo_two_view_ba
 
 __all__ = ["CHI2_2_95", "DISPARITY_SIGMA_PX", "GUIDED_K", "MONO_DEPTH_SIGMA_REL", "POORLY_CONSTRAINED",
-           "SCALE_FACTOR", "FrameFeatures", "VerificationParams",
+           "SCALE_FACTOR", "FrameFeatures", "LocalMap", "VerificationParams",
            "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "match_descriptors",
            "sim3_refine",
-           "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify"]
+           "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify", "with_local_map"]

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from place_recognition.verification.checks import (
+    _in_view,
     coverage,
     floored_information,
     second_hypothesis,
@@ -20,7 +21,11 @@ from place_recognition.verification.checks import (
 from place_recognition.verification.fitting import Correspondences, Fit, _ransac, _refit, _symmetric_scale
 from place_recognition.verification.matching import _candidate_pairs, guided_pairs
 from place_recognition.verification.records import (
+    DISPARITY_SIGMA_PX,
+    MONO_DEPTH_SIGMA_REL,
+    SCALE_FACTOR,
     FrameFeatures,
+    LocalMap,
     VerificationParams,
     VerificationResult,
     in_camera,
@@ -57,14 +62,24 @@ def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> 
 
 
 def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: VerificationParams | None = None,
-           pairs: np.ndarray | None = None) -> VerificationResult:
-    """Verify that frames a and b show the same place; estimate T_ab. Never raises on bad geometry."""
+           pairs: np.ndarray | None = None, local_map: LocalMap | None = None) -> VerificationResult:
+    """Verify that frames a and b show the same place; estimate T_ab. Never raises on bad geometry.
+    ``local_map``: the candidate's local map (default: ``a.local_map``), matched by projection after the
+    first pose and refined on with a's own inliers (:func:`with_local_map`)."""
     p = params or VerificationParams()
     t0 = time.perf_counter()
     K = np.asarray(K, dtype=np.float64)
     a, b, K = _one_camera(a, b, K)
-    da_ok = np.flatnonzero(np.isfinite(a.points).all(1))
-    pairs = _candidate_pairs(a, b, p, da_ok, pairs)
+    lm = a.local_map if local_map is None else local_map
+    if lm is not None and len(lm) == 0:
+        lm = None
+    if lm is not None:
+        a = with_local_map(a, lm, K, p)
+    elif a.local_map is not None:
+        a = dataclasses.replace(a, local_map=None)
+    a_own = _own_frame(a)
+    da_ok = np.flatnonzero(np.isfinite(a_own.points).all(1))
+    pairs = _candidate_pairs(a_own, b, p, da_ok, pairs)
     M = len(pairs)
     if M < max(3, p.min_matches):
         return VerificationResult(False, f"too few matches ({M} < {max(3, p.min_matches)})", matches=M,
@@ -83,6 +98,62 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
             return again
         res.iterations, res.time_s = res.iterations + again.iterations, again.time_s
     return res
+
+
+def with_local_map(a: FrameFeatures, lm: LocalMap, K: np.ndarray, p: VerificationParams) -> FrameFeatures:
+    """Frame a with its local map's points appended as if a saw them: each point (in a's coordinates) at its
+    projection into a's camera (inside the image or not, in front of it), with its descriptor, octave and
+    depth std; points that are one of a's own again (within ``p.local_map_dedup_px`` of a keypoint of a with
+    depth, at a depth within 10 %) left out. a's own features keep their indices (the first ``len(a)``);
+    ``local_map`` holds the appended points' count as a LocalMap of them (for the alias test)."""
+    P = np.asarray(lm.points, np.float64)
+    uv, front = _project_px(K, P)
+    keep = front & (P[:, 2] > 0.1) & np.isfinite(uv).all(1)
+    own = np.flatnonzero(np.isfinite(a.points).all(1))
+    if keep.any() and len(own) and p.local_map_dedup_px > 0:
+        d, j = cKDTree(a.keypoints[own].astype(np.float64)).query(uv[keep], k=1)
+        z_own = a.points[own[np.minimum(j, len(own) - 1)], 2].astype(np.float64)
+        dup = (d <= p.local_map_dedup_px) & (np.abs(z_own - P[keep, 2]) <= 0.1 * P[keep, 2])
+        keep[np.flatnonzero(keep)[dup]] = False
+    P, uv = P[keep], uv[keep]
+    octv = np.asarray(lm.octaves)[keep]
+    sub = LocalMap(P, np.asarray(lm.descriptors)[keep], octv,
+                   None if lm.depth_sigma is None else np.asarray(lm.depth_sigma, np.float64)[keep])
+    sig = None
+    if a.depth_sigma is not None:
+        if sub.depth_sigma is not None:
+            sl = sub.depth_sigma
+        elif a.fb:  # a stereo point's depth std from its disparity's
+            sl = DISPARITY_SIGMA_PX * SCALE_FACTOR ** octv.astype(np.float64) * P[:, 2] ** 2 / a.fb
+        else:
+            sl = MONO_DEPTH_SIGMA_REL * P[:, 2]
+        sig = np.concatenate([a.depth_sigma, sl.astype(a.depth_sigma.dtype)])
+    return dataclasses.replace(
+        a, keypoints=np.concatenate([a.keypoints, uv.astype(a.keypoints.dtype)]),
+        octaves=np.concatenate([a.octaves, octv.astype(a.octaves.dtype)]),
+        descriptors=np.concatenate([a.descriptors, sub.descriptors.astype(a.descriptors.dtype)]),
+        points=np.concatenate([a.points, P.astype(a.points.dtype)]), nodes=None, depth_sigma=sig, local_map=sub)
+
+
+def _project_px(K: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]], 1)
+    return uv, P[:, 2] > 1e-6
+
+
+def _own(a: FrameFeatures) -> int:
+    """How many of a's features are its own (the rest: its local map's, :func:`with_local_map`)."""
+    return len(a.keypoints) - (len(a.local_map) if a.local_map is not None else 0)
+
+
+def _own_frame(a: FrameFeatures) -> FrameFeatures:
+    """Frame a without its appended local map."""
+    if a.local_map is None:
+        return a
+    n = _own(a)
+    return dataclasses.replace(a, keypoints=a.keypoints[:n], octaves=a.octaves[:n], descriptors=a.descriptors[:n],
+                               points=a.points[:n], depth_sigma=None if a.depth_sigma is None else a.depth_sigma[:n],
+                               local_map=None)
 
 
 def _one_camera(a: FrameFeatures, b: FrameFeatures, K: np.ndarray) -> tuple[FrameFeatures, FrameFeatures, np.ndarray]:
@@ -115,6 +186,28 @@ def _guided(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFeatures, b:
     return (cand, m) if m.sum() >= 3 else (c, mask)
 
 
+def _guided_local_map(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFeatures, b: FrameFeatures,
+                      K: np.ndarray, p: VerificationParams) -> tuple[Correspondences, np.ndarray]:
+    """The local map's points (a's features from ``_own(a)`` on) matched by projection under ``fit`` into b's
+    points that are not yet inliers, added to the correspondences ``c`` (a correspondence of c that is no
+    inlier and shares a b point with one of them gives way); (the correspondences, their inliers under fit)."""
+    n_own = _own(a)
+    lm = dataclasses.replace(a, keypoints=a.keypoints[n_own:], octaves=a.octaves[n_own:],
+                             descriptors=a.descriptors[n_own:], points=a.points[n_own:], depth_sigma=None,
+                             local_map=None)
+    free_b = b.points.copy()
+    free_b[c.pairs[mask, 1]] = np.nan
+    g = guided_pairs(fit.T, lm, dataclasses.replace(b, points=free_b), K, p.guided_radius_px, p.guided_max_hamming,
+                     p.ratio)
+    if len(g) == 0:
+        return c, mask
+    g = g + np.array([n_own, 0])
+    keep = mask | ~np.isin(c.pairs[:, 1], g[:, 1])
+    cand = Correspondences.of(a, b, np.concatenate([c.pairs[keep], g]))
+    m = cand.inliers(fit.R, fit.t, fit.s, K)[0]
+    return cand, m
+
+
 def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams,
                        c: Correspondences, da_ok: np.ndarray, t0: float, near_first: bool) -> VerificationResult:
     """RANSAC, guided matching, refinement and the checks; a rejection raises :class:`_Rejected`."""
@@ -132,6 +225,8 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     if not fit.ok:
         raise _Rejected("degenerate geometry (inliers collinear)", matches=len(c), inliers=rs.n, iterations=it)
     c, mask = _guided(fit, c, rs.mask, a, b, K, p, da_ok)
+    if a.local_map is not None:
+        c, mask = _guided_local_map(fit, c, mask, a, b, K, p)
     M = len(c)
     fit = _refit(c, mask, a, b, K, p.fix_scale)
     if not fit.ok:
@@ -158,11 +253,40 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     why = second_hypothesis(c0, T, a, b, K, p) if metric or p.checks_sim3 else ""
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
-    why = _view_reason(T, c.select(mask), a, b, K, p, checks) if metric or p.checks_sim3 else ""
+    n_own = _own(a)
+    own_in = mask & (c.pairs[:, 0] < n_own)
+    why = _view_reason(T, c.select(own_in), _own_frame(a), b, K, p, checks) if metric or p.checks_sim3 else ""
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
-    return VerificationResult(True, "", T, scale, M, n_in, ratio, floored_information(info, p), c.pairs[mask], it,
+    why = _local_map_reason(T, a, b, K, p, int(own_in.sum()), n_in - int(own_in.sum()), checks)
+    if why:
+        raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
+    return VerificationResult(True, "", T, scale, M, n_in, ratio, floored_information(info, p), c.pairs[own_in], it,
                               time.perf_counter() - t0, checks)
+
+
+def _local_map_reason(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams,
+                      n_own_in: int, n_lm_in: int, checks: dict) -> str:
+    """The alias test of the candidate's local map (diagnostics into ``checks``): why it rejects the pose, or ''.
+    A right pose brings the neighbours' points that b sees onto b's keypoints about as often as a's own; an
+    alias fitting a's frame leaves the neighbours' points it puts in b's image unmatched."""
+    if a.local_map is None:
+        return ""
+    n_own = _own(a)
+    Tba = np.linalg.inv(T)
+    kb = b.keypoints.astype(np.float64)
+    lo, hi = kb.min(0), kb.max(0)
+    P = a.points[:n_own]
+    v_own = _in_view(P[np.isfinite(P).all(1)].astype(np.float64), Tba, K, lo, hi)
+    v_lm = _in_view(np.asarray(a.local_map.points, np.float64), Tba, K, lo, hi)
+    s_own = min(1.0, n_own_in / v_own) if v_own else 1.0
+    s_lm = min(1.0, n_lm_in / v_lm) if v_lm else float("nan")
+    checks.update(local_map_points=len(a.local_map), local_map_in_view=v_lm, local_map_inliers=n_lm_in,
+                  local_map_share=s_lm, own_share=s_own)
+    if p.local_map_min_share > 0 and v_lm >= p.local_map_min_view and s_lm < p.local_map_min_share * s_own:
+        return (f"alias: of the local map's {v_lm} points in view {s_lm:.2f} match (the frame's own "
+                f"{s_own:.2f}, < {p.local_map_min_share} x)")
+    return ""
 
 
 def _view_reason(T: np.ndarray, m: Correspondences, a: FrameFeatures, b: FrameFeatures, K: np.ndarray,

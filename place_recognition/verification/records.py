@@ -33,6 +33,43 @@ class FrameFeatures:
     # a keypoint's std in these pixels, per unit of its octave's scale (1: the camera's own pixels; a frame
     # re-expressed in a finer camera has proportionally larger pixel noise)
     px_scale: float = 1.0
+    # the candidate's local map (:class:`LocalMap`): points of its robot's neighbouring keyframes in this frame's
+    # coordinates, projected into the query after the first pose (issue 36, deliver 2); None: none
+    local_map: LocalMap | None = None
+
+
+@dataclass
+class LocalMap:
+    """A candidate keyframe's local map: the 3-D points of its neighbouring keyframes in its own map, moved
+    into the candidate's camera frame by its robot's relative poses (ORB-SLAM's covisible keyframes' map
+    points). The candidate robot holds it; nothing of it goes on the wire. (N, 3) points, (N, 32) uint8
+    descriptors, (N,) octaves, (N,) depth stds (m) or None."""
+
+    points: np.ndarray
+    descriptors: np.ndarray
+    octaves: np.ndarray
+    depth_sigma: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @classmethod
+    def of(cls, views: list[tuple[FrameFeatures, np.ndarray]]) -> LocalMap:
+        """The local map of neighbour frames ``views``: (features, T_a_x: x_a = T_a_x x_x) each, their points
+        with depth moved into a; a view without depth stds gives its points none (then all are None)."""
+        P, D, O, S = [], [], [], []
+        for f, T in views:
+            ok = np.isfinite(f.points).all(1)
+            T = np.asarray(T, np.float64)
+            P.append(f.points[ok].astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+            D.append(f.descriptors[ok])
+            O.append(f.octaves[ok])
+            s = float(np.cbrt(np.linalg.det(T[:3, :3])))  # (a similarity: its depths scale with it)
+            S.append(None if f.depth_sigma is None else f.depth_sigma[ok].astype(np.float64) * s)
+        if not P:
+            return cls(np.zeros((0, 3)), np.zeros((0, 32), np.uint8), np.zeros(0, np.int8), None)
+        sig = None if any(x is None for x in S) else np.concatenate(S)
+        return cls(np.concatenate(P), np.concatenate(D), np.concatenate(O), sig)
 
 
 def same_camera(K1: np.ndarray | None, K2: np.ndarray | None) -> bool:
@@ -129,3 +166,12 @@ class VerificationParams:
     # (benchmarks/results/README.md, issue 36's second pass)
     floor_t_m: float = 0.01
     floor_deg: float = 0.2
+    # the candidate's local map (FrameFeatures.local_map; issue 36, deliver 2): after the first pose its points
+    # are matched by projection and the pose refined on them too; the alias test rejects when, of the local
+    # map's points the pose puts in the query's image, the share matched is under local_map_min_share x the
+    # candidate frame's own share (0: off), counted when at least local_map_min_view of them are in view
+    local_map_min_share: float = 0.0
+    local_map_min_view: int = 30
+    # a local-map point within this many px (in the candidate's image) of one of its own keypoints with depth,
+    # at a depth within 10 %, is that keypoint's point seen again and left out
+    local_map_dedup_px: float = 3.0
