@@ -22,7 +22,13 @@ default) as the candidate's robot receives it; ``--full``: every feature. The li
 into a tuning half and a test half (``real_revisit_split.txt``, its rule stated there); the figures
 against evo are printed per half and overall.
 
-    .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--set SECTION.KEY=VALUE ...] [--tag T]
+``--local-map K``: issue 36's candidate local map, before and after in one run: the candidate frame's K
+sparse neighbours on either side (about 2.7 s apart), each placed by our own stereo verification of the
+candidate against it (never the ground truth; a neighbour that does not verify is left out); every pair (and
+every unrelated one) is verified without (``before``) and with it (``after``) and both tables printed.
+
+    .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--local-map K]
+        [--set SECTION.KEY=VALUE ...] [--tag T]
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ from mrslam.io.euroc import interpolate
 from mrslam.io.trajectory import read_tum
 from mrslam.keyframes import as_received, frame_features, payload_of, verification_params
 from mrslam.metrics import rotation_angle_deg, sampson_distances
-from place_recognition.verification import verify
+from place_recognition.verification import LocalMap, verify
 
 OK_M, OK_DEG = 0.05, 1.5
 WRONG_M, WRONG_DEG = 0.3, 3.0
@@ -118,8 +124,24 @@ def view_overlap(seq, feats: dict, poses: dict, i: int, j: int) -> float:
     return min(shares)
 
 
+def local_maps(seq, feats: dict, params, k: int) -> tuple[dict[int, LocalMap], dict[int, int]]:
+    """Every frame's local map from its ``k`` sparse neighbours on either side, placed by our own stereo
+    verification (frame against neighbour); (frame -> its map, frame -> the neighbours used)."""
+    ids = sorted(feats)
+    maps, used = {}, {}
+    for x, i in enumerate(ids):
+        views = []
+        for y in range(max(0, x - k), min(len(ids), x + k + 1)):
+            if y != x:
+                r = verify(feats[i], feats[ids[y]], seq.calib.K, params)
+                if r.accepted:
+                    views.append((feats[ids[y]], r.T_ab))
+        maps[i], used[i] = LocalMap.of(views), len(views)
+    return maps, used
+
+
 def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = None, full: dict | None = None,
-             second_round: int = 0) -> list[dict]:
+             second_round: int = 0, maps: dict | None = None) -> list[dict]:
     """Every pair verified as the candidate's robot does: frame i's own features against frame j's as its
     full query arrives (``sent``, the configured payload; None: every feature); a lean rejection with at least
     ``second_round`` inliers is verified again on ``full`` (the second round's query as received: the fleet's
@@ -130,11 +152,12 @@ def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = No
     sent = sent or feats
     for i, j, dist, rot, axis in pairs:
         q = sent[j]
-        r = verify(feats[i], q, seq.calib.K, params)
+        lm = None if maps is None else maps.get(i)
+        r = verify(feats[i], q, seq.calib.K, params, local_map=lm)
         again = full is not None and second_round_due(r.accepted, r.inliers, second_round)
         if again:
             q = full[j]
-            r = verify(feats[i], q, seq.calib.K, params)
+            r = verify(feats[i], q, seq.calib.K, params, local_map=lm)
         st, sr = predicted_sigma(r.information) if r.accepted else (float("nan"), float("nan"))
         row = {"pair": [i, j], "distance_m": dist, "rotation_deg": rot, "axis_deg": axis,
                "accepted": r.accepted, "reason": r.reason, "matches": r.matches, "inliers": r.inliers,
@@ -208,36 +231,10 @@ def unrelated_pairs(poses: dict[int, np.ndarray], n: int = 60, seed: int = 0) ->
     return out
 
 
-def main() -> None:
-    """(Over 60 lines: the arguments, the runs and the printout, in sequence.)"""
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    ap.add_argument("--verbose", action="store_true", help="one line per pair")
-    ap.add_argument("--full", action="store_true",
-                    help="the query side with every feature (default: as the configured full query sends it)")
-    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
-    args = ap.parse_args()
-    data = Path(os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
-    d = data / "euroc" / "V1_01_sparse"
-    cfg = load_config(None, args.set)
-    seq = EurocSequence.open(d)
-    pairs = read_pairs(d / "revisit_pairs.txt")
-    t0 = time.perf_counter()
-    feats = {int(i): frame_features(seq, int(i), cfg) for i in seq.frame_ids}
-    t_feat = time.perf_counter() - t0
-    params = verification_params(cfg)
-    body, evo = seq.groundtruth_body(), read_tum(data / "euroc" / "V1_01_micro" / "groundtruth_tum.txt")
-    D = offset_between(body, evo)
-    refs = {"body": reference_poses(seq, body, seq.frame_ids), "evo": reference_poses(seq, evo, seq.frame_ids),
-            "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
-    pay = payload_of(cfg)
-    sent = None if args.full else {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
-    full = None if args.full else {i: as_received(f, seq.calib.K, pay.second) for i, f in feats.items()}
-    split = read_split()
-    missing = [(a, b) for a, b, *_ in pairs if (a, b) not in split]
-    if missing:
-        raise SystemExit(f"{SPLIT}: pairs of revisit_pairs.txt in neither half: {missing}")
-    rows = evaluate(seq, feats, pairs, params, refs, sent, full, pay.second_round)
+def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) -> dict:
+    """One variant's evaluation of the listed and the unrelated pairs, printed; its tables and rows.
+    (Over 60 lines: the runs and the printout, in sequence.)"""
+    rows = evaluate(seq, feats, pairs, params, refs, sent, full, pay.second_round, maps)
     for r in rows:
         r["half"] = split[tuple(r["pair"])]
     res = {}
@@ -248,7 +245,8 @@ def main() -> None:
             res[ref][half] = {"all": table(hr, ref)}
             for lo, hi in BINS:
                 res[ref][half][f"axis_{lo}_{hi}"] = table([r for r in hr if lo <= r["axis_deg"] < hi], ref)
-    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs, sent, full, pay.second_round)
+    far = evaluate(seq, feats, unrelated_pairs(refs["body"]), params, refs, sent, full, pay.second_round,
+                   maps)
     res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far),
                         "second_rounds": sum(r["second_round"] for r in far),
                         "accepted_rows": [{k: r[k] for k in ("pair", "matches", "inliers", "sigma_m", "sigma_deg",
@@ -257,8 +255,8 @@ def main() -> None:
     shared = [r for r in rows if r["overlap"] >= MIN_OVERLAP]
     res["sharing_a_view"] = {"pairs": len(shared), "accepted": sum(r["accepted"] for r in shared),
                              "no_view": [r["pair"] for r in rows if r["overlap"] < MIN_OVERLAP]}
-    print(f"EuRoC V1_01 sparse, real images, query side {'every feature' if args.full else payload_of(cfg)}: "
-          f"features {t_feat:.1f} s for {len(feats)} frames; verification "
+    print(f"EuRoC V1_01 sparse, real images, query side {'every feature' if args.full else pay}: "
+          f"{len(feats)} frames; verification "
           f"median {1e3 * np.median([r['time_s'] for r in rows]):.1f} ms")
     if args.verbose:
         for r in rows:
@@ -287,11 +285,57 @@ def main() -> None:
     print(f"pairs sharing a view (>= {100 * MIN_OVERLAP:.0f} % of either frame's points inside the other's image by "
           f"ground truth): {sv['pairs']}, {sv['accepted']} accepted ({100 * sv['accepted'] / max(1, sv['pairs']):.0f} "
           f"%); no shared view: {' '.join(f'{a}/{b}' for a, b in sv['no_view'])}")
-    save("real_revisits" + (f"_{args.tag}" if args.tag else ""), {"config_overrides": args.set, "table": res,
-                                                                  "query_payload": "every feature" if args.full
-                                                                  else str(payload_of(cfg)),
-                                                                  "rows": rows,
-                           "verification_median_ms": 1e3 * float(np.median([r["time_s"] for r in rows]))})
+    return {"table": res, "rows": rows,
+            "verification_median_ms": 1e3 * float(np.median([r["time_s"] for r in rows]))}
+
+
+def main() -> None:
+    """(Over 60 lines: the arguments, the runs and the printout, in sequence.)"""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--verbose", action="store_true", help="one line per pair")
+    ap.add_argument("--full", action="store_true",
+                    help="the query side with every feature (default: as the configured full query sends it)")
+    ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
+    ap.add_argument("--local-map", type=int, default=0, metavar="K",
+                    help="also verify with the candidate's local map of K sparse neighbours a side (before/after)")
+    args = ap.parse_args()
+    data = Path(os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
+    d = data / "euroc" / "V1_01_sparse"
+    cfg = load_config(None, args.set)
+    seq = EurocSequence.open(d)
+    pairs = read_pairs(d / "revisit_pairs.txt")
+    t0 = time.perf_counter()
+    feats = {int(i): frame_features(seq, int(i), cfg) for i in seq.frame_ids}
+    t_feat = time.perf_counter() - t0
+    params = verification_params(cfg)
+    body, evo = seq.groundtruth_body(), read_tum(data / "euroc" / "V1_01_micro" / "groundtruth_tum.txt")
+    D = offset_between(body, evo)
+    refs = {"body": reference_poses(seq, body, seq.frame_ids), "evo": reference_poses(seq, evo, seq.frame_ids),
+            "body_evo": reference_poses(seq, body, seq.frame_ids, D)}
+    pay = payload_of(cfg)
+    sent = None if args.full else {i: as_received(f, seq.calib.K, pay) for i, f in feats.items()}
+    full = None if args.full else {i: as_received(f, seq.calib.K, pay.second) for i, f in feats.items()}
+    split = read_split()
+    missing = [(a, b) for a, b, *_ in pairs if (a, b) not in split]
+    if missing:
+        raise SystemExit(f"{SPLIT}: pairs of revisit_pairs.txt in neither half: {missing}")
+    variants = {"": None}
+    if args.local_map:
+        maps, used = local_maps(seq, feats, params, args.local_map)
+        print(f"local maps: {sum(used.values())} neighbours placed of {2 * args.local_map * len(feats)} tried "
+              f"(median {int(np.median([len(m) for m in maps.values()]))} points a frame)")
+        variants = {"before (no local map)": None, "after (the candidate's local map)": maps}
+    out = {}
+    for vname, maps in variants.items():
+        if vname:
+            print(f"===== {vname}")
+        out[vname or "only"] = report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps)
+    print(f"features {t_feat:.1f} s for {len(feats)} frames")
+    only = out.get("only")
+    save("real_revisits" + (f"_{args.tag}" if args.tag else ""),
+         {"config_overrides": args.set, "query_payload": "every feature" if args.full else str(payload_of(cfg)),
+          **(only if only is not None else {"variants": out, "local_map": args.local_map})})
 
 
 if __name__ == "__main__":
