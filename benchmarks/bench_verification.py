@@ -3,7 +3,9 @@
 Target (issue 6): under 15 ms. Also times the stereo front end (features + stereo matching) per frame, and
 (issue 36) the verification with its checks (second hypothesis, split halves, visibility, coverage, the
 covariance floor) against the same verification with them off (``CHECKS_OFF``: the verification before them),
-interleaved in one run, on these KITTI pairs and on the real EuRoC V1_01 revisit pairs (every feature).
+interleaved in one run, on these KITTI pairs and on the real EuRoC V1_01 revisit pairs (every feature); and
+the verification with the candidate's local map (issue 36, deliver 2: its two preceding KITTI frames, its
+adjacent EuRoC sparse frames, each placed by our own stereo verification) against it without, interleaved.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from _common import ROOT, save, timeit
 
 from mrslam.io import KittiSequence
 from mrslam.vo.stereo import stereo_features
-from place_recognition.verification import FrameFeatures, VerificationParams, match_descriptors, verify
+from place_recognition.verification import FrameFeatures, LocalMap, VerificationParams, match_descriptors, verify
 
 CHECKS_OFF = dict(second_ratio=0.0, split_chi2=float("inf"), min_visibility=0.0, min_coverage=0.0, floor_t_m=0.0,
                   floor_deg=0.0)
@@ -39,7 +41,32 @@ def checks_ratio(jobs, params: VerificationParams, repeat: int = 3) -> dict:
             "median_ratio": float(np.median(ts["on"]) / np.median(ts["off"])), "verifications": len(ts["on"])}
 
 
-def euroc_jobs(data: str) -> list:
+def local_map_ratio(jobs, params: VerificationParams, repeat: int = 3) -> dict:
+    """Time ``verify(a, b, K, params)`` over ``jobs`` [(a, b, K, local map)] with and without the local map,
+    interleaved (the local map's construction is the candidate robot's lookup, not timed here)."""
+    ts = {"on": [], "off": []}
+    for _ in range(repeat):
+        for a, b, K, lm in jobs:
+            for name, m in (("off", None), ("on", lm)):
+                t0 = time.perf_counter()
+                verify(a, b, K, params, local_map=m)
+                ts[name].append(time.perf_counter() - t0)
+    return {"on_ms_total": 1e3 * sum(ts["on"]), "off_ms_total": 1e3 * sum(ts["off"]),
+            "ratio_of_totals": sum(ts["on"]) / sum(ts["off"]),
+            "median_ratio": float(np.median(ts["on"]) / np.median(ts["off"])), "verifications": len(ts["on"])}
+
+
+def placed(cand: FrameFeatures, neighbours: list[FrameFeatures], K, params) -> LocalMap:
+    """The local map of ``neighbours``, each placed by our own verification of the candidate against it."""
+    views = []
+    for f in neighbours:
+        r = verify(cand, f, K, params)
+        if r.accepted:
+            views.append((f, r.T_ab))
+    return LocalMap.of(views)
+
+
+def euroc_jobs(data: str, local_map: bool = False) -> list:
     from mrslam.config import load_config
     from mrslam.io import EurocSequence
     from mrslam.keyframes import frame_features
@@ -49,14 +76,26 @@ def euroc_jobs(data: str) -> list:
     seq = EurocSequence.open(d)
     pairs = [tuple(int(x) for x in ln.split()[:2]) for ln in (d / "revisit_pairs.txt").read_text().splitlines()
              if ln.strip() and not ln.startswith("#")]
-    F = {i: frame_features(seq, i, cfg) for p in pairs for i in p}
-    return [(F[i], F[j], seq.calib.K) for i, j in pairs]
+    if not local_map:
+        F = {i: frame_features(seq, i, cfg) for p in pairs for i in p}
+        return [(F[i], F[j], seq.calib.K) for i, j in pairs]
+    from mrslam.keyframes import verification_params
+
+    ids = [int(i) for i in seq.frame_ids]
+    F = {i: frame_features(seq, i, cfg) for i in ids}
+    params = verification_params(cfg)
+    out = []
+    for i, j in pairs:
+        x = ids.index(i)
+        nb = [F[ids[y]] for y in (x - 1, x + 1) if 0 <= y < len(ids)]
+        out.append((F[i], F[j], seq.calib.K, placed(F[i], nb, seq.calib.K, params)))
+    return out
 
 
 def main() -> None:
     data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
     seq = KittiSequence.open(f"{data}/kitti", "00")
-    frames = {i: seq.read(i) for i in (0, 5, 10)}
+    frames = {i: seq.read(i) for i in (0, 3, 4, 5, 8, 9, 10)}
     feat_t = timeit(lambda: stereo_features(frames[0].left, frames[0].right, seq.calib), repeat=10)
     F = {}
     for i, f in frames.items():
@@ -91,7 +130,16 @@ def main() -> None:
         print(f"issue 36 checks, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with the checks "
               f"against {c['off_ms_total']:.0f} ms without (ratio {c['ratio_of_totals']:.2f}; of the medians "
               f"{c['median_ratio']:.2f}; target <= 1.5)")
-    save("verification", {"pairs": rows, "stereo_features_ms": feat_t["median_s"] * 1e3, "checks_time": checks})
+    # the candidate (5, 10) with its two preceding frames as its local map, the query 0
+    kitti_lm = [(F[c], F[0], seq.calib.K, placed(F[c], [F[c - 2], F[c - 1]], seq.calib.K, params)) for c in (5, 10)]
+    lmt = {"kitti": local_map_ratio(kitti_lm, params, repeat=20),
+           "euroc_revisits": local_map_ratio(euroc_jobs(data, local_map=True), params)}
+    for k, c in lmt.items():
+        print(f"issue 36 local map, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with the "
+              f"candidate's local map against {c['off_ms_total']:.0f} ms without (ratio {c['ratio_of_totals']:.2f}; "
+              f"of the medians {c['median_ratio']:.2f}; target <= 1.5)")
+    save("verification", {"pairs": rows, "stereo_features_ms": feat_t["median_s"] * 1e3, "checks_time": checks,
+                          "local_map_time": lmt})
 
 
 if __name__ == "__main__":

@@ -39,13 +39,16 @@ ANGLES = [0.0, 10.0, 20.0, 30.0, 40.0]
 
 def local_map_of(seq, cfg, a, neighbours: list[int]) -> tuple[LocalMap, int]:
     """The candidate ``a``'s local map from its neighbour frames, each placed by our own stereo verification
-    of a against it (a neighbour that does not verify is left out); (the map, the neighbours used)."""
+    (both ways, agreeing: bench_real_revisits.placed; a neighbour that does not verify is left out); (the map,
+    the neighbours used)."""
+    from bench_real_revisits import placed
+
     views = []
     for n in neighbours:
         fn = frame_features(seq, n, cfg)
-        r = verify(a, fn, seq.calib.K, verification_params(cfg))
-        if r.accepted:
-            views.append((fn, r.T_ab))
+        T = placed(a, fn, seq.calib.K, verification_params(cfg))
+        if T is not None:
+            views.append((fn, T))
     return LocalMap.of(views), len(views)
 
 

@@ -14,6 +14,7 @@ from place_recognition.verification.checks import (
     _in_view,
     coverage,
     floored_information,
+    pose_difference,
     second_hypothesis,
     split_check,
     visibility,
@@ -225,12 +226,21 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     if not fit.ok:
         raise _Rejected("degenerate geometry (inliers collinear)", matches=len(c), inliers=rs.n, iterations=it)
     c, mask = _guided(fit, c, rs.mask, a, b, K, p, da_ok)
-    if a.local_map is not None:
-        c, mask = _guided_local_map(fit, c, mask, a, b, K, p)
     M = len(c)
     fit = _refit(c, mask, a, b, K, p.fix_scale)
     if not fit.ok:
         raise _Rejected("degenerate geometry (inliers collinear)", matches=M, inliers=rs.n, iterations=it)
+    lm_dropped = False
+    if a.local_map is not None:  # the local map projected under the pose refit on the frame's own inliers
+        c1, mask1 = _guided_local_map(fit, c, mask, a, b, K, p)
+        fit_lm = _refit(c1, mask1, a, b, K, p.fix_scale)
+        # a local map that pulls the pose away (misplaced by its robot, or matched to an alias) is left out
+        moved = pose_difference(fit.T, fit_lm.T) if fit_lm.ok else (math.inf, math.inf)
+        if moved[0] <= p.second_min_t_m and moved[1] <= p.second_min_deg:
+            c, mask, fit = c1, mask1, fit_lm
+            M = len(c)
+        else:
+            lm_dropped = True
     n_in = int(mask.sum())
     need = max(3, p.min_inliers if p.fix_scale else max(p.min_inliers, p.min_inliers_sim3))
     if n_in < need:
@@ -258,6 +268,8 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     why = _view_reason(T, c.select(own_in), _own_frame(a), b, K, p, checks) if metric or p.checks_sim3 else ""
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
+    if lm_dropped:
+        checks["local_map_dropped"] = True
     why = _local_map_reason(T, a, b, K, p, int(own_in.sum()), n_in - int(own_in.sum()), checks)
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
