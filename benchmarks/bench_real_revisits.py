@@ -124,17 +124,18 @@ def view_overlap(seq, feats: dict, poses: dict, i: int, j: int) -> float:
     return min(shares)
 
 
-def placed(a, n, K, params) -> np.ndarray | None:
-    """T_an of neighbour frame n in candidate a by our own stereo verification, both ways (a against n and n
-    against a) and only when the two agree to 5 cm / 1 deg (a sparse neighbour up to 2.7 m and 50 deg away
-    is verified wrong now and then; a robot's own VO poses are what the system uses); None otherwise."""
+def placed(a, n, K, params) -> tuple | None:
+    """(T_an, sigma_t m, sigma_r deg) of neighbour frame n in candidate a by our own stereo verification, both
+    ways (a against n and n against a) and only when the two agree to 5 cm / 1 deg (a sparse neighbour up to
+    2.7 m and 50 deg away is verified wrong now and then; a robot's own VO poses are what the system uses);
+    the sigmas: that verification's predicted error (its floored covariance); None otherwise."""
     from place_recognition.verification.checks import pose_difference
 
     r1, r2 = verify(a, n, K, params), verify(n, a, K, params)
     if not (r1.accepted and r2.accepted):
         return None
     dt, dr = pose_difference(r1.T_ab, np.linalg.inv(r2.T_ab))
-    return r1.T_ab if dt <= 0.05 and dr <= 1.0 else None
+    return (r1.T_ab, *predicted_sigma(r1.information)) if dt <= 0.05 and dr <= 1.0 else None
 
 
 def local_maps(seq, feats: dict, params, k: int) -> tuple[dict[int, LocalMap], dict[int, int]]:
@@ -146,9 +147,9 @@ def local_maps(seq, feats: dict, params, k: int) -> tuple[dict[int, LocalMap], d
         views = []
         for y in range(max(0, x - k), min(len(ids), x + k + 1)):
             if y != x:
-                T = placed(feats[i], feats[ids[y]], seq.calib.K, params)
-                if T is not None:
-                    views.append((feats[ids[y]], T))
+                got = placed(feats[i], feats[ids[y]], seq.calib.K, params)
+                if got is not None:
+                    views.append((feats[ids[y]], *got))
         maps[i], used[i] = LocalMap.of(views), len(views)
     return maps, used
 

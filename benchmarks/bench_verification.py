@@ -62,7 +62,9 @@ def placed(cand: FrameFeatures, neighbours: list[FrameFeatures], K, params) -> L
     for f in neighbours:
         r = verify(cand, f, K, params)
         if r.accepted:
-            views.append((f, r.T_ab))
+            cov = np.linalg.inv(r.information)
+            views.append((f, r.T_ab, float(np.sqrt(np.trace(cov[3:6, 3:6]))),
+                          float(np.degrees(np.sqrt(np.trace(cov[:3, :3]))))))
     return LocalMap.of(views)
 
 

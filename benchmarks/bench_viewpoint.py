@@ -46,9 +46,9 @@ def local_map_of(seq, cfg, a, neighbours: list[int]) -> tuple[LocalMap, int]:
     views = []
     for n in neighbours:
         fn = frame_features(seq, n, cfg)
-        T = placed(a, fn, seq.calib.K, verification_params(cfg))
-        if T is not None:
-            views.append((fn, T))
+        got = placed(a, fn, seq.calib.K, verification_params(cfg))
+        if got is not None:
+            views.append((fn, *got))
     return LocalMap.of(views), len(views)
 
 

@@ -47,6 +47,7 @@ class RobotAssembly:
     verify_timeout_s: float = 5.0
     retries: int = 1
     local_map_keyframes: int = 0  # the candidate's local map: its preceding keyframes (0: none)
+    local_map_sigma: tuple[float, float] = (0.01, 0.2)  # the VO's relative pose error per keyframe (m, deg)
 
     def __post_init__(self):
         object.__setattr__(self, "K", np.asarray(self.K, np.float64))
@@ -61,12 +62,13 @@ class RobotAssembly:
         budget = pr.byte_budget if byte_budget is None else byte_budget
         return cls(K, float(fb), payload, budget if payload.kind == "lean" else 0, top_k or pr.top_k,
                    verification_params(cfg), selection_params(cfg, ordered), net.query_timeout_s, net.verify_timeout_s,
-                   net.retries, cfg.verification.local_map_keyframes)
+                   net.retries, cfg.verification.local_map_keyframes,
+                   (cfg.verification.local_map_sigma_t_m, cfg.verification.local_map_sigma_deg))
 
     def own_features(self, kf: Keyframe, get) -> FrameFeatures:
         """One of this robot's own keyframes as it verifies it as a candidate: its features and, with
         ``local_map_keyframes``, its local map from its own keyframe map (``get(index)``: a keyframe or None)."""
-        return features_with_local_map(kf, get, self.local_map_keyframes, self.fb)
+        return features_with_local_map(kf, get, self.local_map_keyframes, self.fb, *self.local_map_sigma)
 
     def verify(self, cand: FrameFeatures, query: FrameFeatures):
         """Geometric verification with this robot's camera and parameters."""

@@ -126,6 +126,10 @@ class VerificationConfig:
     # map's points the pose puts in the query's view the share matched is under local_map_min_share x the
     # candidate frame's own (0: off)
     local_map_keyframes: int = field(default=0, metadata=_range(0, 100))
+    # the expected error (translation m, rotation deg) of the VO's relative pose per keyframe step, placing a
+    # neighbour's points in the candidate's frame (the k-th preceding keyframe's: k times these)
+    local_map_sigma_t_m: float = field(default=0.01, metadata=_range(0.0, 1e6))
+    local_map_sigma_deg: float = field(default=0.2, metadata=_range(0.0, 180.0))
     local_map_min_share: float = field(default=0.0, metadata=_range(0.0, 10.0))
 
 

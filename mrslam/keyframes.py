@@ -47,26 +47,29 @@ def features_of(kf: Keyframe, fb: float | None = None) -> FrameFeatures:
                          fb=stereo_fb(kf, fb) or None)
 
 
-def local_map_of(kf: Keyframe, get, k: int, fb: float | None = None) -> LocalMap | None:
+def local_map_of(kf: Keyframe, get, k: int, fb: float | None = None, sigma_t_m: float = 0.01,
+                 sigma_deg: float = 0.2) -> LocalMap | None:
     """Keyframe ``kf``'s local map in its robot's own map: the points of its ``k`` preceding keyframes of the
     same segment (``get(index)``: a keyframe of that map or None), moved into kf's camera frame by the VO poses
-    (a monocular segment's in its own unit). Only preceding keyframes: they exist wherever kf does, so a
-    networked robot and the replay build the same map. None when there are none (or ``k`` is 0)."""
+    (a monocular segment's in its own unit), the j-th placed with j x (``sigma_t_m``, ``sigma_deg``) of error.
+    Only preceding keyframes: they exist wherever kf does, so a networked robot and the replay build the same
+    map. None when there are none (or ``k`` is 0)."""
     views = []
     inv = np.linalg.inv(np.asarray(kf.T_odom_cam, np.float64))
-    for i in range(kf.index - 1, kf.index - 1 - k, -1):
+    for j, i in enumerate(range(kf.index - 1, kf.index - 1 - k, -1), 1):
         n = get(i) if i >= 0 else None
         if n is None or n.segment != kf.segment or is_mono(n) != is_mono(kf):
             break
-        views.append((features_of(n, fb), inv @ np.asarray(n.T_odom_cam, np.float64)))
+        views.append((features_of(n, fb), inv @ np.asarray(n.T_odom_cam, np.float64), j * sigma_t_m, j * sigma_deg))
     return LocalMap.of(views) if views else None
 
 
-def features_with_local_map(kf: Keyframe, get, k: int, fb: float | None = None) -> FrameFeatures:
+def features_with_local_map(kf: Keyframe, get, k: int, fb: float | None = None, sigma_t_m: float = 0.01,
+                            sigma_deg: float = 0.2) -> FrameFeatures:
     """:func:`features_of` with the keyframe's local map (:func:`local_map_of`) when ``k`` > 0."""
     f = features_of(kf, fb)
     if k > 0:
-        f.local_map = local_map_of(kf, get, k, fb)
+        f.local_map = local_map_of(kf, get, k, fb, sigma_t_m, sigma_deg)
     return f
 
 

@@ -136,6 +136,8 @@ class Correspondences:
         sb = SCALE_FACTOR ** b.octaves[pairs[:, 1]].astype(np.float64)
         if a.px_scale != 1.0:  # (a frame re-expressed in another camera: its pixel noise scaled)
             sa = sa * a.px_scale
+        if a.kp_sigma is not None:  # (per keypoint: a local map's placement error)
+            sa = sa * a.kp_sigma[pairs[:, 0]]
         if b.px_scale != 1.0:
             sb = sb * b.px_scale
         rel_a = rel_b = None

@@ -118,8 +118,9 @@ def with_local_map(a: FrameFeatures, lm: LocalMap, K: np.ndarray, p: Verificatio
         keep[np.flatnonzero(keep)[dup]] = False
     P, uv = P[keep], uv[keep]
     octv = np.asarray(lm.octaves)[keep]
+    place = None if lm.placement_sigma is None else np.asarray(lm.placement_sigma, np.float64)[keep]
     sub = LocalMap(P, np.asarray(lm.descriptors)[keep], octv,
-                   None if lm.depth_sigma is None else np.asarray(lm.depth_sigma, np.float64)[keep])
+                   None if lm.depth_sigma is None else np.asarray(lm.depth_sigma, np.float64)[keep], place)
     sig = None
     if a.depth_sigma is not None:
         if sub.depth_sigma is not None:
@@ -128,12 +129,23 @@ def with_local_map(a: FrameFeatures, lm: LocalMap, K: np.ndarray, p: Verificatio
             sl = DISPARITY_SIGMA_PX * SCALE_FACTOR ** octv.astype(np.float64) * P[:, 2] ** 2 / a.fb
         else:
             sl = MONO_DEPTH_SIGMA_REL * P[:, 2]
+        if place is not None:
+            sl = np.sqrt(sl**2 + place**2)
         sig = np.concatenate([a.depth_sigma, sl.astype(a.depth_sigma.dtype)])
+    kps = None
+    if place is not None:  # the placement's error across the ray, in a's pixels, over the octave's std
+        s_oct = SCALE_FACTOR ** octv.astype(np.float64) * a.px_scale
+        s_pl = K[0, 0] * place / P[:, 2]
+        own = np.ones(len(a.keypoints)) if a.kp_sigma is None else a.kp_sigma
+        kps = np.concatenate([own, np.sqrt(1.0 + (s_pl / s_oct) ** 2)])
+    elif a.kp_sigma is not None:
+        kps = np.concatenate([a.kp_sigma, np.ones(len(P))])
     return dataclasses.replace(
         a, keypoints=np.concatenate([a.keypoints, uv.astype(a.keypoints.dtype)]),
         octaves=np.concatenate([a.octaves, octv.astype(a.octaves.dtype)]),
         descriptors=np.concatenate([a.descriptors, sub.descriptors.astype(a.descriptors.dtype)]),
-        points=np.concatenate([a.points, P.astype(a.points.dtype)]), nodes=None, depth_sigma=sig, local_map=sub)
+        points=np.concatenate([a.points, P.astype(a.points.dtype)]), nodes=None, depth_sigma=sig, local_map=sub,
+        kp_sigma=kps)
 
 
 def _project_px(K: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +166,7 @@ def _own_frame(a: FrameFeatures) -> FrameFeatures:
     n = _own(a)
     return dataclasses.replace(a, keypoints=a.keypoints[:n], octaves=a.octaves[:n], descriptors=a.descriptors[:n],
                                points=a.points[:n], depth_sigma=None if a.depth_sigma is None else a.depth_sigma[:n],
-                               local_map=None)
+                               local_map=None, kp_sigma=None if a.kp_sigma is None else a.kp_sigma[:n])
 
 
 def _one_camera(a: FrameFeatures, b: FrameFeatures, K: np.ndarray) -> tuple[FrameFeatures, FrameFeatures, np.ndarray]:
@@ -195,7 +207,7 @@ def _guided_local_map(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFe
     n_own = _own(a)
     lm = dataclasses.replace(a, keypoints=a.keypoints[n_own:], octaves=a.octaves[n_own:],
                              descriptors=a.descriptors[n_own:], points=a.points[n_own:], depth_sigma=None,
-                             local_map=None)
+                             local_map=None, kp_sigma=None)
     free_b = b.points.copy()
     free_b[c.pairs[mask, 1]] = np.nan
     g = guided_pairs(fit.T, lm, dataclasses.replace(b, points=free_b), K, p.guided_radius_px, p.guided_max_hamming,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -36,6 +37,9 @@ class FrameFeatures:
     # the candidate's local map (:class:`LocalMap`): points of its robot's neighbouring keyframes in this frame's
     # coordinates, projected into the query after the first pose (issue 36, deliver 2); None: none
     local_map: LocalMap | None = None
+    # (N,) each keypoint's std as a multiple of its octave's (None: 1): a local-map point's, whose position in
+    # this frame carries its placement's error (:func:`place_recognition.verification.with_local_map`)
+    kp_sigma: np.ndarray | None = None
 
 
 @dataclass
@@ -43,33 +47,42 @@ class LocalMap:
     """A candidate keyframe's local map: the 3-D points of its neighbouring keyframes in its own map, moved
     into the candidate's camera frame by its robot's relative poses (ORB-SLAM's covisible keyframes' map
     points). The candidate robot holds it; nothing of it goes on the wire. (N, 3) points, (N, 32) uint8
-    descriptors, (N,) octaves, (N,) depth stds (m) or None."""
+    descriptors, (N,) octaves, (N,) depth stds (m) or None, and (N,) the std (m) of each point's position
+    from its neighbour's placement (the relative pose's own error), or None (exact)."""
 
     points: np.ndarray
     descriptors: np.ndarray
     octaves: np.ndarray
     depth_sigma: np.ndarray | None = None
+    placement_sigma: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
 
     @classmethod
-    def of(cls, views: list[tuple[FrameFeatures, np.ndarray]]) -> LocalMap:
-        """The local map of neighbour frames ``views``: (features, T_a_x: x_a = T_a_x x_x) each, their points
-        with depth moved into a; a view without depth stds gives its points none (then all are None)."""
-        P, D, O, S = [], [], [], []
-        for f, T in views:
+    def of(cls, views: list[tuple]) -> LocalMap:
+        """The local map of neighbour frames ``views``: (features, T_a_x: x_a = T_a_x x_x[, sigma_t_m,
+        sigma_r_deg]) each, their points with depth moved into a; the optional sigmas are the relative pose's
+        expected error (the square root of its covariance's trace, translation and rotation), giving each
+        point its placement std sqrt(sigma_t^2 + (sigma_r |x_x|)^2). A view
+        without depth stds gives its points none (then all are None)."""
+        P, D, O, S, Q = [], [], [], [], []
+        for v in views:
+            f, T = v[0], np.asarray(v[1], np.float64)
+            st, sr = (float(v[2]), math.radians(float(v[3]))) if len(v) > 2 else (0.0, 0.0)
             ok = np.isfinite(f.points).all(1)
-            T = np.asarray(T, np.float64)
-            P.append(f.points[ok].astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+            x = f.points[ok].astype(np.float64)
+            P.append(x @ T[:3, :3].T + T[:3, 3])
             D.append(f.descriptors[ok])
             O.append(f.octaves[ok])
             s = float(np.cbrt(np.linalg.det(T[:3, :3])))  # (a similarity: its depths scale with it)
             S.append(None if f.depth_sigma is None else f.depth_sigma[ok].astype(np.float64) * s)
+            Q.append(s * np.sqrt(st**2 + (sr * np.linalg.norm(x, axis=1)) ** 2))
         if not P:
             return cls(np.zeros((0, 3)), np.zeros((0, 32), np.uint8), np.zeros(0, np.int8), None)
         sig = None if any(x is None for x in S) else np.concatenate(S)
-        return cls(np.concatenate(P), np.concatenate(D), np.concatenate(O), sig)
+        q = np.concatenate(Q)
+        return cls(np.concatenate(P), np.concatenate(D), np.concatenate(O), sig, q if q.any() else None)
 
 
 def same_camera(K1: np.ndarray | None, K2: np.ndarray | None) -> bool:
