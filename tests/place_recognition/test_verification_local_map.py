@@ -131,3 +131,27 @@ def test_an_empty_or_absent_local_map_changes_nothing():
     r1 = verify(a, b, K, local_map=LocalMap.of([]))
     assert r0.accepted and r1.accepted and np.array_equal(r0.T_ab, r1.T_ab) and r0.inliers == r1.inliers
     assert "local_map_points" not in r0.checks
+
+
+def _misplaced(T, dt_m, dr_deg):
+    """T moved by dt_m along x and rotated dr_deg about y: a relative pose its robot got that far wrong."""
+    E = np.eye(4)
+    E[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(dr_deg), 0.0]))[0]
+    E[:3, 3] = [dt_m, 0.0, 0.0]
+    return T @ E
+
+
+def test_a_misplaced_local_map_with_its_placement_error_keeps_the_covariance_honest():
+    # the neighbour placed 3 cm / 0.5 deg off: counted as exact, its 200 points pull the pose and shrink the
+    # predicted sigma far below the error; with the placement's error they weigh what they are worth
+    p = VerificationParams(floor_t_m=0.0, floor_deg=0.0)
+    z_exact, z_placed = [], []
+    for seed in range(4):
+        a, n, b, T, T_an = _views(seed, n_shared=60)
+        T_bad = _misplaced(T_an, 0.03, 0.5)
+        for views, out in (([(n, T_bad)], z_exact), ([(n, T_bad, 0.03, 0.5)], z_placed)):
+            r = verify(a, b, K, p, local_map=LocalMap.of(views))
+            assert r.accepted, r.reason
+            st = float(np.sqrt(np.trace(np.linalg.inv(r.information)[3:6, 3:6])))
+            out.append(pose_difference(r.T_ab, T)[0] / st)
+    assert max(z_exact) > 3.0 and max(z_placed) < 3.0, (z_exact, z_placed)
