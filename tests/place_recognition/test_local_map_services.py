@@ -47,3 +47,25 @@ def test_the_services_verify_a_candidate_with_its_local_map_only_when_configured
     other = dict(on.kfs)
     other[(0, 0)] = _keyframe(0, b, np.eye(4), segment=7)
     assert local_map_of(on.kfs[(0, 1)], lambda i: other.get((0, i)), 2, FB) is None
+
+
+def test_a_fleet_node_looks_its_candidates_up_with_their_local_map(monkeypatch):
+    from mrslam.fleet.node import RobotNode
+    from mrslam.net.transport import Endpoint
+    from place_recognition.vocabulary import VocabularyTree
+    from tests.net.inproc import Bus
+
+    Bus().install(monkeypatch)
+    a, n, b, T, T_an = _views(0, n_shared=16)
+    ep = Endpoint("h14lm", 0, None, [], members={0})
+    parts = RobotAssembly(K, FB, query_timeout_s=0.01, verify_timeout_s=0.01, retries=0, local_map_keyframes=2)
+    node = RobotNode(0, 1, ep, VocabularyTree.random(4, 3, seed=1), parts)
+    try:
+        node.add_keyframe(_keyframe(0, n, T_an), 0.0)
+        node.add_keyframe(_keyframe(1, a, np.eye(4)), 1.0)
+        cand = node.services.lookup(1)
+        assert cand.local_map is not None and len(cand.local_map) > 100
+        r = node.services.verify(cand, b)
+        assert r.accepted and np.linalg.norm(r.T_ab[:3, 3] - T[:3, 3]) < 0.05, r.reason
+    finally:
+        ep.close()
