@@ -26,7 +26,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation, Slerp
 
 from mrslam.errors import CalibrationError, DatasetError
 from mrslam.io.common import StereoCalib, StereoFrame, read_grey
@@ -115,6 +114,8 @@ def _read_data_csv(path: Path) -> list[tuple[int, str]]:
 
 def read_euroc_groundtruth_csv(path: Path) -> Trajectory:
     """EuRoC state_groundtruth_estimate0/data.csv: t_ns, p_xyz, q_wxyz, ... (body in world)."""
+    from scipy.spatial.transform import Rotation  # (scipy.spatial: half a second to import)
+
     rows = []
     for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         s = line.strip()
@@ -141,6 +142,8 @@ def read_euroc_groundtruth_csv(path: Path) -> Trajectory:
 
 def interpolate(traj: Trajectory, times: np.ndarray, max_gap: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Poses at ``times`` (linear position, slerp rotation); returns (poses, valid mask)."""
+    from scipy.spatial.transform import Rotation, Slerp  # (scipy.spatial: half a second to import)
+
     assert traj.times is not None
     t = traj.times
     times = np.asarray(times, dtype=np.float64)

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mrslam.errors import TrajectoryError
 from mrslam.io.atomic import atomic_open
@@ -107,17 +106,23 @@ def read_kitti(path: str | os.PathLike[str], times: np.ndarray | None = None) ->
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """Rotation matrix from a quaternion (qx, qy, qz, qw); normalizes it."""
+    from scipy.spatial.transform import Rotation  # (scipy.spatial: half a second to import)
+
     return Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix()
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
     """Quaternion (qx, qy, qz, qw) with qw >= 0 from a rotation matrix."""
+    from scipy.spatial.transform import Rotation  # (scipy.spatial: half a second to import)
+
     q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
     return -q if q[3] < 0 else q
 
 
 def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     """Read a TUM trajectory (timestamp tx ty tz qx qy qz qw)."""
+    from scipy.spatial.transform import Rotation  # (scipy.spatial: half a second to import)
+
     p = Path(path)
     a = _parse_numeric_lines(p, 8, "TUM")
     poses = np.tile(np.eye(4), (len(a), 1, 1))
@@ -135,6 +140,8 @@ def format_kitti(traj: Trajectory) -> str:
 
 
 def format_tum(traj: Trajectory) -> str:
+    from scipy.spatial.transform import Rotation  # (scipy.spatial: half a second to import)
+
     if traj.times is None:
         raise ValueError("TUM format needs timestamps")
     lines = []
