@@ -8,7 +8,8 @@ two alternating (``--repeat``): the machine's load hits both alike; the unprofil
 Stages: ORB detection and description (both images), the keypoint arrays, the stereo matching and its
 sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM) and the
 translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
-the stages written in Python; the frames/s is measured without it. Images are decoded first (VO time only).
+the stages written in Python; the frames/s is measured without it, by the wall clock and by the process's CPU
+time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first (VO time only).
 """
 
 from __future__ import annotations
@@ -72,10 +73,11 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     seq = KittiSequence.open(root, sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
     vo = StereoVO(seq.calib, _vo_config(settings))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:
         vo.process(f)
     fps = len(frames) / (time.perf_counter() - t0)
+    cpu_fps = len(frames) / (time.process_time() - c0)  # (the process's CPU time: what other load hurts least)
     vo = StereoVO(seq.calib, _vo_config(settings))
     prof = cProfile.Profile()
     prof.enable()
@@ -85,7 +87,7 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     cum: dict[str, float] = {}
     for (_file, _line, func), (_cc, _nc, _tt, ct, _callers) in pstats.Stats(prof).stats.items():
         cum[func] = cum.get(func, 0.0) + ct
-    return {"fps": fps, "frames": len(frames), "keyframes": vo.stats.keyframes,
+    return {"fps": fps, "cpu_fps": cpu_fps, "frames": len(frames), "keyframes": vo.stats.keyframes,
             "ms_per_frame": {label: 1000 * cum[f] / len(frames) for label, f in STAGES if f in cum}}
 
 
@@ -124,7 +126,8 @@ def main() -> None:
     res = {}
     for key, rs in runs.items():
         if rs:  # per stage the smallest of the rounds (the least disturbed), frames/s the best
-            res[key] = {"fps": max(r["fps"] for r in rs), "frames": rs[0]["frames"], "keyframes": rs[0]["keyframes"],
+            res[key] = {"fps": max(r["fps"] for r in rs), "cpu_fps": max(r.get("cpu_fps", 0.0) for r in rs),
+                        "frames": rs[0]["frames"], "keyframes": rs[0]["keyframes"],
                         "ms_per_frame": {s: min(r["ms_per_frame"].get(s, 0.0) for r in rs)
                                          for s in rs[0]["ms_per_frame"]}}
     labels = [label for label, _f in STAGES if any(label in r["ms_per_frame"] for r in res.values())]
@@ -134,9 +137,11 @@ def main() -> None:
     for label in labels:
         print(f"{label:28s}" + "".join(f"{r['ms_per_frame'].get(label, 0.0):12.2f}" for r in res.values()))
     print(f"{'frames/s (unprofiled)':28s}" + "".join(f"{r['fps']:12.1f}" for r in res.values()))
+    print(f"{'frames/s (CPU time)':28s}" + "".join(f"{r['cpu_fps']:12.1f}" for r in res.values()))
     if "baseline" in res:
         res["speed_ratio"] = res["current"]["fps"] / res["baseline"]["fps"]
-        print(f"speed current/baseline: {res['speed_ratio']:.2f}")
+        res["cpu_speed_ratio"] = res["current"]["cpu_fps"] / res["baseline"]["cpu_fps"]
+        print(f"speed current/baseline: {res['speed_ratio']:.2f} (wall), {res['cpu_speed_ratio']:.2f} (CPU time)")
     save(args.name or f"vo_profile_{args.sequence}", {"root": args.kitti, "sequence": args.sequence, "vo": args.vo,
                                                        **res})
 

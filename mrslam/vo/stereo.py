@@ -10,6 +10,7 @@ ORB-SLAM), and the point is triangulated in the left camera frame.
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import cv2
@@ -18,6 +19,8 @@ import numpy as np
 from mrslam.io.common import StereoCalib
 from mrslam.vo.features import detect_orb
 from place_recognition.verification import DISPARITY_SIGMA_PX, SCALE_FACTOR  # (the depth noise model)
+
+_OCTAVE = operator.attrgetter("octave")
 
 
 @dataclass
@@ -48,7 +51,7 @@ def keypoint_arrays(kps: list[cv2.KeyPoint]) -> tuple[np.ndarray, np.ndarray]:
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.int8)
     pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False)
-    octs = np.fromiter((k.octave for k in kps), np.int8, len(kps))
+    octs = np.fromiter(map(_OCTAVE, kps), np.int8, len(kps))
     return pts, octs
 
 

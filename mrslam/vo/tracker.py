@@ -107,18 +107,25 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     vis = np.flatnonzero(front & (u >= 0) & (u < width) & (v >= 0) & (v < height))
     if len(vis) == 0 or len(kp) == 0:
         return none
-    tree = cKDTree(np.asarray(kp, np.float64))
+    kp64 = np.asarray(kp, np.float64)
+    tree = cKDTree(kp64)  # (its leaves' order breaks ties below)
     uv, ov = np.c_[u[vis], v[vis]], O[vis]
+    fo = octv.astype(np.int8)
     parts_m, parts_f = [], []
     for o in np.unique(ov):  # one radius per octave: its points' pairs within it as arrays (no Python lists)
+        # only the features at most one octave away are candidates: a tree of those alone gives the same pairs
+        # (the same distances against the same radius) as the whole tree filtered by octave, for fewer visits
+        near = np.flatnonzero(np.abs(fo - np.int8(o)) <= 1)
+        if len(near) == 0:
+            continue
         sel = np.flatnonzero(ov == o)
-        pairs = cKDTree(uv[sel]).sparse_distance_matrix(tree, radius * SCALE_FACTOR ** float(o),
+        pairs = cKDTree(uv[sel]).sparse_distance_matrix(cKDTree(kp64[near]), radius * SCALE_FACTOR ** float(o),
                                                         output_type="ndarray")
         parts_m.append(vis[sel[pairs["i"]]])
-        parts_f.append(pairs["j"])
+        parts_f.append(near[pairs["j"]])
+    if not parts_m:
+        return none
     mi, fi = np.concatenate(parts_m), np.concatenate(parts_f).astype(np.int64)
-    ok = np.abs(O[mi].astype(np.int8) - octv[fi].astype(np.int8)) <= 1
-    mi, fi = mi[ok], fi[ok]
     if len(mi) == 0:
         return none
     c = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64))
