@@ -7,7 +7,9 @@ Real KITTI (``--real``; ../shared/data or MRSLAM_DATA): 01 frames 0-50 (the high
 truth and 00 frames 0-10 against ORB-SLAM's published estimate (00's ground truth is a constant-speed fill
 there): end point (% of the path), heading, ATE, path length, frames/s (images decoded first, one thread, one
 CPU). ``--baseline-code DIR`` (a copy of older code: mrslam, place_recognition, backend) measures that
-too in the same run, alternating, and prints the speed ratio. Targets (issue 35): 01 end point <= 1.5 %,
+too in the same run, alternating, and prints the speed ratio. ``--jitter N``: only the band of each figure over
+N calibrations moved in their last bits (the VO is chaotic: judge a change that is not bit-identical against
+it). Targets (issue 35): 01 end point <= 1.5 %,
 heading <= 0.3 deg; 00 not worse than 9.3 cm.
 """
 
@@ -35,13 +37,28 @@ from mrslam.metrics import ate, rotation_angle_deg  # noqa: E402
 from mrslam.vo.tracker import StereoVO  # noqa: E402
 
 
-def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: int = 1, vo_cfg=None) -> dict:
-    """Stereo VO over frames 0..n-1 of a real KITTI sequence against its ground truth (or ``reference``)."""
+def jittered(calib, seed: int, rel: float = 1e-12):
+    """The calibration with fx, fy, cx, cy and the baseline each moved by a relative ``rel`` x N(0, 1): a change
+    in the last bits that shows how far the VO's figures move from rounding alone (``--jitter``)."""
+    import dataclasses
+
+    rng = np.random.default_rng(seed)
+    K = calib.K.astype(np.float64).copy()
+    for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)):
+        K[i, j] *= 1 + rel * rng.standard_normal()
+    return dataclasses.replace(calib, K=K, baseline=calib.baseline * (1 + rel * rng.standard_normal()))
+
+
+def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: int = 1, vo_cfg=None,
+            jitter: int | None = None) -> dict:
+    """Stereo VO over frames 0..n-1 of a real KITTI sequence against its ground truth (or ``reference``);
+    ``jitter``: with the calibration moved in its last bits by this seed (:func:`jittered`)."""
     seq = KittiSequence.open(root, name)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    calib = seq.calib if jitter is None else jittered(seq.calib, jitter)
     secs = []
     for _ in range(repeat):
-        vo = StereoVO(seq.calib, vo_cfg or Config().vo)
+        vo = StereoVO(calib, vo_cfg or Config().vo)
         P = np.array([vo.process(f).T_odom_cam for f in frames])
         secs.append(vo.stats.seconds)
     G = read_kitti(reference).poses[:n] if reference else seq.groundtruth(np.arange(n)).poses
@@ -275,6 +292,9 @@ def _args() -> argparse.Namespace:
                     "(mrslam simulate --trajectory poses/00.txt --frames 0:150 --sequence 00 --out ROOT00; "
                     "01 with --frames 0:51)")
     ap.add_argument("--local-ba", type=int, default=5, help="--real: the local BA's window for the 'BA on' row")
+    ap.add_argument("--jitter", type=int, default=0, metavar="N",
+                    help="--real: only the numerical band: each stretch unperturbed and with N calibrations moved "
+                         "by 1e-12 relative (how far rounding alone moves the figures)")
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     return ap.parse_args()
@@ -352,9 +372,31 @@ def _offsets(args, res: dict) -> None:
               f" px, correlation with the turn rate {d.get('offset_vs_turn_correlation', float('nan')):+.2f}")
 
 
+def band(args) -> None:
+    """``--jitter N``: the real stretches (and ``--renders``) unperturbed and with N calibrations moved by 1e-12
+    relative (:func:`jittered`): the spread of each figure from rounding alone, the band a change that is not
+    bit-identical has to be judged against."""
+    k = os.path.join(args.data, "kitti")
+    sets = [("01_0_50", k, "01", 51, None), ("00_0_10", k, "00", 11, os.path.join(k, "estimates", "00_orbslam.txt"))]
+    if args.renders:
+        r00, r01 = args.renders.split(",")
+        sets += [("render_00_0_149", r00, "00", 150, None), ("render_01_0_50", r01, "01", 51, None)]
+    res = {}
+    for key, root, name, n, ref in sets:
+        runs = [stretch(root, name, n, ref)] + [stretch(root, name, n, ref, jitter=s) for s in range(args.jitter)]
+        res[key] = {"unperturbed": runs[0], "jittered": runs[1:]}
+        line = ", ".join(f"{m} {runs[0][m]:.3f} [{min(r[m] for r in runs):.3f}..{max(r[m] for r in runs):.3f}]"
+                         for m in ("endpoint_pct", "heading_deg", "ate_m"))
+        print(f"{key}: unperturbed [band over it and {args.jitter} jittered]: {line}", flush=True)
+    save("vo_numerical_band", {"jitter_rel": 1e-12, "seeds": args.jitter, **res})
+
+
 def real_main(args) -> None:
     if args.json:  # a round's child process
         print(json.dumps(real(args.data, 1)))
+        return
+    if args.jitter:
+        band(args)
         return
     current, base = _rounds(args)
     res = {"current": current}
