@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from _common import ROOT, save
+
 from mrslam.net.transport import free_port
 
 

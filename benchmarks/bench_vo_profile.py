@@ -9,7 +9,8 @@ Stages: ORB detection and description (both images), the keypoint arrays, the st
 sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM) and the
 translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
 the stages written in Python; the frames/s is measured without it, by the wall clock and by the process's CPU
-time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first (VO time only).
+time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first
+(VO time only).
 """
 
 from __future__ import annotations

@@ -38,10 +38,11 @@ def test_the_vo_driver_loads_neither_the_back_end_nor_plotting():
     assert "cv2" in loaded  # (the check sees imports: the VO's own library is there)
 
 
-def test_a_standalone_robot_does_not_load_the_runner_nor_plotting():
+def test_a_standalone_robot_does_not_load_the_runner_the_back_end_nor_plotting():
+    # (gtsam loads at its first alignment: the VO starts without waiting for it)
     code = ("import sys, mrslam.fleet.standalone\n"
-            "bad = [m for m in ('mrslam.fleet.launcher', 'mrslam.fleet.prepare', 'open3d', 'matplotlib', 'rerun')"
-            " if m in sys.modules]\nassert not bad, bad")
+            "bad = [m for m in ('mrslam.fleet.launcher', 'mrslam.fleet.prepare', 'gtsam', 'open3d', 'matplotlib',"
+            " 'rerun') if m in sys.modules]\nassert not bad, bad")
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-500:]

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from backend.graph import Closure, PoseGraph
+from backend.records import Closure  # (not backend.graph: gtsam loads at the first alignment, not at start-up)
 from mrslam.assembly import RobotAssembly
 from mrslam.keyframes import features_of, is_mono, keyframe_bow
 from mrslam.net.codec import Message, MsgType, WireError
@@ -377,4 +377,4 @@ class GraphCollector:
         return FleetAlignment.of(sorted(odom), usable, res)
 
 
-__all__ = ["RobotNode", "CentralNode", "GraphCollector", "PoseGraph"]
+__all__ = ["RobotNode", "CentralNode", "GraphCollector"]
