@@ -74,6 +74,12 @@ def test_protocol_small(tmp_path, monkeypatch):
     assert c2.matched.closure_error_matched_ratio == 1.0
     assert 0 < d2.matched.matched_closures <= min(c2.errors.accepted_verifications, d2.errors.accepted_verifications)
     assert sch["query_all"][2].relative_recall_mean is None
+    # the back end's share of keyframes in the world's component: counted per trial, pooled in the summary
+    bks = [json.loads((tmp_path / "p" / "trials" / f).read_text())["schemes"]["dii"]["backend"]["verification"]
+           for f in ("n02_t00.json", "n02_t01.json")]
+    assert all(0 < b["aligned_keyframes"] <= b["keyframes"] for b in bks)
+    assert sch["dii"][2].backend["verification"].aligned_keyframe_fraction == pytest.approx(
+        sum(b["aligned_keyframes"] for b in bks) / sum(b["keyframes"] for b in bks))
     # protocol.json is the summary's record as JSON, the n keys as strings
     p = json.loads((tmp_path / "p" / "protocol.json").read_text())
     assert p == json.loads(json.dumps(s.to_dict())) and p["schemes"]["dii"]["2"]["trials"] == 2

@@ -313,8 +313,11 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
                      unit_of(units, c.robot_a, c.kf_a))
         return e[0] < GT_OK_M and e[1] < GT_OK_DEG
 
+    root = set(res.components[0]) if res.components else set()  # the world's chains (robot, segment)
     out = {"closures": len(used), "accepted": len(acc), "rejected": len(used) - len(acc),
-           "aligned_robots": sum(1 for r in odom if res.aligned(r)), "robots": len(odom)}
+           "aligned_robots": sum(1 for r in odom if res.aligned(r)), "robots": len(odom),
+           "aligned_keyframes": sum(1 for r in odom for v in odom[r].values() if (r, int(v[1])) in root),
+           "keyframes": sum(len(v) for v in odom.values())}
     if gt is not None:
         out["accepted_wrong"] = sum(1 for c in acc if not right(c))
         out["rejected_right"] = sum(1 for c, rep in zip(used, res.closures, strict=True)

@@ -151,6 +151,8 @@ class BackendSummary:
     ate_aligned_m_max: float | None
     ate_aligned_sim3_m_mean: float | None
     ate_aligned_sim3_m_max: float | None
+    # the keyframes in the world's component over all keyframes, all trials pooled (None: trials recorded before)
+    aligned_keyframe_fraction: float | None = None
 
 
 @dataclass

@@ -168,10 +168,12 @@ def _head_md(s: ProtocolSummary) -> list[str]:
 def _backend_md(s: ProtocolSummary) -> list[str]:
     lines = ["", "## The back end on dii's verified closures: the verification's information vs configured sigmas",
              "", "PCM + GNC on each trial's maps and closures; wrong = accepted but over 1 m or 5 deg from ground "
-             "truth; lost = right but rejected; ATE of the aligned robots' keyframes (mean, max over trials).", "",
-             "| n | weighting | closures | accepted | wrong | lost | robots aligned | ATE mean (max) | "
-             "ATE after Sim(3) mean (max) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "truth; lost = right but rejected; robots aligned: the trials' mean share; keyframes aligned: the "
+             "keyframes in the world's component, all trials pooled; ATE of the aligned robots' keyframes (mean, "
+             "max over trials).", "",
+             "| n | weighting | closures | accepted | wrong | lost | robots aligned | keyframes aligned | "
+             "ATE mean (max) | ATE after Sim(3) mean (max) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for n in s.robots:
         d = s.schemes.get("dii", {}).get(n)
         for mode, b in (d.backend if d is not None else {}).items():
@@ -179,8 +181,9 @@ def _backend_md(s: ProtocolSummary) -> list[str]:
                    if b.ate_aligned_m_mean is not None else "-")
             sim = (f"{b.ate_aligned_sim3_m_mean:.2f} m ({b.ate_aligned_sim3_m_max:.2f})"
                    if b.ate_aligned_sim3_m_mean is not None else "-")
+            kfs = "-" if b.aligned_keyframe_fraction is None else f"{100 * b.aligned_keyframe_fraction:.0f} %"
             lines.append(f"| {n} | {mode} | {b.closures} | {b.accepted} | {b.accepted_wrong} | "
-                         f"{b.rejected_right} | {100 * b.aligned_fraction:.0f} % | {ate} | {sim} |")
+                         f"{b.rejected_right} | {100 * b.aligned_fraction:.0f} % | {kfs} | {ate} | {sim} |")
     return lines
 
 

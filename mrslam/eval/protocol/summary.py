@@ -38,8 +38,16 @@ def _backend_summary(vs: list[SchemeTrial]) -> dict[str, BackendSummary]:
                                    ate_aligned_m_mean=float(np.mean(ates)) if ates else None,
                                    ate_aligned_m_max=float(np.max(ates)) if ates else None,
                                    ate_aligned_sim3_m_mean=float(np.mean(sims)) if sims else None,
-                                   ate_aligned_sim3_m_max=float(np.max(sims)) if sims else None)
+                                   ate_aligned_sim3_m_max=float(np.max(sims)) if sims else None,
+                                   aligned_keyframe_fraction=_pooled_share(bs, "aligned_keyframes", "keyframes"))
     return out
+
+
+def _pooled_share(bs: list[dict], part: str, whole: str) -> float | None:
+    """sum of ``part`` over sum of ``whole`` over the trials' records that have both (None if none has)."""
+    have = [b for b in bs if part in b and whole in b]
+    total = sum(b[whole] for b in have)
+    return float(sum(b[part] for b in have) / total) if have and total else None
 
 
 def _error_summary(vs: list[SchemeTrial]) -> ClosureErrorSummary | None:
