@@ -78,6 +78,7 @@ def test_protocol_small(tmp_path, monkeypatch):
     bks = [json.loads((tmp_path / "p" / "trials" / f).read_text())["schemes"]["dii"]["backend"]["verification"]
            for f in ("n02_t00.json", "n02_t01.json")]
     assert all(0 < b["aligned_keyframes"] <= b["keyframes"] for b in bks)
+    assert all(len(b["accepted_wrong_keys"]) == b["accepted_wrong"] for b in bks)
     assert sch["dii"][2].backend["verification"].aligned_keyframe_fraction == pytest.approx(
         sum(b["aligned_keyframes"] for b in bks) / sum(b["keyframes"] for b in bks))
     # protocol.json is the summary's record as JSON, the n keys as strings

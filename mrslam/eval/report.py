@@ -319,7 +319,10 @@ def align_records(maps: dict[int, list], records: list[dict], backend_cfg, gt) -
            "aligned_keyframes": sum(1 for r in odom for v in odom[r].values() if (r, int(v[1])) in root),
            "keyframes": sum(len(v) for v in odom.values())}
     if gt is not None:
-        out["accepted_wrong"] = sum(1 for c in acc if not right(c))
+        wrong = [c for c in acc if not right(c)]
+        out["accepted_wrong"] = len(wrong)
+        # (robot_a, kf_a, robot_b, kf_b) of each: which closure went through, to replay it
+        out["accepted_wrong_keys"] = [[int(c.robot_a), int(c.kf_a), int(c.robot_b), int(c.kf_b)] for c in wrong]
         out["rejected_right"] = sum(1 for c, rep in zip(used, res.closures, strict=True)
                                     if rep.status != "accepted" and right(c))
         G, E = [], []
