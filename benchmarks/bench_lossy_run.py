@@ -26,7 +26,22 @@ def _run(args, out: Path, sets: list[str]) -> dict:
     rep, wall = mrslam_run(argv + [x for s in sets for x in ("--set", s)], out)
     return {"sets": sets, "wall_s": round(wall, 1), "fleet_s": round(rep["wall_s"], 1),
             "accepted": rep["closures"]["accepted"], "verified": rep["closures"]["verified"],
-            "retries": rep["faults"].get("retries"), "final_timeouts": rep.get("query_timeouts")}
+            "retries": rep["faults"].get("retries"), "final_timeouts": rep.get("query_timeouts"),
+            **lookups(out)}
+
+
+def lookups(out: Path) -> dict:
+    """From a run directory's queries.jsonl: the add-queries, the sum of their lookups' times (t_rd: what the
+    runner does one at a time) and their bytes per add-query by message type (the querier's view)."""
+    import json
+
+    adds = [q for q in map(json.loads, (out / "queries.jsonl").read_text().splitlines()) if q.get("ev") == "add"]
+    by: dict[str, float] = {}
+    for q in adds:
+        for k, v in q["bytes"].items():
+            by[k] = by.get(k, 0) + v
+    return {"add_queries": len(adds), "lookup_s_sum": round(sum(q["times"].get("t_rd", 0.0) for q in adds), 1),
+            "bytes_per_add_query": {k: round(v / max(1, len(adds))) for k, v in by.items()}}
 
 
 def main() -> None:

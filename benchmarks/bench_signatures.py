@@ -140,6 +140,27 @@ def main() -> None:
         k0.verify(0, msg, sig)
     t_verify = (time.perf_counter() - t) / 200
     fig["per_message_30kB_us"] = {"sign": 1e6 * t_sign, "verify": 1e6 * t_verify}
+    # a small message (a partial query's size), and the verification as it is done (libsodium, PyNaCl) against
+    # cryptography's (OpenSSL) on the same key, alternating
+    small = b"x" * 700
+    sig = k0.sign(small)
+    pk = k0.public[0]
+    t_nacl, t_ossl = [], []
+    for _ in range(20):
+        t = time.perf_counter()
+        for _ in range(50):
+            k0.verify(0, small, sig)
+        t_nacl.append((time.perf_counter() - t) / 50)
+        t = time.perf_counter()
+        for _ in range(50):
+            pk.verify(sig, small)
+        t_ossl.append((time.perf_counter() - t) / 50)
+    t = time.perf_counter()
+    for _ in range(1000):
+        k0.sign(small)
+    fig["per_message_700B_us"] = {"sign": 1e3 * (time.perf_counter() - t),
+                                  "verify_libsodium": 1e6 * statistics.median(t_nacl),
+                                  "verify_openssl": 1e6 * statistics.median(t_ossl)}
     for k, v in fig.items():
         print(k, v)
     save("signatures", fig)

@@ -6,7 +6,7 @@ the reference: 01 frames 0-50 against its ground truth, 00 frames 0-10 against O
 tracking, far points, keyframes), these simple estimates agree with the reference; if they run long as the VO
 does, the cause is in the images or the reference.
 
-    python benchmarks/bench_two_frame_scale.py [--data ../shared/data] [--max-depth 20]
+    python benchmarks/bench_two_frame_scale.py [--data ../shared/data] [--max-depth 20,12]
 """
 
 from __future__ import annotations
@@ -76,17 +76,19 @@ def stretch(root: str, name: str, n: int, reference: np.ndarray, max_depth: floa
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
-    ap.add_argument("--max-depth", type=float, default=20.0)
+    ap.add_argument("--max-depth", default="20,12", help="depth limits (m), comma-separated: one run each")
     a = ap.parse_args()
     root = os.path.join(a.data, "kitti")
     gt01 = KittiSequence.open(root, "01").gt.poses
     orb00 = read_kitti(os.path.join(root, "estimates", "00_orbslam.txt")).poses
-    res = {"max_depth_m": a.max_depth,
-           "01_0_50_vs_ground_truth": stretch(root, "01", 51, gt01, a.max_depth),
-           "00_0_10_vs_orbslam": stretch(root, "00", 11, orb00, a.max_depth)}
-    for k in ("01_0_50_vs_ground_truth", "00_0_10_vs_orbslam"):
-        print(k, f"median moved / reference: 3-D to 3-D {res[k]['median_ratio_3d']:.4f}, "
-                 f"PnP {res[k]['median_ratio_pnp']:.4f}")
+    res = {}
+    for z in (float(x) for x in a.max_depth.split(",")):
+        res[f"max_depth_{z:g}_m"] = {"01_0_50_vs_ground_truth": stretch(root, "01", 51, gt01, z),
+                                      "00_0_10_vs_orbslam": stretch(root, "00", 11, orb00, z)}
+    for zk, r in res.items():
+        for k, v in r.items():
+            print(zk, k, f"median moved / reference: 3-D to 3-D {v['median_ratio_3d']:.4f}, "
+                         f"PnP {v['median_ratio_pnp']:.4f}")
     save("two_frame_scale", res)
 
 
