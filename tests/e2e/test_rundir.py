@@ -33,8 +33,10 @@ def _standalone(world, tmp_path, ports, secret):
         cmd = [sys.executable, "-m", "mrslam", "robot", "--id", str(r), "--robots", "2", "--kitti",
                str(world / "data"), "--sequence", "00", "--frames", "{}:{}".format(*ROBOT_FRAMES[r]), "--vocabulary",
                str(world / "voc.npz"), "--fleet", "rundir-test", "--secret", str(secret), "--listen",
-               f"127.0.0.1:{ports[r]}", "--out", str(tmp_path / f"r{r}"), "--fast", "--linger", "3",
-               "--alignment", "batch"]
+               f"127.0.0.1:{ports[r]}", "--out", str(tmp_path / f"r{r}"), "--fast",
+               # robot 1 (60 frames) outlives robot 0 (80, its last segment at the end), so that it hears that
+               # segment before its own outputs: a loaded machine once made 3 s too short
+               "--linger", "15" if r else "3", "--alignment", "batch"]
         cmd += ["--connect", f"127.0.0.1:{ports[0]}"] if r else ["--drop-frames", "{}:{},{}:{}".format(*GAP, *JUMP)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     return procs
