@@ -55,6 +55,8 @@ def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: 
     ``jitter``: with the calibration moved in its last bits by this seed (:func:`jittered`)."""
     seq = KittiSequence.open(root, name)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
+        f.right
     calib = seq.calib if jitter is None else jittered(seq.calib, jitter)
     secs = []
     for _ in range(repeat):
@@ -81,6 +83,8 @@ def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: floa
     d / (d - offset), at their median disparity d."""
     seq = KittiSequence.open(root, name)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
+        f.right
     G = seq.groundtruth(np.arange(n)).poses
     G = np.linalg.inv(G[0]) @ G
     out = {}
@@ -424,6 +428,8 @@ def main() -> None:
         return
     seq = KittiSequence.open(args.kitti, args.sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[: args.frames]]  # decode first: VO time only
+    for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
+        f.right
     vo = StereoVO(seq.calib, Config().vo)
     P = [vo.process(f).T_odom_cam for f in frames]
     fps = len(frames) / vo.stats.seconds

@@ -73,6 +73,8 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     cv2.setNumThreads(1)
     seq = KittiSequence.open(root, sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+    for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
+        f.right
     vo = StereoVO(seq.calib, _vo_config(settings))
     t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:

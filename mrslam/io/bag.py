@@ -310,18 +310,23 @@ class BagSequence:
         if not 0 <= int(i) < len(self):
             raise DatasetError(f"{self.path}: frame {i} not in the bag's 0..{len(self) - 1}")
         a, b = (int(x) for x in self.pairs[int(i)])
-        left = self._image(self.left, a)
-        right = self._image(self.right, b) if self.right is not None else None
-        want = (self.calib.height, self.calib.width)
-        for s, im in ((self.left, left), (self.right, right)):
-            if im is not None and im.shape != want:
-                raise DatasetError(f"{self.path}: {s.topic} frame {i} is {im.shape[1]}x{im.shape[0]}, the camera "
-                                   f"{want[1]}x{want[0]}")
-        if self.maps is not None:
-            left = cv2.remap(left, self.maps[0], self.maps[1], cv2.INTER_LINEAR)
-            if right is not None:
-                right = cv2.remap(right, self.maps[2], self.maps[3], cv2.INTER_LINEAR)
+        left = self._camera(int(i), self.left, a, 0)
+        # the right image is read from the bag, decoded and rectified when it is first read: a loader until then
+        right = (lambda: self._camera(int(i), self.right, b, 2)) if self.right is not None else None
         return StereoFrame(int(i), float(self.stamps_ns[int(i)] / 1e9), left, right)
+
+    def _camera(self, i: int, s: _Stream, k: int, m: int) -> np.ndarray:
+        """Message k of stream s (frame i's image), checked and rectified (maps m, m + 1)."""
+        if self._reader is None:
+            raise BagError(f"{self.path}: {s.topic} frame {i}: the bag is closed (its right image is read lazily)")
+        im = self._image(s, k)
+        want = (self.calib.height, self.calib.width)
+        if im.shape != want:
+            raise DatasetError(f"{self.path}: {s.topic} frame {i} is {im.shape[1]}x{im.shape[0]}, the camera "
+                               f"{want[1]}x{want[0]}")
+        if self.maps is not None:
+            im = cv2.remap(im, self.maps[m], self.maps[m + 1], cv2.INTER_LINEAR)
+        return im
 
     def frames(self, start: int | None = None, stop: int | None = None) -> Iterator[StereoFrame]:
         for i in self.ids_in(start, stop):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -52,15 +53,46 @@ class StereoCalib:
         }
 
 
-@dataclass
 class StereoFrame:
-    """One rectified stereo pair (grey uint8 images) of a sequence."""
+    """One rectified stereo pair (grey uint8 images) of a sequence.
 
-    index: int  # frame index in the sequence (KITTI: the file number)
-    t: float  # seconds
-    left: np.ndarray
-    right: np.ndarray
-    extra: dict = field(default_factory=dict)
+    ``right`` may be given as the image, None (a monocular sequence) or a callable of no arguments that
+    returns it: the readers give a callable, so the right image is decoded (and checked) only when it is
+    first read (``frame.right``), on the frames that need depth; the stereo VO tracks the others on the
+    left image alone. ``right_loaded`` tells whether it has been.
+    """
+
+    __slots__ = ("index", "t", "left", "_right", "extra")
+
+    def __init__(self, index: int, t: float, left: np.ndarray | None,
+                 right: np.ndarray | Callable[[], np.ndarray] | None, extra: dict | None = None) -> None:
+        self.index = index  # frame index in the sequence (KITTI: the file number)
+        self.t = t  # seconds
+        self.left = left
+        self._right = right
+        self.extra = {} if extra is None else extra
+
+    @property
+    def right(self) -> np.ndarray | None:
+        if callable(self._right):
+            self._right = self._right()
+        return self._right
+
+    @right.setter
+    def right(self, value) -> None:
+        self._right = value
+
+    @property
+    def right_loaded(self) -> bool:
+        """False while the right image is still a loader (not decoded yet)."""
+        return not callable(self._right)
+
+    def renumbered(self, index: int) -> StereoFrame:
+        """The same frame under another index (the right image still lazy when it is)."""
+        return StereoFrame(int(index), self.t, self.left, self._right, self.extra)
+
+    def __repr__(self) -> str:
+        return f"StereoFrame(index={self.index}, t={self.t}, right_loaded={self.right_loaded})"
 
 
 def read_grey(path: Path) -> np.ndarray:

@@ -218,14 +218,21 @@ class EurocSequence:
         m0x, m0y, m1x, m1y = self.maps
         return (cv2.remap(left, m0x, m0y, cv2.INTER_LINEAR), cv2.remap(right, m1x, m1y, cv2.INTER_LINEAR))
 
-    def read(self, i: int) -> StereoFrame:
-        left, right = self.read_raw(i)
+    def _camera(self, i: int, cam: int) -> np.ndarray:
+        """Camera ``cam``'s (0 left, 1 right) image of frame i, decoded, checked and rectified."""
+        p = (self.left_files, self.right_files)[cam][i]
+        im = read_grey(p)
         want = (self.calib.height, self.calib.width)
-        for p, im in ((self.left_files[i], left), (self.right_files[i], right)):
-            if im.shape != want:
-                raise DatasetError(f"{p}: image is {im.shape[1]}x{im.shape[0]}, camera is {want[1]}x{want[0]}")
-        lr, rr = self.rectify(left, right)
-        return StereoFrame(int(i), float(self.stamps_ns[i] / 1e9), lr, rr)
+        if im.shape != want:
+            raise DatasetError(f"{p}: image is {im.shape[1]}x{im.shape[0]}, camera is {want[1]}x{want[0]}")
+        mx, my = self.maps[2 * cam], self.maps[2 * cam + 1]
+        return cv2.remap(im, mx, my, cv2.INTER_LINEAR)
+
+    def read(self, i: int) -> StereoFrame:
+        """Frame i; its right image is decoded and rectified when it is first read (a loader until then)."""
+        i = int(i)
+        self.left_files[i]  # (an index out of range fails here, not at the right image's first use)
+        return StereoFrame(i, float(self.stamps_ns[i] / 1e9), self._camera(i, 0), lambda: self._camera(i, 1))
 
     def frames(self, start: int | None = None, stop: int | None = None) -> Iterator[StereoFrame]:
         for i in self.ids_in(start, stop):

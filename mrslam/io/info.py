@@ -36,10 +36,11 @@ def dataset_info(seq, verify: bool = False, revisit_cfg=None) -> dict:
         info["revisit_pairs"] = int(len(pairs))
         info["revisit_segments"] = revisit_segments(pairs)
     if verify:
-        n = 0
-        for _ in progress(seq.frames(), total=len(seq), desc="decoding"):
+        n = decoded = 0
+        for f in progress(seq.frames(), total=len(seq), desc="decoding"):
             n += 1
-        info["verified"] = {"images_decoded": 2 * n, "stereo_frames": n}
+            decoded += 1 + (f.right is not None)  # (the right image decodes at its first read)
+        info["verified"] = {"images_decoded": decoded, "stereo_frames": n}
         if isinstance(seq, KittiSequence):
             info["verified"]["timestamps"] = int(len(seq.times_all))
             if len(seq.times_all) != len(seq):

@@ -189,15 +189,18 @@ class KittiSequence:
     def read(self, frame: int) -> StereoFrame:
         """The frame's images (``right`` is None for a monocular sequence)."""
         lp, rp = self.image_paths(frame)
-        left, right = read_grey(lp), (None if rp is None else read_grey(rp))
-        for p, im in ((lp, left), (rp, right)):
-            if im is None:
-                continue
-            if im.shape != (self.calib.height, self.calib.width):
-                raise DatasetError(
-                    f"{p}: image is {im.shape[1]}x{im.shape[0]}, sequence is {self.calib.width}x{self.calib.height}"
-                )
+        left = self._image(lp)
+        # the right image is decoded when it is first read (a frame that needs depth): a loader until then
+        right = None if rp is None else (lambda: self._image(rp))
         return StereoFrame(int(frame), float(self.times_all[frame]), left, right)
+
+    def _image(self, p: Path) -> np.ndarray:
+        im = read_grey(p)
+        if im.shape != (self.calib.height, self.calib.width):
+            raise DatasetError(
+                f"{p}: image is {im.shape[1]}x{im.shape[0]}, sequence is {self.calib.width}x{self.calib.height}"
+            )
+        return im
 
     def frames(self, start: int | None = None, stop: int | None = None) -> Iterator[StereoFrame]:
         """Lazily yield the stereo frames with start <= id < stop."""

@@ -283,7 +283,7 @@ class MultiSequence:
             raise DatasetError(f"frame {frame} dropped (--drop-frames)")
         s, f = self._local(frame)
         fr = s.read(f)
-        return StereoFrame(int(frame), fr.t, fr.left, fr.right, fr.extra)
+        return fr.renumbered(frame)
 
     def frames(self, start: int | None = None, stop: int | None = None):
         for i in self.ids_in(start, stop):
