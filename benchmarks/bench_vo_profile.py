@@ -10,7 +10,9 @@ sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RAN
 translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
 the stages written in Python; the frames/s is measured without it, by the wall clock and by the process's CPU
 time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first
-(VO time only).
+(VO time only); the "+decode" rows read each frame inside the loop instead, as `mrslam vo` does (its right
+image decoded only when the VO needs depth, where the code decodes it lazily); "poses" is a digest of the
+poses' bytes (the same for two copies of the code: bit-identical poses).
 """
 
 from __future__ import annotations
@@ -65,7 +67,10 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     import pstats
     import time
 
+    import hashlib
+
     import cv2
+    import numpy as np
 
     from mrslam.io import KittiSequence
     from mrslam.vo.tracker import StereoVO
@@ -77,10 +82,18 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
         f.right
     vo = StereoVO(seq.calib, _vo_config(settings))
     t0, c0 = time.perf_counter(), time.process_time()
-    for f in frames:
-        vo.process(f)
+    poses = [vo.process(f).T_odom_cam for f in frames]
     fps = len(frames) / (time.perf_counter() - t0)
     cpu_fps = len(frames) / (time.process_time() - c0)  # (the process's CPU time: what other load hurts least)
+    # the poses' bytes: the same digest for two copies of the code = bit-identical poses
+    digest = hashlib.sha256(b"".join(b"lost" if T is None else np.asarray(T).tobytes() for T in poses)).hexdigest()
+    # the images decoded inside the loop, as `mrslam vo` reads them (each frame read when it is tracked)
+    vo = StereoVO(seq.calib, _vo_config(settings))
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i in seq.frame_ids[:n]:
+        vo.process(seq.read(int(i)))
+    read_fps = len(frames) / (time.perf_counter() - t0)
+    read_cpu_fps = len(frames) / (time.process_time() - c0)
     vo = StereoVO(seq.calib, _vo_config(settings))
     prof = cProfile.Profile()
     prof.enable()
@@ -90,7 +103,8 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     cum: dict[str, float] = {}
     for (_file, _line, func), (_cc, _nc, _tt, ct, _callers) in pstats.Stats(prof).stats.items():
         cum[func] = cum.get(func, 0.0) + ct
-    return {"fps": fps, "cpu_fps": cpu_fps, "frames": len(frames), "keyframes": vo.stats.keyframes,
+    return {"fps": fps, "cpu_fps": cpu_fps, "read_fps": read_fps, "read_cpu_fps": read_cpu_fps,
+            "poses_sha256": digest, "frames": len(frames), "keyframes": vo.stats.keyframes,
             "ms_per_frame": {label: 1000 * cum[f] / len(frames) for label, f in STAGES if f in cum}}
 
 
@@ -130,6 +144,8 @@ def main() -> None:
     for key, rs in runs.items():
         if rs:  # per stage the smallest of the rounds (the least disturbed), frames/s the best
             res[key] = {"fps": max(r["fps"] for r in rs), "cpu_fps": max(r.get("cpu_fps", 0.0) for r in rs),
+                        "read_fps": max(r["read_fps"] for r in rs), "read_cpu_fps": max(r["read_cpu_fps"] for r in rs),
+                        "poses_sha256": sorted({r["poses_sha256"] for r in rs}),
                         "frames": rs[0]["frames"], "keyframes": rs[0]["keyframes"],
                         "ms_per_frame": {s: min(r["ms_per_frame"].get(s, 0.0) for r in rs)
                                          for s in rs[0]["ms_per_frame"]}}
@@ -141,10 +157,19 @@ def main() -> None:
         print(f"{label:28s}" + "".join(f"{r['ms_per_frame'].get(label, 0.0):12.2f}" for r in res.values()))
     print(f"{'frames/s (unprofiled)':28s}" + "".join(f"{r['fps']:12.1f}" for r in res.values()))
     print(f"{'frames/s (CPU time)':28s}" + "".join(f"{r['cpu_fps']:12.1f}" for r in res.values()))
+    print(f"{'+decode frames/s (wall)':28s}" + "".join(f"{r['read_fps']:12.1f}" for r in res.values()))
+    print(f"{'+decode frames/s (CPU)':28s}" + "".join(f"{r['read_cpu_fps']:12.1f}" for r in res.values()))
+    print(f"{'poses (sha256)':28s}" + "".join(f"{','.join(h[:10] for h in r['poses_sha256']):>12s}"
+                                                for r in res.values()))
     if "baseline" in res:
         res["speed_ratio"] = res["current"]["fps"] / res["baseline"]["fps"]
         res["cpu_speed_ratio"] = res["current"]["cpu_fps"] / res["baseline"]["cpu_fps"]
-        print(f"speed current/baseline: {res['speed_ratio']:.2f} (wall), {res['cpu_speed_ratio']:.2f} (CPU time)")
+        res["read_speed_ratio"] = res["current"]["read_fps"] / res["baseline"]["read_fps"]
+        res["read_cpu_speed_ratio"] = res["current"]["read_cpu_fps"] / res["baseline"]["read_cpu_fps"]
+        res["poses_identical"] = res["current"]["poses_sha256"] == res["baseline"]["poses_sha256"]
+        print(f"speed current/baseline: {res['speed_ratio']:.2f} (wall), {res['cpu_speed_ratio']:.2f} (CPU time); "
+              f"with the decoding: {res['read_speed_ratio']:.2f} (wall), {res['read_cpu_speed_ratio']:.2f} (CPU); "
+              f"poses {'bit-identical' if res['poses_identical'] else 'DIFFER'}")
     save(args.name or f"vo_profile_{args.sequence}", {"root": args.kitti, "sequence": args.sequence, "vo": args.vo,
                                                        **res})
 
