@@ -56,7 +56,7 @@ def stretch(root: str, name: str, n: int, reference: str | None = None, repeat: 
     seq = KittiSequence.open(root, name)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
     for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
-        f.right
+        _ = f.right
     calib = seq.calib if jitter is None else jittered(seq.calib, jitter)
     secs = []
     for _ in range(repeat):
@@ -84,7 +84,7 @@ def keyframe_scale(root: str, name: str, n: int, windows=(0, 5), offset_px: floa
     seq = KittiSequence.open(root, name)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
     for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
-        f.right
+        _ = f.right
     G = seq.groundtruth(np.arange(n)).poses
     G = np.linalg.inv(G[0]) @ G
     out = {}
@@ -429,7 +429,7 @@ def main() -> None:
     seq = KittiSequence.open(args.kitti, args.sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[: args.frames]]  # decode first: VO time only
     for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
-        f.right
+        _ = f.right
     vo = StereoVO(seq.calib, Config().vo)
     P = [vo.process(f).T_odom_cam for f in frames]
     fps = len(frames) / vo.stats.seconds

@@ -64,10 +64,9 @@ def _vo_config(settings: list[str]):
 
 def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     import cProfile
+    import hashlib
     import pstats
     import time
-
-    import hashlib
 
     import cv2
     import numpy as np
@@ -79,7 +78,7 @@ def measure(root: str, sequence: str, n: int, settings: list[str] = ()) -> dict:
     seq = KittiSequence.open(root, sequence)
     frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
     for f in frames:  # decode the (lazy) right images too: VO time only, like the old code's
-        f.right
+        _ = f.right
     vo = StereoVO(seq.calib, _vo_config(settings))
     t0, c0 = time.perf_counter(), time.process_time()
     poses = [vo.process(f).T_odom_cam for f in frames]

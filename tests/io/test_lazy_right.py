@@ -54,9 +54,9 @@ def test_kitti_bad_right_image_fails_at_its_first_read_naming_the_file(tmp_path)
     seq = KittiSequence.open(root, "00")
     f = seq.read(1)  # the left image is fine: the frame reads
     with pytest.raises(DatasetError, match=r"000001\.png: cannot decode image"):
-        f.right
+        _ = f.right
     with pytest.raises(DatasetError, match=r"image_1/000002\.png: image is 10x10, sequence is 64x48"):
-        seq.read(2).right
+        _ = seq.read(2).right
 
 
 def test_euroc_right_image_is_lazy_and_rectified_as_before(euroc_dir):
