@@ -15,8 +15,11 @@ DROP_POLICY = "none"  # every frame is processed, late ones late
 
 
 class CameraPace:
-    def __init__(self, rate_hz: float, t0: float, warn_s: float = 1.0):
+    def __init__(self, rate_hz: float, t0: float, warn_s: float = 1.0, frames: int | None = None):
+        """``frames``: how many the camera takes in all (a robot's part): it is never more behind than the
+        frames it has left."""
         self.rate, self.t0, self.warn_s = float(rate_hz), float(t0), float(warn_s)
+        self.frames = None if frames is None else int(frames)
         self.done = 0
         self.now = self.t0
         self.behind = 0  # frames behind after the last frame
@@ -33,6 +36,8 @@ class CameraPace:
             self.behind = 0
             return due - now, None
         taken = math.floor((now - self.t0) * self.rate) + 1  # frames the camera has taken by now
+        if self.frames is not None:  # (a camera whose part has ended takes no more)
+            taken = min(taken, self.frames)
         self.behind = max(0, taken - self.done)
         self.behind_max = max(self.behind_max, self.behind)
         self.late_frames += 1

@@ -269,7 +269,7 @@ class StandaloneRobot:
             rate = 1.0 / float(np.median(dts)) if len(dts) and np.median(dts) > 0 else 0.0
         wall0 = time.monotonic()
         bar = ProgressBar(f"robot {self.robot}: VO", len(self.frames), "frames")
-        self.pace = CameraPace(rate, wall0) if rate > 0 else None
+        self.pace = CameraPace(rate, wall0, frames=len(self.frames)) if rate > 0 else None
 
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)

@@ -36,6 +36,24 @@ def test_catching_up_clears_the_lag():
     assert p.behind == 0 and abs(wait - 0.05) < 1e-9 and p.behind_max == 5
 
 
+def test_the_lag_is_at_most_the_frames_the_camera_has_left():
+    # a 20-frame part, VO at 2 frames/s against 10 Hz: the camera stops after 20 frames, so the lag shrinks to 0
+    p = CameraPace(10.0, t0=0.0, frames=20)
+    behind = []
+    for done in range(1, 21):
+        p.after_frame(done, 0.5 * done)
+        behind.append(p.behind)
+    assert behind[0] == 5 and behind[1] == 9  # 6 taken at 0.5 s, 11 at 1.0 s
+    assert behind[3] == 16 and behind[4] == 15 and behind[-1] == 0  # from 1.9 s on every frame has been taken
+    assert all(b <= 20 - d for d, b in enumerate(behind, 1))
+    assert p.behind_max == 16 and p.to_dict()["frames_behind"] == 0
+    # without the part's length, the old count: the camera goes on for ever
+    q = CameraPace(10.0, t0=0.0)
+    for done in range(1, 21):
+        q.after_frame(done, 0.5 * done)
+    assert q.behind == 81
+
+
 def test_progress_line_shows_the_note():
     import io
 
