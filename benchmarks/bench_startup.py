@@ -5,7 +5,8 @@ its mrslam, place_recognition, backend on PYTHONPATH), alternating, the median o
 - ``mrslam vo`` over one frame of a real KITTI sequence (the process's wall time: imports, one frame, the map);
 - ``mrslam robot`` alone (a fleet of one, ``--fast --linger 0``) over one frame: the time to its "mapping"
   line (imports, the endpoint, the vocabulary; its VO starts next) and to its exit (one frame, the alignment,
-  the outputs).
+  the outputs);
+- with ``--vo-frames N``: ``mrslam vo`` over frames 0..N-1 as a whole process, and its frames/s.
 
     python benchmarks/bench_startup.py --kitti ../shared/data/kitti --sequence 01 --vocabulary V.npz \\
         --baseline-code /tmp/old --repeat 5
@@ -55,6 +56,11 @@ def measure(code: str, args, tmp: Path, secret: Path) -> dict:
                                 "--secret", str(secret), "--listen", f"127.0.0.1:{free_port()}", "--fast", "--linger",
                                 "0", "--out", str(d / "robot")], code, until=": mapping")
     out["robot, to mapping"], out["robot, one frame (exit)"] = first, total
+    if args.vo_frames:  # the whole `mrslam vo` process over N frames: its frames/s, imports and the map included
+        t = _timed(py + ["vo", "--kitti", args.kitti, "--sequence", args.sequence, "--frames",
+                         f"0:{args.vo_frames}", "--out", str(d / "vo_n")], code)[1]
+        out[f"vo, {args.vo_frames} frames (exit)"] = t
+        out[f"vo, {args.vo_frames} frames: frames/s"] = args.vo_frames / t
     return out
 
 
@@ -66,6 +72,8 @@ def main() -> None:
     ap.add_argument("--baseline-code")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--name", default="startup")
+    ap.add_argument("--vo-frames", type=int, default=0, metavar="N",
+                    help="also `mrslam vo` over frames 0..N-1 as a whole process (its frames/s)")
     args = ap.parse_args()
     args.kitti, args.vocabulary = str(Path(args.kitti).resolve()), str(Path(args.vocabulary).resolve())
     codes = {"current": str(ROOT)} | ({"baseline": str(Path(args.baseline_code).resolve())}
