@@ -60,14 +60,22 @@ def test_export_without_the_ros_extra(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "bag").exists()
 
 
-def test_run_needs_no_open3d(tmp_path, monkeypatch, capsys):
-    """map.ply is written with numpy: a run without open3d (its libusb missing) goes on to its own checks."""
+def test_demo_without_libusb_fails_before_any_work(tmp_path, monkeypatch, capsys):
+    _break(monkeypatch, "open3d", LIBUSB)
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 2
+    line = _one_line(capsys)
+    assert "libusb-1.0.so.0" in line and "apt-get install libusb-1.0-0" in line, line
+    assert "mrslam demo" in line
+    assert not out.exists()  # nothing rendered
+
+
+def test_run_without_libusb(tmp_path, monkeypatch, capsys):
     _break(monkeypatch, "open3d", LIBUSB)
     rc = main(["run", "--kitti", str(tmp_path), "--sequence", "00", "--out", str(tmp_path / "run")])
     assert rc == 2
-    line = _one_line(capsys)
-    assert "libusb" not in line and "needs open3d" not in line, line
-    assert "sequences/00" in line and "not found" in line, line  # the data's error, not the library's
+    assert "apt-get install libusb-1.0-0" in _one_line(capsys)
+    assert not (tmp_path / "run").exists()
 
 
 def test_view_without_the_viz_extra(tmp_path, monkeypatch, capsys):

@@ -24,10 +24,12 @@ def run(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.fleet.launcher import RunOptions, install_sigterm, run_fleet
     from mrslam.io import KittiSequence
+    from mrslam.optional import require
     from mrslam.sim.route import grid_route
     from mrslam.sim.simulate import RENDER_VERSION, simulate
 
     cfg = load_config(args.config, args.set)
+    require("open3d", "mrslam demo (the run's map.ply)")  # before minutes of work, not after them
     install_sigterm()
     out = Path(args.out)
     t_start = time.perf_counter()

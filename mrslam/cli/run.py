@@ -7,6 +7,7 @@ from pathlib import Path
 
 from mrslam.cli._common import add_dataset_args, add_drop_args, add_view_args, drop_ranges, frame_range, print_run
 from mrslam.errors import DatasetError
+from mrslam.optional import require
 
 
 def add(sub, common) -> None:
@@ -105,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         cfg.net.delay_ms = args.delay
     if args.live:
         return _live(args, opts, cfg)
+    require("open3d", "mrslam run (the run's map.ply)")  # before the run, not after it
     report = run_fleet(opts, cfg)
     print_run(report, Path(args.out))
     return 130 if report.get("interrupted") else 0

@@ -10,18 +10,16 @@ import numpy as np
 
 from mrslam.io.atomic import write_bytes_atomic
 
-# matplotlib's tab10 (its published hex values): the robots' colours without importing matplotlib (map.ply and
-# the live view use them, not only the plots; tests/io/test_ply.py checks the table against matplotlib's own)
-TAB10 = ("1f77b4", "ff7f0e", "2ca02c", "d62728", "9467bd", "8c564b", "e377c2", "7f7f7f", "bcbd22", "17becf")
-
 
 def robot_colours(n: int) -> list:
-    """n clearly distinct colours (robots 0/1, 2/3 ... no longer near-identical), RGBA in [0, 1]: tab10's for up
-    to 10 robots, else evenly spaced hues alternating in lightness, so neighbours differ at n = 20 and beyond."""
+    """n clearly distinct colours (robots 0/1, 2/3 ... no longer near-identical): tab10's for up to 10
+    robots, else evenly spaced hues alternating in lightness, so neighbours differ at n = 20 and beyond."""
     import colorsys
 
+    import matplotlib
+
     if n <= 10:
-        return [(*(int(h[k:k + 2], 16) / 255.0 for k in (0, 2, 4)), 1.0) for h in TAB10[:n]]
+        return [matplotlib.colormaps["tab10"](i) for i in range(n)]
     return [(*colorsys.hls_to_rgb((i * 0.618034) % 1.0, 0.38 if i % 2 else 0.55, 0.85), 1.0) for i in range(n)]
 
 

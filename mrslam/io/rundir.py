@@ -25,7 +25,7 @@ same for ``mrslam run`` (a runner and robot processes) and ``mrslam robot`` (one
                                  keyframes, aligned, component) and ``headline`` ("N of M frames aligned ...")
     RUN/plots/trajectories.png   before / after alignment, in the world's unit
     RUN/plots/bytes_per_query.png
-    RUN/map.ply                  landmarks of every aligned segment (binary PLY), coloured by robot
+    RUN/map.ply                  landmarks of every aligned segment (open3d), coloured by robot
     RUN/report.html              the report as a page
     RUN/compare/<scheme>/        queries.jsonl and closures.csv of another scheme (``mrslam run --compare``)
 
@@ -38,6 +38,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -213,31 +214,22 @@ def _ply(out: Path, points: dict[int, np.ndarray]) -> None:
     pts = {r: p for r, p in points.items() if len(p)}
     if not pts:
         return
+    from mrslam.optional import MissingDependencyError, require
+
+    try:
+        o3d = require("open3d", "writing the run's map.ply")
+    except MissingDependencyError as e:  # the trajectories and reports are written; only the map is missing
+        print(f"warning: map.ply not written: {e}", file=sys.stderr)
+        return
+
     palette = np.array([c[:3] for c in robot_colours(max(max(pts) + 1, 1))])  # the plots' colours
-    xyz = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in pts.values()])
-    rgb = np.concatenate([np.repeat(palette[r][None], len(p), 0) for r, p in pts.items()])
-    write_atomic_ply(out / "map.ply", xyz, rgb)
-
-
-PLY_VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-
-
-def write_atomic_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """A coloured point cloud as a binary little-endian PLY (the layout open3d writes: double x, y, z and uchar
-    red, green, blue per vertex; ``rgb`` in [0, 1], rounded to 0..255 as open3d rounds), atomically."""
-    v = np.empty(len(xyz), PLY_VERTEX)
-    for i, k in enumerate("xyz"):
-        v[k] = xyz[:, i]
-    c = np.floor(np.clip(np.asarray(rgb, np.float64), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    for i, k in enumerate(("red", "green", "blue")):
-        v[k] = c[:, i]
-    head = ("ply\nformat binary_little_endian 1.0\ncomment written by mrslam\n"
-            f"element vertex {len(v)}\n" + "".join(f"property {t} {n}\n" for n, t in (
-                ("x", "double"), ("y", "double"), ("z", "double"),
-                ("red", "uchar"), ("green", "uchar"), ("blue", "uchar"))) + "end_header\n")
-    with atomic_open(path, "wb") as fh:
-        fh.write(head.encode("ascii"))
-        fh.write(v.tobytes())
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(list(pts.values()))))
+    pc.colors = o3d.utility.Vector3dVector(np.concatenate([np.repeat(palette[r][None], len(p), 0)
+                                                           for r, p in pts.items()]))
+    tmp = out / ".map.tmp.ply"
+    if not o3d.io.write_point_cloud(str(tmp), pc, write_ascii=False):
+        raise OSError(f"{out / 'map.ply'}: open3d could not write the point cloud")
+    tmp.replace(out / "map.ply")
 
 
 # ----------------------------------------------------------------------------- the reader
