@@ -242,17 +242,8 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     fit = _refit(c, mask, a, b, K, p.fix_scale)
     if not fit.ok:
         raise _Rejected("degenerate geometry (inliers collinear)", matches=M, inliers=rs.n, iterations=it)
-    lm_dropped = False
-    if a.local_map is not None:  # the local map projected under the pose refit on the frame's own inliers
-        c1, mask1 = _guided_local_map(fit, c, mask, a, b, K, p)
-        fit_lm = _refit(c1, mask1, a, b, K, p.fix_scale)
-        # a local map that pulls the pose away (misplaced by its robot, or matched to an alias) is left out
-        moved = pose_difference(fit.T, fit_lm.T) if fit_lm.ok else (math.inf, math.inf)
-        if moved[0] <= p.second_min_t_m and moved[1] <= p.second_min_deg:
-            c, mask, fit = c1, mask1, fit_lm
-            M = len(c)
-        else:
-            lm_dropped = True
+    c, mask, fit, lm_dropped = _with_local_map(fit, c, mask, a, b, K, p)
+    M = len(c)
     n_in = int(mask.sum())
     need = max(3, p.min_inliers if p.fix_scale else max(p.min_inliers, p.min_inliers_sim3))
     if n_in < need:
@@ -287,6 +278,22 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
     return VerificationResult(True, "", T, scale, M, n_in, ratio, floored_information(info, p), c.pairs[own_in], it,
                               time.perf_counter() - t0, checks)
+
+
+def _with_local_map(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFeatures, b: FrameFeatures,
+                    K: np.ndarray, p: VerificationParams) -> tuple[Correspondences, np.ndarray, Fit, bool]:
+    """The candidate's local map projected under ``fit`` (the pose refit on the frame's own inliers) and the pose
+    refit on both: (matches, inliers, fit, dropped). Unchanged when a has no local map, or ``dropped`` when the
+    local map pulls the pose away (misplaced by its robot, or matched to an alias: more than the second
+    hypothesis's distance)."""
+    if a.local_map is None:
+        return c, mask, fit, False
+    c1, mask1 = _guided_local_map(fit, c, mask, a, b, K, p)
+    fit_lm = _refit(c1, mask1, a, b, K, p.fix_scale)
+    moved = pose_difference(fit.T, fit_lm.T) if fit_lm.ok else (math.inf, math.inf)
+    if moved[0] <= p.second_min_t_m and moved[1] <= p.second_min_deg:
+        return c1, mask1, fit_lm, False
+    return c, mask, fit, True
 
 
 def _local_map_reason(T: np.ndarray, a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams,
