@@ -102,6 +102,7 @@ class Endpoint:
             raise NetError(f"hedged copies {hedge} < 1")
         self.hedge = hedge  # copies of a hedged query type sent at once after its first loss (1: no hedging)
         self._held: list = []  # (until, query): queries whose every reply was lost, kept open as on a real link
+        self._held_lock = threading.Lock()
         self.rtt: dict[MsgType, RttEstimator] = {}
         self.session = open_session(listen_port, list(connect_ports), auth_file, host, tls, fleet, members, client)
         self.sent, self.received = ByteCounter(), ByteCounter()
@@ -318,9 +319,9 @@ class Endpoint:
 
     def _hold(self, query) -> None:
         """Keep a query whose replies were all lost open, so that its asker waits out its own timeout instead
-        of learning of the loss from the query's end; dropped a minute later."""
+        of learning of the loss from the query's end; kept at least a minute (pruned at the next hold or at close)."""
         now = time.monotonic()
-        with self._seq_lock:
+        with self._held_lock:
             self._held = [(u, q) for u, q in self._held if u > now]
             self._held.append((now + 60.0, query))
 
