@@ -33,9 +33,9 @@ def _run(args, out: Path, sets: list[str]) -> dict:
 def lookups(out: Path) -> dict:
     """From a run directory's queries.jsonl: the add-queries, the sum of their lookups' times (t_rd: what the
     runner does one at a time) and their bytes per add-query by message type (the querier's view)."""
-    import json
+    from mrslam.io.rundir import read_run_dir
 
-    adds = [q for q in map(json.loads, (out / "queries.jsonl").read_text().splitlines()) if q.get("ev") == "add"]
+    adds = [q for q in read_run_dir(out).queries() if q.get("ev") == "add"]
     by: dict[str, float] = {}
     for q in adds:
         for k, v in q["bytes"].items():
