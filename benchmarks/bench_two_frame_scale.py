@@ -21,15 +21,7 @@ from _common import ROOT, save
 from mrslam.io import KittiSequence, read_kitti
 from mrslam.io.kitti import read_grey
 from mrslam.vo.stereo import stereo_features
-
-
-def _kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
-    """R, t minimising sum w |R A + t - B|^2."""
-    w = np.ones(len(A)) if w is None else w
-    ca, cb = (w[:, None] * A).sum(0) / w.sum(), (w[:, None] * B).sum(0) / w.sum()
-    U, _S, Vt = np.linalg.svd(((A - ca) * w[:, None]).T @ (B - cb))
-    R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-    return R, cb - R @ ca
+from place_recognition.verification.fitting import umeyama_batch
 
 
 def _pair(a, b, K: np.ndarray, max_depth: float, rng) -> tuple[float, float, int]:
@@ -39,14 +31,14 @@ def _pair(a, b, K: np.ndarray, max_depth: float, rng) -> tuple[float, float, int
     ms = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(a.descriptors[ia], b.descriptors[ib])
     A = a.points[ia[[m.queryIdx for m in ms]]].astype(np.float64)
     B = b.points[ib[[m.trainIdx for m in ms]]].astype(np.float64)
-    best = None
-    for _ in range(500):
-        i = rng.choice(len(A), 3, replace=False)
-        R, t = _kabsch(A[i], B[i])
-        inl = np.linalg.norm(A @ R.T + t - B, axis=1) < 0.02 * B[:, 2] + 0.02
-        if best is None or inl.sum() > best.sum():
-            best = inl
-    R, t = _kabsch(A[best], B[best], 1.0 / np.maximum(B[best, 2], 1.0) ** 4)  # (depth noise grows as z^2)
+    # 500 minimal samples at once (the verification's batched Umeyama: B = R A + t), the one most points fit
+    idx = np.array([rng.choice(len(A), 3, replace=False) for _ in range(500)])
+    Rs, ts, _s, ok = umeyama_batch(B[idx], A[idx], with_scale=False)
+    res = np.linalg.norm(np.einsum("hij,nj->hni", Rs, A) + ts[:, None] - B[None], axis=2)
+    counts = np.where(ok, (res < 0.02 * B[:, 2] + 0.02).sum(1), -1)
+    best = res[int(np.argmax(counts))] < 0.02 * B[:, 2] + 0.02
+    w = 1.0 / np.maximum(B[best, 2], 1.0) ** 4  # (depth noise grows as z^2)
+    R, t = (x[0] for x in umeyama_batch(B[best][None], A[best][None], with_scale=False, w=w[None])[:2])
     moved_3d = float(np.linalg.norm(R.T @ t))
     kb = b.keypoints[ib[[m.trainIdx for m in ms]]].astype(np.float64)
     ok, rv, tv, inl = cv2.solvePnPRansac(A, kb, K, None, reprojectionError=2.0, iterationsCount=300)
