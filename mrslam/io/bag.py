@@ -376,13 +376,13 @@ def _calib_from_info(li, ri, where: str) -> StereoCalib:
 def _calib_from_files(text: str, stereo: bool) -> tuple[StereoCalib, tuple | None]:
     """--calib: a KITTI calib.txt (rectified images: no maps) or EuRoC sensor.yaml files (raw images: maps)."""
     from mrslam.io.euroc import read_sensor_yaml, rectify_stereo
-    from mrslam.io.kitti import read_calib
+    from mrslam.io.kitti import baseline_of, read_calib
 
     files = [Path(x) for x in text.split(",") if x]
     if len(files) == 1 and files[0].suffix.lower() not in (".yaml", ".yml"):
         proj = read_calib(files[0])
         P0, P1 = proj["P0"], proj["P1"]
-        return StereoCalib(K=P0[:3, :3].copy(), baseline=float(-P1[0, 3] / P1[0, 0]) if stereo else 0.0,
+        return StereoCalib(K=P0[:3, :3].copy(), baseline=baseline_of(P0, P1) if stereo else 0.0,
                            width=0, height=0), None  # (the size: the first image's)
     cams = [read_sensor_yaml(f) for f in files]
     if stereo:

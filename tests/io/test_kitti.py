@@ -84,6 +84,37 @@ def test_calib_line_with_11_numbers(tmp_path):
         KittiSequence.open(root, "00")
 
 
+def _set_calib_row(root, name: str, values: list[float]) -> None:
+    c = root / "sequences/00/calib.txt"
+    lines = [ln for ln in c.read_text().splitlines() if not ln.startswith(name + ":")]
+    c.write_text("\n".join(lines + [f"{name}: " + " ".join(f"{v:.6e}" for v in values)]) + "\n")
+
+
+def test_calib_whose_right_camera_has_another_principal_point_is_refused(tmp_path):
+    """A right principal point 1.5 px off would be a disparity offset of 1.5 px on every match: refused, named."""
+    root = make_kitti(tmp_path)
+    _set_calib_row(root, "P1", [718.856, 0, 607.1928 + 1.5, -386.1448, 0, 718.856, 185.2157, 0, 0, 0, 1, 0])
+    line = _one_error_line(_info(root), "calib.txt", "P0 and P1 differ", "cx 607.193 against 608.693")
+    assert "disparity offset" in line
+    with pytest.raises(CalibrationError, match="P0 and P1 differ"):
+        KittiSequence.open(root, "00")
+
+
+def test_calib_whose_right_camera_is_moved_vertically_is_refused(tmp_path):
+    root = make_kitti(tmp_path)
+    _set_calib_row(root, "P1", [718.856, 0, 607.1928, -386.1448, 0, 718.856, 185.2157, 2.0, 0, 0, 1, 0])
+    _one_error_line(_info(root), "calib.txt", "off the x axis")
+
+
+def test_calib_baseline_counts_both_translations(tmp_path):
+    """P0 with a translation of its own (a rectified pair expressed in another reference): the baseline is the
+    difference of the two, not P1's alone."""
+    root = make_kitti(tmp_path)
+    _set_calib_row(root, "P0", [718.856, 0, 607.1928, 100.0, 0, 718.856, 185.2157, 0, 0, 0, 1, 0])
+    _set_calib_row(root, "P1", [718.856, 0, 607.1928, 100.0 - 386.1448, 0, 718.856, 185.2157, 0, 0, 0, 1, 0])
+    assert abs(KittiSequence.open(root, "00").calib.baseline - 386.1448 / 718.856) < 1e-9
+
+
 def test_truncated_png(tmp_path):
     root = make_kitti(tmp_path)
     p = root / "sequences/00/image_1/000002.png"
