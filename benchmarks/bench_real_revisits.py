@@ -175,7 +175,8 @@ def evaluate(seq, feats: dict, pairs, params, refs: dict, sent: dict | None = No
         st, sr = predicted_sigma(r.information) if r.accepted else (float("nan"), float("nan"))
         row = {"pair": [i, j], "distance_m": dist, "rotation_deg": rot, "axis_deg": axis,
                "accepted": r.accepted, "reason": r.reason, "matches": r.matches, "inliers": r.inliers,
-               "sigma_m": st, "sigma_deg": sr, "time_s": r.time_s, "second_round": bool(again),
+               "sigma_m": st, "sigma_deg": sr, "t_est_m": float(np.linalg.norm(r.T_ab[:3, 3])),
+               "time_s": r.time_s, "second_round": bool(again),
                "overlap": view_overlap(seq, feats, refs["evo"], i, j), "checks": r.checks}
         for name, poses in refs.items():
             G = np.linalg.inv(poses[i]) @ poses[j]
@@ -263,8 +264,9 @@ def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) 
                    maps)
     res["unrelated"] = {"pairs": len(far), "accepted": sum(r["accepted"] for r in far),
                         "second_rounds": sum(r["second_round"] for r in far),
-                        "accepted_rows": [{k: r[k] for k in ("pair", "matches", "inliers", "sigma_m", "sigma_deg",
-                                                             "checks")} for r in far if r["accepted"]]}
+                        "accepted_rows": [{k: r[k] for k in ("pair", "distance_m", "axis_deg", "matches",
+                                                             "inliers", "sigma_m", "sigma_deg", "t_est_m", "overlap",
+                                                             "evo", "checks")} for r in far if r["accepted"]]}
     res["second_rounds"] = sum(r["second_round"] for r in rows)
     shared = [r for r in rows if r["overlap"] >= MIN_OVERLAP]
     res["sharing_a_view"] = {"pairs": len(shared), "accepted": sum(r["accepted"] for r in shared),
@@ -295,6 +297,11 @@ def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) 
     print(f"unrelated places: {res['unrelated']['accepted']} of {res['unrelated']['pairs']} accepted "
           f"({res['unrelated']['second_rounds']} second rounds); second rounds on the listed pairs: "
           f"{res['second_rounds']} ({pay.second} after a lean rejection with >= {pay.second_round} inliers)")
+    for r in res["unrelated"]["accepted_rows"]:  # what was let in: a shared view by ground truth, or an alias
+        print(f"  unrelated {r['pair'][0]}/{r['pair'][1]} accepted: {r['distance_m']:.2f} m / {r['axis_deg']:.0f} deg "
+              f"apart, overlap {r['overlap']:.2f}, {r['inliers']}/{r['matches']} inliers, sigma "
+              f"{100 * r['sigma_m']:.1f} cm / {r['sigma_deg']:.2f} deg, error against evo {100 * r['evo']['err_m']:.1f}"
+              f" cm / {r['evo']['err_deg']:.2f} deg")
     sv = res["sharing_a_view"]
     print(f"pairs sharing a view (>= {100 * MIN_OVERLAP:.0f} % of either frame's points inside the other's image by "
           f"ground truth): {sv['pairs']}, {sv['accepted']} accepted ({100 * sv['accepted'] / max(1, sv['pairs']):.0f} "

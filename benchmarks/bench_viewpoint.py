@@ -117,10 +117,12 @@ def main() -> None:
             lm, used = local_map_of(seq, cfg, frame_features(seq, i, cfg), p.get("neighbours", []))
             for name, m in (("before", None), ("after", lm)):
                 r, et, er, ga, gd = pair_error(seq, cfg, i, j, m)
-                st = float(np.sqrt(np.trace(np.linalg.inv(r.information)[3:6, 3:6]))) if r.accepted else float("nan")
+                cov = np.linalg.inv(r.information) if r.accepted else np.full((6, 6), np.nan)
+                st, sr = float(np.sqrt(np.trace(cov[3:6, 3:6]))), float(np.degrees(np.sqrt(np.trace(cov[:3, :3]))))
                 runs[name][p["angle_deg"]].append({"accepted": r.accepted, "reason": r.reason, "inliers": r.inliers,
                                                    "err_t_m": et, "err_r_deg": er, "gt_angle_deg": ga,
-                                                   "gt_dist_m": gd, "sigma_m": st, "seed": seed,
+                                                   "gt_dist_m": gd, "sigma_m": st, "sigma_deg": sr,
+                                                   "t_est_m": float(np.linalg.norm(r.T_ab[:3, 3])), "seed": seed,
                                                    "time_s": r.time_s, "neighbours_used": used,
                                                    "checks": r.checks})
     summary = {}

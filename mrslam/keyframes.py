@@ -81,6 +81,7 @@ def verification_params(cfg) -> VerificationParams:
                               fix_scale=v.stereo_fix_scale,
                               max_scale_deviation=v.max_scale_deviation, max_sigma_t_m=v.max_sigma_t_m,
                               max_sigma_t_sim3=v.max_sigma_t_sim3, max_sigma_r_deg=v.max_sigma_r_deg,
+                              max_sigma_t_rel=v.max_sigma_t_rel,
                               second_ratio=v.second_ratio, second_min_t_m=v.second_min_t_m,
                               second_min_deg=v.second_min_deg, split_chi2=v.split_chi2,
                               min_visibility=v.min_visibility, min_coverage=v.min_coverage,

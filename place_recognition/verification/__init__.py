@@ -23,8 +23,9 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
    points fixed (ORB-SLAM's Sim3 optimisation), at least ``min_inliers_sim3``
    inliers, and J^T J of those residuals as the information.
 4. A pose whose information predicts an error (1 sigma, the square root of the covariance's trace) over
-   ``max_sigma_t_m`` (metric, both frames stereo; ``max_sigma_t_sim3`` in Sim(3)) or ``max_sigma_r_deg``
-   is rejected as poorly constrained.
+   ``max_sigma_t_m`` (metric, both frames stereo, or ``max_sigma_t_rel`` of the pose's translation length
+   when that is larger; ``max_sigma_t_sim3`` in Sim(3)) or ``max_sigma_r_deg`` is rejected as poorly
+   constrained.
 5. Checks (``checks``; SE(3) between stereo frames, Sim(3) only with ``checks_sim3``): the pose re-estimated
    on each image half of the inliers widens the covariance by their disagreement when it exceeds their own
    covariances (before step 4's bound); RANSAC again on the descriptor matches the pose does not explain

@@ -46,8 +46,19 @@ class _Rejected(Exception):
         self.reason, self.kw = reason, kw
 
 
-def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> str:
-    """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds), or ''."""
+def max_sigma_t(p: VerificationParams, metric: bool, t_norm: float) -> float:
+    """The largest predicted translation error (1 sigma) the gate accepts for a pose whose translation is
+    ``t_norm`` long: in Sim(3) ``p.max_sigma_t_sim3``; metric SE(3) ``p.max_sigma_t_m`` or, when larger,
+    ``p.max_sigma_t_rel`` of the translation (a wide-baseline pose's error grows with the distance between the
+    cameras: what its geometry determines, measured by its own covariance; issue 36, deliver 3)."""
+    if not metric:
+        return p.max_sigma_t_sim3
+    return max(p.max_sigma_t_m, p.max_sigma_t_rel * t_norm) if math.isfinite(t_norm) else p.max_sigma_t_m
+
+
+def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool, t_norm: float = 0.0) -> str:
+    """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds: ``t_norm``, the
+    pose's translation length, for the relative bound :func:`max_sigma_t`), or ''."""
     try:
         cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
     except np.linalg.LinAlgError:
@@ -57,7 +68,7 @@ def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool) -> 
     # the expected norm of the error (sqrt of the trace), what a tolerance in metres / degrees bounds
     sig_r = math.degrees(math.sqrt(float(np.trace(cov[:3, :3]))))
     sig_t = math.sqrt(float(np.trace(cov[3:6, 3:6])))
-    if sig_r > p.max_sigma_r_deg or sig_t > (p.max_sigma_t_m if metric else p.max_sigma_t_sim3):
+    if sig_r > p.max_sigma_r_deg or sig_t > max_sigma_t(p, metric, t_norm):
         return f"{POORLY_CONSTRAINED}: sigma {sig_t:.3f} m, {sig_r:.2f} deg)"
     return ""
 
@@ -256,7 +267,7 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     n_in = int(mask.sum())
     checks: dict = {}
     info = split_check(T, info, c.select(mask), a, b, K, p, metric, checks)
-    why = _precision_reason(info, p, metric)
+    why = _precision_reason(info, p, metric, float(np.linalg.norm(T[:3, 3])))
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
     ratio = n_in / M

@@ -532,13 +532,16 @@ def test_a_far_point_pose_is_searched_again_near_first():
     # a minimal sample of three far points makes a translation metres off that most far points still fit: the
     # first search often ends on it (rejected: poorly constrained); the second, sampling near points first,
     # finds the pose
+    # (under the absolute gate alone: the relative one, 5 % of these 3.4 m, accepts the first search's poses,
+    # within 6 cm, and the second search is not needed)
     from place_recognition.verification import pipeline as ver
 
+    p = VerificationParams(max_sigma_t_rel=0.0)
     first, final = [], []
     for seed in range(30):
         a, b, t, pairs = _far_scene(seed)
-        first.append(ver._estimate(a, b, K, VerificationParams(), pairs, np.arange(len(pairs)), 0.0, near_first=False))
-        final.append(verify(a, b, K, pairs=pairs))
+        first.append(ver._estimate(a, b, K, p, pairs, np.arange(len(pairs)), 0.0, near_first=False))
+        final.append(verify(a, b, K, p, pairs=pairs))
     trapped = [i for i, r in enumerate(first) if r.reason.startswith(ver.POORLY_CONSTRAINED)]
     assert len(trapped) >= 5  # (else this scene tests nothing)
     assert sum(final[i].accepted for i in trapped) >= len(trapped) - 3
