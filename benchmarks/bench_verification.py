@@ -5,7 +5,8 @@ Target (issue 6): under 15 ms. Also times the stereo front end (features + stere
 covariance floor) against the same verification with them off (``CHECKS_OFF``: the verification before them),
 interleaved in one run, on these KITTI pairs and on the real EuRoC V1_01 revisit pairs (every feature); and
 the verification with the candidate's local map (issue 36, deliver 2: its two preceding KITTI frames, its
-adjacent EuRoC sparse frames, each placed by our own stereo verification) against it without, interleaved.
+adjacent EuRoC sparse frames, each placed by our own stereo verification) against it without, interleaved;
+and (issue 36, deliver 3) the configured relative precision gate against ``max_sigma_t_rel`` 0, interleaved.
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ CHECKS_OFF = dict(second_ratio=0.0, split_chi2=float("inf"), min_visibility=0.0,
                   floor_deg=0.0)
 
 
-def checks_ratio(jobs, params: VerificationParams, repeat: int = 3) -> dict:
-    """Time ``verify(a, b, K, params)`` over ``jobs`` [(a, b, K)] with the checks on and off, interleaved."""
-    off = dataclasses.replace(params, **CHECKS_OFF)
+def checks_ratio(jobs, params: VerificationParams, repeat: int = 3, off_changes: dict | None = None) -> dict:
+    """Time ``verify(a, b, K, params)`` over ``jobs`` [(a, b, K)] with the checks on and off (``off_changes``:
+    what 'off' changes, default ``CHECKS_OFF``), interleaved."""
+    off = dataclasses.replace(params, **(CHECKS_OFF if off_changes is None else off_changes))
     ts = {"on": [], "off": []}
     for _ in range(repeat):
         for a, b, K in jobs:
@@ -132,6 +134,15 @@ def main() -> None:
         print(f"issue 36 checks, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with the checks "
               f"against {c['off_ms_total']:.0f} ms without (ratio {c['ratio_of_totals']:.2f}; of the medians "
               f"{c['median_ratio']:.2f}; target <= 1.5)")
+    # issue 36, deliver 3: the gate relative to the pose's length against the absolute one alone (a pose it
+    # accepts runs the checks after the gate, one it rejects may be searched again near first)
+    gate = {"kitti": checks_ratio([(F[i], F[j], seq.calib.K) for i, j in ((0, 5), (0, 10))], params, repeat=20,
+                                  off_changes={"max_sigma_t_rel": 0.0}),
+            "euroc_revisits": checks_ratio(euroc_jobs(data), params, off_changes={"max_sigma_t_rel": 0.0})}
+    for k, c in gate.items():
+        print(f"issue 36 relative gate, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with "
+              f"max_sigma_t_rel {params.max_sigma_t_rel} against {c['off_ms_total']:.0f} ms with 0 (ratio "
+              f"{c['ratio_of_totals']:.2f}; of the medians {c['median_ratio']:.2f}; target <= 1.5)")
     # the candidate (5, 10) with its two preceding frames as its local map, the query 0
     kitti_lm = [(F[c], F[0], seq.calib.K, placed(F[c], [F[c - 2], F[c - 1]], seq.calib.K, params)) for c in (5, 10)]
     lmt = {"kitti": local_map_ratio(kitti_lm, params, repeat=20),
@@ -141,7 +152,7 @@ def main() -> None:
               f"candidate's local map against {c['off_ms_total']:.0f} ms without (ratio {c['ratio_of_totals']:.2f}; "
               f"of the medians {c['median_ratio']:.2f}; target <= 1.5)")
     save("verification", {"pairs": rows, "stereo_features_ms": feat_t["median_s"] * 1e3, "checks_time": checks,
-                          "local_map_time": lmt})
+                          "relative_gate_time": gate, "local_map_time": lmt})
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ frame (stereo-triangulated; NaN where no depth), and the camera matrix K.
 4. A pose whose information predicts an error (1 sigma, the square root of the covariance's trace) over
    ``max_sigma_t_m`` (metric, both frames stereo, or ``max_sigma_t_rel`` of the pose's translation length
    when that is larger; ``max_sigma_t_sim3`` in Sim(3)) or ``max_sigma_r_deg`` is rejected as poorly
-   constrained.
+   constrained. A pose accepted over ``max_sigma_t_m`` stands only when a second search, its samples near
+   points first, finds it too (within ``second_min_t_m`` / ``second_min_deg``; else rejected as unstable).
 5. Checks (``checks``; SE(3) between stereo frames, Sim(3) only with ``checks_sim3``): the pose re-estimated
    on each image half of the inliers widens the covariance by their disagreement when it exceeds their own
    covariances (before step 4's bound); RANSAC again on the descriptor matches the pose does not explain

@@ -97,6 +97,8 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
         return VerificationResult(False, f"too few matches ({M} < {max(3, p.min_matches)})", matches=M,
                                   time_s=time.perf_counter() - t0)
     res = _estimate(a, b, K, p, pairs, da_ok, t0, near_first=False)
+    if res.accepted and res.checks.get("sigma_t_m", 0.0) > p.max_sigma_t_m:
+        return _confirmed(res, _estimate(a, b, K, p, pairs, da_ok, t0, near_first=True), p)
     if not res.accepted and res.reason.startswith(POORLY_CONSTRAINED):
         # a pose whose inliers are nearly all far points: their depths (errors growing as z^2) fix the rotation
         # but hardly the translation, and a minimal sample of three of them makes a wrong translation that
@@ -110,6 +112,25 @@ def verify(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: Verificati
             return again
         res.iterations, res.time_s = res.iterations + again.iterations, again.time_s
     return res
+
+
+def _confirmed(res: VerificationResult, again: VerificationResult, p: VerificationParams) -> VerificationResult:
+    """A pose accepted beyond the absolute bound (``max_sigma_t_rel``) stands only when the second search (samples
+    near points first) finds it too: an accepted pose within ``p.second_min_t_m`` / ``p.second_min_deg`` of it;
+    else rejected as unstable (a wide-baseline pose fitted to one depth band, trading a rotation against a
+    translation, is one of several that its matches support; the covariance at it does not say so)."""
+    res.iterations += again.iterations
+    res.time_s = again.time_s
+    if again.accepted:
+        dt, dr = pose_difference(res.T_ab, again.T_ab)
+        if dt <= p.second_min_t_m and dr <= p.second_min_deg:
+            res.checks["confirmed_t_m"], res.checks["confirmed_deg"] = dt, dr
+            return res
+        why = f"unstable: a second search's pose is {dt:.2f} m / {dr:.1f} deg away"
+    else:
+        why = f"unstable: a second search does not find the pose ({again.reason})"
+    return VerificationResult(False, why, matches=res.matches, inliers=res.inliers, iterations=res.iterations,
+                              time_s=res.time_s, checks=res.checks)
 
 
 def with_local_map(a: FrameFeatures, lm: LocalMap, K: np.ndarray, p: VerificationParams) -> FrameFeatures:
@@ -270,6 +291,8 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     why = _precision_reason(info, p, metric, float(np.linalg.norm(T[:3, 3])))
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
+    if metric:  # the predicted translation error the gate saw (before the floor): over max_sigma_t_m, confirmed
+        checks["sigma_t_m"] = math.sqrt(max(0.0, float(np.trace(np.linalg.inv(info)[3:6, 3:6]))))
     ratio = n_in / M
     if ratio < p.min_inlier_ratio:
         raise _Rejected(f"inlier ratio {ratio:.2f} below {p.min_inlier_ratio}", matches=M, inliers=n_in,

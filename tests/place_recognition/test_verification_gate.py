@@ -56,3 +56,33 @@ def test_a_short_pose_with_the_same_error_is_still_rejected():
         a, b, _ = _far_scene(seed, 0.5)
         r = verify(a, b, K)
         assert not r.accepted and r.reason.startswith(POORLY_CONSTRAINED), r.reason
+
+
+def test_a_pose_accepted_beyond_the_absolute_bound_must_be_found_again(monkeypatch):
+    """Over ``max_sigma_t_m`` the first search's pose stands only when the second search (near points first)
+    finds it too; a second pose 0.8 m away (a height traded against a pitch over a facade: 0.76 m / 2.2 deg
+    on a KITTI render, cameras 8 m apart) rejects it as unstable. Within 5 cm the first pose is taken without a second
+    search."""
+    from place_recognition.verification import VerificationResult
+    from place_recognition.verification import pipeline as ver
+
+    def accepted(dy, sigma):
+        T = _pose(40.0, [3.0, dy, 7.0])
+        return VerificationResult(True, "", T, matches=140, inliers=45, information=_information(sigma, 0.6),
+                                  checks={"sigma_t_m": sigma})
+
+    a, b, _ = _far_scene(1, 3.0)
+    for first, second, ok in (((0.0, 0.15), (0.8, 0.15), False), ((0.0, 0.15), (0.05, 0.15), True),
+                              ((0.0, 0.04), (0.8, 0.15), True)):
+        calls = []
+
+        def fake(*args, near_first, first=first, second=second, calls=calls):
+            calls.append(near_first)
+            return accepted(*(second if near_first else first))
+
+        monkeypatch.setattr(ver, "_estimate", fake)
+        r = verify(a, b, K)
+        assert r.accepted == ok, r.reason
+        if not ok:
+            assert r.reason.startswith("unstable"), r.reason
+        assert calls == ([False, True] if first[1] > 0.05 else [False])
