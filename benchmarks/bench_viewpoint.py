@@ -89,6 +89,33 @@ def table(rows: dict[float, list]) -> dict:
     return summary
 
 
+def time_ratio(base: Path, args, angles, offsets, cfg, repeat: int = 2) -> dict:
+    """Every rendered pair's verification under ``cfg`` against ``cfg`` with ``args.time_against``, interleaved
+    (the features computed once, outside the timing); printed."""
+    import time
+
+    other = verification_params(load_config(None, args.set + args.time_against))
+    params = verification_params(cfg)
+    jobs = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        out = base / f"viewpoint_seed{seed}_p{args.pairs}_a{'_'.join(f'{a:g}' for a in angles)}_n{args.neighbours}"
+        seq = EurocSequence.open(out)
+        jobs += [(frame_features(seq, p["frames"][0], cfg), frame_features(seq, p["frames"][1], cfg), seq.calib.K)
+                 for p in load_pairs(out)]
+    ts = {"this": 0.0, "against": 0.0}
+    for _ in range(repeat):
+        for a, b, K in jobs:
+            for name, p in (("against", other), ("this", params)):
+                t0 = time.perf_counter()
+                verify(a, b, K, p)
+                ts[name] += time.perf_counter() - t0
+    ratio = ts["this"] / ts["against"]
+    print(f"verification time, {len(jobs)} pairs x {repeat}: {1e3 * ts['this']:.0f} ms against "
+          f"{1e3 * ts['against']:.0f} ms with {' '.join(args.time_against)} (ratio {ratio:.2f})")
+    return {"this_ms": 1e3 * ts["this"], "against_ms": 1e3 * ts["against"], "ratio": ratio,
+            "against": args.time_against, "verifications": len(jobs) * repeat}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=12, help="pairs per angle and seed (2 seeds: 24 per angle)")
@@ -98,6 +125,9 @@ def main() -> None:
     ap.add_argument("--out", help="keep the rendered ASL folders here (and reuse them)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/viewpoint_TAG.json)")
+    ap.add_argument("--time-against", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="also time every pair's verification (no local map) under the configuration against it "
+                         "with these overrides, interleaved (issue 36, deliver 3: the relative gate against none)")
     args = ap.parse_args()
     data = os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data"))
     cam_dir = Path(data) / "euroc" / "V1_01_micro"
@@ -125,6 +155,7 @@ def main() -> None:
                                                    "t_est_m": float(np.linalg.norm(r.T_ab[:3, 3])), "seed": seed,
                                                    "time_s": r.time_s, "neighbours_used": used,
                                                    "checks": r.checks})
+    timing = time_ratio(base, args, angles, offsets, cfg) if args.time_against else None
     summary = {}
     for name, rows in runs.items():
         print(f"{name} ({'with' if name == 'after' else 'without'} the candidate's local map):")
@@ -143,7 +174,7 @@ def main() -> None:
         real[name] = {"frames": [i, j], "gt_angle_deg": ga, "gt_dist_m": gd, "accepted": r.accepted,
                       "err_t_m": et, "err_r_deg": er}
     save("viewpoint" + (f"_{args.tag}" if args.tag else ""),
-         {"config_overrides": args.set, "angles": summary, "real_euroc_micro": real})
+         {"config_overrides": args.set, "angles": summary, "real_euroc_micro": real, "time_against": timing})
     tmp.cleanup()
 
 
