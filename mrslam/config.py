@@ -104,9 +104,10 @@ class VerificationConfig:
     max_sigma_t_sim3: float = field(default=0.5, metadata=_range(1e-6, 1e6))
     max_sigma_r_deg: float = field(default=2.0, metadata=_range(1e-6, 180.0))
     # both frames stereo: the translation's bound is the larger of max_sigma_t_m and this share of the pose's own
-    # translation length (a wide-baseline pose's predicted error grows with the distance between the cameras;
-    # 0: off, max_sigma_t_m alone)
-    max_sigma_t_rel: float = field(default=0.05, metadata=_range(0.0, 10.0))
+    # translation length (a wide-baseline pose's predicted error grows with the distance between the cameras; such
+    # a pose stands only when a second search finds it too); 0: off, max_sigma_t_m alone (0.05: the wide-angle
+    # renders' targets met, the real pairs' precision and the protocol's accuracy not: benchmarks/results/README.md)
+    max_sigma_t_rel: float = field(default=0.0, metadata=_range(0.0, 10.0))
     # a second pose from the matches the accepted one does not explain: reject when it explains >= second_ratio
     # x as many and lies over second_min_t_m / second_min_deg away (second_ratio 0: off)
     second_ratio: float = field(default=0.5, metadata=_range(0.0, 10.0))

@@ -154,9 +154,10 @@ class VerificationParams:
     max_sigma_t_sim3: float = 0.5
     max_sigma_r_deg: float = 2.0
     # metric SE(3): the translation's bound is the larger of max_sigma_t_m and this share of the pose's own
-    # translation length (a wide-baseline pose's error grows with the cameras' distance; 0: off). From the real
-    # tuning half and the renders' tuning seeds (benchmarks/results/README.md, issue 36, deliver 3)
-    max_sigma_t_rel: float = 0.05
+    # translation length (a wide-baseline pose's error grows with the cameras' distance), such a pose confirmed by
+    # a second search; 0: off (the default). 0.05 meets the renders' wide-angle targets but costs the real test
+    # half's precision and the protocol's accuracy (benchmarks/results/README.md, issue 36, deliver 3)
+    max_sigma_t_rel: float = 0.0
     seed: int = 0
     ba_max_points: int = 600  # the final stereo bundle adjustment uses at most this many inliers
     ba_iterations: int = 4

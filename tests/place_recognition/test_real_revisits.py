@@ -121,40 +121,14 @@ def test_accepted_real_revisits_against_the_supported_ground_truth(revisits, ful
         assert 0.5 < z < 2.0, (name, z)
 
 
-def _shared_view(seq, feats, P, i: int, j: int) -> float:
-    """Of each frame's points with depth, the share the ground truth puts inside the other's image in front of
-    it; the smaller of the two (bench_real_revisits.view_overlap)."""
-    K, out = seq.calib.K, []
-    for x, y in ((i, j), (j, i)):
-        G = np.linalg.inv(P[y]) @ P[x]
-        Q = feats[x].points[np.isfinite(feats[x].points).all(1)].astype(np.float64) @ G[:3, :3].T + G[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = K[0, 0] * Q[:, 0] / Q[:, 2] + K[0, 2], K[1, 1] * Q[:, 1] / Q[:, 2] + K[1, 2]
-        out.append(float(((Q[:, 2] > 0.2) & (u >= 0) & (u < seq.calib.width) & (v >= 0)
-                          & (v < seq.calib.height)).mean()))
-    return min(out)
-
-
 def test_unrelated_real_places_are_rejected(revisits):
-    """Frames more than 3 m apart or looking more than 90 deg apart (by ground truth) that share no view (under
-    10 % of either's points inside the other's image) are not the same place, the progressive full query's
-    second round included. Such frames that do share a view (one seeing the other's wall from 3 m further back)
-    may be accepted, with a right pose: within 0.3 m / 3 deg of the ground truth and 3 sigma of its own
-    covariance (issue 36, deliver 3: the gate follows the pose's length)."""
-    from mrslam.metrics import rotation_angle_deg
-
-    seq, refs, feats, as_fleet, _res = revisits
+    """Frames more than 3 m apart or looking more than 90 deg apart (by ground truth) are not the same place,
+    the progressive full query's second round included."""
+    _seq, refs, feats, as_fleet, _res = revisits
     P = refs["evo"]
     ids = sorted(feats)
     far = [(a, b) for a in ids for b in ids if a < b
            and (np.linalg.norm(P[a][:3, 3] - P[b][:3, 3]) > 3.0 or P[a][:3, 2] @ P[b][:3, 2] < 0.0)]
     assert len(far) > 100
-    got = {(a, b): as_fleet(a, b) for a, b in far[::4]}
-    accepted = [k for k, r in got.items() if r.accepted]
-    unrelated = [k for k in accepted if _shared_view(seq, feats, P, *k) < 0.10]
-    assert not unrelated, unrelated
-    for a, b in accepted:  # a shared view: the pose must be right
-        E = np.linalg.inv(np.linalg.inv(P[a]) @ P[b]) @ got[(a, b)].T_ab
-        sigma = float(np.sqrt(np.trace(np.linalg.inv(got[(a, b)].information)[3:6, 3:6])))
-        err = float(np.linalg.norm(E[:3, 3]))
-        assert err < min(0.3, 3 * sigma) and rotation_angle_deg(E[:3, :3]) < 3.0, ((a, b), err, sigma)
+    accepted = [(a, b) for a, b in far[::4] if as_fleet(a, b).accepted]
+    assert not accepted, accepted

@@ -39,11 +39,14 @@ def _far_scene(seed: int, d: float):
     return a, b, T
 
 
+REL = VerificationParams(max_sigma_t_rel=0.05)  # the relative gate on (off by default)
+
+
 def test_a_wide_baseline_pose_known_to_its_share_of_the_distance_is_accepted():
     old = VerificationParams(max_sigma_t_rel=0.0)
     for seed in (1, 2, 3):
         a, b, T = _far_scene(seed, 3.0)
-        r0, r = verify(a, b, K, old), verify(a, b, K)
+        r0, r = verify(a, b, K, old), verify(a, b, K, REL)
         assert not r0.accepted and r0.reason.startswith(POORLY_CONSTRAINED), r0.reason
         assert r.accepted, r.reason
         sigma = float(np.sqrt(np.trace(np.linalg.inv(r.information)[3:6, 3:6])))
@@ -54,7 +57,7 @@ def test_a_wide_baseline_pose_known_to_its_share_of_the_distance_is_accepted():
 def test_a_short_pose_with_the_same_error_is_still_rejected():
     for seed in (1, 2, 3):
         a, b, _ = _far_scene(seed, 0.5)
-        r = verify(a, b, K)
+        r = verify(a, b, K, REL)
         assert not r.accepted and r.reason.startswith(POORLY_CONSTRAINED), r.reason
 
 
@@ -81,7 +84,7 @@ def test_a_pose_accepted_beyond_the_absolute_bound_must_be_found_again(monkeypat
             return accepted(*(second if near_first else first))
 
         monkeypatch.setattr(ver, "_estimate", fake)
-        r = verify(a, b, K)
+        r = verify(a, b, K, REL)
         assert r.accepted == ok, r.reason
         if not ok:
             assert r.reason.startswith("unstable"), r.reason
