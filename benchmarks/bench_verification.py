@@ -6,7 +6,8 @@ covariance floor) against the same verification with them off (``CHECKS_OFF``: t
 interleaved in one run, on these KITTI pairs and on the real EuRoC V1_01 revisit pairs (every feature); and
 the verification with the candidate's local map (issue 36, deliver 2: its two preceding KITTI frames, its
 adjacent EuRoC sparse frames, each placed by our own stereo verification) against it without, interleaved;
-and (issue 36, deliver 3) the configured relative precision gate against ``max_sigma_t_rel`` 0, interleaved.
+and (issue 36, deliver 3) the relative precision gate (the configured ``max_sigma_t_rel``, 0.05 when it is off)
+against ``max_sigma_t_rel`` 0, interleaved.
 """
 
 from __future__ import annotations
@@ -136,12 +137,13 @@ def main() -> None:
               f"{c['median_ratio']:.2f}; target <= 1.5)")
     # issue 36, deliver 3: the gate relative to the pose's length against the absolute one alone (a pose it
     # accepts runs the checks after the gate, one it rejects may be searched again near first)
-    gate = {"kitti": checks_ratio([(F[i], F[j], seq.calib.K) for i, j in ((0, 5), (0, 10))], params, repeat=20,
+    rel = dataclasses.replace(params, max_sigma_t_rel=params.max_sigma_t_rel or 0.05)  # (off by default)
+    gate = {"kitti": checks_ratio([(F[i], F[j], seq.calib.K) for i, j in ((0, 5), (0, 10))], rel, repeat=20,
                                   off_changes={"max_sigma_t_rel": 0.0}),
-            "euroc_revisits": checks_ratio(euroc_jobs(data), params, off_changes={"max_sigma_t_rel": 0.0})}
+            "euroc_revisits": checks_ratio(euroc_jobs(data), rel, off_changes={"max_sigma_t_rel": 0.0})}
     for k, c in gate.items():
         print(f"issue 36 relative gate, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with "
-              f"max_sigma_t_rel {params.max_sigma_t_rel} against {c['off_ms_total']:.0f} ms with 0 (ratio "
+              f"max_sigma_t_rel {rel.max_sigma_t_rel} against {c['off_ms_total']:.0f} ms with 0 (ratio "
               f"{c['ratio_of_totals']:.2f}; of the medians {c['median_ratio']:.2f}; target <= 1.5)")
     # the candidate (5, 10) with its two preceding frames as its local map, the query 0
     kitti_lm = [(F[c], F[0], seq.calib.K, placed(F[c], [F[c - 2], F[c - 1]], seq.calib.K, params)) for c in (5, 10)]
