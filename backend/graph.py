@@ -406,6 +406,12 @@ class PoseGraph:
         final = float(graph.error(result))
         return result, weights, closure_factor, components, initial_error, final, iterations, graph
 
+    def _chi2(self, c: Closure, values: gtsam.Values) -> float:
+        """A closure's whitened squared residual at ``values``, in its own information (no robust kernel)."""
+        f = self._between(key(c.robot_a, c.kf_a), key(c.robot_b, c.kf_b), c.T_ab,
+                          self._noise(c.information, self.closure_sigmas))
+        return 2.0 * float(f.error(values))
+
     def optimize(self, robust: str = "gnc", pcm: bool = True, max_iterations: int = 100) -> GraphResult:
         """PCM, spanning-tree initialisation, then GNC / robust / plain optimisation of all chains."""
         if robust not in ("gnc", "huber", "cauchy", "none"):
@@ -445,6 +451,7 @@ class PoseGraph:
             sc = float(np.cbrt(np.linalg.det(E[:3, :3])))
             rep.residual_t = float(np.linalg.norm(E[:3, 3]))
             rep.residual_r_deg = math.degrees(_rot_angle(E[:3, :3] / sc))
+            rep.chi2 = self._chi2(c, result)
             reports.append(rep)
         # the world is the component with the most keyframes (ties: the one holding the lowest chain), so a
         # short segment cut off by a tracking loss does not make the rest of the fleet "not aligned"

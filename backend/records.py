@@ -39,6 +39,7 @@ class ClosureReport:
     weight: float = 1.0
     residual_t: float = float("nan")  # metres, after optimisation
     residual_r_deg: float = float("nan")
+    chi2: float = float("nan")  # its whitened squared residual at the solution (its own information)
 
 
 @dataclass

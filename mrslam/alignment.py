@@ -39,9 +39,46 @@ def usable_information(info) -> np.ndarray | None:
 STEREO_SCALE_SIGMA, MONO_SCALE_SIGMA, CLOSURE_SCALE_SIGMA = 1e-4, 0.02, 0.05
 
 
-def _odometry_information(n: int, b, scale_sigma: float) -> np.ndarray:
+def _odometry_information(poses: np.ndarray, b, scale_sigma: float, mono: bool = False) -> np.ndarray:
+    """Sim(3) odometry information per edge of a chain of ``poses`` (N, 4, 4): the configured sigmas; a
+    monocular chain with ``b.mono_odometry_sigma_rel`` > 0 has a translation sigma of that share of each edge's
+    length (at least of a tenth of the chain's median edge), in the chain's own unit: its unit is arbitrary
+    (tens to hundreds of metres on KITTI), so a sigma in it is none in metres."""
+    n = len(poses)
     r, t = math.radians(b.odometry_sigma_r_deg), b.odometry_sigma_t
-    return np.repeat(np.diag(1.0 / np.array([r, r, r, t, t, t, scale_sigma]) ** 2)[None], max(n - 1, 0), axis=0)
+    sig = np.tile(np.array([r, r, r, t, t, t, scale_sigma]), (max(n - 1, 0), 1))
+    if mono and b.mono_odometry_sigma_rel > 0 and n > 1:
+        step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        floor = 0.1 * float(np.median(step))
+        if floor > 0:
+            sig[:, 3:6] = b.mono_odometry_sigma_rel * np.maximum(step, floor)[:, None]
+    return np.einsum("ij,jk->ijk", 1.0 / sig**2, np.eye(7))
+
+
+def _median_step(P: np.ndarray) -> float:
+    """The median distance between a chain's consecutive keyframes (its map's unit)."""
+    return float(np.median(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1))) if len(P) > 1 else 0.0
+
+
+def _mono_closure_information(T_ab: np.ndarray, info: np.ndarray | None, b, step_a: float) -> np.ndarray | None:
+    """A closure with a monocular side (6x6, rotation then translation): its verification's rotation block (or
+    the configured rotation sigma) with a translation sigma per axis of ``b.mono_closure_sigma_rel`` of the
+    closure's length (at least of candidate robot a's median keyframe step), in a's unit. A monocular map's
+    unit is arbitrary, so a sigma in it (the verification's metric floor, the configured closure_sigma_t)
+    says nothing in metres; a Sim(3) closure's translation is known relative to the views' distance and the
+    scene's depth. None when the length is 0 (no unit to scale by)."""
+    L = max(float(np.linalg.norm(T_ab[:3, 3])), step_a)
+    if L <= 0:
+        return info
+    if info is not None:
+        cov_r = np.linalg.inv(info)[:3, :3]
+    else:
+        cov_r = np.eye(3) * math.radians(1.0) ** 2
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = 0.5 * (cov_r + cov_r.T)
+    cov[3:, 3:] = np.eye(3) * (b.mono_closure_sigma_rel * L) ** 2
+    out = np.linalg.inv(cov)
+    return 0.5 * (out + out.T)
 
 
 def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], backend_cfg, mono=()
@@ -62,15 +99,19 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
     for r in sorted(odom):
         ks = sorted(odom[r])
         if ks:
-            info = _odometry_information(len(ks), b, MONO_SCALE_SIGMA if r in mono else STEREO_SCALE_SIGMA) \
+            P = np.array([odom[r][k][3] for k in ks])
+            info = _odometry_information(P, b, MONO_SCALE_SIGMA if r in mono else STEREO_SCALE_SIGMA, r in mono) \
                 if sim else None
-            g.add_chain(r, np.array(ks), np.array([odom[r][k][3] for k in ks]), np.array([odom[r][k][1] for k in ks]),
-                        information=info, metric=r not in mono)
+            g.add_chain(r, np.array(ks), P, np.array([odom[r][k][1] for k in ks]), information=info,
+                        metric=r not in mono)
     use_info = b.closure_information == "verification"
     usable = []
+    steps = {r: _median_step(np.array([odom[r][k][3] for k in sorted(odom[r])])) for r in odom}
     for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
         if c.kf_a in odom.get(c.robot_a, {}) and c.kf_b in odom.get(c.robot_b, {}):
             info = usable_information(c.information) if use_info else None
+            if sim and b.mono_closure_sigma_rel > 0 and (c.robot_a in mono or c.robot_b in mono):
+                info = _mono_closure_information(c.T_ab, info, b, steps.get(c.robot_a, 0.0))
             if info is not None and sim:
                 info = np.pad(info, ((0, 1), (0, 1)))
                 info[6, 6] = 1.0 / CLOSURE_SCALE_SIGMA ** 2

@@ -145,6 +145,13 @@ class BackendConfig:
     # this many keyframes of each other on both chains (one alias seen from consecutive keyframes) are one
     # piece of it; 0 counts every closure (before). Stereo pairs always count every closure
     pcm_same_place_kf: int = field(default=2, metadata=_range(0, 10**6))
+    # a monocular chain's odometry translation sigma as this share of each edge's length (its map's unit is
+    # arbitrary, so odometry_sigma_t would be no sigma in metres); 0: odometry_sigma_t in the map's unit (before)
+    mono_odometry_sigma_rel: float = field(default=0.02, metadata=_range(0.0, 1e6))
+    # a closure with a monocular side: its translation sigma per axis as this share of its length (at least of
+    # the candidate chain's median keyframe step), its rotation the verification's; 0: the verification's
+    # information (a metric floor in the map's arbitrary unit) or the configured sigmas (before)
+    mono_closure_sigma_rel: float = field(default=0.05, metadata=_range(0.0, 1e6))
 
 
 @dataclass

@@ -20,10 +20,25 @@ from place_recognition.verification import FrameFeatures, VerificationResult
 Verify = Callable[[FrameFeatures, FrameFeatures], VerificationResult]  # (candidate's, query's) -> result
 
 
+def _pose_information(info) -> np.ndarray | None:
+    """A verification's information as the reply's 6x6 (rotation, translation): a Sim(3) result's 7x7 (a
+    monocular side: its log-scale last) marginalised over the scale (the Schur complement), its translation
+    in the candidate map's unit; None when there is none or it is singular in the scale."""
+    if info is None:
+        return None
+    a = np.asarray(info, np.float64)
+    if a.shape == (6, 6):
+        return a
+    if a.shape != (7, 7) or not np.all(np.isfinite(a)) or a[6, 6] <= 0:
+        return None
+    out = a[:6, :6] - np.outer(a[:6, 6], a[6, :6]) / a[6, 6]
+    return 0.5 * (out + out.T)
+
+
 def _reply(c: Candidate | None, res: VerificationResult | None, t_cs: float, t_gv: float) -> VerificationReply:
     if c is None or res is None:
         return VerificationReply(0, 0, False, np.eye(4), t_cs=t_cs)
-    info = res.information if res.information is not None and np.shape(res.information) == (6, 6) else None
+    info = _pose_information(res.information)
     return VerificationReply(c.robot, c.frame, bool(res.accepted), np.asarray(res.T_ab, np.float64), int(res.inliers),
                              int(res.matches), info, res.reason or "accepted", t_cs, t_gv)
 
