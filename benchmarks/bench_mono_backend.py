@@ -92,6 +92,7 @@ def replay_trials(run_dir: Path, trials: list[int] | None):
 def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> tuple[dict, list[dict]]:
     """align_records' counts and, per wrong accepted closure (and its chain pair's with ``detail``), the
     back end's view of it."""
+    import mrslam.alignment as AL
     from backend.graph import Closure
     from mrslam.alignment import align_graph
     from mrslam.eval.closures import GT_OK_DEG, GT_OK_M, gt_error, local_unit, metric_units, unit_of
@@ -107,6 +108,8 @@ def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> 
     units = metric_units(d.maps, seq.gt)
     pos = {(r, k.index): i for r, ks in d.maps.items() for i, k in enumerate(ks)}
     rows = []
+    steps = {r: AL._median_step(np.array([odom[r][k][3] for k in sorted(odom[r])])) for r in odom} \
+        if hasattr(AL, "_median_step") else {}
     for c, rep in zip(used, res.closures, strict=True):
         fa, fb = d.kf_frame[(c.robot_a, c.kf_a)], d.kf_frame[(c.robot_b, c.kf_b)]
         ua = unit_of(units, c.robot_a, c.kf_a)
@@ -121,18 +124,26 @@ def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> 
             # without the verification's systematic floor (floor_t_m per axis, in the map's unit)
             raw = np.trace(cov[3:6, 3:6]) / 3 - verification_floor ** 2
             sig_raw = float(math.sqrt(raw)) * ua if raw > 0 else 0.0
+        # the translation sigma the graph weighs it by (configured sigmas when it has no information)
+        gi = AL.usable_information(c.information) if b.closure_information == "verification" else None
+        if getattr(b, "mono_closure_sigma_rel", 0) > 0 and (c.robot_a in mono or c.robot_b in mono):
+            gi = AL._mono_closure_information(c.T_ab, gi, b, steps.get(c.robot_a, 0.0))
+        sig_graph = float(math.sqrt(np.trace(np.linalg.inv(gi)[3:6, 3:6]) / 3)) * ua if gi is not None else 0.1 * ua
         rows.append({"a": [int(c.robot_a), int(c.kf_a)], "b": [int(c.robot_b), int(c.kf_b)],
                      "frames": [int(fa), int(fb)], "status": rep.status, "reason": rep.reason,
                      "weight": round(rep.weight, 3), "chi2": round(rep.chi2, 2), "inliers": int(c.inliers),
                      "sigma_t_m": round(sig_t, 3), "sigma_t_raw_m": round(sig_raw, 4),
+                     "graph_sigma_t_m": round(sig_graph, 4),
                      "err_m": round(e[0], 3), "err_deg": round(e[1], 2),
                      "err_local_unit_m": round(e_local[0], 3), "dist_m": round(dist, 2),
                      "wrong": not (e[0] < GT_OK_M and e[1] < GT_OK_DEG)})
     wrong_pairs = {tuple(sorted((r["a"][0], r["b"][0]))) for r in rows if r["wrong"] and r["status"] == "accepted"}
+    calib = [r["err_m"] / (math.sqrt(3) * r["graph_sigma_t_m"]) for r in rows if r["status"] == "accepted"
+             and r["graph_sigma_t_m"] > 0]
     show = [r for r in rows if (r["wrong"] and r["status"] == "accepted")
             or (detail and tuple(sorted((r["a"][0], r["b"][0]))) in wrong_pairs)
             or (detail == "all" and r["status"] == "accepted")]
-    return counts, show
+    return counts, show, calib
 
 
 def main() -> None:
@@ -152,15 +163,16 @@ def main() -> None:
     for name, over in _settings(args.setting):
         b = _typed(cfg.backend, over)
         tot: dict[str, dict] = {}
-        per, ates = [], {}
+        per, ates, z = [], {}, {}
         for fname, run, d, recs, _old in replays:
-            counts, show = diagnose(d, recs, b, seq, args.detail, cfg.verification.floor_t_m)
+            counts, show, calib = diagnose(d, recs, b, seq, args.detail, cfg.verification.floor_t_m)
             t = tot.setdefault(run, {"closures": 0, "accepted": 0, "accepted_wrong": 0, "rejected_right": 0,
                                      "aligned_keyframes": 0, "keyframes": 0})
             for k in t:
                 t[k] += int(counts.get(k, 0))
             if counts.get("ate_aligned_sim3_m") is not None:
                 ates.setdefault(run, []).append(float(counts["ate_aligned_sim3_m"]))
+            z.setdefault(run, []).extend(calib)
             per.append({"trial": fname, "run": run, "counts": {k: counts.get(k) for k in t}, "closures": show})
             for r in show:
                 print(f"  [{name}] {fname} {run}: {r}")
@@ -170,6 +182,11 @@ def main() -> None:
                   f"rejected right {t['rejected_right']:3d} keyframes aligned {t['aligned_keyframes']}/"
                   f"{t['keyframes']} ({t['aligned_keyframes'] / max(1, t['keyframes']):.3f}) ATE after Sim(3) mean "
                   f"{np.mean(ates.get(run, [np.nan])):.3f} m max {np.max(ates.get(run, [np.nan])):.3f} m")
+            if z.get(run):  # accepted closures' error against the graph's sigma (per axis): ~1 when honest
+                q = np.percentile(z[run], [50, 90])
+                t["error_over_sigma_median"], t["error_over_sigma_p90"] = float(q[0]), float(q[1])
+                print(f"    accepted closures' error / the graph's translation sigma (per axis): median {q[0]:.2f}, "
+                      f"p90 {q[1]:.2f}")
             t["ate_sim3_mean_m"] = float(np.mean(ates[run])) if ates.get(run) else None
             t["ate_sim3_max_m"] = float(np.max(ates[run])) if ates.get(run) else None
         out["settings"][name] = {"backend": over, "totals": tot, "trials": per}
