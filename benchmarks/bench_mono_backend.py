@@ -116,6 +116,10 @@ def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> 
         e = gt_error(c.T_ab, seq.gt, fa, fb, ua)
         lu = local_unit(d.maps[c.robot_a], pos[(c.robot_a, c.kf_a)], seq.gt)
         e_local = gt_error(c.T_ab, seq.gt, fa, fb, lu) if lu else (math.nan, math.nan)
+        lb = local_unit(d.maps[c.robot_b], pos[(c.robot_b, c.kf_b)], seq.gt)
+        # the closure's scale (b's unit in a's) against the two maps' local units: a Sim(3) closure whose
+        # scale is off has its translation off by as much
+        scale_err = float(np.cbrt(np.linalg.det(c.T_ab[:3, :3]))) * lu / lb - 1.0 if lu and lb else math.nan
         dist = float(np.linalg.norm(seq.gt.poses[fa][:3, 3] - seq.gt.poses[fb][:3, 3]))
         sig_t = sig_raw = math.nan
         if c.information is not None:
@@ -135,7 +139,8 @@ def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> 
                      "sigma_t_m": round(sig_t, 3), "sigma_t_raw_m": round(sig_raw, 4),
                      "graph_sigma_t_m": round(sig_graph, 4),
                      "err_m": round(e[0], 3), "err_deg": round(e[1], 2),
-                     "err_local_unit_m": round(e_local[0], 3), "dist_m": round(dist, 2),
+                     "err_local_unit_m": round(e_local[0], 3), "scale_err": round(scale_err, 3),
+                     "dist_m": round(dist, 2),
                      "wrong": not (e[0] < GT_OK_M and e[1] < GT_OK_DEG)})
     wrong_pairs = {tuple(sorted((r["a"][0], r["b"][0]))) for r in rows if r["wrong"] and r["status"] == "accepted"}
     calib = [r["err_m"] / (math.sqrt(3) * r["graph_sigma_t_m"]) for r in rows if r["status"] == "accepted"
