@@ -147,7 +147,7 @@ def diagnose(d, recs, b, seq, detail: bool, verification_floor: float = 0.0) -> 
              and r["graph_sigma_t_m"] > 0]
     show = [r for r in rows if (r["wrong"] and r["status"] == "accepted")
             or (detail and tuple(sorted((r["a"][0], r["b"][0]))) in wrong_pairs)
-            or (detail == "all" and r["status"] == "accepted")]
+            or detail == "all"]
     return counts, show, calib
 
 
@@ -157,7 +157,7 @@ def main() -> None:
     ap.add_argument("--setting", action="append", default=[], help="NAME:KEY=VALUE,KEY=VALUE (backend keys)")
     ap.add_argument("--trials", default="", help="comma-separated trial numbers (default: all)")
     ap.add_argument("--detail", nargs="?", const="pairs", default="",
-                    help="every closure of the chain pairs holding a wrong one ('all': every accepted one too)")
+                    help="every closure of the chain pairs holding a wrong one ('all': every closure)")
     ap.add_argument("--json", default="", help="write the figures here too")
     args = ap.parse_args()
     trials = [int(x) for x in args.trials.split(",")] if args.trials else None
