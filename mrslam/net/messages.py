@@ -222,7 +222,8 @@ def _reason_bytes(s: str) -> np.ndarray:
 def reply_fields(fq: FullQuery | Message, v: VerificationReply, me: int) -> dict:
     qr, qf = (fq.robot, fq.frame) if isinstance(fq, FullQuery) else (fq.scalar("query_robot"),
                                                                       fq.scalar("query_kf"))
-    # all zeros: none; a Sim(3) verification's 7x7 travels as its pose block (the back end's scale sigma rules)
+    # all zeros: none; a Sim(3) verification's information arrives as its 6x6 marginal over the scale
+    # (place_recognition.services._pose_information; the back end's scale sigma rules)
     info = np.zeros((6, 6)) if v.information is None else np.asarray(v.information)[:6, :6]
     return dict(query_robot=qr, query_kf=qf, cand_robot=v.cand_robot if v.candidate else me,
                 cand_kf=v.cand_kf, accepted=int(v.accepted), T_ab=v.T_ab, inliers=v.inliers,
