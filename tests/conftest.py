@@ -141,3 +141,17 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         terminalreporter.write_line(f"FAILED: config keys nothing in the suite read: {', '.join(unread)}", red=True)
     elif unread is not None:
         terminalreporter.write_line("config keys: every one read by the suite")
+
+
+# The longest tests first (each a minute or more on 2 cores; `--durations` of the whole suite): pytest-xdist hands
+# tests out in collection order, and these sit at the end of it (tests/test_*.py after the folders), so they ran
+# last, on one worker while the other had nothing left. Started first they overlap the many short ones.
+LONGEST_FIRST = ("test_demo_maps_a_generated_city_with_four_robots", "test_protocol_small",
+                 "test_three_robot_processes_find_verify_and_align",
+                 "test_members_join_die_and_leave_across_namespaces", "test_eval_against_a_reference_when_a_robot_died",
+                 "test_both_kinds_of_fleet_write_one_run_directory_and_a_lost_robot_stays_aligned")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    first = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda it: first.get(it.originalname, len(first)))  # (stable: the rest keep their order)
