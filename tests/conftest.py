@@ -154,4 +154,4 @@ LONGEST_FIRST = ("test_demo_maps_a_generated_city_with_four_robots", "test_proto
 
 def pytest_collection_modifyitems(session, config, items):
     first = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda it: first.get(it.originalname, len(first)))  # (stable: the rest keep their order)
+    items.sort(key=lambda it: first.get(getattr(it, "originalname", it.name), len(first)))  # (stable sort)
