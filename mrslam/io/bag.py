@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from mrslam.errors import CalibrationError, DatasetError
-from mrslam.io.common import StereoCalib, StereoFrame
+from mrslam.io.common import StereoCalib, StereoFrame, rectified_baseline
 from mrslam.optional import require
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -363,26 +363,21 @@ def _calib_from_info(li, ri, where: str) -> StereoCalib:
         raise CalibrationError(f"{where}: the CameraInfo's size is {w}x{h}")
     baseline = 0.0
     if ri is not None:
-        Pr = np.asarray(ri.p, np.float64).reshape(3, 4)
-        if not np.allclose(Pr[:3, :3], P[:3, :3], rtol=1e-6, atol=1e-6):
-            raise CalibrationError(f"{where}: the left and right P differ in fx, fy, cx, cy: not a rectified pair")
-        baseline = float(-(Pr[0, 3] - P[0, 3]) / P[0, 0])
-        if not baseline > 0:
-            raise CalibrationError(
-                f"{where}: the right CameraInfo's P gives a non-positive baseline ({baseline:.4f} m)")
+        baseline = rectified_baseline(P, np.asarray(ri.p, np.float64).reshape(3, 4), where,
+                                      ("the left CameraInfo's P", "the right CameraInfo's P"))
     return StereoCalib(K=P[:3, :3].copy(), baseline=baseline, width=w, height=h)
 
 
 def _calib_from_files(text: str, stereo: bool) -> tuple[StereoCalib, tuple | None]:
     """--calib: a KITTI calib.txt (rectified images: no maps) or EuRoC sensor.yaml files (raw images: maps)."""
     from mrslam.io.euroc import read_sensor_yaml, rectify_stereo
-    from mrslam.io.kitti import baseline_of, read_calib
+    from mrslam.io.kitti import read_calib
 
     files = [Path(x) for x in text.split(",") if x]
     if len(files) == 1 and files[0].suffix.lower() not in (".yaml", ".yml"):
         proj = read_calib(files[0])
         P0, P1 = proj["P0"], proj["P1"]
-        return StereoCalib(K=P0[:3, :3].copy(), baseline=baseline_of(P0, P1) if stereo else 0.0,
+        return StereoCalib(K=P0[:3, :3].copy(), baseline=rectified_baseline(P0, P1, str(files[0])) if stereo else 0.0,
                            width=0, height=0), None  # (the size: the first image's)
     cams = [read_sensor_yaml(f) for f in files]
     if stereo:

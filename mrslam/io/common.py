@@ -9,7 +9,29 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mrslam.errors import DatasetError
+from mrslam.errors import CalibrationError, DatasetError
+
+
+def rectified_baseline(P0: np.ndarray, P1: np.ndarray, where: str, names: tuple[str, str] = ("P0", "P1")) -> float:
+    """The baseline (m) of a rectified pair's projection matrices, (P0[0,3] - P1[0,3]) / fx, after checking that
+    they are one: the same camera matrix (a right principal point x px off would be a silent disparity offset of
+    x px, a depth error growing with depth) and the right camera moved along x only. ``where`` and ``names``
+    name the source in the one-line :class:`CalibrationError`."""
+    a, b = names
+    entries = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
+    diff = [f"{n} {P0[ij]:g} against {P1[ij]:g}" for n, ij in entries.items()
+            if abs(P1[ij] - P0[ij]) > 1e-6 * max(1.0, abs(P0[ij]))]
+    if diff or not np.allclose(P1[:3, :3], P0[:3, :3], rtol=1e-6, atol=1e-6):
+        raise CalibrationError(f"{where}: {a} and {b} differ ({', '.join(diff) or 'in their last rows'}): not a "
+                               "rectified pair with one camera matrix (a right principal point x px off is a "
+                               "disparity offset of x px)")
+    if abs(P1[1, 3] - P0[1, 3]) > 1e-6 * P0[1, 1] or abs(P1[2, 3] - P0[2, 3]) > 1e-9:
+        raise CalibrationError(f"{where}: {b} is moved off the x axis ({b}[1,3] = {P1[1, 3]:g}, {b}[2,3] = "
+                               f"{P1[2, 3]:g}): not a horizontally rectified pair")
+    baseline = float((P0[0, 3] - P1[0, 3]) / P0[0, 0])
+    if not baseline > 0:
+        raise CalibrationError(f"{where}: {b} gives a non-positive stereo baseline ({baseline:.4f} m)")
+    return baseline
 
 
 @dataclass(frozen=True)

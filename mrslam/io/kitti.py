@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.errors import CalibrationError, DatasetError
-from mrslam.io.common import StereoCalib, StereoFrame, ids_between, read_grey
+from mrslam.io.common import StereoCalib, StereoFrame, ids_between, read_grey, rectified_baseline
 from mrslam.io.trajectory import Trajectory, read_kitti
 
 
@@ -54,28 +54,8 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     P0, P1 = mats["P0"], mats["P1"]
     if P0[0, 0] <= 0 or P0[1, 1] <= 0:
         raise CalibrationError(f"{path}: P0 has a non-positive focal length")
-    # a rectified pair as KITTI's: one camera matrix, the right camera moved along x only. A right principal
-    # point cx' != cx would be a disparity offset of cx - cx' px on every match (a scale error growing with
-    # depth), so it is refused rather than read past
-    entries = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
-    diff = [f"{n} {P0[ij]:g} against {P1[ij]:g}" for n, ij in entries.items()
-            if abs(P1[ij] - P0[ij]) > 1e-6 * max(1.0, abs(P0[ij]))]
-    if diff or not np.allclose(P1[2, :3], P0[2, :3]) or not np.allclose(P1[1, :2], P0[1, :2]):
-        raise CalibrationError(f"{path}: P0 and P1 differ ({', '.join(diff) or 'in their last rows'}): not a rectified "
-                               "pair with one camera matrix (a right principal point x px off is a disparity offset "
-                               "of x px)")
-    if abs(P1[1, 3] - P0[1, 3]) > 1e-6 * P0[1, 1] or abs(P1[2, 3] - P0[2, 3]) > 1e-9:
-        raise CalibrationError(f"{path}: P1 is moved off the x axis (P1[1,3] = {P1[1, 3]:g}, P1[2,3] = {P1[2, 3]:g}): "
-                               "not a horizontally rectified pair")
-    if baseline_of(P0, P1) <= 0:
-        raise CalibrationError(f"{path}: P1 gives a non-positive stereo baseline")
+    rectified_baseline(P0, P1, str(path))
     return mats
-
-
-def baseline_of(P0: np.ndarray, P1: np.ndarray) -> float:
-    """The stereo baseline (m) of two rectified projection matrices: (P0[0,3] - P1[0,3]) / fx (KITTI's P0 has no
-    translation, so -P1[0,3] / fx there)."""
-    return float((P0[0, 3] - P1[0, 3]) / P0[0, 0])
 
 
 def read_times(path: Path) -> np.ndarray:
@@ -162,7 +142,7 @@ class KittiSequence:
             gt.times = times[: len(gt)] if len(times) >= len(gt) else None
         P0, P1 = proj["P0"], proj["P1"]
         first = read_grey(seq_dir / "image_0" / left[int(ids[0])].name)
-        calib = StereoCalib(K=P0[:3, :3].copy(), baseline=baseline_of(P0, P1),
+        calib = StereoCalib(K=P0[:3, :3].copy(), baseline=rectified_baseline(P0, P1, str(seq_dir / "calib.txt")),
                             width=int(first.shape[1]), height=int(first.shape[0]))
         gone = frozenset(int(f) for a, b in drop for f in range(max(int(a), 0), min(int(b), len(times))))
         if gone:
