@@ -96,17 +96,18 @@ def align_graph(odom: dict[int, dict[int, tuple]], closures: list[Closure], back
     sim = bool(set(mono) & set(odom))
     g = PoseGraph(mode="sim3" if sim else "se3", odom_sigma_t=b.odometry_sigma_t,
                   odom_sigma_r_deg=b.odometry_sigma_r_deg, same_place_kf=b.pcm_same_place_kf)
+    steps: dict[int, float] = {}  # each chain's median keyframe step (its unit): a monocular closure's floor
     for r in sorted(odom):
         ks = sorted(odom[r])
         if ks:
             P = np.array([odom[r][k][3] for k in ks])
+            steps[r] = _median_step(P)
             info = _odometry_information(P, b, MONO_SCALE_SIGMA if r in mono else STEREO_SCALE_SIGMA, r in mono) \
                 if sim else None
             g.add_chain(r, np.array(ks), P, np.array([odom[r][k][1] for k in ks]), information=info,
                         metric=r not in mono)
     use_info = b.closure_information == "verification"
     usable = []
-    steps = {r: _median_step(np.array([odom[r][k][3] for k in sorted(odom[r])])) for r in odom}
     for c in sorted(closures, key=lambda c: (c.robot_b, c.kf_b, c.robot_a, c.kf_a)):
         if c.kf_a in odom.get(c.robot_a, {}) and c.kf_b in odom.get(c.robot_b, {}):
             info = usable_information(c.information) if use_info else None
