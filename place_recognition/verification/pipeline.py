@@ -56,9 +56,11 @@ def max_sigma_t(p: VerificationParams, metric: bool, t_norm: float) -> float:
     return max(p.max_sigma_t_m, p.max_sigma_t_rel * t_norm) if math.isfinite(t_norm) else p.max_sigma_t_m
 
 
-def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool, t_norm: float = 0.0) -> str:
+def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool, t_norm: float = 0.0,
+                      checks: dict | None = None) -> str:
     """Why a pose's information rejects it (singular, or a 1-sigma over the configured bounds: ``t_norm``, the
-    pose's translation length, for the relative bound :func:`max_sigma_t`), or ''."""
+    pose's translation length, for the relative bound :func:`max_sigma_t`), or ''. A metric pose's predicted
+    translation error goes into ``checks["sigma_t_m"]`` (what decides whether it needs confirming)."""
     try:
         cov = np.linalg.inv(info) if np.all(np.isfinite(info)) else None
     except np.linalg.LinAlgError:
@@ -68,6 +70,8 @@ def _precision_reason(info: np.ndarray, p: VerificationParams, metric: bool, t_n
     # the expected norm of the error (sqrt of the trace), what a tolerance in metres / degrees bounds
     sig_r = math.degrees(math.sqrt(float(np.trace(cov[:3, :3]))))
     sig_t = math.sqrt(float(np.trace(cov[3:6, 3:6])))
+    if metric and checks is not None:
+        checks["sigma_t_m"] = sig_t
     if sig_r > p.max_sigma_r_deg or sig_t > max_sigma_t(p, metric, t_norm):
         return f"{POORLY_CONSTRAINED}: sigma {sig_t:.3f} m, {sig_r:.2f} deg)"
     return ""
@@ -288,11 +292,9 @@ def _estimate_or_raise(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: Ver
     n_in = int(mask.sum())
     checks: dict = {}
     info = split_check(T, info, c.select(mask), a, b, K, p, metric, checks)
-    why = _precision_reason(info, p, metric, float(np.linalg.norm(T[:3, 3])))
+    why = _precision_reason(info, p, metric, float(np.linalg.norm(T[:3, 3])), checks)
     if why:
         raise _Rejected(why, matches=M, inliers=n_in, iterations=it, checks=checks)
-    if metric:  # the predicted translation error the gate saw (before the floor): over max_sigma_t_m, confirmed
-        checks["sigma_t_m"] = math.sqrt(max(0.0, float(np.trace(np.linalg.inv(info)[3:6, 3:6]))))
     ratio = n_in / M
     if ratio < p.min_inlier_ratio:
         raise _Rejected(f"inlier ratio {ratio:.2f} below {p.min_inlier_ratio}", matches=M, inliers=n_in,
