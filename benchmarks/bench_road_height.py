@@ -25,14 +25,9 @@ from mrslam.io.kitti import read_grey
 from mrslam.vo.stereo import stereo_features
 
 
-def plane_height(P: np.ndarray, iters: int = 400, thr: float = 0.05, seed: int = 0) -> tuple[float, int]:
-    """The distance of the origin to the dominant near-horizontal plane of ``P`` (N, 3), and its inliers."""
-    h, n, _normal = plane_fit(P, iters, thr, seed)
-    return h, n
-
-
 def plane_fit(P: np.ndarray, iters: int = 400, thr: float = 0.05, seed: int = 0) -> tuple[float, int, np.ndarray]:
-    """:func:`plane_height` with the plane's unit normal (pointing down the camera's y axis; NaN when none)."""
+    """The distance of the origin to the dominant near-horizontal plane of ``P`` (N, 3), its inliers, and its unit
+    normal (pointing down the camera's y axis; NaN when there is no plane)."""
     rng = np.random.default_rng(seed)
     best = None
     for _ in range(iters):
@@ -86,7 +81,7 @@ def heights(root: str, name: str, frames, offsets=(0.0,)) -> dict:
         ok = np.isfinite(sf.points[:, 2])
         kp, Z = sf.keypoints[ok].astype(float), sf.points[ok, 2].astype(float)
         Pf = road_points(kp[:, 0], kp[:, 1], Z, c)
-        h_feat, n_feat = plane_height(Pf) if len(Pf) >= 20 else (float("nan"), 0)
+        h_feat, n_feat = plane_fit(Pf)[:2] if len(Pf) >= 20 else (float("nan"), 0)
         rows.append({"frame": int(f), "sgbm_m": round(h_dense, 3), "sgbm_inliers": n_dense,
                      "sgbm_pitch_deg": round(pitch_deg(normal), 3),
                      "features_m": round(h_feat, 3), "features_inliers": n_feat})
