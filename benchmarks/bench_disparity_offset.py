@@ -26,6 +26,7 @@ import os
 import cv2
 import numpy as np
 from _common import ROOT, save
+from bench_two_frame_scale import near_matches
 
 import mrslam.vo.stereo as stereo
 from mrslam.io import KittiSequence, read_kitti
@@ -37,10 +38,7 @@ DELTAS = np.round(np.arange(-2.0, 2.0001, 0.05), 2)
 def _pair(a, b, calib, max_depth: float):
     """Per delta of DELTAS: (robust stereo reprojection error in b, distance moved); None without a pose."""
     fb, K = calib.fx * calib.baseline, calib.K
-    ia = np.flatnonzero(np.isfinite(a.points[:, 2]) & (a.points[:, 2] < max_depth))
-    ib = np.flatnonzero(np.isfinite(b.points[:, 2]) & (b.points[:, 2] < max_depth))
-    ms = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(a.descriptors[ia], b.descriptors[ib])
-    ia, ib = ia[[m.queryIdx for m in ms]], ib[[m.trainIdx for m in ms]]
+    ia, ib = near_matches(a, b, max_depth)
     ua, ub = a.keypoints[ia].astype(np.float64), b.keypoints[ib].astype(np.float64)
     da = (a.keypoints[ia, 0] - a.right_x[ia]).astype(np.float64)
     db = (b.keypoints[ib, 0] - b.right_x[ib]).astype(np.float64)

@@ -24,13 +24,19 @@ from mrslam.vo.stereo import stereo_features
 from place_recognition.verification.fitting import umeyama_batch
 
 
-def _pair(a, b, K: np.ndarray, max_depth: float, rng) -> tuple[float, float, int]:
-    """(3-D to 3-D, PnP) distance moved between two frames' stereo features, and the 3-D inliers."""
+def near_matches(a, b, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (ia, ib) of two frames' stereo features nearer than ``max_depth``, matched by descriptor (mutual
+    nearest, OpenCV's cross-checked brute force)."""
     ia = np.flatnonzero(np.isfinite(a.points[:, 2]) & (a.points[:, 2] < max_depth))
     ib = np.flatnonzero(np.isfinite(b.points[:, 2]) & (b.points[:, 2] < max_depth))
     ms = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(a.descriptors[ia], b.descriptors[ib])
-    A = a.points[ia[[m.queryIdx for m in ms]]].astype(np.float64)
-    B = b.points[ib[[m.trainIdx for m in ms]]].astype(np.float64)
+    return ia[[m.queryIdx for m in ms]], ib[[m.trainIdx for m in ms]]
+
+
+def _pair(a, b, K: np.ndarray, max_depth: float, rng) -> tuple[float, float, int]:
+    """(3-D to 3-D, PnP) distance moved between two frames' stereo features, and the 3-D inliers."""
+    ia, ib = near_matches(a, b, max_depth)
+    A, B = a.points[ia].astype(np.float64), b.points[ib].astype(np.float64)
     # 500 minimal samples at once (the verification's batched Umeyama: B = R A + t), the one most points fit
     idx = np.array([rng.choice(len(A), 3, replace=False) for _ in range(500)])
     Rs, ts, _s, ok = umeyama_batch(B[idx], A[idx], with_scale=False)
@@ -40,7 +46,7 @@ def _pair(a, b, K: np.ndarray, max_depth: float, rng) -> tuple[float, float, int
     w = 1.0 / np.maximum(B[best, 2], 1.0) ** 4  # (depth noise grows as z^2)
     R, t = (x[0] for x in umeyama_batch(B[best][None], A[best][None], with_scale=False, w=w[None])[:2])
     moved_3d = float(np.linalg.norm(R.T @ t))
-    kb = b.keypoints[ib[[m.trainIdx for m in ms]]].astype(np.float64)
+    kb = b.keypoints[ib].astype(np.float64)
     ok, rv, tv, inl = cv2.solvePnPRansac(A, kb, K, None, reprojectionError=2.0, iterationsCount=300)
     moved_pnp = float("nan")
     if ok:
