@@ -91,6 +91,42 @@ class VOStats:
     events: list = field(default_factory=list)
 
 
+def _pairs_within(u: np.ndarray, v: np.ndarray, ov: np.ndarray, kp: np.ndarray, fo: np.ndarray, radius: float,
+                  width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every (point i, feature j) with the feature within radius x scale^ov[i] of the point (u[i], v[i]) and at most
+    one octave from it (fo[j]): one grid per point octave, cells of its radius, holding the features of the
+    octaves next to it; each point's 3 x 3 cells are gathered as three runs of consecutive cells (numpy, no
+    per-point loop). The same pairs as a ball query per point."""
+    octs = np.unique(ov)
+    r = radius * SCALE_FACTOR ** octs.astype(np.float64)
+    W = np.floor(width / r).astype(np.int64) + 3  # cells per row: one spare on each side, one for rounding
+    H = np.floor(height / r).astype(np.int64) + 3
+    base = np.concatenate([[0], np.cumsum(W * H)])  # each octave's grid's first cell
+    cid, fid = [], []
+    for k, o in enumerate(octs):
+        near = np.flatnonzero(np.abs(fo - o) <= 1)
+        cid.append(base[k] + (np.floor(kp[near, 1] / r[k]).astype(np.int64) + 1) * W[k]
+                   + np.floor(kp[near, 0] / r[k]).astype(np.int64) + 1)
+        fid.append(near)
+    cid, fid = np.concatenate(cid), np.concatenate(fid)
+    order = np.argsort(cid, kind="stable")
+    start = np.zeros(base[-1] + 1, np.int64)  # features of cell c: order[start[c]:start[c + 1]]
+    np.cumsum(np.bincount(cid, minlength=base[-1]), out=start[1:])
+    k = np.searchsorted(octs, ov)
+    rk, Wk = r[k], W[k]
+    cell = base[k] + (np.floor(v / rk).astype(np.int64) + 1) * Wk + np.floor(u / rk).astype(np.int64) + 1
+    first = np.concatenate([cell - Wk - 1, cell - 1, cell + Wk - 1])  # the first of each row's three cells
+    lo, hi = start[first], start[first + 3]
+    cnt = hi - lo
+    tot = int(cnt.sum())
+    ii = np.repeat(np.tile(np.arange(len(u)), 3), cnt)
+    jj = fid[order[np.repeat(lo - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(tot)]]
+    kx, ky = np.ascontiguousarray(kp[:, 0]), np.ascontiguousarray(kp[:, 1])
+    dx, dy = u[ii] - kx[jj], v[ii] - ky[jj]
+    keep = dx * dx + dy * dy <= rk[ii] * rk[ii]
+    return ii[keep], jj[keep]
+
+
 def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.ndarray, K: np.ndarray,
                         width: int, height: int, kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, radius: float,
                         max_hamming: int, min_depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -109,23 +145,9 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
         return none
     kp64 = np.asarray(kp, np.float64)
     tree = cKDTree(kp64)  # (its leaves' order breaks ties below)
-    uv, ov = np.c_[u[vis], v[vis]], O[vis]
-    fo = octv.astype(np.int8)
-    parts_m, parts_f = [], []
-    for o in np.unique(ov):  # one radius per octave: its points' pairs within it as arrays (no Python lists)
-        # only the features at most one octave away are candidates: a tree of those alone gives the same pairs
-        # (the same distances against the same radius) as the whole tree filtered by octave, for fewer visits
-        near = np.flatnonzero(np.abs(fo - np.int8(o)) <= 1)
-        if len(near) == 0:
-            continue
-        sel = np.flatnonzero(ov == o)
-        pairs = cKDTree(uv[sel]).sparse_distance_matrix(cKDTree(kp64[near]), radius * SCALE_FACTOR ** float(o),
-                                                        output_type="ndarray")
-        parts_m.append(vis[sel[pairs["i"]]])
-        parts_f.append(near[pairs["j"]])
-    if not parts_m:
-        return none
-    mi, fi = np.concatenate(parts_m), np.concatenate(parts_f).astype(np.int64)
+    ii, fi = _pairs_within(u[vis], v[vis], O[vis].astype(np.int64), kp64, octv.astype(np.int64), radius, width,
+                           height)
+    mi = vis[ii]
     if len(mi) == 0:
         return none
     c = np.bitwise_count(D[mi].view(np.uint64) ^ desc[fi].view(np.uint64))
