@@ -234,13 +234,16 @@ def test_real_kitti01_highway_ramp(kitti_root, tmp_path):
     trajectory's heading with it. The remaining scale error is the data's: with the ground-truth motion the
     real images' disparities are 0.6 px short of their depths at every range (0.02 px on a render of the
     same drive), which makes the translation 8-10 % long (benchmarks/results/vo_real_kitti.json). Points
-    farther than 40 baselines fix the rotation only (ORB-SLAM2's far points, the default): 5.7 % and 0.58 deg
-    (8.1 % and 0.98 deg without); the issue's target (1.5 %, 0.3 deg) is not met yet."""
+    farther than 40 baselines fix the rotation only (ORB-SLAM2's far points, the default). Each frame's pose is
+    refined from the motion model's prediction (``vo.track_from_prediction``): PnP RANSAC put frame 25 1.16 deg
+    and 1.25 m off its step (5.7 % and 0.58 deg at the end: that wrong step cancelled part of the drift);
+    from the prediction every step is within 0.1 deg and 21 cm, 5.1 % and 0.97 deg at the end (the old code's
+    own numerical band reached 1.17 deg). The issue's target (1.5 %, 0.3 deg) is not met yet."""
     seq = KittiSequence.open(kitti_root, "01")
     rep = run_vo(seq, tmp_path / "vo", Config(), frames=range(51))
     assert rep["tracked"] == 51 and rep["segments"] == 1
-    # 2.76 deg before the second frame was matched by descriptor
-    assert rep["per_frame_rotation_error_deg_max"] < 1.5
+    # 2.76 deg before the second frame was matched by descriptor, 1.16 deg with PnP RANSAC for every frame
+    assert rep["per_frame_rotation_error_deg_max"] < 0.3, rep["per_frame_rotation_error_deg_max"]
     # 10.5 % two sessions ago, 8.1 % without far points
     assert rep["endpoint_error_pct"] < 7.0, rep["endpoint_error_pct"]
     ours = _kitti_poses(tmp_path / "vo" / "frames.kitti.txt", 51)
@@ -248,7 +251,7 @@ def test_real_kitti01_highway_ramp(kitti_root, tmp_path):
     from mrslam.metrics import rotation_angle_deg as rot_deg
 
     heading = rot_deg(np.linalg.inv(np.linalg.inv(gt[0]) @ gt[50]) @ ours[50])
-    assert heading < 0.85, heading  # 1.7 deg two sessions ago, 0.98 without far points
+    assert heading < 1.2, heading  # 1.7 deg three sessions ago, 0.98 without far points
 
 
 def test_reports_of_a_run_whose_first_segment_has_two_frames():

@@ -185,3 +185,81 @@ def test_blank_check_std_equals_numpys_on_any_layout():
     a = _images(np.uint8, seed=6)[0]
     for img in (a, a[::2], a[:, ::3], a.T, a.astype(np.float32), a.astype(np.int16), np.zeros((40, 50), np.uint8)):
         assert abs(_image_std(img) - float(img.astype(np.float64).std())) < 1e-6
+
+
+def _pnp_scene(seed, n=600, outliers=0.2, noise_px=0.5):
+    """Points in front of a camera at a known pose, their pixels with noise, a share of them moved 3-7 px (wrong
+    matches that a projection search around a prediction still finds)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[700.0, 0, 600], [0, 700.0, 180], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
+    T[:3, 3] = [0.3, -0.1, 1.5]  # T_odom_cam
+    Xc = np.c_[rng.uniform(-15, 15, n), rng.uniform(-4, 4, n), rng.uniform(4, 60, n)]
+    P = Xc @ T[:3, :3].T + T[:3, 3]  # in the odometry frame
+    uv = np.c_[K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2], K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]]
+    uv += rng.normal(0, noise_px, uv.shape)
+    bad = rng.random(n) < outliers
+    ang = rng.uniform(0, 2 * np.pi, n)
+    uv[bad] += (rng.uniform(3, 7, n) * np.c_[np.cos(ang), np.sin(ang)].T).T[bad]
+    return P, uv.astype(np.float32), np.zeros(n, np.int8), K, T, bad
+
+
+def test_guided_pose_refines_a_prediction_and_drops_the_wrong_matches():
+    """From a prediction a few pixels off, the rounds of Levenberg-Marquardt reach the pose PnP RANSAC reaches,
+    and the inliers are the right matches (each wrong one moved 3-7 px: over the 2.45 px bound)."""
+    from mrslam.vo.pose import guided_pose, pnp_pose
+
+    P, uv, octv, K, T, bad = _pnp_scene(1)
+    pred = T.copy()
+    pred[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.006, 0.0]))[0] @ T[:3, :3]  # ~0.34 deg: ~4 px
+    pred[:3, 3] += [0.08, 0.0, -0.1]
+    Tg, inl = guided_pose(P, uv, octv, K, pred)
+    Tr, inl_r = pnp_pose(P, uv, octv, K, pred, iterations=200, reprojection_px=2.0)
+    assert Tg is not None
+    assert np.linalg.norm(Tg[:3, 3] - T[:3, 3]) < 0.02 and np.linalg.norm(Tg[:3, 3] - Tr[:3, 3]) < 0.01
+    assert np.degrees(np.arccos(min(1.0, (np.trace(Tg[:3, :3].T @ T[:3, :3]) - 1) / 2))) < 0.05
+    got = np.zeros(len(P), bool)
+    got[inl] = True
+    assert (got & bad).sum() <= 0.02 * bad.sum() and (got & ~bad).sum() >= 0.97 * (~bad).sum()
+
+
+def test_guided_pose_keeps_few_inliers_from_a_wrong_prediction():
+    """A prediction far off (the camera turned 3 deg more than predicted: ~35 px) leaves few points under the
+    bounds: the tracker then falls back to RANSAC (it needs half the matches)."""
+    from mrslam.vo.pose import guided_pose
+
+    P, uv, octv, K, T, _bad = _pnp_scene(2, outliers=0.0)
+    pred = T.copy()
+    pred[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(3.0), 0.0]))[0] @ T[:3, :3]
+    Tg, inl = guided_pose(P, uv, octv, K, pred)
+    assert Tg is None or len(inl) < 0.5 * len(P)
+
+
+def test_stereo_tracking_from_the_prediction_on_real_frames(kitti_root):
+    """On real KITTI 01 (a highway ramp), every tracked frame after the second takes its pose from the
+    prediction (no RANSAC), and its steps are nearer the ground truth's than PnP RANSAC's."""
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.vo.tracker import StereoVO
+
+    seq = KittiSequence.open(kitti_root, "01")
+    frames = list(seq.frames(0, 12))
+    runs = {}
+    for flag in (True, False):
+        cfg = Config().vo
+        cfg.track_from_prediction = flag
+        vo = StereoVO(seq.calib, cfg)
+        runs[flag] = (np.array([vo.process(f).T_odom_cam for f in frames]), vo.stats.guided)
+    (Pg, guided), (Pr, none) = runs[True], runs[False]
+    assert none == 0 and guided >= len(frames) - 2
+    G = seq.groundtruth(np.arange(len(frames))).poses
+    truth = np.linalg.inv(G[:-1]) @ G[1:]
+
+    def step_errors(P):
+        D = np.linalg.inv(truth) @ (np.linalg.inv(P[:-1]) @ P[1:])
+        return np.linalg.norm(D[:, :3, 3], axis=1), np.degrees(np.arccos(np.clip(
+            (np.trace(D[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+
+    (tg, rg), (tr, rr) = step_errors(Pg), step_errors(Pr)
+    assert tg.mean() < tr.mean() and tg.max() < 0.15 and rg.max() < 0.1, (tg, rg, tr, rr)

@@ -1,5 +1,6 @@
 """A camera pose from 3-D points and their pixels: PnP RANSAC + Levenberg-Marquardt (``pnp_pose``, the stereo
-and monocular trackers'), and the stereo tracker's refinement in which far points fix the rotation only
+and monocular trackers'), the same refinement from a predicted pose without RANSAC (``guided_pose``: matches found
+around a prediction), and the stereo tracker's refinement in which far points fix the rotation only
 (``rotation_all_translation_near``, ORB-SLAM2's close and far points)."""
 
 from __future__ import annotations
@@ -34,6 +35,36 @@ def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_g
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
     return np.linalg.inv(T), inl2
+
+
+def _pose_vectors(T_odom_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    Tcw = np.linalg.inv(T_odom_cam)
+    return cv2.Rodrigues(Tcw[:3, :3])[0], Tcw[:3, 3].reshape(3, 1).copy()
+
+
+def guided_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,
+                thresholds: tuple[float, ...] = (8.0, 4.0, 2.45)) -> tuple[np.ndarray | None, np.ndarray]:
+    """T_odom_cam from 3-D points P matched to pixels kp (octaves octv) by projection around the predicted pose
+    T_guess, without RANSAC (ORB-SLAM's motion-only optimisation: the prediction is the hypothesis): rounds of
+    Levenberg-Marquardt, each on the matches whose reprojection error under the current pose is under the
+    round's threshold (px x octave scale), then the inliers selected at 2.45 px x octave scale (chi2 5.99, 2
+    degrees of freedom). Returns (pose or None when fewer than 6 points are left, the inliers' indices); the
+    caller decides whether the inliers are enough and falls back to :func:`pnp_pose` when not."""
+    uv = np.asarray(kp, np.float64)
+    s = SCALE_FACTOR ** np.asarray(octv, np.float64)
+    rvec, tvec = _pose_vectors(T_guess)
+    for th in (*thresholds, None):
+        proj, _ = cv2.projectPoints(P, rvec, tvec, K, None)
+        err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1) / s
+        sel = np.flatnonzero(err < (2.45 if th is None else th))
+        if len(sel) < 6:
+            return None, np.zeros(0, np.int64)
+        if th is None:
+            break
+        rvec, tvec = cv2.solvePnPRefineLM(P[sel], uv[sel], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return np.linalg.inv(T), sel
 
 
 def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, octv: np.ndarray, Z: np.ndarray,

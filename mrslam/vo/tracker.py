@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.pose import pnp_pose, rotation_all_translation_near  # noqa: F401 (pnp_pose: also for mono)
+from mrslam.vo.pose import guided_pose, pnp_pose, rotation_all_translation_near  # noqa: F401 (pnp_pose: also mono)
 from mrslam.vo.stereo import SCALE_FACTOR, StereoFeatures, left_features, stereo_features
 from mrslam.vo.stereo_ba import local_bundle_adjust
 
@@ -88,6 +88,7 @@ class VOStats:
     seconds: float = 0.0
     ba_runs: int = 0
     ba_seconds: float = 0.0
+    guided: int = 0  # frames whose pose came from the prediction without RANSAC (vo.track_from_prediction)
     events: list = field(default_factory=list)
 
 
@@ -296,12 +297,24 @@ class StereoVO(TimedVO):
         off = sum(len(x.desc) for x in self.local[:-1])
         return p[:, 0] + off, p[:, 1]
 
-    def _pnp(self, sf, mi, fi, T_guess):
+    def _pnp(self, sf, mi, fi, T_guess, guided: bool = False):
+        """The frame's pose from local-map points mi matched to features fi: PnP RANSAC from T_guess, or with
+        ``guided`` (matches found by projection around T_guess, ``vo.track_from_prediction`` on) the prediction
+        refined without RANSAC, RANSAC only when that keeps under half the matches or under ``min_inliers``."""
         self.inliers = None
         if len(mi) < 6:
             return None, 0
         P = np.concatenate([m.P_odom for m in self.local])[mi]
-        T, inl = pnp_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, iterations=200, reprojection_px=2.0)
+        T, inl = None, np.zeros(0, np.int64)
+        if guided and self.cfg.track_from_prediction:
+            T, inl = guided_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess)
+            if T is not None and len(inl) >= max(self.min_inliers, 0.5 * len(mi)):
+                self.stats.guided += 1
+            else:
+                T = None
+        if T is None:
+            T, inl = pnp_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, iterations=200,
+                              reprojection_px=2.0)
         self.inliers = (mi[inl], fi[inl])
         if T is not None and self.far_baselines > 0:
             Z = np.concatenate([m.Z for m in self.local])[mi][inl]
@@ -411,7 +424,7 @@ class StereoVO(TimedVO):
         else:
             T_pred = self.T_last @ (np.linalg.inv(self.T_prev) @ self.T_last)
         mi, fi = self._match_projected(lf, T_pred, 8.0)
-        T, n_in = self._pnp(lf, mi, fi, T_pred) if len(mi) >= self.min_inliers else (None, 0)
+        T, n_in = self._pnp(lf, mi, fi, T_pred, guided=True) if len(mi) >= self.min_inliers else (None, 0)
         if T is None or n_in < self.min_inliers:
             mi, fi = self._match_global(lf)
             T, n_in = self._pnp(lf, mi, fi, self.T_last)
