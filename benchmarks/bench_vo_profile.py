@@ -6,8 +6,8 @@ two alternating (``--repeat``): the machine's load hits both alike; the unprofil
         --baseline-code /tmp/old
 
 Stages: ORB detection and description (both images), the keypoint arrays, the stereo matching and its
-sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM) and the
-translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
+sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM; or the pose refined
+from the motion model's prediction, vo.track_from_prediction) and the translation-from-near-points refinement, the blank-image check, the keyframe insertion. cProfile inflates
 the stages written in Python; the frames/s is measured without it, by the wall clock and by the process's CPU
 time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first
 (VO time only); the "+decode" rows read each frame inside the loop instead, as `mrslam vo` does (its right
@@ -33,6 +33,7 @@ if "--code" in sys.argv:
 STAGES = [  # (label, function name as cProfile records it)
     ("ORB detect", "<method 'detect' of 'cv2.Feature2D' objects>"),
     ("ORB compute", "<method 'compute' of 'cv2.Feature2D' objects>"),
+    ("ORB detectAndCompute (right image)", "<method 'detectAndCompute' of 'cv2.Feature2D' objects>"),
     ("detect_orb (all)", "detect_orb"),
     ("keypoint_arrays", "keypoint_arrays"),
     ("match_stereo", "match_stereo"),
@@ -40,7 +41,8 @@ STAGES = [  # (label, function name as cProfile records it)
     ("stereo (all)", "stereo_features"),
     ("match_by_projection", "match_by_projection"),
     ("match_global", "_match_global"),
-    ("PnP (pnp_pose)", "pnp_pose"),
+    ("PnP RANSAC (pnp_pose)", "pnp_pose"),
+    ("pose from the prediction (guided_pose)", "guided_pose"),
     ("near-point refinement", "rotation_all_translation_near"),
     ("blank check (std)", "<method 'std' of 'numpy.ndarray' objects>"),
     ("blank check (meanStdDev)", "_image_std"),
