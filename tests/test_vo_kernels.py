@@ -284,3 +284,29 @@ def test_detect_orb_without_a_grid_is_one_pass_with_descriptors_for_its_keypoint
     assert left_half > gridded
     none_kps, none_desc = detect_orb(np.full((120, 200), 90, np.uint8), 100, None)
     assert none_kps == [] and none_desc.shape == (0, 32)
+
+
+def test_a_sudden_drop_of_inliers_is_tracked_on_the_reference_keyframe(kitti_root):
+    """Real KITTI 01 with frames 9-10 missing (a gap: the camera turned 7 deg more than the motion model
+    predicts): the projection search around the prediction keeps a few dozen matches, enough for the minimum but
+    wrong by degrees; under a quarter of the last frame's inliers, the frame is tracked on the reference keyframe
+    by descriptor instead, on hundreds of inliers, its heading right to a fraction of a degree."""
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.metrics import rotation_angle_deg
+    from mrslam.vo.tracker import StereoVO
+
+    seq = KittiSequence.open(kitti_root, "01")
+    G = seq.groundtruth(np.arange(12)).poses
+    ids = [0, 1, 2, 3, 4, 5, 6, 7, 8, 11]
+    got = {}
+    for ratio in (0.0, 0.25):
+        cfg = Config().vo
+        cfg.track_drop_ratio = ratio
+        vo = StereoVO(seq.calib, cfg)
+        res = [vo.process(seq.read(i)) for i in ids]
+        E = np.linalg.inv(np.linalg.inv(G[0]) @ G[11]) @ res[-1].T_odom_cam
+        got[ratio] = (res[-1].inliers, rotation_angle_deg(E), vo.stats.reference_tracked)
+    (n0, r0, k0), (n1, r1, k1) = got[0.0], got[0.25]
+    assert k0 == 0 and r0 > 2.0 and n0 < 100, got  # the wrong pose the prediction's few matches give
+    assert k1 >= 1 and r1 < 0.6 and n1 > 300, got

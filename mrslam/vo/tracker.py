@@ -89,6 +89,7 @@ class VOStats:
     ba_runs: int = 0
     ba_seconds: float = 0.0
     guided: int = 0  # frames whose pose came from the prediction without RANSAC (vo.track_from_prediction)
+    reference_tracked: int = 0  # frames tracked on the reference keyframe after a drop (vo.track_drop_ratio)
     events: list = field(default_factory=list)
 
 
@@ -215,6 +216,7 @@ class StereoVO(TimedVO):
         self.ba_log: list = []  # each local BA's BAResult
         self.inliers: tuple[np.ndarray, np.ndarray] | None = None  # the last PnP's (map index, feature index)
         self.stats = VOStats()
+        self.last_inliers = 0  # the last tracked frame's PnP inliers (0: none yet in this segment)
 
     # ------------------------------------------------------------------ keyframes
     def _make_keyframe(self, frame: StereoFrame, sf: StereoFeatures, T: np.ndarray,
@@ -411,6 +413,21 @@ class StereoVO(TimedVO):
         return FrameResult(frame.index, frame.t, T.copy(), "new_segment" if starting_new else "keyframe",
                            n_depth, self.segment, msg)
 
+    def _track_reference(self, lf: StereoFeatures) -> tuple[np.ndarray | None, int, np.ndarray]:
+        """The frame matched by descriptor to the newest keyframe (no prediction), PnP RANSAC from the last pose,
+        then the local map projected around that pose and the pose refined on it: (T, inliers, map indices)."""
+        mi, fi = self._match_global(lf)
+        T0, n0 = self._pnp(lf, mi, fi, self.T_last)
+        if T0 is None or n0 < self.min_inliers:
+            return T0, n0, mi
+        kept = (T0, n0, mi, self.inliers)
+        mi2, fi2 = self._match_projected(lf, T0, 8.0)
+        T, n_in = self._pnp(lf, mi2, fi2, T0, guided=True) if len(mi2) >= self.min_inliers else (None, 0)
+        if T is None or n_in < n0:
+            T, n_in, mi, self.inliers = kept
+            return T, n_in, mi
+        return T, n_in, mi2
+
     def _track(self, lf: StereoFeatures) -> tuple[np.ndarray | None, int, np.ndarray, str]:
         """The frame's pose on the local map: (T, PnP inliers, the matched map indices, why it failed or "")."""
         if self.T_prev is None:
@@ -421,13 +438,26 @@ class StereoVO(TimedVO):
             mi, fi = self._match_global(lf)
             T0, n0 = self._pnp(lf, mi, fi, self.T_last)
             T_pred = T0 if T0 is not None and n0 >= self.min_inliers else self.T_last
+            mi, fi = self._match_projected(lf, T_pred, 8.0)
+            T, n_in = self._pnp(lf, mi, fi, T_pred, guided=True) if len(mi) >= self.min_inliers else (None, 0)
+            if T is None or n_in < self.min_inliers:
+                mi, fi = self._match_global(lf)
+                T, n_in = self._pnp(lf, mi, fi, self.T_last)
         else:
             T_pred = self.T_last @ (np.linalg.inv(self.T_prev) @ self.T_last)
-        mi, fi = self._match_projected(lf, T_pred, 8.0)
-        T, n_in = self._pnp(lf, mi, fi, T_pred, guided=True) if len(mi) >= self.min_inliers else (None, 0)
-        if T is None or n_in < self.min_inliers:
-            mi, fi = self._match_global(lf)
-            T, n_in = self._pnp(lf, mi, fi, self.T_last)
+            mi, fi = self._match_projected(lf, T_pred, 8.0)
+            T, n_in = self._pnp(lf, mi, fi, T_pred, guided=True) if len(mi) >= self.min_inliers else (None, 0)
+            # too few, or a sudden drop from the last frame's inliers: the motion model's prediction is off (a
+            # turn begins: 2.3 deg after a straight road moves the image 28 px, past the search radius), and a
+            # few wrong matches near it would pass; tracked on the reference keyframe instead if that finds more
+            drop = n_in < self.cfg.track_drop_ratio * self.last_inliers
+            if T is None or n_in < self.min_inliers or drop:
+                kept = (T, n_in, mi, self.inliers)
+                T, n_in, mi = self._track_reference(lf)
+                if T is None or n_in <= kept[1]:
+                    T, n_in, mi, self.inliers = kept
+                elif drop:
+                    self.stats.reference_tracked += 1
         if T is None or n_in < self.min_inliers:
             return T, n_in, mi, f"{n_in} PnP inliers (< {self.min_inliers})"
         step = np.linalg.inv(self.T_last) @ T
@@ -472,6 +502,7 @@ class StereoVO(TimedVO):
             if lost is not None:
                 return lost
         self.T_prev, self.T_last = self.T_last, T
+        self.last_inliers = n_in
         self.ref_tracked0 = ref_tracked0
         if need:
             self._make_keyframe(frame, sf, T, tracked_pairs)
