@@ -8,7 +8,8 @@ two alternating (``--repeat``): the machine's load hits both alike; the unprofil
 Stages: ORB detection and description (both images), the keypoint arrays, the stereo matching and its
 sub-pixel refinement, the projection matching, the descriptor fallback, PnP (RANSAC + LM; or the pose refined
 from the motion model's prediction, vo.track_from_prediction) and the translation-from-near-points
-refinement, the blank-image check, the keyframe insertion. cProfile inflates the stages written in Python; the frames/s is measured without it, by the wall clock and by the process's CPU
+refinement, the blank-image check, the keyframe insertion. cProfile inflates the stages written in Python; the
+frames/s is measured without it, by the wall clock and by the process's CPU
 time (on a machine that other jobs load, the CPU time's ratio is the steadier one). Images are decoded first
 (VO time only); the "+decode" rows read each frame inside the loop instead, as `mrslam vo` does (its right
 image decoded only when the VO needs depth, where the code decodes it lazily); "poses" is a digest of the
