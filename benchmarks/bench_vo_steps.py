@@ -3,12 +3,15 @@
     python benchmarks/bench_vo_steps.py                                   # PnP RANSAC against the default
     python benchmarks/bench_vo_steps.py --render ROOT00                    # ... and a render of KITTI 00 (300 frames)
     python benchmarks/bench_vo_steps.py --variant ransac:track_from_prediction=false --variant default:
+    python benchmarks/bench_vo_steps.py --stretch DEMO/data,00,0:142 --stretch DEMO/data,00,285:428  # demo robots
 
 An end point or a heading after 50 frames is one number that errors of opposite sign cancel in (real KITTI 01's
 0.58 deg heading with PnP RANSAC held a 1.16 deg wrong step at frame 25); the step between consecutive frames
 against the reference's step says how well each frame was tracked. References: real KITTI 01 0-50 (its ground
 truth), real KITTI 00 0-10 (ORB-SLAM's published estimate: 00's ground truth is a constant-speed fill there), and
-a render's ground truth (``--render``, a ``mrslam simulate`` root of 00). Speed: the variants' trackers are fed the
+a render's ground truth (``--render``, a ``mrslam simulate`` root of 00; ``--stretch ROOT,SEQ,A:B``: any rendered
+stretch, e.g. the frames of ``mrslam demo``'s robots 0 and 2, whose ends turn 2.3-5.7 deg per frame after a straight
+road). Speed: the variants' trackers are fed the
 same frames in one process, frame by frame in alternating order, so that the machine's load hits them alike
 (images decoded first; OpenCV on one thread): frames/s of each (the best of ``--repeat`` rounds) and the ratio
 to the first variant.
@@ -50,8 +53,8 @@ def step_errors(P: np.ndarray, G: np.ndarray) -> dict:
             "worst_step_to_frame": worst + 1, "r_deg_mean": float(np.nanmean(r)), "r_deg_max": float(np.nanmax(r))}
 
 
-def stretch(label: str, seq, n: int, G: np.ndarray, variants: list, repeat: int) -> dict:
-    frames = [seq.read(int(i)) for i in seq.frame_ids[:n]]
+def stretch(label: str, seq, n: int, G: np.ndarray, variants: list, repeat: int, start: int = 0) -> dict:
+    frames = [seq.read(int(i)) for i in seq.frame_ids[start:start + n]]
     for f in frames:
         _ = f.right
     secs = {name: [] for name, _ in variants}
@@ -88,6 +91,8 @@ def main() -> None:
     ap.add_argument("--data", default=os.environ.get("MRSLAM_DATA", str(ROOT.parent / "shared" / "data")))
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE,...")
     ap.add_argument("--render", help="a KITTI-format render root of sequence 00 (its first 300 frames)")
+    ap.add_argument("--stretch", action="append", default=[], metavar="ROOT,SEQ,A:B",
+                    help="also frames A..B-1 of a KITTI-format render (its ground truth)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--name", default="vo_steps")
     args = ap.parse_args()
@@ -104,6 +109,13 @@ def main() -> None:
         r = KittiSequence.open(args.render, "00")
         res["render00_0_299"] = stretch("render 00", r, 300, r.groundtruth(np.arange(300)).poses, variants, args.repeat)
         res["render"] = args.render
+    for spec in args.stretch:
+        root, name, span = spec.split(",")
+        a, b = (int(x) for x in span.split(":"))
+        r = KittiSequence.open(root, name)
+        G = r.groundtruth(np.arange(a, b)).poses
+        res[f"{os.path.basename(os.path.normpath(root))}_{name}_{a}_{b - 1}"] = stretch(
+            f"{name} {a}-{b - 1}", r, b - a, G, variants, args.repeat, start=a)
     save(args.name, res)
 
 
