@@ -76,8 +76,16 @@ def trajectory_digest(poses: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(poses[:, :3, :4], dtype=np.float64).tobytes()).hexdigest()[:16]
 
 
+#: the frames' PNG encoding: each row predicted from the one above (filter "up"), the residuals Huffman-coded
+#: without LZ77 matching (a render's sensor noise leaves deflate's string matching little to find): lossless like
+#: every PNG, 2x faster to encode than zlib level 1 with libpng's filter choice, 4 % smaller, faster to decode
+#: (benchmarks/bench_render.py; OpenCV before 4.12 has no filter option: its fixed "sub" filter, as fast)
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY] + (
+    [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if hasattr(cv2, "IMWRITE_PNG_FILTER") else [])
+
+
 def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
     if not ok:  # pragma: no cover
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
