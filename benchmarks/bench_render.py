@@ -109,7 +109,8 @@ def same_frames(a: Path, b: Path) -> tuple[int, int]:
         for p in sorted((a / "sequences" / "00" / cam).glob("*.png")):
             q = b / "sequences" / "00" / cam / p.name
             n += 1
-            bad += not np.array_equal(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.imread(str(q), cv2.IMREAD_UNCHANGED))
+            bad += not np.array_equal(cv2.imread(str(p), cv2.IMREAD_UNCHANGED),
+                                      cv2.imread(str(q), cv2.IMREAD_UNCHANGED))
     return n, bad
 
 

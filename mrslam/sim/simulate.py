@@ -92,12 +92,10 @@ def _png(img: np.ndarray) -> bytes:
 
 
 def _worker(args) -> int:
-    poses, calib, seed, frames, seq_dir, depth, threads, q = args
+    poses, world, calib, seed, frames, seq_dir, depth, threads, q = args
     os.environ["LP_NUM_THREADS"] = str(threads)
     from mrslam.sim.render import StereoRenderer
-    from mrslam.sim.world import build_world
 
-    world = build_world(poses, seed)
     r = StereoRenderer(world, calib, seed=seed)
     for i in frames:
         left, right, z = r.render_stereo(poses[i], depth=depth, frame=int(i))
@@ -170,7 +168,13 @@ def _write_sequence_files(traj: Trajectory, root: Path, sequence: str, seed: int
 
 def _render(poses, calib: StereoCalib, seed: int, todo: list[int], seq_dir: Path, depth: bool,
             threads_per_worker: int, workers: int, on_progress) -> None:
-    """Render the frames ``todo``: in this process (one worker) or in a pool of ``workers`` processes."""
+    """Render the frames ``todo``: in this process (one worker) or in a pool of ``workers`` processes (the world
+    built once, here, for all of them)."""
+    if not workers:
+        return
+    from mrslam.sim.world import build_world
+
+    world = build_world(poses, seed)
     if workers == 1:
         class _Q:
             def __init__(self):
@@ -180,7 +184,7 @@ def _render(poses, calib: StereoCalib, seed: int, todo: list[int], seq_dir: Path
                 self.k += 1
                 if on_progress:
                     on_progress(self.k, len(todo))
-        _worker((poses, calib, seed, todo, seq_dir, depth, threads_per_worker, _Q()))
+        _worker((poses, world, calib, seed, todo, seq_dir, depth, threads_per_worker, _Q()))
     elif workers > 1:
         from mrslam.sim.textures import warm_texture_cache
         from mrslam.sim.world import N_CLUTTER, N_FACADES, N_GROUND
@@ -191,7 +195,7 @@ def _render(poses, calib: StereoCalib, seed: int, todo: list[int], seq_dir: Path
         with ctx.Manager() as mgr:
             q = mgr.Queue()
             with ctx.Pool(workers) as pool:
-                res = pool.map_async(_worker, [(poses, calib, seed, c, seq_dir, depth, threads_per_worker, q)
+                res = pool.map_async(_worker, [(poses, world, calib, seed, c, seq_dir, depth, threads_per_worker, q)
                                                for c in chunks])
                 done = 0
                 while done < len(todo):

@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mrslam.sim.textures import FACADE_M, GROUND_M
 
@@ -121,6 +120,8 @@ def build_world(poses: np.ndarray, seed: int = 0, params: WorldParams | None = N
     """The city around a trajectory of KITTI camera poses (N, 4, 4): buildings along both sides of the street,
     a far row of tall blocks, clutter at the kerb, the ground (each step draws from generators seeded by the
     place, and the ground from the clutter's last one: the city of a seed stays the same)."""
+    from scipy.spatial import cKDTree  # (here: simulate's workers get the world built and never import scipy)
+
     p = params or WorldParams()
     path, tang, cam_y = _resample(np.asarray(poses, np.float64), 1.0)
     tree = cKDTree(path)
