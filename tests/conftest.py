@@ -93,6 +93,47 @@ def shared_dir(tmp_path_factory, name: str, build) -> Path:
     return d
 
 
+# --- the synthetic city: `mrslam demo`'s route and seed, the frames the suite's tests use, rendered once per run ---
+CITY_ROUTE = {"blocks": 2, "legs": 8, "seed": 4}
+#: test_protocol_small's frames 0-119; the end-to-end tests' world (tests/e2e/conftest.py) 0-62 and 300-359
+CITY_FRAMES = (range(0, 120), range(300, 360))
+
+
+@pytest.fixture(scope="session")
+def city(tmp_path_factory) -> Path:
+    """A KITTI root holding CITY_FRAMES of the city (read-only: a test takes the frames it needs with
+    :func:`city_view`); rendered once per test run, shared by pytest-xdist's workers."""
+    def build(d: Path) -> None:
+        from mrslam.sim.route import grid_route
+        from mrslam.sim.simulate import simulate
+
+        frames = np.concatenate([np.arange(r.start, r.stop) for r in CITY_FRAMES])
+        simulate(grid_route(**CITY_ROUTE), d, "00", frames, seed=0, workers=2)
+
+    return shared_dir(tmp_path_factory, "city", build)
+
+
+def city_view(city: Path, dest: Path, frames) -> Path:
+    """A KITTI root at ``dest`` holding exactly ``frames`` of ``city``: what `simulate` writes for those frames
+    (its sequence files copied, its images hard-linked: the same bytes, no second rendering)."""
+    src, seq = city / "sequences" / "00", dest / "sequences" / "00"
+    for cam in ("image_0", "image_1"):
+        (seq / cam).mkdir(parents=True)
+        for f in frames:
+            name = f"{int(f):06d}.png"
+            if not (src / cam / name).is_file():
+                raise ValueError(f"frame {f} is not among the city's CITY_FRAMES")
+            try:
+                os.link(src / cam / name, seq / cam / name)
+            except OSError:  # (another file system)
+                shutil.copy2(src / cam / name, seq / cam / name)
+    for name in ("calib.txt", "times.txt", "sim.json"):
+        shutil.copy2(src / name, seq / name)
+    (dest / "poses").mkdir(parents=True, exist_ok=True)
+    shutil.copy2(city / "poses" / "00.txt", dest / "poses" / "00.txt")
+    return dest
+
+
 # --- every config key is read somewhere in the suite (mrslam.config.track_reads) ---
 # Every process of the run records the keys the project's code reads: pytest and its xdist workers (they inherit
 # MRSLAM_CONFIG_READS) and the processes the tests start (mrslam.config turns tracking on at import). When the
@@ -108,6 +149,8 @@ def _whole_suite(config) -> bool:
 
 
 def pytest_configure(config):
+    if getattr(config.option, "maxschedchunk", 0) is None:  # (pytest-xdist's; see LONGEST_FIRST below)
+        config.option.maxschedchunk = 1
     if not hasattr(config, "workerinput"):
         os.environ["MRSLAM_CONFIG_READS"] = tempfile.mkdtemp(prefix="mrslam-config-reads-")
     from mrslam.config import track_reads
@@ -143,15 +186,33 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         terminalreporter.write_line("config keys: every one read by the suite")
 
 
-# The longest tests first (each a minute or more on 2 cores; `--durations` of the whole suite): pytest-xdist hands
-# tests out in collection order, and these sit at the end of it (tests/test_*.py after the folders), so they ran
-# last, on one worker while the other had nothing left. Started first they overlap the many short ones.
+# The longest tests first, handed out one at a time (each a minute or more on 2 cores; `--durations` of the whole
+# suite). pytest-xdist's load scheduling sends each worker a first batch of consecutive tests, a quarter of its
+# share (53 of 426 each), and more only when a batch runs low: with these first in the order, ALL of them went to
+# the first worker in its first batch (about 460 s of the 560 s run, one after the other) while the other worker
+# ran out of tests. With --maxschedchunk 1 (set below unless given) every worker starts with two tests and then
+# takes the next one whenever it finishes one: the longest first onto whichever worker is free, the short ones
+# filling in around them. The longest starts with a short test as its worker's second (a worker holds two: the
+# one behind it waits until it ends), so the second longest goes to the other worker at once.
 LONGEST_FIRST = ("test_demo_maps_a_generated_city_with_four_robots", "test_protocol_small",
                  "test_three_robot_processes_find_verify_and_align",
-                 "test_members_join_die_and_leave_across_namespaces", "test_eval_against_a_reference_when_a_robot_died",
-                 "test_both_kinds_of_fleet_write_one_run_directory_and_a_lost_robot_stays_aligned")
+                 "test_members_join_die_and_leave_across_namespaces",
+                 "test_two_mono_robots_close_loops_between_real_images",
+                 "test_both_kinds_of_fleet_write_one_run_directory_and_a_lost_robot_stays_aligned",
+                 "test_mrslam_run_live_is_standalone_robots_on_one_machine",
+                 "test_a_kitti_folder_and_a_bag_as_two_robots", "test_ctrl_c_stops_the_fleet_and_keeps_what_was_done",
+                 "test_eval_against_a_reference_when_a_robot_died",
+                 "test_a_restarted_robot_reloads_its_map_and_rejoins",
+                 "test_three_standalone_robots_map_and_align_without_a_runner")
+
+
+def _name(item) -> str:
+    return getattr(item, "originalname", item.name)
 
 
 def pytest_collection_modifyitems(session, config, items):
     first = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda it: first.get(getattr(it, "originalname", it.name), len(first)))  # (stable sort)
+    items.sort(key=lambda it: first.get(_name(it), len(first)))  # (stable sort)
+    short = next((k for k, it in enumerate(items) if _name(it) not in first), None)
+    if short is not None and short > 1 and _name(items[0]) == LONGEST_FIRST[0]:
+        items.insert(1, items.pop(short))  # the first short test: the longest one's worker's second

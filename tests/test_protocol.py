@@ -17,20 +17,18 @@ from mrslam.eval.protocol import (
     summarise,
 )
 from mrslam.eval.protocol.records import to_dict
-from mrslam.sim.route import grid_route
-from mrslam.sim.simulate import simulate
+from tests.conftest import city_view
 
 
 def test_parse_counts():
     assert parse_counts("2..5") == [2, 3, 4, 5] and parse_counts("2,5,10") == [2, 5, 10]
 
 
-def test_protocol_small(tmp_path, monkeypatch):
+def test_protocol_small(tmp_path, monkeypatch, city):
     # every score the replay takes from the sweep's (SweepScores) is computed the index's own way too, and a
     # difference fails the trial
     monkeypatch.setenv("MRSLAM_CHECK_SWEEP", "1")
-    traj = grid_route(blocks=2, legs=8, seed=4)
-    simulate(traj, tmp_path / "data", "00", np.arange(0, 120), seed=0, workers=2)
+    city_view(city, tmp_path / "data", range(0, 120))  # the demo's city, frames 0-119 (rendered once per run)
     cfg = Config()
     cfg.revisits.min_gap_frames = 0  # on 120 frames: neighbouring parts share their boundary
     cfg.place_recognition.vocab_levels = 4  # the default vocabulary, trained here: 10^4 words (10^5: 21 s more)

@@ -78,8 +78,8 @@ def trajectory_digest(poses: np.ndarray) -> str:
 
 #: the frames' PNG encoding: each row predicted from the one above (filter "up"), the residuals Huffman-coded
 #: without LZ77 matching (a render's sensor noise leaves deflate's string matching little to find): lossless like
-#: every PNG, 2x faster to encode than zlib level 1 with libpng's filter choice, 4 % smaller, faster to decode
-#: (benchmarks/bench_render.py; OpenCV before 4.12 has no filter option: its fixed "sub" filter, as fast)
+#: every PNG (the same pixels), against zlib level 1 with OpenCV's default filtering 2x faster to encode and to
+#: decode and 3 % smaller (benchmarks/bench_render.py); an OpenCV without the filter option keeps its default one
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY] + (
     [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if hasattr(cv2, "IMWRITE_PNG_FILTER") else [])
 
