@@ -94,13 +94,18 @@ if __name__ == "__main__":
 """
 
 
-def whole(tree: Path, out: Path, script: Path) -> float:
+def whole(tree: Path, out: Path, script: Path) -> tuple[float, float]:
+    """(wall s of the simulate call, CPU s of its process and its workers)"""
+    import resource
+
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ, PYTHONPATH=str(tree))
     env.pop("LP_NUM_THREADS", None)
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     r = subprocess.run([sys.executable, str(script), str(out)], env=env, capture_output=True, text=True,
                        check=True)
-    return float(r.stdout.split()[-1])
+    ru2 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return float(r.stdout.split()[-1]), (ru2.ru_utime - ru.ru_utime) + (ru2.ru_stime - ru.ru_stime)
 
 
 def same_frames(a: Path, b: Path) -> tuple[int, int]:
@@ -137,20 +142,27 @@ def main() -> None:
         script = tmp / "sim.py"
         script.write_text(SIM)
         times: dict[str, list[float]] = {"baseline": [], "this": []}
+        cpu: dict[str, list[float]] = {"baseline": [], "this": []}
         try:
             for _ in range(args.repeat):
                 for name, tree in (("baseline", Path(args.baseline)), ("this", ROOT)):
-                    times[name].append(whole(tree, tmp / name, script))
-                    print(f"  simulate, 570 frames, 2 workers, {name}: {times[name][-1]:.1f} s", flush=True)
+                    wall, c = whole(tree, tmp / name, script)
+                    times[name].append(wall)
+                    cpu[name].append(c)
+                    print(f"  simulate, 570 frames, 2 workers, {name}: {wall:.1f} s, {c:.1f} CPU s", flush=True)
             n, bad = same_frames(tmp / "baseline", tmp / "this")
-            res["whole"] = {"seconds": times, "median_ratio_baseline_over_this":
-                            float(np.median(times["baseline"]) / np.median(times["this"])),
+            med = {k: (float(np.median(times[k])), float(np.median(cpu[k]))) for k in times}
+            res["whole"] = {"seconds": times, "cpu_seconds": cpu,
+                            "median_ratio_baseline_over_this": med["baseline"][0] / med["this"][0],
+                            "median_cpu_ratio_baseline_over_this": med["baseline"][1] / med["this"][1],
                             "images_compared": n, "images_differing": bad,
                             "png_MB": {"baseline": du(tmp / "baseline"), "this": du(tmp / "this")}}
             w = res["whole"]
-            print(f"whole route: baseline {np.median(times['baseline']):.1f} s, this {np.median(times['this']):.1f} s "
-                  f"(median of {args.repeat}): {w['median_ratio_baseline_over_this']:.2f}x; {bad} of {n} decoded "
-                  f"images differ; PNGs {w['png_MB']['baseline']:.0f} -> {w['png_MB']['this']:.0f} MB")
+            print(f"whole route (median of {args.repeat}): baseline {med['baseline'][0]:.1f} s, "
+                  f"{med['baseline'][1]:.1f} CPU s; this {med['this'][0]:.1f} s, {med['this'][1]:.1f} CPU s: "
+                  f"{w['median_ratio_baseline_over_this']:.2f}x wall, {w['median_cpu_ratio_baseline_over_this']:.2f}x "
+                  f"CPU; {bad} of {n} decoded images differ; PNGs {w['png_MB']['baseline']:.0f} -> "
+                  f"{w['png_MB']['this']:.0f} MB")
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     save("render", res)
