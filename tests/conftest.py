@@ -189,11 +189,11 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
 # The longest tests first, handed out one at a time (each a minute or more on 2 cores; `--durations` of the whole
 # suite). pytest-xdist's load scheduling sends each worker a first batch of consecutive tests, a quarter of its
 # share (53 of 426 each), and more only when a batch runs low: with these first in the order, ALL of them went to
-# the first worker in its first batch (about 460 s of the 560 s run, one after the other) while the other worker
-# ran out of tests. With --maxschedchunk 1 (set below unless given) every worker starts with two tests and then
-# takes the next one whenever it finishes one: the longest first onto whichever worker is free, the short ones
-# filling in around them. The longest starts with a short test as its worker's second (a worker holds two: the
-# one behind it waits until it ends), so the second longest goes to the other worker at once.
+# the first worker in its first batch (about 460 s of CI's 561 s run, one after the other), the balance left to
+# the luck of the next batches. With --maxschedchunk 1 (set below unless given) every worker starts with two
+# tests and then takes the next one whenever it finishes one: the longest first onto whichever worker is free,
+# the short ones filling in around them. The longest starts with a short test as its worker's second (a worker
+# holds two: the one behind it waits until it ends), so the second longest goes to the other worker at once.
 LONGEST_FIRST = ("test_demo_maps_a_generated_city_with_four_robots", "test_protocol_small",
                  "test_three_robot_processes_find_verify_and_align",
                  "test_members_join_die_and_leave_across_namespaces",
