@@ -34,7 +34,6 @@ if "--code" in sys.argv:
 STAGES = [  # (label, function name as cProfile records it)
     ("ORB detect", "<method 'detect' of 'cv2.Feature2D' objects>"),
     ("ORB compute", "<method 'compute' of 'cv2.Feature2D' objects>"),
-    ("ORB detectAndCompute (right image)", "<method 'detectAndCompute' of 'cv2.Feature2D' objects>"),
     ("detect_orb (all)", "detect_orb"),
     ("keypoint_arrays", "keypoint_arrays"),
     ("match_stereo", "match_stereo"),

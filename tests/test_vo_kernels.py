@@ -265,27 +265,6 @@ def test_stereo_tracking_from_the_prediction_on_real_frames(kitti_root):
     assert tg.mean() < tr.mean() and tg.max() < 0.15 and rg.max() < 0.1, (tg, rg, tr, rr)
 
 
-def test_detect_orb_without_a_grid_is_one_pass_with_descriptors_for_its_keypoints():
-    """grid=None (the right image's candidates): at most n keypoints, each with the descriptor OpenCV's ORB computes
-    for it; the spread over the image is not asked for, so a textured half gets most of them; a flat image gives
-    none (no error)."""
-    rng = np.random.default_rng(3)
-    img = np.full((240, 640), 128, np.uint8)
-    img[:, :320] = cv2.GaussianBlur(rng.integers(0, 256, (240, 320)).astype(np.uint8), (3, 3), 0)
-    for x, y in zip(rng.integers(340, 620, 60), rng.integers(20, 220, 60), strict=True):
-        img[y:y + 6, x:x + 6] = 163  # the right half: a few weak corners (35 grey levels)
-    kps, desc = detect_orb(img, 300, None)
-    assert 0 < len(kps) <= 300 and desc.shape == (len(kps), 32)
-    orb = cv2.ORB_create(nfeatures=300, scaleFactor=1.2, nlevels=8, edgeThreshold=19, fastThreshold=20, patchSize=31)
-    again_kps, again = orb.compute(img, kps)
-    assert len(again_kps) == len(kps) and np.array_equal(again, desc)
-    left_half = np.mean([k.pt[0] < 320 for k in kps])
-    gridded = np.mean([k.pt[0] < 320 for k in detect_orb(img, 300)[0]])
-    assert left_half > gridded
-    none_kps, none_desc = detect_orb(np.full((120, 200), 90, np.uint8), 100, None)
-    assert none_kps == [] and none_desc.shape == (0, 32)
-
-
 def test_a_sudden_drop_of_inliers_is_tracked_on_the_reference_keyframe(kitti_root):
     """Real KITTI 01 with frames 9-10 missing (a gap: the camera turned 7 deg more than the motion model
     predicts): the projection search around the prediction keeps a few dozen matches, enough for the minimum but

@@ -12,26 +12,14 @@ from place_recognition.verification import SCALE_FACTOR
 _RESPONSE = operator.attrgetter("response")
 
 
-def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] | None = (8, 4),
+def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = (8, 4),
                fast_threshold: int = 20) -> tuple[list[cv2.KeyPoint], np.ndarray]:
     """Detect up to ``n_features`` ORB keypoints spread over a grid of cells; returns (keypoints, descriptors).
 
     Keypoints are over-detected, then the strongest are kept per cell (a fair
     share each, leftovers to the strongest anywhere), so that texture-rich
-    areas do not take every feature. ``grid=None``: OpenCV's own choice of the
-    ``n_features`` best, detected and described in one pass over one pyramid
-    (no over-detection, no second pyramid for the descriptors).
+    areas do not take every feature.
     """
-    if grid is None:
-        orb = cv2.ORB_create(nfeatures=n_features, scaleFactor=SCALE_FACTOR, nlevels=8, edgeThreshold=19,
-                             fastThreshold=fast_threshold, patchSize=31)
-        kps, desc = orb.detectAndCompute(img, None)
-        if not kps:
-            kps, desc = cv2.ORB_create(nfeatures=n_features, fastThreshold=max(1, fast_threshold // 3)
-                                       ).detectAndCompute(img, None)
-        if desc is None or not kps:
-            return [], np.zeros((0, 32), np.uint8)
-        return list(kps), desc
     orb = cv2.ORB_create(nfeatures=n_features * 3, scaleFactor=SCALE_FACTOR, nlevels=8, edgeThreshold=19,
                          fastThreshold=fast_threshold, patchSize=31)
     kps = orb.detect(img, None)

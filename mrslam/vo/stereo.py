@@ -184,13 +184,11 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
                     min_disp: float = 0.5, max_disp: float | None = None, fast_threshold: int = 20,
                     max_depth_baselines: float = 160.0, features: StereoFeatures | None = None) -> StereoFeatures:
     """ORB features of the left image with stereo depth from the right image (``features``: the left image's
-    from :func:`left_features`, with the same ``n_features`` and ``fast_threshold``, not detected again). The
-    right image's 1.5 x ``n_features`` are OpenCV's own best, in one pass (``detect_orb(grid=None)``): they are
-    only candidates for the left ones' matches, so they need no spread over the image."""
+    from :func:`left_features`, with the same ``n_features`` and ``fast_threshold``, not detected again)."""
     if features is None:
         features = left_features(left, n_features, fast_threshold)
     pl, ol, dl = features.keypoints, features.octaves, features.descriptors
-    kr, dr = detect_orb(right, int(n_features * 1.5), None, fast_threshold)
+    kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
     pr, orr = keypoint_arrays(kr)
     if not max_disp:
         max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
