@@ -109,30 +109,39 @@ def _gauge(self, gtsam, graph, values, seg: list, used_kf: set, fixed: set) -> s
 
 def cull(self, pts) -> None:
     """Drop observations over the gate after BA; points left with fewer than two die. Every observation is
-    projected at once, each keyframe's inverse pose computed once."""
+    projected at once, each keyframe's inverse pose computed once, each keyframe's keypoints gathered at once;
+    only the points that lose an observation are rewritten."""
     pts = [int(p) for p in pts]
-    counts = np.array([len(self.map.obs[p]) for p in pts])
-    flat = [o for p in pts for o in self.map.obs[p]]
+    obs = self.map.obs
+    counts = np.fromiter(map(len, (obs[p] for p in pts)), np.int64, len(pts))
+    flat = [o for p in pts for o in obs[p]]
     if not flat:
         return
     ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
-    P = np.array([self.map.P[p] for p in pts])[np.repeat(np.arange(len(pts)), counts)]
+    owner = np.repeat(np.arange(len(pts)), counts)
+    P = np.array([self.map.P[p] for p in pts])[owner]
     uks, inv = np.unique(ki, return_inverse=True)
     Tcw = np.linalg.inv(np.array([self.kfs[k].T for k in uks]))[inv]  # (M, 4, 4)
     Pc = np.einsum("mij,mj->mi", Tcw[:, :3, :3], P) + Tcw[:, :3, 3]
-    kp = np.array([self.kfs[k].kp[f] for k, f in flat], np.float64).reshape(-1, 2)
-    octv = np.array([self.kfs[k].octv[f] for k, f in flat], np.int64)
+    kp = np.empty((len(flat), 2), np.float64)
+    octv = np.empty(len(flat), np.int64)
+    for j, k in enumerate(uks.tolist()):
+        sel = np.flatnonzero(inv == j)
+        kp[sel] = self.kfs[k].kp[fi[sel]]
+        octv[sel] = self.kfs[k].octv[fi[sel]]
     z = Pc[:, 2]
     uv = (Pc @ self.K.T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
     e2 = ((uv - kp) ** 2).sum(axis=1) / SCALE_FACTOR ** (2 * octv)
     good = (z > 0) & (e2 < CHI2_2 * 2)
     for k, f in zip(ki[~good].tolist(), fi[~good].tolist(), strict=True):
         self.kfs[k].pid[f] = -1
-    start = 0
-    for p, c in zip(pts, counts.tolist(), strict=True):
-        keep = [o for o, g in zip(flat[start:start + c], good[start:start + c].tolist(), strict=True) if g]
-        start += c
-        self.map.obs[p] = keep
+    n_good = np.bincount(owner, weights=good, minlength=len(pts))
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    # a point keeps its list when every observation passed and it has two; the others are rewritten
+    for i in np.flatnonzero((n_good < counts) | (n_good < 2)).tolist():
+        p, s, c = pts[i], int(starts[i]), int(counts[i])
+        keep = [o for o, g in zip(flat[s:s + c], good[s:s + c].tolist(), strict=True) if g]
+        obs[p] = keep
         if len(keep) < 2:
             self.map.alive[p] = False
             for k, f in keep:
