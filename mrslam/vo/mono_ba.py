@@ -18,7 +18,7 @@ from place_recognition.verification import SCALE_FACTOR
 def bundle_adjust(self) -> None:
     """Windowed BA of the monocular VO ``self`` (the module docstring)."""
     import gtsam
-    from gtsam.symbol_shorthand import L, X
+    from gtsam.symbol_shorthand import X
 
     t0 = time.perf_counter()
     seg = [k for k in self.kfs if k.index >= self.seg_start]
@@ -26,10 +26,10 @@ def bundle_adjust(self) -> None:
     if len(seg) < 3:
         return
     win_ids = {k.index for k in win}
-    pts = set()
-    for k in win:
-        pts.update(int(i) for i in k.pid[k.pid >= 0] if self.map.alive[int(i)])
-    graph, values, used_kf, fixed = _observations(self, gtsam, win_ids, pts)
+    ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in win]))
+    alive = self.map.alive
+    pts = ids[np.fromiter((alive[i] for i in ids.tolist()), bool, len(ids))].tolist()
+    graph, values, used_kf, fixed, in_ba = _observations(self, gtsam, win_ids, pts)
     if not used_kf and not fixed:
         return
     fixed = _gauge(self, gtsam, graph, values, seg, used_kf, fixed)
@@ -42,48 +42,56 @@ def bundle_adjust(self) -> None:
     for ki in used_kf:
         if ki not in fixed:
             self.kfs[ki].T = res.atPose3(X(ki)).matrix()
-    for pi in pts:
-        if res.exists(L(pi)):
-            self.map.P[pi] = np.asarray(res.atPoint3(L(pi)))
+    if in_ba:  # the points' keys are their ids, below every pose key: extractPoint3 lists them in id order
+        for pi, P in zip(in_ba, gtsam.utilities.extractPoint3(res), strict=True):
+            self.map.P[pi] = P
     cull(self, pts)
     self.t_ba += time.perf_counter() - t0
 
 
-def _observations(self, gtsam, win_ids: set, pts: set):
-    """The projection factors of the points ``pts`` (those seen at least twice in the segment): (graph,
-    values with the points, the window's keyframes used, the keyframes held fixed)."""
-    from gtsam.symbol_shorthand import L, X
+def _observations(self, gtsam, win_ids: set, pts: list):
+    """The projection factors of the points ``pts`` (sorted ids; those seen at least twice in the segment):
+    (graph, values with the points, the window's keyframes used, the keyframes held fixed, the points in the
+    problem). A point's key is its id. The window's factors are inserted per keyframe and octave at once
+    (gtsam.utilities.insertProjectionFactors: one call, not one per observation)."""
+    from gtsam.symbol_shorthand import X
 
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     cal = gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2])
     huber = gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(CHI2_2))
-    noises = {o: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, SCALE_FACTOR ** o))
-              for o in range(8)}
-    used_kf = set()
-    fixed = set()
-    cameras: dict = {}
-    kp64: dict = {}  # per keyframe: its keypoints as float64 and its octaves' noise models
-    for pi in pts:
-        obs = [(ki, fi) for ki, fi in self.map.obs[pi] if self.kfs[ki].index >= self.seg_start]
-        if len(obs) < 2:
+    noises = [gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, SCALE_FACTOR ** o))
+              for o in range(8)]
+    obs = self.map.obs
+    s0 = self.seg_start
+    seg_obs = [[o for o in obs[p] if o[0] >= s0] for p in pts]  # (a keyframe's index is its place in kfs)
+    keep = [(p, ob) for p, ob in zip(pts, seg_obs, strict=True) if len(ob) >= 2]
+    used_kf, fixed = set(), set()
+    if not keep:
+        return graph, values, used_kf, fixed, []
+    in_ba = [p for p, _ob in keep]
+    for p in in_ba:
+        values.insert(p, self.map.P[p])
+    counts = np.fromiter((len(ob) for _p, ob in keep), np.int64, len(keep))
+    pid = np.repeat(np.array(in_ba, np.int64), counts)
+    ki, fi = np.array([o for _p, ob in keep for o in ob], np.int64).reshape(-1, 2).T
+    for k in np.unique(ki).tolist():
+        kf = self.kfs[k]
+        sel = np.flatnonzero(ki == k)
+        uv, octv, J = kf.kp[fi[sel]].astype(np.float64), kf.octv[fi[sel]] % 8, pid[sel]
+        if k not in win_ids or kf.emitted:  # handed out (before a loss it relocalised from): final
+            # a fixed keyframe is a constant camera, not a variable held by an equality constraint
+            # (the same problem; a constrained factor makes GTSAM eliminate with QR, several times slower)
+            fixed.add(k)
+            camera = gtsam.PinholeCameraCal3_S2(gtsam.Pose3(kf.T), cal)
+            for z, o, j in zip(uv, octv.tolist(), J.tolist(), strict=True):
+                graph.add(gtsam.TriangulationFactorCal3_S2(camera, z, noises[o], j))
             continue
-        values.insert(L(pi), np.asarray(self.map.P[pi], np.float64))
-        for ki, fi in obs:
-            k = self.kfs[ki]
-            if ki not in kp64:
-                kp64[ki] = (k.kp.astype(np.float64), [noises[o % 8] for o in k.octv.tolist()])
-            uv, noise = kp64[ki][0][fi], kp64[ki][1][fi]
-            if ki not in win_ids or k.emitted:  # handed out (before a loss it relocalised from): final
-                # a fixed keyframe is a constant camera, not a variable held by an equality constraint
-                # (the same problem; a constrained factor makes GTSAM eliminate with QR, several times slower)
-                fixed.add(ki)
-                if ki not in cameras:
-                    cameras[ki] = gtsam.PinholeCameraCal3_S2(gtsam.Pose3(k.T), cal)
-                graph.add(gtsam.TriangulationFactorCal3_S2(cameras[ki], uv, noise, L(pi)))
-            else:
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(ki), L(pi), cal))
-                used_kf.add(ki)
-    return graph, values, used_kf, fixed
+        used_kf.add(k)
+        for o in np.unique(octv).tolist():
+            s = octv == o
+            gtsam.utilities.insertProjectionFactors(graph, X(k), J[s].astype(np.float64),
+                                                    np.ascontiguousarray(uv[s].T), noises[o], cal)
+    return graph, values, used_kf, fixed, in_ba
 
 
 def _gauge(self, gtsam, graph, values, seg: list, used_kf: set, fixed: set) -> set:
