@@ -134,3 +134,46 @@ def test_relocalisation_fails_far_away_and_a_new_segment_starts():
     assert vo.stats.relocalisations == 0 and vo.stats.segments == 1
     assert any(r.status == "new_segment" for r in res) and not any(r.relocalised for r in res)
     assert set(seg.tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("motion", ["forward", "sideways", "exactly_sideways"])
+def test_epipolar_matching_gives_the_all_against_all_matches(motion):
+    """New points' matching: the candidates near each feature's epipolar line (match_epipolar), then the
+    survivors' distances to all (nearest_of_all), give exactly the matches of all against all
+    (match_descriptors) that pass the epipolar gate; with look-alike features elsewhere in the image, so that
+    the distinctiveness among all (ratio, mutual) removes some that the candidates alone would keep."""
+    from mrslam.vo.mono_init import CHI2_1, _score_f, epipolar_geometry, match_epipolar, nearest_of_all
+    from place_recognition.verification import match_descriptors
+
+    rng = np.random.default_rng(7)
+    n = 700
+    X = np.c_[rng.uniform(-15, 15, n), rng.uniform(-3, 2, n), rng.uniform(4, 40, n)]
+    t = {"forward": [0.1, 0.0, 1.5], "sideways": [1.0, 0.05, 0.2], "exactly_sideways": [1.0, 0.0, 0.0]}[motion]
+    T_b = _motion(2.0 if motion == "forward" else 0.0, t)  # T_odom_cam of b; a at the origin
+    ua, za = _project(np.eye(4), X)
+    ub, zb = _project(np.linalg.inv(T_b), X)
+    keep = (za > 0) & (zb > 0)
+    ua, ub = ua[keep] + rng.normal(0, 0.4, (keep.sum(), 2)), ub[keep] + rng.normal(0, 0.4, (keep.sum(), 2))
+    m0 = len(ua)
+    da = rng.integers(0, 256, (m0, 32), dtype=np.uint8)
+    flip = (rng.random((m0, 32, 8)) < 0.04).astype(np.uint8)
+    db = da ^ np.packbits(flip, axis=2).reshape(m0, 32)  # each b a few bits from its a
+    # look-alikes: copies (a few bits off) of some a's descriptors at random places in both images
+    la = rng.choice(m0, 150)
+    extra_a = da[la] ^ np.packbits(rng.random((150, 32, 8)) < 0.05, axis=2).reshape(150, 32)
+    extra_b = db[la[:80]] ^ np.packbits(rng.random((80, 32, 8)) < 0.05, axis=2).reshape(80, 32)
+    pa = np.r_[ua, rng.uniform([0, 0], [1241, 376], (150, 2))]
+    pb = np.r_[ub, rng.uniform([0, 0], [1241, 376], (80, 2))]
+    da, db = np.r_[da, extra_a], np.r_[db, extra_b]
+    F, e_b = epipolar_geometry(K, np.eye(4), T_b)
+    tol = 1.5 * np.sqrt(CHI2_1)
+
+    def gated(m):
+        return m[_score_f(F, pa[m[:, 0]], pb[m[:, 1]], 1.5)[1]]
+
+    ref = gated(match_descriptors(da, db, 0.75, 50))
+    local = gated(match_epipolar(F, e_b, pa, pb, da, db, 1.01 * tol, 0.75, 50))
+    got = local[nearest_of_all(da, db, local, 0.75)]
+    assert len(ref) > 200
+    np.testing.assert_array_equal(got, ref)
+    assert len(local) > len(got)  # the candidates alone keep some that are not distinct among all

@@ -12,8 +12,10 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   keyframe's points by descriptor alone.
 * Keyframes: when the tracked share of the reference keyframe's points drops, after a number of frames, or
   a rotation. New points are triangulated between the new keyframe and the two previous ones (descriptor
-  matches of unassociated features that satisfy the epipolar constraint, over 0.5 deg of parallax, positive
-  depth, small reprojection error).
+  matches of unassociated features, mutual nearest under a ratio test, that satisfy the epipolar constraint,
+  over 0.5 deg of parallax, positive depth, small reprojection error; the candidates near each feature's
+  epipolar line found first, ``match_epipolar``, and only the survivors' distances to all, not all
+  against all).
 * Windowed BA: the last ``window`` keyframes' poses and every point they see (GTSAM projection factors,
   Huber loss, Levenberg-Marquardt); keyframes before the window that see those points are held fixed, so
   the gauge and the scale stay put; until then (a segment's start) only its first keyframe and the distance
@@ -36,12 +38,26 @@ from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.mono_ba import bundle_adjust
-from mrslam.vo.mono_init import CHI2_1, CHI2_2, _score_f, _score_h, refine_relative_pose, triangulate, two_view
+from mrslam.vo.mono_init import (
+    CHI2_1,
+    CHI2_2,
+    _score_f,
+    _score_h,
+    epipolar_geometry,
+    match_epipolar,
+    nearest_of_all,
+    refine_relative_pose,
+    triangulate,
+    two_view,
+)
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection, pnp_pose
 from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
 __all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]
+
+
+EPIPOLAR_SIGMA_PX = 1.5  # a new point's pixels: within sqrt(CHI2_1) x this of each other's epipolar line
 
 
 def _rot_deg(R: np.ndarray) -> float:
@@ -168,20 +184,26 @@ class MonoVO(TimedVO):
             fb = np.flatnonzero(k.pid < 0)
             if len(fa) < 8 or len(fb) < 8:
                 continue
-            m = match_descriptors(prev.desc[fa], k.desc[fb], 0.75, 50)
+            # the epipolar geometry of the known poses: candidates near each feature's epipolar line only
+            geo = epipolar_geometry(self.K, prev.T, k.T)
+            if geo is None:
+                continue
+            F, e_b = geo
+            # (a margin over the gate below, so that no pair it passes is missed by rounding)
+            da, db = prev.desc[fa], k.desc[fb]
+            m = match_epipolar(F, e_b, prev.kp[fa].astype(np.float64), k.kp[fb].astype(np.float64), da, db,
+                               1.01 * EPIPOLAR_SIGMA_PX * math.sqrt(CHI2_1), 0.75, 50)
             if len(m) < 8:
                 continue
             ia, ib = fa[m[:, 0]], fb[m[:, 1]]
             pa, pb = prev.kp[ia].astype(np.float64), k.kp[ib].astype(np.float64)
-            # epipolar constraint from the known poses
-            T_ab = np.linalg.inv(prev.T) @ k.T
-            R, tt = T_ab[:3, :3].T, -T_ab[:3, :3].T @ T_ab[:3, 3]  # X_b = R X_a + tt
-            tx = np.array([[0, -tt[2], tt[1]], [tt[2], 0, -tt[0]], [-tt[1], tt[0], 0]])
-            Ki = np.linalg.inv(self.K)
-            F = Ki.T @ tx @ R @ Ki
-            _s, ok = _score_f(F, pa, pb, 1.5)
+            _s, ok = _score_f(F, pa, pb, EPIPOLAR_SIGMA_PX)
             X, good = triangulate(self.K, prev.T, k.T, pa, pb, self.new_point_parallax_deg)
             good &= ok
+            # of those, the matches of all against all (match_descriptors: distinct among every feature, not
+            # only among the candidates), told from the good ones' distances alone
+            sel = np.flatnonzero(good)
+            good[sel[~nearest_of_all(da, db, m[sel], 0.75)]] = False
             for j in np.flatnonzero(good):
                 if prev.pid[ia[j]] >= 0 or k.pid[ib[j]] >= 0:
                     continue

@@ -1,6 +1,7 @@
 """Monocular VO's two-view geometry: ORB-SLAM's homography / fundamental scores, two-view triangulation, the
 relative pose refined on the Sampson distance, and the two-view initialisation (``two_view``) that picks a
-homography or an essential matrix (see ``mrslam.vo.mono``)."""
+homography or an essential matrix (see ``mrslam.vo.mono``); and the descriptor matching of two posed views
+along their epipolar lines (``match_epipolar``, new points between keyframes)."""
 
 from __future__ import annotations
 
@@ -63,6 +64,124 @@ def triangulate(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray, pa: np.ndarray,
     good = (ok & (ca[:, 2] > 0) & (cb[:, 2] > 0) & (np.linalg.norm(ua - pa, axis=1) < 2.0)
             & (np.linalg.norm(ub - pb, axis=1) < 2.0) & (cos < math.cos(math.radians(min_parallax_deg))))
     return X, good
+
+
+def epipolar_geometry(K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The fundamental matrix F (x_b' F x_a = 0) of two views with poses T_odom_cam, and b's epipole (a's centre
+    in b's image, pixels; a point far along its direction when it is at infinity); None without a baseline."""
+    T_ab = np.linalg.inv(T_a) @ T_b
+    R, tt = T_ab[:3, :3].T, -T_ab[:3, :3].T @ T_ab[:3, 3]  # X_b = R X_a + tt
+    if not np.linalg.norm(tt) > 1e-12:
+        return None
+    tx = np.array([[0, -tt[2], tt[1]], [tt[2], 0, -tt[0]], [-tt[1], tt[0], 0]])
+    Ki = np.linalg.inv(K)
+    e = K @ tt
+    far = 1e-12 * np.linalg.norm(e)
+    return Ki.T @ tx @ R @ Ki, e[:2] / (e[2] if abs(e[2]) > far else far)
+
+
+def match_epipolar(F: np.ndarray, e_b: np.ndarray, pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray,
+                   tol: float, ratio: float, max_hamming: int) -> np.ndarray:
+    """(M, 2) pairs (ia, ib) of features of two views with the fundamental matrix F (x_b' F x_a = 0) and b's
+    epipole e_b (pixels): each a's nearest b in Hamming distance among the b features within ``tol`` px of its
+    epipolar line (and it within ``tol`` of theirs), within ``max_hamming`` and under ``ratio`` x the second
+    nearest of those candidates; mutual (b's nearest a among its candidates is it). Ties go to the first.
+    A pair of ``match_descriptors(da, db, ratio, max_hamming)`` within ``tol`` of each other's line is among
+    these (the nearest of all is the nearest of the candidates, the second nearest of all no farther than
+    theirs); :func:`nearest_of_all` tells which of these it gives.
+
+    The candidates without a distance per pair of features: every epipolar line in b passes through e_b, so
+    a feature at radius r from it lies within tol of a line whose direction is at most asin(tol / r) from
+    its own; b's features in bands of radius, each sorted by direction, give each line its few candidates by
+    binary search; the exact distances are tested on those alone."""
+    none = np.zeros((0, 2), np.int64)
+    na, nb = len(pa), len(pb)
+    if na == 0 or nb == 0:
+        return none
+    ha, hb = np.c_[pa, np.ones(na)], np.c_[pb, np.ones(nb)]
+    la = ha @ F.T  # a's epipolar lines in b
+    nla = np.hypot(la[:, 0], la[:, 1])
+    phi = np.arctan2(la[:, 0], -la[:, 1]) % np.pi  # each line's direction, modulo pi
+    d = pb - e_b
+    r = np.hypot(d[:, 0], d[:, 1])
+    theta = np.arctan2(d[:, 1], d[:, 0]) % np.pi
+    parts_a, parts_b = [], []
+    edges = tol * np.r_[0.0, 2.0 ** np.arange(2, 10, 0.5), np.inf]
+    rows = np.arange(na)
+    for r_lo, r_hi in zip(edges[:-1], edges[1:], strict=True):
+        g = np.flatnonzero((r >= r_lo) & (r < r_hi))
+        if len(g) == 0:
+            continue
+        if r_lo <= tol:  # near the epipole: every line is a candidate
+            parts_a.append(np.repeat(rows, len(g)))
+            parts_b.append(np.tile(g, na))
+            continue
+        w = math.asin(tol / r_lo) * 1.001 + 1e-12  # (a margin for rounding)
+        gs = g[np.argsort(theta[g], kind="stable")]
+        ts = theta[gs]
+        ext_t, ext_g = np.r_[ts - np.pi, ts, ts + np.pi], np.r_[gs, gs, gs]  # directions wrap around at pi
+        lo = np.searchsorted(ext_t, phi - w, "left")
+        hi = np.searchsorted(ext_t, phi + w, "right")
+        cnt = hi - lo
+        tot = int(cnt.sum())
+        if tot == 0:
+            continue
+        parts_a.append(np.repeat(rows, cnt))
+        parts_b.append(ext_g[np.repeat(lo - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(tot)])
+    if not parts_a:
+        return none
+    ia, ib = np.concatenate(parts_a), np.concatenate(parts_b)
+    lb = hb @ F  # b's epipolar lines in a
+    l0, l1, l2 = (np.ascontiguousarray(c) for c in la.T)
+    xb, yb = np.ascontiguousarray(pb[:, 0]), np.ascontiguousarray(pb[:, 1])
+    s = np.abs(l0[ia] * xb[ib] + l1[ia] * yb[ib] + l2[ia])  # |x_b' F x_a|
+    ok = (s < (tol * nla)[ia]) & (s < (tol * np.hypot(lb[:, 0], lb[:, 1]))[ib])
+    ia, ib = ia[ok], ib[ok]
+    if len(ia) == 0:
+        return none
+    c = np.bitwise_count(np.ascontiguousarray(da).view(np.uint64)[ia]
+                         ^ np.ascontiguousarray(db).view(np.uint64)[ib])
+    ham = c[:, 0].astype(np.int64) + c[:, 1] + c[:, 2] + c[:, 3]
+    big = np.iinfo(np.int64).max
+    best = np.full(na, big, np.int64)  # per a: distance x nb + b's index (the first of equals)
+    np.minimum.at(best, ia, ham * nb + ib)
+    second = np.full(na, 1 << 20, np.int64)  # the others' smallest distance (none: no ratio to pass)
+    np.minimum.at(second, ia, np.where(ham * nb + ib == best[ia], 1 << 20, ham))
+    best_b = np.full(nb, big, np.int64)  # per b: its nearest a among its candidates
+    np.minimum.at(best_b, ib, ham * na + ia)
+    a = np.flatnonzero(best != big)
+    d1, b = best[a] // nb, best[a] % nb
+    good = (d1 <= max_hamming) & (d1 < ratio * second[a]) & (best_b[b] % na == a)
+    return np.stack([a[good], b[good]], 1).astype(np.int64)
+
+
+def _hamming_rows(d: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """(len(d), len(D)) uint16 Hamming distances of 32-byte descriptors: per 64-bit word a popcount, two words
+    summed in uint8 (at most 128), D's words laid out as rows so that each pass runs along contiguous memory."""
+    a = np.ascontiguousarray(d).view(np.uint64)
+    b = np.ascontiguousarray(np.ascontiguousarray(D).view(np.uint64).T)
+    x = np.bitwise_count(a[:, 0, None] ^ b[0])
+    x += np.bitwise_count(a[:, 1, None] ^ b[1])
+    y = np.bitwise_count(a[:, 2, None] ^ b[2])
+    y += np.bitwise_count(a[:, 3, None] ^ b[3])
+    return np.add(x, y, dtype=np.uint16)
+
+
+def nearest_of_all(da: np.ndarray, db: np.ndarray, pairs: np.ndarray, ratio: float) -> np.ndarray:
+    """Which pairs (ia, ib) ``match_descriptors(da, db, ratio)`` (mutual) would give: b is a's nearest of all
+    b (the first of equals), under ``ratio`` x a's second nearest of all, and a is b's nearest of all a. The
+    distances of the pairs' rows and columns alone, not of every a against every b."""
+    if len(pairs) == 0:
+        return np.zeros(0, bool)
+    ia, ib = pairs[:, 0], pairs[:, 1]
+    rows = _hamming_rows(da[ia], db)  # (M, nb)
+    cols = _hamming_rows(db[ib], da)  # (M, na)
+    r = np.arange(len(pairs))
+    i1 = rows.argmin(1)
+    d1 = rows[r, i1]
+    rows[r, i1] = np.iinfo(np.uint16).max
+    d2 = rows.min(1)
+    return (i1 == ib) & (d1.astype(np.float64) < ratio * d2.astype(np.float64)) & (cols.argmin(1) == ia)
 
 
 def refine_relative_pose(K: np.ndarray, R: np.ndarray, t: np.ndarray, pa: np.ndarray, pb: np.ndarray
