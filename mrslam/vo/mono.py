@@ -30,7 +30,7 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -79,23 +79,31 @@ class _KF:
     segment: int = 0
 
 
-@dataclass
 class _Map:
-    """Map points: position (odometry frame), descriptor, octave, and observations (keyframe, feature)."""
+    """Map points: position (odometry frame), descriptor, octave, alive, as arrays (grown by doubling: a
+    point's row is its id), and observations (keyframe, feature) as a list per point."""
 
-    P: list = field(default_factory=list)
-    D: list = field(default_factory=list)
-    O: list = field(default_factory=list)
-    obs: list = field(default_factory=list)
-    alive: list = field(default_factory=list)
+    def __init__(self):
+        self.n = 0
+        self._P, self._D = np.zeros((64, 3), np.float64), np.zeros((64, 32), np.uint8)
+        self._O, self._alive = np.zeros(64, np.int64), np.zeros(64, bool)
+        self.obs: list = []
+
+    # views of the first n rows (taken afresh after an add: a growth moves the arrays)
+    P = property(lambda self: self._P[:self.n])
+    D = property(lambda self: self._D[:self.n])
+    O = property(lambda self: self._O[:self.n])
+    alive = property(lambda self: self._alive[:self.n])
 
     def add(self, X: np.ndarray, d: np.ndarray, o: int, obs: list[tuple[int, int]]) -> int:
-        self.P.append(np.asarray(X, np.float64))
-        self.D.append(d)
-        self.O.append(int(o))
+        if self.n == len(self._P):
+            self._P, self._D, self._O, self._alive = (np.concatenate([a, np.zeros_like(a)]) for a in
+                                                      (self._P, self._D, self._O, self._alive))
+        i = self.n
+        self._P[i], self._D[i], self._O[i], self._alive[i] = X, d, o, True
         self.obs.append(list(obs))
-        self.alive.append(True)
-        return len(self.P) - 1
+        self.n += 1
+        return i
 
 
 class MonoVO(TimedVO):
@@ -137,8 +145,7 @@ class MonoVO(TimedVO):
     def _alive_of(self, kfs: list[_KF]) -> np.ndarray:
         """The alive map points these keyframes observe, sorted."""
         ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in kfs] or [np.zeros(0, np.int64)]))
-        alive = self.map.alive
-        return ids[np.fromiter((alive[i] for i in ids.tolist()), bool, len(ids))].astype(np.int64)
+        return ids[self.map.alive[ids]].astype(np.int64)
 
     def _local_points(self) -> np.ndarray:
         return self._alive_of(self.kfs[-self.local_n:])
@@ -146,15 +153,15 @@ class MonoVO(TimedVO):
     def _match_projected(self, ids, kp, octv, desc, T_pred, radius=10.0):
         if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        mi, fi = match_by_projection(np.array([self.map.P[i] for i in ids]), np.array([self.map.D[i] for i in ids]),
-                                     np.array([self.map.O[i] for i in ids]), T_pred, self.K, self.width, self.height,
+        mi, fi = match_by_projection(self.map.P[ids], self.map.D[ids], self.map.O[ids], T_pred, self.K, self.width,
+                                     self.height,
                                      kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
         return ids[mi], fi
 
     def _pnp(self, pids, kp, octv, fi, T_guess):
         if len(pids) < 6:
             return None, np.zeros(0, np.int64)
-        return pnp_pose(np.array([self.map.P[i] for i in pids]), kp[fi], octv[fi], self.K, T_guess, iterations=150,
+        return pnp_pose(self.map.P[pids], kp[fi], octv[fi], self.K, T_guess, iterations=150,
                         reprojection_px=2.5)
 
     # ------------------------------------------------------------------ keyframes and the map
@@ -225,7 +232,7 @@ class MonoVO(TimedVO):
         pts = np.full((len(k.kp), 3), np.nan, np.float32)
         has = k.pid >= 0
         if has.any():
-            P = np.array([self.map.P[i] for i in k.pid[has]])
+            P = self.map.P[k.pid[has]]
             Tcw = np.linalg.inv(k.T)
             pts[has] = (P @ Tcw[:3, :3].T + Tcw[:3, 3]).astype(np.float32)
         bad = has & ~(pts[:, 2] > 0)
@@ -323,7 +330,7 @@ class MonoVO(TimedVO):
         cands = [k for k in self.kfs if k.segment == self.segment][-self.cfg.relocalise_keyframes:]
         for ref in cands[::-1]:
             has = np.flatnonzero(ref.pid >= 0)
-            has = has[np.array([self.map.alive[int(i)] for i in ref.pid[has]], bool)] if len(has) else has
+            has = has[self.map.alive[ref.pid[has]]]
             if len(has) < need:
                 continue
             m = match_descriptors(ref.desc[has], desc, 0.8, 64)
@@ -356,8 +363,8 @@ class MonoVO(TimedVO):
 
     def _backfill(self, ka: _KF) -> None:
         """The frames seen between the two initialisation views, localised on the new map by PnP."""
-        ids = np.flatnonzero(np.array(self.map.alive))
-        D = np.array([self.map.D[i] for i in ids]) if len(ids) else np.zeros((0, 32), np.uint8)
+        ids = np.flatnonzero(self.map.alive)
+        D = self.map.D[ids]
         for f, kp, octv, desc in self.pending:
             m = match_descriptors(D, desc, 0.8, 64)
             T, inl = self._pnp(ids[m[:, 0]], kp, octv, m[:, 1], ka.T) if len(m) >= 6 else (None, [])
@@ -385,7 +392,7 @@ class MonoVO(TimedVO):
         T, inl = self._pnp(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers else (None, [])
         if T is None or len(inl) < self.min_inliers:  # relocalise: the whole local map by descriptor alone
             if len(ids):
-                D = np.array([self.map.D[i] for i in ids])
+                D = self.map.D[ids]
                 m = match_descriptors(D, desc, 0.8, 64)
                 pids, fi = ids[m[:, 0]], m[:, 1]
                 T, inl = self._pnp(pids, kp, octv, fi, self.T_last)

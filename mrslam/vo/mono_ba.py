@@ -27,8 +27,7 @@ def bundle_adjust(self) -> None:
         return
     win_ids = {k.index for k in win}
     ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in win]))
-    alive = self.map.alive
-    pts = ids[np.fromiter((alive[i] for i in ids.tolist()), bool, len(ids))].tolist()
+    pts = ids[self.map.alive[ids]].tolist()
     graph, values, used_kf, fixed, in_ba = _observations(self, gtsam, win_ids, pts)
     if not used_kf and not fixed:
         return
@@ -43,8 +42,7 @@ def bundle_adjust(self) -> None:
         if ki not in fixed:
             self.kfs[ki].T = res.atPose3(X(ki)).matrix()
     if in_ba:  # the points' keys are their ids, below every pose key: extractPoint3 lists them in id order
-        for pi, P in zip(in_ba, gtsam.utilities.extractPoint3(res), strict=True):
-            self.map.P[pi] = P
+        self.map.P[np.array(in_ba, np.int64)] = gtsam.utilities.extractPoint3(res)
     cull(self, pts)
     self.t_ba += time.perf_counter() - t0
 
@@ -127,7 +125,7 @@ def cull(self, pts) -> None:
         return
     ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
     owner = np.repeat(np.arange(len(pts)), counts)
-    P = np.array([self.map.P[p] for p in pts])[owner]
+    P = self.map.P[np.array(pts, np.int64)][owner]
     uks, inv = np.unique(ki, return_inverse=True)
     Tcw = np.linalg.inv(np.array([self.kfs[k].T for k in uks]))[inv]  # (M, 4, 4)
     Pc = np.einsum("mij,mj->mi", Tcw[:, :3, :3], P) + Tcw[:, :3, 3]
