@@ -41,8 +41,8 @@ def bundle_adjust(self) -> None:
     for ki in used_kf:
         if ki not in fixed:
             self.kfs[ki].T = res.atPose3(X(ki)).matrix()
-    if in_ba:  # the points' keys are their ids, below every pose key: extractPoint3 lists them in id order
-        self.map.P[np.array(in_ba, np.int64)] = gtsam.utilities.extractPoint3(res)
+    if len(in_ba):  # the points' keys are their ids, below every pose key: extractPoint3 lists them in id order
+        self.map.P[in_ba] = gtsam.utilities.extractPoint3(res)
     cull(self, pts)
     self.t_ba += time.perf_counter() - t0
 
@@ -60,18 +60,21 @@ def _observations(self, gtsam, win_ids: set, pts: list):
     noises = [gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, SCALE_FACTOR ** o))
               for o in range(8)]
     obs = self.map.obs
-    s0 = self.seg_start
-    seg_obs = [[o for o in obs[p] if o[0] >= s0] for p in pts]  # (a keyframe's index is its place in kfs)
-    keep = [(p, ob) for p, ob in zip(pts, seg_obs, strict=True) if len(ob) >= 2]
     used_kf, fixed = set(), set()
-    if not keep:
-        return graph, values, used_kf, fixed, []
-    in_ba = [p for p, _ob in keep]
-    for p in in_ba:
-        values.insert(p, self.map.P[p])
-    counts = np.fromiter((len(ob) for _p, ob in keep), np.int64, len(keep))
-    pid = np.repeat(np.array(in_ba, np.int64), counts)
-    ki, fi = np.array([o for _p, ob in keep for o in ob], np.int64).reshape(-1, 2).T
+    lens = np.fromiter(map(len, map(obs.__getitem__, pts)), np.int64, len(pts))
+    flat = np.array([o for p in pts for o in obs[p]], np.int64).reshape(-1, 2)
+    owner = np.repeat(np.arange(len(pts)), lens)
+    in_seg = flat[:, 0] >= self.seg_start  # (a keyframe's index is its place in kfs)
+    enough = np.bincount(owner[in_seg], minlength=len(pts)) >= 2
+    pts = np.asarray(pts, np.int64)
+    in_ba = pts[enough]
+    if len(in_ba) == 0:
+        return graph, values, used_kf, fixed, in_ba
+    for p, xyz in zip(in_ba.tolist(), self.map.P[in_ba], strict=True):
+        values.insert(p, xyz)
+    sel = in_seg & enough[owner]
+    ki, fi = flat[sel].T
+    pid = pts[owner[sel]]
     for k in np.unique(ki).tolist():
         kf = self.kfs[k]
         sel = np.flatnonzero(ki == k)
