@@ -98,40 +98,37 @@ def match_epipolar(F: np.ndarray, e_b: np.ndarray, pa: np.ndarray, pb: np.ndarra
     na, nb = len(pa), len(pb)
     if na == 0 or nb == 0:
         return none
-    ha, hb = np.c_[pa, np.ones(na)], np.c_[pb, np.ones(nb)]
-    la = ha @ F.T  # a's epipolar lines in b
+    la = pa @ F[:, :2].T + F[:, 2]  # a's epipolar lines in b (F x_a)
+    lb = pb @ F[:2] + F[2]  # b's epipolar lines in a (x_b' F)
     nla = np.hypot(la[:, 0], la[:, 1])
     phi = np.arctan2(la[:, 0], -la[:, 1]) % np.pi  # each line's direction, modulo pi
     d = pb - e_b
     r = np.hypot(d[:, 0], d[:, 1])
     theta = np.arctan2(d[:, 1], d[:, 0]) % np.pi
-    parts_a, parts_b = [], []
-    edges = tol * np.r_[0.0, 2.0 ** np.arange(2, 10, 0.5), np.inf]
-    rows = np.arange(na)
-    for r_lo, r_hi in zip(edges[:-1], edges[1:], strict=True):
-        g = np.flatnonzero((r >= r_lo) & (r < r_hi))
-        if len(g) == 0:
-            continue
-        if r_lo <= tol:  # near the epipole: every line is a candidate
-            parts_a.append(np.repeat(rows, len(g)))
-            parts_b.append(np.tile(g, na))
-            continue
-        w = math.asin(tol / r_lo) * 1.001 + 1e-12  # (a margin for rounding)
-        gs = g[np.argsort(theta[g], kind="stable")]
-        ts = theta[gs]
-        ext_t, ext_g = np.r_[ts - np.pi, ts, ts + np.pi], np.r_[gs, gs, gs]  # directions wrap around at pi
-        lo = np.searchsorted(ext_t, phi - w, "left")
-        hi = np.searchsorted(ext_t, phi + w, "right")
-        cnt = hi - lo
-        tot = int(cnt.sum())
-        if tot == 0:
-            continue
-        parts_a.append(np.repeat(rows, cnt))
-        parts_b.append(ext_g[np.repeat(lo - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(tot)])
-    if not parts_a:
+    # bands of radius (the first: under 4 tol, every line a candidate); a band's features sorted by
+    # direction on one axis, band k at 16 k (16 > 3 pi: each feature also at its direction -+ pi, for the
+    # wrap-around), so that one binary search gives every (line, band) its window of directions
+    edges = tol * 2.0 ** np.arange(2.0, 24.0, 0.5)
+    band = np.searchsorted(edges, r, "right")
+    r_lo = np.r_[0.0, edges][band]
+    w_b = np.full(nb, np.pi / 2)
+    far = r_lo > 0
+    w_b[far] = np.arcsin(np.minimum(1.0, tol / r_lo[far])) * 1.001 + 1e-12  # (a margin for rounding)
+    key = band * 16.0 + theta
+    order = np.argsort(np.concatenate([key - np.pi, key, key + np.pi]), kind="stable")
+    ext_key = np.concatenate([key - np.pi, key, key + np.pi])[order]
+    ext_b = np.tile(np.arange(nb), 3)[order]
+    present, first = np.unique(band, return_index=True)
+    w = np.minimum(w_b[first], np.pi / 2)  # (a band's half-width, the same for its features)
+    centre = present * 16.0 + phi[:, None]  # (na, bands)
+    lo = np.searchsorted(ext_key, (centre - w).ravel(), "left")
+    hi = np.searchsorted(ext_key, (centre + w).ravel(), "left")  # (half-open: pi wide at most, no repeats)
+    cnt = hi - lo
+    tot = int(cnt.sum())
+    if tot == 0:
         return none
-    ia, ib = np.concatenate(parts_a), np.concatenate(parts_b)
-    lb = hb @ F  # b's epipolar lines in a
+    ia = np.repeat(np.repeat(np.arange(na), len(present)), cnt)
+    ib = ext_b[np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(tot)]
     l0, l1, l2 = (np.ascontiguousarray(c) for c in la.T)
     xb, yb = np.ascontiguousarray(pb[:, 0]), np.ascontiguousarray(pb[:, 1])
     s = np.abs(l0[ia] * xb[ib] + l1[ia] * yb[ib] + l2[ia])  # |x_b' F x_a|
@@ -139,8 +136,9 @@ def match_epipolar(F: np.ndarray, e_b: np.ndarray, pa: np.ndarray, pb: np.ndarra
     ia, ib = ia[ok], ib[ok]
     if len(ia) == 0:
         return none
-    c = np.bitwise_count(np.ascontiguousarray(da).view(np.uint64)[ia]
-                         ^ np.ascontiguousarray(db).view(np.uint64)[ib])
+    # (np.take: a row gather several times faster than fancy indexing of these narrow rows)
+    c = np.bitwise_count(np.take(np.ascontiguousarray(da).view(np.uint64), ia, axis=0)
+                         ^ np.take(np.ascontiguousarray(db).view(np.uint64), ib, axis=0))
     ham = c[:, 0].astype(np.int64) + c[:, 1] + c[:, 2] + c[:, 3]
     big = np.iinfo(np.int64).max
     best = np.full(na, big, np.int64)  # per a: distance x nb + b's index (the first of equals)
