@@ -153,15 +153,15 @@ class MonoVO(TimedVO):
     def _match_projected(self, ids, kp, octv, desc, T_pred, radius=10.0):
         if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        mi, fi = match_by_projection(self.map.P[ids], self.map.D[ids], self.map.O[ids], T_pred, self.K, self.width,
-                                     self.height,
-                                     kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
+        m = self.map  # (np.take: a row gather several times faster than fancy indexing of narrow rows)
+        mi, fi = match_by_projection(np.take(m.P, ids, axis=0), np.take(m.D, ids, axis=0), m.O[ids], T_pred, self.K,
+                                     self.width, self.height, kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
         return ids[mi], fi
 
     def _pnp(self, pids, kp, octv, fi, T_guess):
         if len(pids) < 6:
             return None, np.zeros(0, np.int64)
-        return pnp_pose(self.map.P[pids], kp[fi], octv[fi], self.K, T_guess, iterations=150,
+        return pnp_pose(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_guess, iterations=150,
                         reprojection_px=2.5)
 
     # ------------------------------------------------------------------ keyframes and the map
@@ -392,7 +392,7 @@ class MonoVO(TimedVO):
         T, inl = self._pnp(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers else (None, [])
         if T is None or len(inl) < self.min_inliers:  # relocalise: the whole local map by descriptor alone
             if len(ids):
-                D = self.map.D[ids]
+                D = np.take(self.map.D, ids, axis=0)
                 m = match_descriptors(D, desc, 0.8, 64)
                 pids, fi = ids[m[:, 0]], m[:, 1]
                 T, inl = self._pnp(pids, kp, octv, fi, self.T_last)

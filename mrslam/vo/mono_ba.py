@@ -70,7 +70,7 @@ def _observations(self, gtsam, win_ids: set, pts: list):
     in_ba = pts[enough]
     if len(in_ba) == 0:
         return graph, values, used_kf, fixed, in_ba
-    for p, xyz in zip(in_ba.tolist(), self.map.P[in_ba], strict=True):
+    for p, xyz in zip(in_ba.tolist(), np.take(self.map.P, in_ba, axis=0), strict=True):
         values.insert(p, xyz)
     sel = in_seg & enough[owner]
     ki, fi = flat[sel].T
@@ -128,9 +128,9 @@ def cull(self, pts) -> None:
         return
     ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
     owner = np.repeat(np.arange(len(pts)), counts)
-    P = self.map.P[np.array(pts, np.int64)][owner]
+    P = np.take(self.map.P, np.take(np.array(pts, np.int64), owner), axis=0)
     uks, inv = np.unique(ki, return_inverse=True)
-    Tcw = np.linalg.inv(np.array([self.kfs[k].T for k in uks]))[inv]  # (M, 4, 4)
+    Tcw = np.take(np.linalg.inv(np.array([self.kfs[k].T for k in uks])), inv, axis=0)  # (M, 4, 4)
     Pc = np.einsum("mij,mj->mi", Tcw[:, :3, :3], P) + Tcw[:, :3, 3]
     kp = np.empty((len(flat), 2), np.float64)
     octv = np.empty(len(flat), np.int64)
