@@ -96,14 +96,18 @@ class _Map:
     alive = property(lambda self: self._alive[:self.n])
 
     def add(self, X: np.ndarray, d: np.ndarray, o: int, obs: list[tuple[int, int]]) -> int:
-        if self.n == len(self._P):
+        return int(self.add_many(np.asarray(X)[None], np.asarray(d)[None], np.array([o]), [obs])[0])
+
+    def add_many(self, X: np.ndarray, d: np.ndarray, o: np.ndarray, obs: list) -> np.ndarray:
+        """New points (rows of X, d, o; a list of observations each); their ids."""
+        m, i = len(X), self.n
+        while i + m > len(self._P):
             self._P, self._D, self._O, self._alive = (np.concatenate([a, np.zeros_like(a)]) for a in
                                                       (self._P, self._D, self._O, self._alive))
-        i = self.n
-        self._P[i], self._D[i], self._O[i], self._alive[i] = X, d, o, True
-        self.obs.append(list(obs))
-        self.n += 1
-        return i
+        self._P[i:i + m], self._D[i:i + m], self._O[i:i + m], self._alive[i:i + m] = X, d, o, True
+        self.obs.extend(list(ob) for ob in obs)
+        self.n += m
+        return np.arange(i, i + m, dtype=np.int64)
 
 
 class MonoVO(TimedVO):
@@ -211,14 +215,16 @@ class MonoVO(TimedVO):
             # only among the candidates), told from the good ones' distances alone
             sel = np.flatnonzero(good)
             good[sel[~nearest_of_all(da, db, m[sel], 0.75)]] = False
-            for j in np.flatnonzero(good):
-                if prev.pid[ia[j]] >= 0 or k.pid[ib[j]] >= 0:
-                    continue
-                i = self.map.add(X[j], k.desc[ib[j]], int(k.octv[ib[j]]), [(prev.index, int(ia[j])),
-                                                                            (k.index, int(ib[j]))])
-                prev.pid[ia[j]] = i
-                k.pid[ib[j]] = i
-                added += 1
+            # (mutual matches: no feature twice, so the features still free can be taken at once)
+            sel = np.flatnonzero(good)
+            sel = sel[(prev.pid[ia[sel]] < 0) & (k.pid[ib[sel]] < 0)]
+            ja, jb = ia[sel], ib[sel]
+            ids = self.map.add_many(X[sel], k.desc[jb], k.octv[jb].astype(np.int64),
+                                    [[(prev.index, a), (k.index, b)] for a, b in zip(ja.tolist(), jb.tolist(),
+                                                                                      strict=True)])
+            prev.pid[ja] = ids
+            k.pid[jb] = ids
+            added += len(sel)
         return added
 
     def _bundle_adjust(self) -> None:
