@@ -28,7 +28,7 @@ def bundle_adjust(self) -> None:
     win_ids = {k.index for k in win}
     ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in win]))
     pts = ids[self.map.alive[ids]].tolist()
-    graph, values, used_kf, fixed, in_ba = _observations(self, gtsam, win_ids, pts)
+    graph, values, used_kf, fixed, in_ba, flat, lens = _observations(self, gtsam, win_ids, pts)
     if not used_kf and not fixed:
         return
     fixed = _gauge(self, gtsam, graph, values, seg, used_kf, fixed)
@@ -43,14 +43,15 @@ def bundle_adjust(self) -> None:
             self.kfs[ki].T = res.atPose3(X(ki)).matrix()
     if len(in_ba):  # the points' keys are their ids, below every pose key: extractPoint3 lists them in id order
         self.map.P[in_ba] = gtsam.utilities.extractPoint3(res)
-    cull(self, pts)
+    cull(self, pts, flat, lens)
     self.t_ba += time.perf_counter() - t0
 
 
 def _observations(self, gtsam, win_ids: set, pts: list):
     """The projection factors of the points ``pts`` (sorted ids; those seen at least twice in the segment):
     (graph, values with the points, the window's keyframes used, the keyframes held fixed, the points in the
-    problem). A point's key is its id. The window's factors are inserted per keyframe and octave at once
+    problem, every observation of ``pts`` as (keyframe, feature) rows and their number per point). A point's
+    key is its id. The window's factors are inserted per keyframe and octave at once
     (gtsam.utilities.insertProjectionFactors: one call, not one per observation)."""
     from gtsam.symbol_shorthand import X
 
@@ -69,7 +70,7 @@ def _observations(self, gtsam, win_ids: set, pts: list):
     pts = np.asarray(pts, np.int64)
     in_ba = pts[enough]
     if len(in_ba) == 0:
-        return graph, values, used_kf, fixed, in_ba
+        return graph, values, used_kf, fixed, in_ba, flat, lens
     for p, xyz in zip(in_ba.tolist(), np.take(self.map.P, in_ba, axis=0), strict=True):
         values.insert(p, xyz)
     sel = in_seg & enough[owner]
@@ -92,7 +93,7 @@ def _observations(self, gtsam, win_ids: set, pts: list):
             s = octv == o
             gtsam.utilities.insertProjectionFactors(graph, X(k), J[s].astype(np.float64),
                                                     np.ascontiguousarray(uv[s].T), noises[o], cal)
-    return graph, values, used_kf, fixed, in_ba
+    return graph, values, used_kf, fixed, in_ba, flat, lens
 
 
 def _gauge(self, gtsam, graph, values, seg: list, used_kf: set, fixed: set) -> set:
@@ -116,17 +117,19 @@ def _gauge(self, gtsam, graph, values, seg: list, used_kf: set, fixed: set) -> s
     return fixed
 
 
-def cull(self, pts) -> None:
+def cull(self, pts, flat: np.ndarray | None = None, counts: np.ndarray | None = None) -> None:
     """Drop observations over the gate after BA; points left with fewer than two die. Every observation is
     projected at once, each keyframe's inverse pose computed once, each keyframe's keypoints gathered at once;
-    only the points that lose an observation are rewritten."""
+    only the points that lose an observation are rewritten. ``flat``, ``counts``: the points' observations as
+    (keyframe, feature) rows and their number per point, when the caller has them (``_observations``)."""
     pts = [int(p) for p in pts]
     obs = self.map.obs
-    counts = np.fromiter(map(len, (obs[p] for p in pts)), np.int64, len(pts))
-    flat = [o for p in pts for o in obs[p]]
-    if not flat:
+    if flat is None or counts is None:
+        counts = np.fromiter(map(len, (obs[p] for p in pts)), np.int64, len(pts))
+        flat = np.array([o for p in pts for o in obs[p]], np.int64).reshape(-1, 2)
+    if len(flat) == 0:
         return
-    ki, fi = np.array(flat, np.int64).reshape(-1, 2).T
+    ki, fi = flat.T
     owner = np.repeat(np.arange(len(pts)), counts)
     P = np.take(self.map.P, np.take(np.array(pts, np.int64), owner), axis=0)
     uks, inv = np.unique(ki, return_inverse=True)
@@ -149,7 +152,7 @@ def cull(self, pts) -> None:
     # a point keeps its list when every observation passed and it has two; the others are rewritten
     for i in np.flatnonzero((n_good < counts) | (n_good < 2)).tolist():
         p, s, c = pts[i], int(starts[i]), int(counts[i])
-        keep = [o for o, g in zip(flat[s:s + c], good[s:s + c].tolist(), strict=True) if g]
+        keep = [tuple(o) for o in flat[s:s + c][good[s:s + c]].tolist()]
         obs[p] = keep
         if len(keep) < 2:
             self.map.alive[p] = False
