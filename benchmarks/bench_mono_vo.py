@@ -1,8 +1,8 @@
 """Monocular VO speed on one core (OpenCV one thread, the process pinned to one CPU where the OS allows) and
 accuracy on the real KITTI 00 left images 500-799 (../shared/data/kitti_mono, or MRSLAM_DATA).
 
-Target (issue 20): >= 10 frames/s at 1241x376; every frame tracked or the loss said; ATE after Sim(3)
-alignment <= 1 % of the 198 m travelled. Images are decoded before timing: VO time only.
+Targets: >= 20 frames/s at 1241x376 (issue 38; issue 20's was 10); every frame tracked or the loss said; ATE
+after Sim(3) alignment <= 1 % of the 198 m travelled. Images are decoded before timing: VO time only.
 
 ``--baseline-code DIR`` (an older copy: mrslam, place_recognition, backend) runs that too, each code in a process
 of its own, alternating ``--repeat`` times: frames/s by the wall clock and by the process's CPU time (the best
@@ -65,7 +65,7 @@ def show(r: dict) -> None:
           f"{r['vo_s']:.1f} s); {r['tracked']} tracked, {r['keyframes']} keyframes, {len(r['losses'])} losses "
           f"{r['losses']}")
     print(f"ATE after Sim(3) alignment {r['ate_sim3_m']:.2f} m = {r['ate_sim3_pct']:.2f} % of "
-          f"{r['path_length_m']:.1f} m; scale drift {r['scale_drift']:.3f}; targets >= 10 frames/s, <= 1 %")
+          f"{r['path_length_m']:.1f} m; scale drift {r['scale_drift']:.3f}; targets >= 20 frames/s (issue 38), <= 1 %")
 
 
 def main() -> None:
