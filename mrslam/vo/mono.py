@@ -12,8 +12,10 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   keyframe's points by descriptor alone.
 * Keyframes: when the tracked share of the reference keyframe's points drops, after a number of frames, or
   a rotation. New points are triangulated between the new keyframe and the two previous ones (descriptor
-  matches of unassociated features that satisfy the epipolar constraint, over 0.5 deg of parallax, positive
-  depth, small reprojection error).
+  matches of unassociated features, mutual nearest under a ratio test, that satisfy the epipolar constraint,
+  over 0.5 deg of parallax, positive depth, small reprojection error; the candidates near each feature's
+  epipolar line found first, ``match_epipolar``, and only the survivors' distances to all, not all
+  against all).
 * Windowed BA: the last ``window`` keyframes' poses and every point they see (GTSAM projection factors,
   Huber loss, Levenberg-Marquardt); keyframes before the window that see those points are held fixed, so
   the gauge and the scale stay put; until then (a segment's start) only its first keyframe and the distance
@@ -28,7 +30,7 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,12 +38,26 @@ from mrslam.config import VOConfig
 from mrslam.vo.features import detect_orb
 from mrslam.vo.keyframe import Keyframe
 from mrslam.vo.mono_ba import bundle_adjust
-from mrslam.vo.mono_init import CHI2_1, CHI2_2, _score_f, _score_h, refine_relative_pose, triangulate, two_view
+from mrslam.vo.mono_init import (
+    CHI2_1,
+    CHI2_2,
+    _score_f,
+    _score_h,
+    epipolar_geometry,
+    match_epipolar,
+    nearest_of_all,
+    refine_relative_pose,
+    triangulate,
+    two_view,
+)
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection, pnp_pose
 from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
 __all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]
+
+
+EPIPOLAR_SIGMA_PX = 1.5  # a new point's pixels: within sqrt(CHI2_1) x this of each other's epipolar line
 
 
 def _rot_deg(R: np.ndarray) -> float:
@@ -63,23 +79,35 @@ class _KF:
     segment: int = 0
 
 
-@dataclass
 class _Map:
-    """Map points: position (odometry frame), descriptor, octave, and observations (keyframe, feature)."""
+    """Map points: position (odometry frame), descriptor, octave, alive, as arrays (grown by doubling: a
+    point's row is its id), and observations (keyframe, feature) as a list per point."""
 
-    P: list = field(default_factory=list)
-    D: list = field(default_factory=list)
-    O: list = field(default_factory=list)
-    obs: list = field(default_factory=list)
-    alive: list = field(default_factory=list)
+    def __init__(self):
+        self.n = 0
+        self._P, self._D = np.zeros((64, 3), np.float64), np.zeros((64, 32), np.uint8)
+        self._O, self._alive = np.zeros(64, np.int64), np.zeros(64, bool)
+        self.obs: list = []
+
+    # views of the first n rows (taken afresh after an add: a growth moves the arrays)
+    P = property(lambda self: self._P[:self.n])
+    D = property(lambda self: self._D[:self.n])
+    O = property(lambda self: self._O[:self.n])
+    alive = property(lambda self: self._alive[:self.n])
 
     def add(self, X: np.ndarray, d: np.ndarray, o: int, obs: list[tuple[int, int]]) -> int:
-        self.P.append(np.asarray(X, np.float64))
-        self.D.append(d)
-        self.O.append(int(o))
-        self.obs.append(list(obs))
-        self.alive.append(True)
-        return len(self.P) - 1
+        return int(self.add_many(np.asarray(X)[None], np.asarray(d)[None], np.array([o]), [obs])[0])
+
+    def add_many(self, X: np.ndarray, d: np.ndarray, o: np.ndarray, obs: list) -> np.ndarray:
+        """New points (rows of X, d, o; a list of observations each); their ids."""
+        m, i = len(X), self.n
+        while i + m > len(self._P):
+            self._P, self._D, self._O, self._alive = (np.concatenate([a, np.zeros_like(a)]) for a in
+                                                      (self._P, self._D, self._O, self._alive))
+        self._P[i:i + m], self._D[i:i + m], self._O[i:i + m], self._alive[i:i + m] = X, d, o, True
+        self.obs.extend(list(ob) for ob in obs)
+        self.n += m
+        return np.arange(i, i + m, dtype=np.int64)
 
 
 class MonoVO(TimedVO):
@@ -121,8 +149,7 @@ class MonoVO(TimedVO):
     def _alive_of(self, kfs: list[_KF]) -> np.ndarray:
         """The alive map points these keyframes observe, sorted."""
         ids = np.unique(np.concatenate([k.pid[k.pid >= 0] for k in kfs] or [np.zeros(0, np.int64)]))
-        alive = self.map.alive
-        return ids[np.fromiter((alive[i] for i in ids.tolist()), bool, len(ids))].astype(np.int64)
+        return ids[self.map.alive[ids]].astype(np.int64)
 
     def _local_points(self) -> np.ndarray:
         return self._alive_of(self.kfs[-self.local_n:])
@@ -130,15 +157,15 @@ class MonoVO(TimedVO):
     def _match_projected(self, ids, kp, octv, desc, T_pred, radius=10.0):
         if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        mi, fi = match_by_projection(np.array([self.map.P[i] for i in ids]), np.array([self.map.D[i] for i in ids]),
-                                     np.array([self.map.O[i] for i in ids]), T_pred, self.K, self.width, self.height,
-                                     kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
+        m = self.map  # (np.take: a row gather several times faster than fancy indexing of narrow rows)
+        mi, fi = match_by_projection(np.take(m.P, ids, axis=0), np.take(m.D, ids, axis=0), m.O[ids], T_pred, self.K,
+                                     self.width, self.height, kp, octv, desc, radius, max_hamming=64, min_depth=0.0)
         return ids[mi], fi
 
     def _pnp(self, pids, kp, octv, fi, T_guess):
         if len(pids) < 6:
             return None, np.zeros(0, np.int64)
-        return pnp_pose(np.array([self.map.P[i] for i in pids]), kp[fi], octv[fi], self.K, T_guess, iterations=150,
+        return pnp_pose(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_guess, iterations=150,
                         reprojection_px=2.5)
 
     # ------------------------------------------------------------------ keyframes and the map
@@ -168,28 +195,36 @@ class MonoVO(TimedVO):
             fb = np.flatnonzero(k.pid < 0)
             if len(fa) < 8 or len(fb) < 8:
                 continue
-            m = match_descriptors(prev.desc[fa], k.desc[fb], 0.75, 50)
+            # the epipolar geometry of the known poses: candidates near each feature's epipolar line only
+            geo = epipolar_geometry(self.K, prev.T, k.T)
+            if geo is None:
+                continue
+            F, e_b = geo
+            # (a margin over the gate below, so that no pair it passes is missed by rounding)
+            da, db = prev.desc[fa], k.desc[fb]
+            m = match_epipolar(F, e_b, prev.kp[fa].astype(np.float64), k.kp[fb].astype(np.float64), da, db,
+                               1.01 * EPIPOLAR_SIGMA_PX * math.sqrt(CHI2_1), 0.75, 50)
             if len(m) < 8:
                 continue
             ia, ib = fa[m[:, 0]], fb[m[:, 1]]
             pa, pb = prev.kp[ia].astype(np.float64), k.kp[ib].astype(np.float64)
-            # epipolar constraint from the known poses
-            T_ab = np.linalg.inv(prev.T) @ k.T
-            R, tt = T_ab[:3, :3].T, -T_ab[:3, :3].T @ T_ab[:3, 3]  # X_b = R X_a + tt
-            tx = np.array([[0, -tt[2], tt[1]], [tt[2], 0, -tt[0]], [-tt[1], tt[0], 0]])
-            Ki = np.linalg.inv(self.K)
-            F = Ki.T @ tx @ R @ Ki
-            _s, ok = _score_f(F, pa, pb, 1.5)
+            _s, ok = _score_f(F, pa, pb, EPIPOLAR_SIGMA_PX)
             X, good = triangulate(self.K, prev.T, k.T, pa, pb, self.new_point_parallax_deg)
             good &= ok
-            for j in np.flatnonzero(good):
-                if prev.pid[ia[j]] >= 0 or k.pid[ib[j]] >= 0:
-                    continue
-                i = self.map.add(X[j], k.desc[ib[j]], int(k.octv[ib[j]]), [(prev.index, int(ia[j])),
-                                                                            (k.index, int(ib[j]))])
-                prev.pid[ia[j]] = i
-                k.pid[ib[j]] = i
-                added += 1
+            # of those, the matches of all against all (match_descriptors: distinct among every feature, not
+            # only among the candidates), told from the good ones' distances alone
+            sel = np.flatnonzero(good)
+            good[sel[~nearest_of_all(da, db, m[sel], 0.75)]] = False
+            # (mutual matches: no feature twice, so the features still free can be taken at once)
+            sel = np.flatnonzero(good)
+            sel = sel[(prev.pid[ia[sel]] < 0) & (k.pid[ib[sel]] < 0)]
+            ja, jb = ia[sel], ib[sel]
+            ids = self.map.add_many(X[sel], k.desc[jb], k.octv[jb].astype(np.int64),
+                                    [[(prev.index, a), (k.index, b)] for a, b in zip(ja.tolist(), jb.tolist(),
+                                                                                      strict=True)])
+            prev.pid[ja] = ids
+            k.pid[jb] = ids
+            added += len(sel)
         return added
 
     def _bundle_adjust(self) -> None:
@@ -203,7 +238,7 @@ class MonoVO(TimedVO):
         pts = np.full((len(k.kp), 3), np.nan, np.float32)
         has = k.pid >= 0
         if has.any():
-            P = np.array([self.map.P[i] for i in k.pid[has]])
+            P = self.map.P[k.pid[has]]
             Tcw = np.linalg.inv(k.T)
             pts[has] = (P @ Tcw[:3, :3].T + Tcw[:3, 3]).astype(np.float32)
         bad = has & ~(pts[:, 2] > 0)
@@ -301,7 +336,7 @@ class MonoVO(TimedVO):
         cands = [k for k in self.kfs if k.segment == self.segment][-self.cfg.relocalise_keyframes:]
         for ref in cands[::-1]:
             has = np.flatnonzero(ref.pid >= 0)
-            has = has[np.array([self.map.alive[int(i)] for i in ref.pid[has]], bool)] if len(has) else has
+            has = has[self.map.alive[ref.pid[has]]]
             if len(has) < need:
                 continue
             m = match_descriptors(ref.desc[has], desc, 0.8, 64)
@@ -334,8 +369,8 @@ class MonoVO(TimedVO):
 
     def _backfill(self, ka: _KF) -> None:
         """The frames seen between the two initialisation views, localised on the new map by PnP."""
-        ids = np.flatnonzero(np.array(self.map.alive))
-        D = np.array([self.map.D[i] for i in ids]) if len(ids) else np.zeros((0, 32), np.uint8)
+        ids = np.flatnonzero(self.map.alive)
+        D = self.map.D[ids]
         for f, kp, octv, desc in self.pending:
             m = match_descriptors(D, desc, 0.8, 64)
             T, inl = self._pnp(ids[m[:, 0]], kp, octv, m[:, 1], ka.T) if len(m) >= 6 else (None, [])
@@ -363,7 +398,7 @@ class MonoVO(TimedVO):
         T, inl = self._pnp(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers else (None, [])
         if T is None or len(inl) < self.min_inliers:  # relocalise: the whole local map by descriptor alone
             if len(ids):
-                D = np.array([self.map.D[i] for i in ids])
+                D = np.take(self.map.D, ids, axis=0)
                 m = match_descriptors(D, desc, 0.8, 64)
                 pids, fi = ids[m[:, 0]], m[:, 1]
                 T, inl = self._pnp(pids, kp, octv, fi, self.T_last)
