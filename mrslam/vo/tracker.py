@@ -88,7 +88,7 @@ class VOStats:
     seconds: float = 0.0
     ba_runs: int = 0
     ba_seconds: float = 0.0
-    guided: int = 0  # frames whose pose came from the prediction without RANSAC (vo.track_from_prediction)
+    guided: int = 0  # poses taken from a prediction without RANSAC (vo.track_from_prediction; accepted refinements)
     reference_tracked: int = 0  # frames tracked on the reference keyframe after a drop (vo.track_drop_ratio)
     events: list = field(default_factory=list)
 
@@ -216,7 +216,9 @@ class StereoVO(TimedVO):
         self.ba_log: list = []  # each local BA's BAResult
         self.inliers: tuple[np.ndarray, np.ndarray] | None = None  # the last PnP's (map index, feature index)
         self.stats = VOStats()
-        self.last_inliers = 0  # the last tracked frame's PnP inliers (0: none yet in this segment)
+        # the last tracked frame's PnP inliers, for the drop check (a segment's second frame and the first after a
+        # relocalisation, with no motion known, are tracked without it)
+        self.last_inliers = 0
 
     # ------------------------------------------------------------------ keyframes
     def _make_keyframe(self, frame: StereoFrame, sf: StereoFeatures, T: np.ndarray,
