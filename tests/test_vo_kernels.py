@@ -115,7 +115,7 @@ def test_match_stereo_equals_the_per_keypoint_search():
 def test_match_by_projection_equals_the_per_point_search():
     from scipy.spatial import cKDTree
 
-    from mrslam.vo.tracker import match_by_projection
+    from mrslam.vo.projection import match_by_projection
 
     rng = np.random.default_rng(4)
     K = np.array([[500.0, 0, 320], [0, 500.0, 120], [0, 0, 1]])

@@ -50,8 +50,9 @@ from mrslam.vo.mono_init import (
     triangulate,
     two_view,
 )
+from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import keypoint_arrays
-from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, match_by_projection, pnp_pose
+from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, pnp_pose
 from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
 __all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]

@@ -11,15 +11,26 @@ import numpy as np
 from mrslam.vo.stereo import SCALE_FACTOR
 
 
+def _pose_vectors(T_odom_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's (rvec, tvec) of the world-to-camera transform of T_odom_cam."""
+    Tcw = np.linalg.inv(T_odom_cam)
+    return cv2.Rodrigues(Tcw[:3, :3])[0], Tcw[:3, 3].reshape(3, 1).copy()
+
+
+def _pose_from_vectors(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """T_odom_cam from OpenCV's world-to-camera (rvec, tvec)."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return np.linalg.inv(T)
+
+
 def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,
              iterations: int, reprojection_px: float) -> tuple[np.ndarray | None, np.ndarray]:
     """T_odom_cam from 3-D points P and their pixels kp (octaves octv): PnP RANSAC from T_guess, LM on its
     inliers, inliers re-selected with the refined pose (2.45 px x octave scale), LM once more. Returns
     (pose or None, the re-selected inliers' indices)."""
     uv = np.asarray(kp, np.float64)
-    Tcw = np.linalg.inv(T_guess)
-    rvec = cv2.Rodrigues(Tcw[:3, :3])[0]
-    tvec = Tcw[:3, 3].reshape(3, 1).copy()
+    rvec, tvec = _pose_vectors(T_guess)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv, K, None, rvec, tvec, useExtrinsicGuess=True,
                                              iterationsCount=iterations, reprojectionError=reprojection_px,
                                              confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -32,14 +43,7 @@ def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_g
     inl2 = np.flatnonzero(err < 2.45 * SCALE_FACTOR ** np.asarray(octv).astype(np.float64))
     if len(inl2) >= 6:
         rvec, tvec = cv2.solvePnPRefineLM(P[inl2], uv[inl2], K, None, rvec, tvec)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-    return np.linalg.inv(T), inl2
-
-
-def _pose_vectors(T_odom_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    Tcw = np.linalg.inv(T_odom_cam)
-    return cv2.Rodrigues(Tcw[:3, :3])[0], Tcw[:3, 3].reshape(3, 1).copy()
+    return _pose_from_vectors(rvec, tvec), inl2
 
 
 def guided_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,
@@ -62,9 +66,7 @@ def guided_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, 
         if th is None:
             break
         rvec, tvec = cv2.solvePnPRefineLM(P[sel], uv[sel], K, None, rvec, tvec)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-    return np.linalg.inv(T), sel
+    return _pose_from_vectors(rvec, tvec), sel
 
 
 def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, octv: np.ndarray, Z: np.ndarray,
