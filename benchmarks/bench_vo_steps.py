@@ -27,20 +27,16 @@ import cv2
 import numpy as np
 from _common import ROOT, save
 
-from mrslam.config import Config
+from mrslam.config import load_config
 from mrslam.io import KittiSequence, read_kitti
 from mrslam.vo.tracker import StereoVO
 
 
 def variant(spec: str):
-    """``NAME:KEY=VALUE,...`` -> (name, Config().vo with those settings)."""
+    """``NAME:KEY=VALUE,...`` -> (name, the vo section with those settings: ``load_config``'s typed, checked
+    ``vo.KEY=VALUE`` overrides)."""
     name, _, kv = spec.partition(":")
-    cfg = Config().vo
-    for item in filter(None, kv.split(",")):
-        key, value = item.split("=")
-        cur = getattr(cfg, key)
-        setattr(cfg, key, value.lower() in ("1", "true") if isinstance(cur, bool) else type(cur)(value))
-    return name or "default", cfg
+    return name or "default", load_config(overrides=[f"vo.{item}" for item in kv.split(",") if item]).vo
 
 
 def step_errors(P: np.ndarray, G: np.ndarray) -> dict:
