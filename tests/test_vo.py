@@ -91,6 +91,31 @@ def test_keyframe_persistence_roundtrip(tmp_path):
         back.load(1)
 
 
+def test_map_index_is_the_json_of_its_entries(tmp_path):
+    """index.json, built from each entry's text once, holds the same bytes ``write_json_atomic`` writes for its
+    content, after each append and after the map is opened again and appended to (a NaN time as null)."""
+    import json
+
+    from mrslam.io.atomic import write_json_atomic
+
+    n = 5
+    kf = Keyframe(0, 0, 3, float("nan"), np.eye(4), np.zeros((n, 2), np.float32), np.zeros(n, np.int8),
+                  np.zeros((n, 32), np.uint8), np.zeros((n, 3), np.float32), np.zeros(n, np.float32),
+                  np.zeros(n, np.float32), segment=0)
+    store = MapStore(tmp_path / "map")
+    for i in range(4):
+        if i == 2:
+            store = MapStore(tmp_path / "map")  # reopened: the earlier entries' texts from the file's content
+        store.append(Keyframe(**{**kf.__dict__, "index": i, "frame": 3 + 7 * i, "t": kf.t if i == 0 else 0.1 * i,
+                                 "segment": i // 3}))
+        got = (tmp_path / "map" / "index.json").read_text()
+        write_json_atomic(tmp_path / "want.json", {"format": "mrslam-map-1", "keyframes": store.entries})
+        assert got == (tmp_path / "want.json").read_text()
+    d = json.loads(got)
+    assert [e["frame"] for e in d["keyframes"]] == [3, 10, 17, 24] and d["keyframes"][0]["t"] is None
+    assert [e["segment"] for e in d["keyframes"]] == [0, 0, 0, 1]
+
+
 def test_black_frame_relocalises_on_real_kitti(kitti_root):
     """A black frame loses tracking; the next frame is found again on the segment's own keyframes (PnP on
     their points), so the map goes on in the same segment instead of a new one."""

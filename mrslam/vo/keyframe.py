@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mrslam.errors import DatasetError
-from mrslam.io.atomic import write_bytes_atomic, write_json_atomic
+from mrslam.io.atomic import finite_json, write_bytes_atomic, write_text_atomic
 
 MAP_FORMAT = "mrslam-map-1"
 
@@ -75,6 +75,19 @@ def keyframe_path(folder: str | Path, index: int) -> Path:
     return Path(folder) / f"kf_{index:06d}.npz"
 
 
+def _entry_text(entry: dict) -> str:
+    """One keyframe's entry as it stands in index.json's list (two levels in)."""
+    return "    " + json.dumps(finite_json(entry), indent=2, allow_nan=False).replace("\n", "\n    ")
+
+
+def _index_text(texts: list[str]) -> str:
+    """index.json from its entries' texts: the bytes ``write_json_atomic`` writes for the same content, without
+    serialising every earlier entry again at each keyframe (a long map's appends were quadratic)."""
+    if not texts:
+        return json.dumps({"format": MAP_FORMAT, "keyframes": []}, indent=2) + "\n"
+    return f'{{\n  "format": {json.dumps(MAP_FORMAT)},\n  "keyframes": [\n' + ",\n".join(texts) + "\n  ]\n}\n"
+
+
 class MapStore:
     """A robot's keyframe map on disk."""
 
@@ -82,6 +95,7 @@ class MapStore:
         self.folder = Path(folder)
         self.index_path = self.folder / "index.json"
         self.entries: list[dict] = []
+        self._texts: list[str] | None = None  # each entry's JSON as index.json holds it, made once
         if self.index_path.is_file():
             try:
                 d = json.loads(self.index_path.read_text())
@@ -101,8 +115,12 @@ class MapStore:
         if kf.index != len(self.entries):
             raise DatasetError(f"{self.folder}: keyframe {kf.index} appended after {len(self.entries)} keyframes")
         write_bytes_atomic(self.path(kf.index), kf.to_bytes())
-        self.entries.append({"index": kf.index, "frame": kf.frame, "t": kf.t, "segment": kf.segment})
-        write_json_atomic(self.index_path, {"format": MAP_FORMAT, "keyframes": self.entries})
+        entry = {"index": kf.index, "frame": kf.frame, "t": kf.t, "segment": kf.segment}
+        if self._texts is None:
+            self._texts = [_entry_text(e) for e in self.entries]
+        self.entries.append(entry)
+        self._texts.append(_entry_text(entry))
+        write_text_atomic(self.index_path, _index_text(self._texts))
 
     def load(self, index: int) -> Keyframe:
         p = self.path(index)

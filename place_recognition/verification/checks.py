@@ -169,11 +169,12 @@ def coverage(k_in: np.ndarray, k_all: np.ndarray, cells: tuple[int, int] = (8, 6
     lo, hi = k_all.min(0), k_all.max(0)
     span = np.maximum(hi - lo, 1e-9)
 
-    def occupied(k):
+    def occupied(k):  # the flat indices of the cells holding any of k
         g = np.clip(((k - lo) / span * np.array(cells)).astype(int), 0, np.array(cells) - 1)
-        return set(map(tuple, g))
+        return np.unique(g[:, 0] * cells[1] + g[:, 1])
 
-    cell = len(occupied(k_in) & occupied(k_all)) / max(1, len(occupied(k_all)))
+    held = occupied(k_all)
+    cell = len(np.intersect1d(occupied(k_in), held, assume_unique=True)) / max(1, len(held))
     h_in = cv2.contourArea(cv2.convexHull(k_in.astype(np.float32)))
     h_all = cv2.contourArea(cv2.convexHull(k_all.astype(np.float32)))
     return cell, float(h_in / h_all) if h_all > 0 else 0.0
