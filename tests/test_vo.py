@@ -89,6 +89,10 @@ def test_keyframe_persistence_roundtrip(tmp_path):
 
     with pytest.raises(DatasetError, match="kf_000001.npz"):
         back.load(1)
+    p0 = tmp_path / "map" / "kf_000000.npz"
+    p0.write_bytes(p0.read_bytes()[:300])  # a truncated file (a zip without its directory)
+    with pytest.raises(DatasetError, match="kf_000000.npz: corrupt keyframe file"):
+        back.load(0)
 
 
 def test_map_index_is_the_json_of_its_entries(tmp_path):
@@ -114,6 +118,30 @@ def test_map_index_is_the_json_of_its_entries(tmp_path):
     d = json.loads(got)
     assert [e["frame"] for e in d["keyframes"]] == [3, 10, 17, 24] and d["keyframes"][0]["t"] is None
     assert [e["segment"] for e in d["keyframes"]] == [0, 0, 0, 1]
+
+
+def test_keyframe_fields_read_alone_are_the_keyframes(tmp_path):
+    """Keyframe.read_fields (the live view's read) gives the metadata and the named arrays of the whole record,
+    and a damaged file the one-line error naming it."""
+    from mrslam.errors import DatasetError
+
+    rng = np.random.default_rng(3)
+    n = 40
+    kf = Keyframe(2, 7, 31, 3.1, rng.random((4, 4)), rng.random((n, 2)).astype(np.float32),
+                  rng.integers(0, 8, n).astype(np.int8), rng.integers(0, 255, (n, 32)).astype(np.uint8),
+                  rng.random((n, 3)).astype(np.float32), rng.random(n).astype(np.float32),
+                  rng.random(n).astype(np.float32), segment=2, extra={"words": np.arange(n)})
+    store = MapStore(tmp_path / "map")
+    for i in range(8):
+        store.append(Keyframe(**{**kf.__dict__, "index": i}))
+    meta, got = Keyframe.read_fields(store.path(7), ("T_odom_cam", "points_cam"))
+    whole = store.load(7)
+    assert (meta["robot"], meta["index"], meta["frame"], meta["t"], meta["segment"]) == (2, 7, 31, 3.1, 2)
+    assert set(got) == {"T_odom_cam", "points_cam"}
+    assert np.array_equal(got["T_odom_cam"], whole.T_odom_cam) and np.array_equal(got["points_cam"], whole.points_cam)
+    store.path(3).write_bytes(store.path(3).read_bytes()[:200])
+    with pytest.raises(DatasetError, match="kf_000003.npz: corrupt keyframe file"):
+        Keyframe.read_fields(store.path(3), ("T_odom_cam",))
 
 
 def test_black_frame_relocalises_on_real_kitti(kitti_root):

@@ -44,17 +44,17 @@ class RunViewFeed:
 
         self.dt[(r, k)] = dt
         path = keyframe_path(self.map_root / f"robot_{r}" / "map", k)
-        try:
-            kf = Keyframe.from_bytes(path.read_bytes(), str(path))
+        try:  # (the pose and the points only: the descriptors are most of the file)
+            meta, kf = Keyframe.read_fields(path, ("T_odom_cam", "points_cam"))
         except (OSError, MrslamError):  # the view must never stop a run (a keyframe not readable)
             return
         try:
-            left, _right = self.seq.image_paths(int(kf.frame))
+            left, _right = self.seq.image_paths(int(meta["frame"]))
             img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
         except (AttributeError, MrslamError):  # a recording without image files (EuRoC, a bag): read it
-            img = self.seq.read(int(kf.frame)).left
+            img = self.seq.read(int(meta["frame"])).left
         self._clock(dt)
-        self.view.keyframe(r, k, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K)
+        self.view.keyframe(r, k, kf["T_odom_cam"], kf["points_cam"], img, self.seq.calib.K)
 
     def final(self, rr, scheme: str) -> None:
         """The run's report (:class:`mrslam.eval.report.RunReport`): each aligned robot moved to the back

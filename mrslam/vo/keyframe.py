@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,10 +56,20 @@ class Keyframe:
             meta = json.loads(str(z["meta"]))
             arrays = {k: z[k] for k in cls.ARRAYS}
             extra = {k[6:]: z[k] for k in z.files if k.startswith("extra_")}
-        except (ValueError, KeyError, OSError) as e:
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as e:
             raise DatasetError(f"{where}: corrupt keyframe file ({e})") from None
         return cls(meta["robot"], meta["index"], meta["frame"], meta["t"], extra=extra, segment=meta["segment"],
                    **arrays)
+
+    @staticmethod
+    def read_fields(path: str | Path, names: tuple[str, ...]) -> tuple[dict, dict[str, np.ndarray]]:
+        """(its metadata: robot, index, frame, t, segment; the arrays ``names``) of a keyframe file, the other
+        arrays left unread (a viewer needs the pose and the points, not the descriptors)."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return json.loads(str(z["meta"])), {k: z[k] for k in names}
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as e:
+            raise DatasetError(f"{path}: corrupt keyframe file ({e})") from None
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Keyframe):
