@@ -121,6 +121,13 @@ def print_run(rep: dict, out: Path) -> None:
     world = (rep.get("backend") or {}).get("world_scale", "")
     if "ate_keyframes_aligned_sim3_m" in a and "monocular" in world:  # the SE(3) figure is in a robot's unit
         rows.append(("  after Sim(3)", f"{a['ate_keyframes_aligned_sim3_m']:.2f} m (the world frame is in {world})"))
+    cpu = rep.get("cpu_s") or {}
+    if cpu.get("robots"):
+        r = cpu["robots_by_role_s"]
+        served = sum(v for k, v in r.items() if k.startswith("served_"))
+        rows.append(("CPU", f"{cpu['total_s']:.0f} s, {cpu['per_frame_ms']:.0f} ms per frame (VO {r['vo_s']:.0f} s, "
+                            f"serving queries {served:.0f} s, add-queries {r['add_query_s']:.0f} s, start-up "
+                            f"{r['startup_s']:.0f} s, the runner {cpu['runner_s']:.0f} s; report.json cpu_s)"))
     if rep.get("warnings"):
         rows.append(("warnings", f"{len(rep['warnings'])} (see report.json)"))
     rows.append(("outputs", f"{out}/ (merged.kitti.txt, robot_*.kitti.txt, closures.csv, report.json, plots/, "

@@ -7,6 +7,7 @@ the writers of the run directory (:mod:`mrslam.io.rundir`) put its parts on disk
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,6 +167,24 @@ def relative(runs: dict, scheme: str, kf_time, kf_frame, gt, window_s: float, un
     return rel
 
 
+def fleet_cpu(stats: dict, frames: int) -> dict:
+    """The fleet's CPU seconds by role, from each process's own accounting (its stats reply's "cpu"; the
+    runner's CPU up to this report): the sums over the robots per role, each robot's, and the fleet's CPU per
+    frame (on 2 cores, 40 frames/s, 4 cameras at 10 Hz, leaves 50 ms of CPU per frame)."""
+    robots = {r: s["cpu"] for r, s in stats.items() if isinstance(s.get("cpu"), dict)}
+    roles: dict[str, float] = {}
+    for c in robots.values():
+        for k in ("startup_s", "vo_s", "add_query_s", "align_s", "other_s"):
+            roles[k] = roles.get(k, 0.0) + float(c.get(k, 0.0))
+        for t, v in (c.get("served") or {}).items():
+            roles[f"served_{t}_s"] = roles.get(f"served_{t}_s", 0.0) + float(v)
+    runner = time.process_time()
+    total = runner + sum(float(c.get("process_s", 0.0)) for c in robots.values())
+    return {"total_s": round(total, 3), "per_frame_ms": round(1e3 * total / max(frames, 1), 2),
+            "runner_s": round(runner, 3), "robots_by_role_s": {k: round(v, 3) for k, v in roles.items()},
+            "robots": robots}
+
+
 def _rejected(stats) -> dict:
     """The messages (or their contents) the fleet's members rejected, by reason, summed over the members."""
     out: dict[str, int] = {}
@@ -252,6 +271,7 @@ def compute_report(robots: dict[int, dict], seq, cfg, opts, parts, runs: dict, w
         "dead_robots": primary.dead,
         "query_timeouts": sum(len(a["timeouts"]) for a in primary.add_results) + primary.timeouts,
         "faults": _faults(primary, cfg, stats),
+        "cpu_s": fleet_cpu(stats, frames_total),
     }
     own = getattr(seq, "gt_own", None)  # recordings' ground truth in frames of their own (no shared world)
     if gt is None and own is not None:

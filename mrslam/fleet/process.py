@@ -13,6 +13,7 @@ import json
 import os
 import queue
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -77,9 +78,22 @@ class RobotProcess:
         self.t0 = float(self.seq.times_all[self.frames[0]]) if len(self.frames) else 0.0
         self.adds = 0
         self.worker_errors = 0  # jobs that failed (reported, counted, the worker goes on)
+        # CPU seconds by role (the stats reply's "cpu"): start-up (imports, the map, the vocabulary, the
+        # session: the process's CPU up to here), the VO loop (its thread's), the worker's jobs by kind
+        self.cpu = {"startup_s": time.process_time(), "vo_s": 0.0, "add_query_s": 0.0, "align_s": 0.0}
         self.ep.serve(robot_key(robot, "ctl"), self._on_control)
         self.worker = threading.Thread(target=self._work, daemon=True)
         self.worker.start()
+
+    def cpu_report(self) -> dict:
+        """This process's CPU seconds so far by role: start-up, the VO loop, the worker's add-queries and
+        alignments, the queries served by type, and the rest (zenoh's threads, subscribers, the control)."""
+        served = {t.lower(): round(v, 3) for t, v in self.ep.served_cpu_s().items()}
+        out = {k: round(v, 3) for k, v in self.cpu.items()}
+        total = time.process_time()
+        out.update(served=served, process_s=round(total, 3),
+                   other_s=round(total - sum(self.cpu.values()) - sum(served.values()), 3))
+        return out
 
     def _on_alive(self, name: str, alive: bool) -> None:
         r = member_id(name)
@@ -116,7 +130,7 @@ class RobotProcess:
                          t_ld_mean=float(np.mean(srv.t_ld)) if srv.t_ld else 0.0, adds=self.adds,
                          net=dict(self.ep.stats) | {"worker_errors": self.worker_errors},
                          handler_errors=self.ep.handler_errors[-10:],
-                         gone=sorted(self.node.gone))
+                         gone=sorted(self.node.gone), cpu=self.cpu_report())
         elif c == "quit":
             self.quit_evt.set()
         else:
@@ -126,6 +140,7 @@ class RobotProcess:
     def _work(self) -> None:
         while True:
             job = self.jobs.get()
+            c0 = time.thread_time()
             try:
                 if job[0] == "add":
                     kf = self.node.keyframes[job[1]]
@@ -141,6 +156,9 @@ class RobotProcess:
                     self.status(ev="error", msg=f"robot {self.robot}: {type(e).__name__}: {e}")
                 except Exception:  # noqa: BLE001 - (the session closing): the worker still goes on
                     pass
+            finally:
+                role = "add_query_s" if job[0] == "add" else "align_s"
+                self.cpu[role] += time.thread_time() - c0
 
     def _finish(self, cmd: dict) -> None:
         missing = self.graph.sync(cmd.get("robots", list(range(self.n))), cmd.get("sync_timeout_s", 5.0))
@@ -182,9 +200,11 @@ class RobotProcess:
             if i % 5 == 4 or i == len(self.frames) - 1:
                 self.status(ev="progress", dt=float(self.seq.times_all[f]) - self.t0, frames=i + 1)
 
+        c0 = time.thread_time()
         rep = run_vo(self.seq, self.dir, self.cfg, self.frames, self.robot, self.voc, on_keyframe, on_frame,
                      self.quit_evt.is_set, fresh=False,
                      mono=True if self.robot in self.spec.mono_robots else self.spec.mono)
+        self.cpu["vo_s"] = time.thread_time() - c0  # (with the keyframes' hooks: BoW, the map, the index)
         self.status(ev="vo_done", frames=rep["frames"], tracked=rep["tracked"], keyframes=rep["keyframes"],
                     vo_s=rep["vo_s"], loaded=False, events=rep["events"])
 

@@ -110,6 +110,10 @@ class Endpoint:
         self.members = members
         self.faults = faults or Faults()
         self.stats = {"retries": 0, "timeouts": 0, "dropped": 0, "handler_errors": 0}
+        # CPU seconds spent serving each query type (decoding, the handler, encoding the replies: the serving
+        # thread's own time, time.thread_time), for the fleet's CPU by role (report.json "cpu_s")
+        self.cpu_served: dict[str, float] = {}
+        self._cpu_lock = threading.Lock()
         # the queries served per sender (rate a second, burst): full queries (a verification each) and the others
         self.limits = {True: RateLimit(*verify_limit), False: RateLimit(*query_limit)}
         self.handler_errors: list[str] = []  # the reasons of this endpoint's handlers' failures (last 100 kept)
@@ -266,10 +270,17 @@ class Endpoint:
             return MsgType.ERROR, dict(reason=np.frombuffer(reason.encode("utf-8")[:ERROR_TEXT_MAX], np.uint8))
 
         def cb(query) -> None:
+            c0 = time.thread_time()
+            name = serve_one(query)
+            with self._cpu_lock:
+                self.cpu_served[name] = self.cpu_served.get(name, 0.0) + time.thread_time() - c0
+
+        def serve_one(query) -> str:
+            """One query answered; the name of its type (what its CPU is counted under)."""
             payload = query.payload
             m = self._decode(payload.to_bytes(), k, query=True) if payload is not None else None
             if m is None:
-                return
+                return "undecoded"
             lim = self.limits[m.type == MsgType.VERIFICATION_QUERY]
             if not lim.admit(m.sender, m.type):  # a flood: refused at once, its handler not run
                 self.received.reject("flood: over the query rate")
@@ -280,7 +291,7 @@ class Endpoint:
                 except Exception as e:  # noqa: BLE001 - a bad request must not take the robot down
                     out = error(self._failed(topic, m, e))  # (a rejection too: the asker need not wait it out)
             if out is None:
-                return
+                return m.type.name
             try:
                 encoded = [(mtype, self._encode(mtype, m.sender, **fields))
                            for mtype, fields in (out if isinstance(out, list) else [out])]
@@ -310,8 +321,14 @@ class Endpoint:
                 self.faults.later(send)
             else:
                 send()
+            return m.type.name
 
         self._keep.append(self.session.declare_queryable(k, cb))
+
+    def served_cpu_s(self) -> dict[str, float]:
+        """CPU seconds spent serving each query type so far (a copy)."""
+        with self._cpu_lock:
+            return dict(self.cpu_served)
 
     def _links_lose(self) -> bool:
         """Whether this endpoint's links lost a message: one of its queries went unanswered (adaptive mode)."""

@@ -28,6 +28,18 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     assert rep["bytes_per_query"]["partial_query"] > 0 and rep["query_timeouts"] == 0
     net = rep["network"]
     assert all(net[str(r)]["received"]["messages"].get("partial_query", 0) > 0 for r in range(3))
+    # each process's CPU by role: the VO loop, the queries it served (verifications where it was a candidate),
+    # start-up; the roles within its process's total, which with the runner's makes the fleet's
+    cpu = rep["cpu_s"]
+    assert set(cpu["robots"]) == {"0", "1", "2"}
+    for r, c in cpu["robots"].items():
+        parts = c["startup_s"] + c["vo_s"] + c["add_query_s"] + c["align_s"] + sum(c["served"].values())
+        assert c["vo_s"] > 1.0 and c["startup_s"] > 0.1 and c["served"]["partial_query"] > 0, (r, c)
+        assert parts <= c["process_s"] + 0.05 and abs(c["other_s"] - (c["process_s"] - parts)) < 0.01, (r, c)
+    served = {r: c["served"].get("verification_query", 0.0) for r, c in cpu["robots"].items()}
+    assert max(served.values()) > 0.1, served  # (robot 0's keyframes are robot 1's candidates and back)
+    assert abs(cpu["total_s"] - cpu["runner_s"] - sum(c["process_s"] for c in cpu["robots"].values())) < 0.01
+    assert cpu["per_frame_ms"] == round(1e3 * cpu["total_s"] / rep["frames"], 2)
     # an inter-robot closure between robots 0 and 1 was verified through the index and accepted
     with open(out / "closures.csv") as fh:
         rows = list(csv.DictReader(fh))

@@ -48,7 +48,8 @@ def test_the_standalone_add_query_worker_survives_a_failing_item_and_counts_it()
 def test_the_robot_process_worker_survives_a_failing_item_and_counts_it():
     sent = []
     proc = types.SimpleNamespace(node=_Node(), jobs=queue.Queue(), adds=0, worker_errors=0, robot=3,
-                                 status=lambda **ev: sent.append(ev), _finish=lambda cmd: None)
+                                 status=lambda **ev: sent.append(ev), _finish=lambda cmd: None,
+                                 cpu={"add_query_s": 0.0, "align_s": 0.0})
     for k in (0, 1, 2):
         proc.jobs.put(("add", k))
     t = _run(RobotProcess._work, proc)
@@ -58,3 +59,4 @@ def test_the_robot_process_worker_survives_a_failing_item_and_counts_it():
         t.join(0.05)
     assert proc.node.done == [0, 2] and proc.adds == 2 and proc.worker_errors == 1
     assert [e["ev"] for e in sent] == ["lookup", "add", "error", "lookup", "add"]
+    assert proc.cpu["add_query_s"] > 0 and proc.cpu["align_s"] == 0  # (each job's thread time, the failed one too)
