@@ -26,7 +26,9 @@ def add(sub, common) -> None:
     g.add_argument("--fast", action="store_true", help="as fast as the VO can")
     ro.add_argument("--linger", type=float, default=30.0, metavar="S",
                     help="keep serving this many seconds after the last add-query (default 30)")
-    ro.add_argument("--align-every", type=float, default=1.0, metavar="S", help="realign and rewrite outputs (1 s)")
+    ro.add_argument("--align-every", type=float, default=1.0, metavar="S",
+                    help="realign every S seconds (1 s), rewriting the outputs unless the last rewrite took over a "
+                    "tenth of the time since it began")
     ro.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                     help="wait this long for every member to come up (then go on without the missing ones)")
     ro.add_argument("--mono", action="store_true", help="monocular VO")

@@ -12,7 +12,8 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    drops no frame, shows its lag in its progress line, says once when it is a second behind, and reports
    the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
 3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
-   outputs atomically: incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
+   outputs atomically (an intermediate rewrite at most :data:`WRITE_DUTY` of its time: :func:`write_due`):
+   incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
    stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC); every
    ``sync_every_s`` it first fetches the live members' graphs (what lost publications missed);
    (a restart on the ``out`` of a previous life whose VO finished reloads that map instead);
@@ -68,6 +69,19 @@ from mrslam.vo.keyframe import Keyframe
 if TYPE_CHECKING:
     from mrslam.alignment import FleetAlignment
 
+#: an intermediate rewrite of a standalone robot's outputs takes at most this share of its time (the final one
+#: is always written): a long map's outputs grow, and rewriting them every second took a quarter of a live
+#: robot's CPU on the demo's render
+WRITE_DUTY = 0.1
+
+
+def write_due(now: float, last_end: float | None, last_s: float, duty: float = WRITE_DUTY) -> bool:
+    """Whether an intermediate rewrite of the outputs is due at ``now``: the first always; after that once the
+    time since the last one ended (``last_end``) is at least (1 - duty) / duty times what it took (``last_s``),
+    so that the rewrites take at most ``duty`` of the robot's time."""
+    return last_end is None or now - last_end >= last_s * (1.0 - duty) / duty
+
+
 class StandaloneRobot:
     """One robot of a fleet without a runner (see the module docstring)."""
 
@@ -106,6 +120,8 @@ class StandaloneRobot:
         self.roster = Membership(self.robot, self.n, opts.replicas > 1, opts.handoff_settle_s)
         self.closure_seen: dict[tuple, float] = {}  # closure -> when this robot first heard of it
         self.alignments: list[dict] = []
+        # the intermediate rewrites of the outputs: how many, their time, how many were skipped (write_due)
+        self.writes = {"count": 0, "s": 0.0, "skipped": 0, "last_end": None, "last_s": 0.0}
         self.aligned_closures: set[tuple] = set()  # closures some alignment already used
         self.queries: list[dict] = []
         self.merged_ate: dict | None = None
@@ -351,7 +367,16 @@ class StandaloneRobot:
         with self.lock:
             self.last_alignment = {"t": t_done, "components": comps,
                                    "accepted": sum(1 for c in res.closures if c.status == "accepted")}
-        self._write(al, final)
+        w = self.writes
+        if final or write_due(self._now(), w["last_end"], w["last_s"]):
+            t_w = self._now()
+            self._write(al, final)
+            w["last_end"] = self._now()
+            w["last_s"] = w["last_end"] - t_w
+            w["count"] += 1
+            w["s"] += w["last_s"]
+        else:
+            w["skipped"] += 1
         if self.view is not None:
             self._show_alignment(al)
         return al
@@ -426,6 +451,7 @@ class StandaloneRobot:
                              "accepted": sum(1 for r in res.closures if r.status == "accepted"),
                              "found_by_this_robot": len(self.node.closures)},
                 "alignments": al, "alignment_latency_s_median": float(np.median(lat)) if lat else None,
+                "output_writes": {k: self.writes[k] for k in ("count", "s", "skipped")},  # (before this one)
                 "world_scale": res.world_scale, "backend": res.summary(), "wall_s": self._now(),
                 "camera_pace": self.pace.to_dict() if self.pace is not None else None}
 

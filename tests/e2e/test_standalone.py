@@ -62,6 +62,8 @@ def test_three_standalone_robots_map_and_align_without_a_runner(world, tmp_path)
         assert rep["closures"]["accepted"] >= 10 and rep["aligned_robots"] == [0, 1], rep
         assert rep["ate_merged_keyframes"]["se3_m"] < 0.5, rep["ate_merged_keyframes"]
         assert len(rep["alignments"]) >= 2  # online: realigned while mapping, and at the end
+        w = rep["output_writes"]  # every alignment before the last rewrote the outputs or skipped it (write_due)
+        assert w["count"] >= 1 and w["count"] + w["skipped"] == len(rep["alignments"]) - 1, (w, rep["alignments"])
     # each robot's own alignment of the fleet: the same keyframes aligned, to a few centimetres
     from mrslam.io.rundir import read_run_dir
 
