@@ -54,13 +54,14 @@ class VOConfig:
     local_ba_iterations: int = field(default=5, metadata=_range(1, 100))
     # ... far points (far_point_baselines) enter with their bearings only (projection factors, no disparity)
     local_ba_far_bearing_only: bool = True
-    # stereo tracking: the pose of a frame matched by projection around the motion model's prediction refined
-    # from that prediction (rounds of Levenberg-Marquardt on the matches under 8 / 4 / 2.45 px x octave scale)
-    # instead of PnP RANSAC, which runs only when that keeps under half the matches; false = RANSAC always
+    # stereo and monocular tracking: the pose of a frame matched by projection around the motion model's
+    # prediction refined from that prediction (rounds of Levenberg-Marquardt on the matches under 8 / 4 / 2.45 px
+    # x octave scale) instead of PnP RANSAC, which runs only when that keeps under half the matches; false =
+    # RANSAC always
     track_from_prediction: bool = True
     # ... and tracked on the reference keyframe (descriptor matching, no prediction) when the prediction's
     # inliers fall under this share of the last frame's (a turn the motion model did not see coming), if that
-    # finds more; 0 = only under the minimum of inliers
+    # finds more (monocular: PnP RANSAC on the same matches instead); 0 = only under the minimum of inliers
     track_drop_ratio: float = field(default=0.25, metadata=_range(0.0, 1.0))
 
 

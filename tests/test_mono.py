@@ -177,3 +177,75 @@ def test_epipolar_matching_gives_the_all_against_all_matches(motion):
     assert len(ref) > 200
     np.testing.assert_array_equal(got, ref)
     assert len(local) > len(got)  # the candidates alone keep some that are not distinct among all
+
+
+def _mono_state(upto: int):
+    """A monocular VO run over real KITTI 00 frames 500..upto-1 and the next frame's features, its motion model's
+    prediction and its matches found by projection around that prediction, as ``MonoVO._process`` finds them."""
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.vo.mono import MonoVO
+
+    seq = KittiSequence.open(need_data("kitti_mono"), "00")
+    c = seq.calib
+    vo = MonoVO(c.K, c.width, c.height, Config().vo)
+    res = [vo.process(seq.read(i)) for i in range(500, upto)]
+    assert res[-1].status in ("ok", "keyframe") and vo.T_prev is not None and vo.last_inliers > 0
+    kp, octv, desc = vo._features(seq.read(upto).left)
+    T_pred = vo.T_last @ (np.linalg.inv(vo.T_prev) @ vo.T_last)
+    pids, fi = vo._match_projected(vo._local_points(), kp, octv, desc, T_pred)
+    return vo, seq, kp, octv, fi, pids, T_pred
+
+
+def _pose_gap(A, B):
+    """(rotation in deg, translation distance) between two poses."""
+    from mrslam.vo.mono import _rot_deg
+
+    D = np.linalg.inv(A) @ B
+    return _rot_deg(D[:3, :3]), float(np.linalg.norm(D[:3, 3]))
+
+
+def test_mono_pose_from_the_prediction_agrees_with_ransac_and_falls_back_when_wrong():
+    """Real KITTI 00: a frame matched by projection around the motion model's prediction takes its pose from that
+    prediction (no RANSAC), within 0.05 deg and 1 % of the step of PnP RANSAC's on the same matches, keeping at
+    least as many inliers. Given a prediction 4 deg off (60 px in the image) or a sudden drop of inliers against
+    the last frame's, the same call takes RANSAC's pose instead (the stats do not count it as from the
+    prediction), and that pose is still the right one."""
+    vo, seq, kp, octv, fi, pids, T_pred = _mono_state(520)
+    step = float(np.linalg.norm((np.linalg.inv(vo.T_prev) @ vo.T_last)[:3, 3]))
+    T_r, inl_r = vo._pnp(pids, kp, octv, fi, T_pred)
+    n0 = vo.stats.guided
+    T_g, inl_g = vo._pose_from_prediction(pids, kp, octv, fi, T_pred)
+    assert vo.stats.guided == n0 + 1
+    rot, dist = _pose_gap(T_g, T_r)
+    assert rot < 0.05 and dist < 0.01 * step, (rot, dist, step)
+    assert len(inl_g) >= 0.5 * len(pids) and len(inl_g) >= 0.95 * len(inl_r)
+    # a prediction 4 deg off in yaw: the refinement from it keeps few matches, RANSAC takes over
+    import cv2
+
+    wrong = T_pred.copy()
+    wrong[:3, :3] = T_pred[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.radians(4.0), 0.0]))[0]
+    T_f, inl_f = vo._pose_from_prediction(pids, kp, octv, fi, wrong)
+    assert vo.stats.guided == n0 + 1
+    rot, dist = _pose_gap(T_f, T_r)
+    assert rot < 0.05 and dist < 0.01 * step and len(inl_f) >= 0.95 * len(inl_r), (rot, dist)
+    # the drop check: the last frame had four times as many inliers as the prediction keeps now
+    vo.last_inliers = 4 * len(pids) + 4
+    vo._pose_from_prediction(pids, kp, octv, fi, T_pred)
+    assert vo.stats.guided == n0 + 1
+    # off: RANSAC always
+    vo.last_inliers, vo.cfg.track_from_prediction = 0, False
+    vo._pose_from_prediction(pids, kp, octv, fi, T_pred)
+    assert vo.stats.guided == n0 + 1
+
+
+def test_mono_tracking_takes_its_poses_from_the_prediction_on_real_frames():
+    """Real KITTI 00 500-559: every tracked frame but the first after the initialisation (its motion model spans
+    the initialisation's two views: from it, frame 503's pose was 1.2 deg off and the stretch's ATE 1.5 %) and
+    at most three more takes its pose from the prediction, and the stretch's Sim(3) ATE stays under 0.5 % of the
+    path (0.24 %; PnP RANSAC on every frame: 0.28 %)."""
+    vo, res, fr, seg, rep = _mono_run(range(500, 560))
+    tracked = sum(r.status in ("ok", "keyframe") and not r.relocalised for r in res[1:])
+    assert len(fr) == 60 and vo.stats.lost == 0
+    assert vo.stats.guided >= tracked - 4, (vo.stats.guided, tracked)
+    assert rep["ate_sim3_pct"] < 0.5, rep

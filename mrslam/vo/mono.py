@@ -8,8 +8,10 @@ points, keyframes, triangulation of new points, windowed bundle adjustment (GTSA
   triangulated and the map scaled so that the median depth of the first keyframe is 1 (the segment's scale
   is unknown: all of its points and poses share one arbitrary unit).
 * Tracking: the local map (points seen by the last keyframes) projected with a constant-velocity prediction
-  and matched by descriptor within a radius; PnP RANSAC + LM refinement; a fallback against the newest
-  keyframe's points by descriptor alone.
+  and matched by descriptor within a radius; the pose refined from the prediction without RANSAC
+  (``vo.track_from_prediction``, ``pose.guided_pose``), PnP RANSAC + LM refinement when that keeps too few or
+  drops against the last frame (``vo.track_drop_ratio``) and on the first frame after an initialisation or a
+  relocalisation; a fallback against the local map's points by descriptor alone.
 * Keyframes: when the tracked share of the reference keyframe's points drops, after a number of frames, or
   a rotation. New points are triangulated between the new keyframe and the two previous ones (descriptor
   matches of unassociated features, mutual nearest under a ratio test, that satisfy the epipolar constraint,
@@ -50,6 +52,7 @@ from mrslam.vo.mono_init import (
     triangulate,
     two_view,
 )
+from mrslam.vo.pose import guided_pose
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, pnp_pose
@@ -140,6 +143,9 @@ class MonoVO(TimedVO):
         self.track: list[tuple[int, int, np.ndarray]] = []  # (frame, keyframe position in kfs, T_kf_cam)
         self.pose_at_loss = np.eye(4)
         self.t_ba = 0.0
+        # the last tracked frame's inliers, for the drop check (0 after a loss: the first frame tracked after an
+        # initialisation or a relocalisation takes RANSAC's pose)
+        self.last_inliers = 0
 
     # ------------------------------------------------------------------ helpers
     def _features(self, img):
@@ -168,6 +174,21 @@ class MonoVO(TimedVO):
             return None, np.zeros(0, np.int64)
         return pnp_pose(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_guess, iterations=150,
                         reprojection_px=2.5)
+
+    def _pose_from_prediction(self, pids, kp, octv, fi, T_pred):
+        """The pose of a frame matched by projection around ``T_pred``: with ``vo.track_from_prediction`` the
+        prediction refined without RANSAC (``pose.guided_pose``), taken when it keeps at least half the matches
+        and ``min_inliers`` and not under ``vo.track_drop_ratio`` of the last frame's inliers (the drop check: a
+        turn the motion model did not see coming); else PnP RANSAC on the same matches. The first frame tracked
+        after an initialisation or a relocalisation (no last frame's inliers) takes RANSAC's: its motion model
+        is not one frame's (the initialisation's spans its two views; real KITTI 00 frame 503: 1.2 deg off)."""
+        if self.cfg.track_from_prediction and self.last_inliers > 0 and len(pids) >= 6:
+            T, inl = guided_pose(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_pred)
+            if (T is not None and len(inl) >= max(self.min_inliers, 0.5 * len(pids))
+                    and len(inl) >= self.cfg.track_drop_ratio * self.last_inliers):
+                self.stats.guided += 1
+                return T, inl
+        return self._pnp(pids, kp, octv, fi, T_pred)
 
     # ------------------------------------------------------------------ keyframes and the map
     def _insert_kf(self, frame, T, kp, octv, desc, pids, fi) -> _KF:
@@ -272,6 +293,7 @@ class MonoVO(TimedVO):
                 self._emit(k)  # the segment ends: its keyframes are final
         self.T_last = self.T_prev = None
         self.init_ref = None
+        self.last_inliers = 0
         return FrameResult(frame.index, frame.t, None, "lost", 0, self.segment, msg)
 
     def _initialise(self, frame, kp, octv, desc) -> FrameResult:
@@ -396,7 +418,8 @@ class MonoVO(TimedVO):
         T_pred = self.T_last @ vel
         ids = self._local_points()
         pids, fi = self._match_projected(ids, kp, octv, desc, T_pred)
-        T, inl = self._pnp(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers else (None, [])
+        T, inl = (self._pose_from_prediction(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers
+                  else (None, []))
         if T is None or len(inl) < self.min_inliers:  # relocalise: the whole local map by descriptor alone
             if len(ids):
                 D = np.take(self.map.D, ids, axis=0)
@@ -407,6 +430,7 @@ class MonoVO(TimedVO):
             return self._lose(frame, f"frame {frame.index}: {len(inl)} PnP inliers (< {self.min_inliers}); "
                                      "tracking lost")
         pids, fi = pids[inl], fi[inl]
+        self.last_inliers = len(inl)
         step = np.linalg.inv(self.T_last) @ T
         if _rot_deg(step[:3, :3]) > 20.0:
             return self._lose(frame, f"frame {frame.index}: implausible rotation ({_rot_deg(step[:3, :3]):.1f} deg);"
