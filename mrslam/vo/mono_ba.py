@@ -34,6 +34,7 @@ def bundle_adjust(self) -> None:
     fixed = _gauge(self, gtsam, graph, values, seg, used_kf, fixed)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(self.ba_iterations)
+    params.setRelativeErrorTol(self.ba_min_decrease)  # (an early stop: MonoVO.ba_min_decrease)
     try:
         res = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     except RuntimeError:  # an indeterminate system (a point seen along one ray): keep the estimates
