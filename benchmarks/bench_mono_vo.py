@@ -1,5 +1,7 @@
 """Monocular VO speed on one core (OpenCV one thread, the process pinned to one CPU where the OS allows) and
-accuracy on the real KITTI 00 left images 500-799 (../shared/data/kitti_mono, or MRSLAM_DATA).
+accuracy on the real KITTI 00 left images 500-799 (../shared/data/kitti_mono, or MRSLAM_DATA); another stretch
+with ``--kitti --sequence --frames`` (the held-out check: ``--kitti ../shared/data/kitti_mono07 --sequence 07
+--frames 0:160``, saved as mono_vo_vs_baseline_07_0-160).
 
 Targets: >= 20 frames/s at 1241x376 (issue 38; issue 20's was 10); every frame tracked or the loss said; ATE
 after Sim(3) alignment <= 1 % of the 198 m travelled. Images are decoded before timing: VO time only.
@@ -79,13 +81,16 @@ def main() -> None:
     ap.add_argument("--code", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    # (another stretch, e.g. the held-out KITTI 07 0:160 in kitti_mono07, is saved under its own name)
+    tag = ("" if (args.sequence, args.frames) == ("00", "500:800")
+           else f"_{args.sequence}_{args.frames.replace(':', '-')}")
     if args.json:
         print(json.dumps(measure(args.kitti, args.sequence, args.frames)))
         return
     if not args.baseline_code:
         r = measure(args.kitti, args.sequence, args.frames)
         show(r)
-        save("mono_vo", {k: v for k, v in r.items() if k not in ("width", "height", "vo_s")})
+        save("mono_vo" + tag, {k: v for k, v in r.items() if k not in ("width", "height", "vo_s")})
         return
 
     def child(code: str) -> dict:
@@ -109,7 +114,7 @@ def main() -> None:
     res["same_trajectory"] = res["current"]["trajectory_sha256"] == res["baseline"]["trajectory_sha256"]
     print(f"speed current/baseline: {res['speed_ratio']:.2f} (wall), {res['cpu_speed_ratio']:.2f} (CPU time); "
           f"the same trajectory to the bit: {res['same_trajectory']}")
-    save("mono_vo_vs_baseline", {"frames": args.frames, **res})
+    save("mono_vo_vs_baseline" + tag, {"sequence": args.sequence, "frames": args.frames, **res})
 
 
 if __name__ == "__main__":
