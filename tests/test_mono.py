@@ -249,3 +249,43 @@ def test_mono_tracking_takes_its_poses_from_the_prediction_on_real_frames():
     assert len(fr) == 60 and vo.stats.lost == 0
     assert vo.stats.guided >= tracked - 4, (vo.stats.guided, tracked)
     assert rep["ate_sim3_pct"] < 0.5, rep
+
+
+def test_mono_ba_stops_early_at_the_same_error(monkeypatch):
+    """Real KITTI 00 500-539: every windowed BA problem, optimised as the VO does (stopped once an iteration gains
+    under MonoVO.ba_min_decrease) and again to GTSAM's default tolerance (1e-5) within the same iteration cap:
+    each final error within 0.01 % of the latter's, in fewer iterations over all (the third iteration gains
+    under 0.01 % on these windows)."""
+    import gtsam
+
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.vo.mono import MonoVO
+
+    captured = []
+    real = gtsam.LevenbergMarquardtOptimizer
+
+    def capture(graph, values, params):
+        captured.append((graph.clone(), gtsam.Values(values), params))
+        return real(graph, values, params)
+
+    monkeypatch.setattr(gtsam, "LevenbergMarquardtOptimizer", capture)
+    seq = KittiSequence.open(need_data("kitti_mono"), "00")
+    c = seq.calib
+    vo = MonoVO(c.K, c.width, c.height, Config().vo)
+    for i in range(500, 540):
+        vo.process(seq.read(i))
+    monkeypatch.undo()
+    assert len(captured) >= 5
+    its = {"early": 0, "full": 0}
+    for graph, values, params in captured:
+        assert params.getRelativeErrorTol() == vo.ba_min_decrease > 1e-5
+        early = real(graph, values, params)
+        e_early = graph.error(early.optimize())
+        params.setRelativeErrorTol(1e-5)
+        full = real(graph, values, params)
+        e_full = graph.error(full.optimize())
+        assert e_early <= 1.0001 * e_full, (e_early, e_full)
+        its["early"] += early.iterations()
+        its["full"] += full.iterations()
+    assert its["early"] < 0.85 * its["full"], its
