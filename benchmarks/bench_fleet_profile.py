@@ -7,7 +7,7 @@ a bare ``Thread.run``; queues, conditions, events and sleeps are waits). The sha
 the robots (the runner apart); py-spy samples by the wall clock, so on a loaded machine a stage that waits for a
 core counts as busy too: compare stages within one run. The CPU itself, by role: ``bench_fleet_cpu.py``
 (report.json's ``cpu_s``; over a whole render of KITTI 00 py-spy gave the VO 82 % of the robots' busy samples,
-their own CPU accounting 67 % of the robots' CPU, 60 % of the fleet's).
+their own CPU accounting 68 % of the robots' CPU, 60 % of the fleet's).
 
     python benchmarks/bench_fleet_profile.py --kitti ROOT --sequence 00 --vocabulary V.npz [--robots 4]
         [--robot-frames 0:150,...] [--rate 50] [--py-spy PATH]

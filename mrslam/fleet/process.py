@@ -78,8 +78,9 @@ class RobotProcess:
         self.t0 = float(self.seq.times_all[self.frames[0]]) if len(self.frames) else 0.0
         self.adds = 0
         self.worker_errors = 0  # jobs that failed (reported, counted, the worker goes on)
-        # CPU seconds by role (the stats reply's "cpu"): start-up (imports, the map, the vocabulary, the
-        # session: the process's CPU up to here), the VO loop (its thread's), the worker's jobs by kind
+        # CPU seconds by role (the stats reply's "cpu"): start-up (imports, the configuration, the sequence, the
+        # vocabulary, the session: the process's CPU up to here; a saved map is loaded later, under "other"),
+        # the VO loop (its thread's), the worker's jobs by kind
         self.cpu = {"startup_s": time.process_time(), "vo_s": 0.0, "add_query_s": 0.0, "align_s": 0.0}
         self.ep.serve(robot_key(robot, "ctl"), self._on_control)
         self.worker = threading.Thread(target=self._work, daemon=True)

@@ -70,8 +70,8 @@ if TYPE_CHECKING:
     from mrslam.alignment import FleetAlignment
 
 #: an intermediate rewrite of a standalone robot's outputs takes at most this share of its time (the final one
-#: is always written): a long map's outputs grow, and rewriting them every second took a quarter of a live
-#: robot's CPU on the demo's render
+#: is always written): a long map's outputs grow, and rewriting them every second took 18 % of a live robot's
+#: busy samples (py-spy) on the demo's render
 WRITE_DUTY = 0.1
 
 

@@ -1,6 +1,6 @@
 """A standalone robot realigns every tick but rewrites its outputs only while the rewrites take at most a tenth
-of its time (the final rewrite always): the outputs of a long map grow, and rewriting them every second took a
-quarter of a live robot's CPU."""
+of its time (the final rewrite always): the outputs of a long map grow, and rewriting them every second took
+18 % of a live robot's busy samples (py-spy) on the demo's render."""
 
 from __future__ import annotations
 
