@@ -53,7 +53,7 @@ from mrslam.vo.mono_init import (
     triangulate,
     two_view,
 )
-from mrslam.vo.pose import guided_pose
+from mrslam.vo.pose import pose_from_prediction
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import keypoint_arrays
 from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, pnp_pose
@@ -188,9 +188,9 @@ class MonoVO(TimedVO):
         after an initialisation or a relocalisation (no last frame's inliers) takes RANSAC's: its motion model
         is not one frame's (the initialisation's spans its two views; real KITTI 00 frame 503: 1.2 deg off)."""
         if self.cfg.track_from_prediction and self.last_inliers > 0 and len(pids) >= 6:
-            T, inl = guided_pose(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_pred)
-            if (T is not None and len(inl) >= max(self.min_inliers, 0.5 * len(pids))
-                    and len(inl) >= self.cfg.track_drop_ratio * self.last_inliers):
+            T, inl = pose_from_prediction(np.take(self.map.P, pids, axis=0), kp[fi], octv[fi], self.K, T_pred,
+                                          self.min_inliers)
+            if T is not None and len(inl) >= self.cfg.track_drop_ratio * self.last_inliers:
                 self.stats.guided += 1
                 return T, inl
         return self._pnp(pids, kp, octv, fi, T_pred)

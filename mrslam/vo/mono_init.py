@@ -10,6 +10,8 @@ import math
 import cv2
 import numpy as np
 
+from place_recognition.verification import hamming_distances
+
 CHI2_1, CHI2_2 = 3.841, 5.991
 
 
@@ -153,18 +155,6 @@ def match_epipolar(F: np.ndarray, e_b: np.ndarray, pa: np.ndarray, pb: np.ndarra
     return np.stack([a[good], b[good]], 1).astype(np.int64)
 
 
-def _hamming_rows(d: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """(len(d), len(D)) uint16 Hamming distances of 32-byte descriptors: per 64-bit word a popcount, two words
-    summed in uint8 (at most 128), D's words laid out as rows so that each pass runs along contiguous memory."""
-    a = np.ascontiguousarray(d).view(np.uint64)
-    b = np.ascontiguousarray(np.ascontiguousarray(D).view(np.uint64).T)
-    x = np.bitwise_count(a[:, 0, None] ^ b[0])
-    x += np.bitwise_count(a[:, 1, None] ^ b[1])
-    y = np.bitwise_count(a[:, 2, None] ^ b[2])
-    y += np.bitwise_count(a[:, 3, None] ^ b[3])
-    return np.add(x, y, dtype=np.uint16)
-
-
 def nearest_of_all(da: np.ndarray, db: np.ndarray, pairs: np.ndarray, ratio: float) -> np.ndarray:
     """Which pairs (ia, ib) ``match_descriptors(da, db, ratio)`` (mutual) would give: b is a's nearest of all
     b (the first of equals), under ``ratio`` x a's second nearest of all, and a is b's nearest of all a. The
@@ -172,8 +162,8 @@ def nearest_of_all(da: np.ndarray, db: np.ndarray, pairs: np.ndarray, ratio: flo
     if len(pairs) == 0:
         return np.zeros(0, bool)
     ia, ib = pairs[:, 0], pairs[:, 1]
-    rows = _hamming_rows(da[ia], db)  # (M, nb)
-    cols = _hamming_rows(db[ib], da)  # (M, na)
+    rows = hamming_distances(da[ia], db)  # (M, nb)
+    cols = hamming_distances(db[ib], da)  # (M, na)
     r = np.arange(len(pairs))
     i1 = rows.argmin(1)
     d1 = rows[r, i1]

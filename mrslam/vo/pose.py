@@ -69,6 +69,16 @@ def guided_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, 
     return _pose_from_vectors(rvec, tvec), sel
 
 
+def pose_from_prediction(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_pred: np.ndarray,
+                         min_inliers: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """:func:`guided_pose`'s pose when it keeps at least ``min_inliers`` and half of the matches, else (None, no
+    inliers): the caller then takes PnP RANSAC's (both trackers' rule, ``vo.track_from_prediction``)."""
+    T, inl = guided_pose(P, kp, octv, K, T_pred)
+    if T is None or len(inl) < max(min_inliers, 0.5 * len(P)):
+        return None, np.zeros(0, np.int64)
+    return T, inl
+
+
 def rotation_all_translation_near(T: np.ndarray, P: np.ndarray, kp: np.ndarray, octv: np.ndarray, Z: np.ndarray,
                                   K: np.ndarray, far_m: float, min_near: int, iterations: int = 6) -> np.ndarray:
     """The pose T_odom_cam refined so that every point's bearing fixes the rotation and only the near points

@@ -30,7 +30,7 @@ import numpy as np
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.pose import guided_pose, pnp_pose, rotation_all_translation_near  # noqa: F401 (pnp_pose: also mono)
+from mrslam.vo.pose import pnp_pose, pose_from_prediction, rotation_all_translation_near  # noqa: F401 (pnp_pose: also mono)
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import StereoFeatures, left_features, stereo_features
 from mrslam.vo.stereo_ba import local_bundle_adjust
@@ -231,11 +231,8 @@ class StereoVO(TimedVO):
         P = np.concatenate([m.P_odom for m in self.local])[mi]
         T, inl = None, np.zeros(0, np.int64)
         if guided and self.cfg.track_from_prediction:
-            T, inl = guided_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess)
-            if T is not None and len(inl) >= max(self.min_inliers, 0.5 * len(mi)):
-                self.stats.guided += 1
-            else:
-                T = None
+            T, inl = pose_from_prediction(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, self.min_inliers)
+            self.stats.guided += T is not None
         if T is None:
             T, inl = pnp_pose(P, sf.keypoints[fi], sf.octaves[fi], self.K, T_guess, iterations=200,
                               reprojection_px=2.0)

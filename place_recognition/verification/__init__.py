@@ -47,7 +47,7 @@ two-view stereo BA and its information), ``sim3`` (the Sim(3) refinement), ``pip
 """
 
 from place_recognition.verification.fitting import umeyama_batch
-from place_recognition.verification.matching import guided_pairs, match_descriptors
+from place_recognition.verification.matching import guided_pairs, hamming_distances, match_descriptors
 from place_recognition.verification.pipeline import POORLY_CONSTRAINED, verify, with_local_map
 from place_recognition.verification.records import (
     CHI2_2_95,
@@ -67,6 +67,7 @@ from place_recognition.verification.stereo_ba import stereo_pose_information, st
 
 __all__ = ["CHI2_2_95", "DISPARITY_SIGMA_PX", "GUIDED_K", "MONO_DEPTH_SIGMA_REL", "POORLY_CONSTRAINED",
            "SCALE_FACTOR", "FrameFeatures", "LocalMap", "VerificationParams",
-           "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "match_descriptors",
+           "VerificationResult", "_information", "in_camera", "same_camera", "guided_pairs", "hamming_distances",
+           "match_descriptors",
            "sim3_refine",
            "stereo_pose_information", "stereo_two_view_ba", "umeyama_batch", "verify", "with_local_map"]

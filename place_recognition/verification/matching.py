@@ -11,7 +11,7 @@ from place_recognition.verification.fitting import _project
 from place_recognition.verification.records import GUIDED_K, SCALE_FACTOR, FrameFeatures, VerificationParams
 
 
-def _hamming16(da: np.ndarray, db: np.ndarray, block: int = 256) -> np.ndarray:
+def hamming_distances(da: np.ndarray, db: np.ndarray, block: int = 256) -> np.ndarray:
     """(len(da), len(db)) uint16 Hamming distances of 32-byte descriptors, in row blocks that stay in cache
     (about twice OpenCV's brute-force matcher here, which has no vectorised popcount in this build)."""
     A = np.ascontiguousarray(da).view(np.uint64)
@@ -37,7 +37,7 @@ def match_descriptors(da: np.ndarray, db: np.ndarray, ratio: float = 0.8, max_ha
         return np.zeros((0, 2), np.int64)
     if nodes_a is not None and nodes_b is not None:
         return _match_masked(da, db, ratio, max_hamming, mutual, nodes_a, nodes_b)
-    D = _hamming16(da, db)
+    D = hamming_distances(da, db)
     rows = np.arange(len(D))
     i1 = D.argmin(1)
     d1 = D[rows, i1]
