@@ -63,6 +63,10 @@ class VOConfig:
     # inliers fall under this share of the last frame's (a turn the motion model did not see coming), if that
     # finds more (monocular: PnP RANSAC on the same matches instead); 0 = only under the minimum of inliers
     track_drop_ratio: float = field(default=0.25, metadata=_range(0.0, 1.0))
+    # the motion model's prediction over the frames since the last tracked one (two frames' motion after one
+    # frame left out: a robot that drops frames to keep up with its camera, a stream with gaps), by frame
+    # index; false = always one step
+    motion_frame_gaps: bool = True
 
 
 @dataclass

@@ -282,6 +282,7 @@ def test_a_sudden_drop_of_inliers_is_tracked_on_the_reference_keyframe(kitti_roo
     for ratio in (0.0, 0.25):
         cfg = Config().vo
         cfg.track_drop_ratio = ratio
+        cfg.motion_frame_gaps = False  # (a prediction one frame's motion long, as at a turn's start)
         vo = StereoVO(seq.calib, cfg)
         res = [vo.process(seq.read(i)) for i in ids]
         E = np.linalg.inv(np.linalg.inv(G[0]) @ G[11]) @ res[-1].T_odom_cam
@@ -289,3 +290,46 @@ def test_a_sudden_drop_of_inliers_is_tracked_on_the_reference_keyframe(kitti_roo
     (n0, r0, k0), (n1, r1, k1) = got[0.0], got[0.25]
     assert k0 == 0 and r0 > 2.0 and n0 < 100, got  # the wrong pose the prediction's few matches give
     assert k1 >= 1 and r1 < 0.6 and n1 > 300, got
+
+
+def test_the_motion_model_spans_a_gap_of_frames(kitti_root):
+    """The same gap (real KITTI 01, frames 9-10 missing), the drop check off: the motion model's prediction over
+    the three frames' interval (vo.motion_frame_gaps) finds frame 11 on hundreds of inliers, its rotation right
+    to a fraction of a degree; one frame's motion finds a few dozen, degrees off (the test above)."""
+    from mrslam.config import Config
+    from mrslam.io import KittiSequence
+    from mrslam.metrics import rotation_angle_deg
+    from mrslam.vo.tracker import StereoVO
+
+    seq = KittiSequence.open(kitti_root, "01")
+    G = seq.groundtruth(np.arange(12)).poses
+    ids = [0, 1, 2, 3, 4, 5, 6, 7, 8, 11]
+    got = {}
+    for gaps in (False, True):
+        cfg = Config().vo
+        cfg.track_drop_ratio, cfg.motion_frame_gaps = 0.0, gaps
+        vo = StereoVO(seq.calib, cfg)
+        res = [vo.process(seq.read(i)) for i in ids]
+        E = np.linalg.inv(np.linalg.inv(G[0]) @ G[11]) @ res[-1].T_odom_cam
+        got[gaps] = (res[-1].inliers, rotation_angle_deg(E), vo.stats.reference_tracked, res[-1].status)
+    (n0, r0, _k0, _s0), (n1, r1, k1, s1) = got[False], got[True]
+    assert n0 < 100 and r0 > 2.0, got
+    assert k1 == 0 and n1 > 300 and r1 < 0.6 and s1 in ("ok", "keyframe"), got
+
+
+def test_predict_motion_is_a_power_of_the_last_step():
+    """Two frames' prediction is the step applied twice; half a step applied twice is one step; one frame is
+    the plain product."""
+    from mrslam.vo.pose import predict_motion
+
+    rng = np.random.default_rng(3)
+    T_prev = np.eye(4)
+    T_prev[:3, 3] = rng.normal(size=3)
+    step = np.eye(4)
+    step[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
+    step[:3, 3] = [0.3, -0.1, 1.2]
+    T_last = T_prev @ step
+    assert np.array_equal(predict_motion(T_prev, T_last, 1.0), T_last @ (np.linalg.inv(T_prev) @ T_last))
+    np.testing.assert_allclose(predict_motion(T_prev, T_last, 2.0), T_last @ step @ step, atol=1e-12)
+    half = np.linalg.inv(T_last) @ predict_motion(T_prev, T_last, 0.5)
+    np.testing.assert_allclose(half @ half, step, atol=1e-12)

@@ -53,10 +53,10 @@ from mrslam.vo.mono_init import (
     triangulate,
     two_view,
 )
-from mrslam.vo.pose import pose_from_prediction
+from mrslam.vo.pose import pose_from_prediction, predict_motion
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import keypoint_arrays
-from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, pnp_pose
+from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, motion_frames, pnp_pose
 from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
 __all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]
@@ -141,6 +141,7 @@ class MonoVO(TimedVO):
         self.segment, self.seg_start = 0, 0
         self.stats = VOStats()
         self.T_last = self.T_prev = None
+        self.f_last = self.f_prev = 0  # their frames' indices (the motion model's frame gaps)
         self.init_ref = None  # (frame, t, kp, octv, desc) while initialising
         self.pending: list = []  # frames between the initialisation's two views
         self.since_kf = 0
@@ -347,6 +348,7 @@ class MonoVO(TimedVO):
         self._backfill(ka)
         self.track.append((frame.index, kb.index, np.eye(4)))
         self.T_prev, self.T_last = Ta, Tb
+        self.f_prev, self.f_last = int(f0), int(frame.index)  # (the initialisation's views: several frames apart)
         self.init_ref = None
         self.stats.events.append({"frame": frame.index, "status": "initialised", "message": (
             f"initialised from frames {f0}-{frame.index} ({model}, {int(good.sum())} points)")})
@@ -382,7 +384,7 @@ class MonoVO(TimedVO):
                 T, pids, fi, inl = T2, p2, f2, inl2
             pids, fi = pids[inl], fi[inl]
             self.init_ref, self.pending = None, []
-            self.T_prev, self.T_last = None, T.copy()
+            self.T_prev, self.T_last, self.f_last = None, T.copy(), int(frame.index)
             k = self._insert_kf(frame, T, kp, octv, desc, pids, fi)
             self.track.append((frame.index, k.index, np.eye(4)))
             self.stats.relocalisations += 1
@@ -419,8 +421,8 @@ class MonoVO(TimedVO):
                 if res is not None:
                     return res
             return self._initialise(frame, kp, octv, desc)
-        vel = np.eye(4) if self.T_prev is None else np.linalg.inv(self.T_prev) @ self.T_last
-        T_pred = self.T_last @ vel
+        gap = motion_frames(self.cfg, frame.index, self.f_last, self.f_prev)
+        T_pred = self.T_last.copy() if self.T_prev is None else predict_motion(self.T_prev, self.T_last, gap)
         ids = self._local_points()
         pids, fi = self._match_projected(ids, kp, octv, desc, T_pred)
         T, inl = (self._pose_from_prediction(pids, kp, octv, fi, T_pred) if len(pids) >= self.min_inliers
@@ -441,6 +443,7 @@ class MonoVO(TimedVO):
             return self._lose(frame, f"frame {frame.index}: implausible rotation ({_rot_deg(step[:3, :3]):.1f} deg);"
                                      " tracking lost")
         self.T_prev, self.T_last = self.T_last, T
+        self.f_prev, self.f_last = self.f_last, int(frame.index)
         self.since_kf += 1
         ref = self.kfs[-1]
         tracked = int(np.isin(pids, ref.pid[ref.pid >= 0]).sum())

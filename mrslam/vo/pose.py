@@ -1,7 +1,8 @@
 """A camera pose from 3-D points and their pixels: PnP RANSAC + Levenberg-Marquardt (``pnp_pose``, the stereo
 and monocular trackers'), the same refinement from a predicted pose without RANSAC (``guided_pose``: matches found
 around a prediction), and the stereo tracker's refinement in which far points fix the rotation only
-(``rotation_all_translation_near``, ORB-SLAM2's close and far points)."""
+(``rotation_all_translation_near``, ORB-SLAM2's close and far points); the constant-velocity prediction both
+trackers search around (``predict_motion``)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,18 @@ def _pose_from_vectors(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
     return np.linalg.inv(T)
+
+
+def predict_motion(T_prev: np.ndarray, T_last: np.ndarray, frames: float = 1.0) -> np.ndarray:
+    """The pose ``frames`` camera frames after T_last at the velocity from T_prev to T_last (one frame apart):
+    T_last (T_prev^-1 T_last)^frames, the step's power on SE(3) (GTSAM's exponential map). ``frames`` 1 (the
+    next frame) is the plain product; more when frames were skipped or dropped between the two."""
+    step = np.linalg.inv(T_prev) @ T_last
+    if frames == 1.0:
+        return T_last @ step
+    import gtsam
+
+    return T_last @ gtsam.Pose3.Expmap(frames * gtsam.Pose3.Logmap(gtsam.Pose3(step))).matrix()
 
 
 def pnp_pose(P: np.ndarray, kp: np.ndarray, octv: np.ndarray, K: np.ndarray, T_guess: np.ndarray,

@@ -30,7 +30,12 @@ import numpy as np
 from mrslam.config import VOConfig
 from mrslam.io.common import StereoCalib, StereoFrame
 from mrslam.vo.keyframe import Keyframe
-from mrslam.vo.pose import pnp_pose, pose_from_prediction, rotation_all_translation_near  # noqa: F401 (pnp_pose: also mono)
+from mrslam.vo.pose import (  # noqa: F401 (pnp_pose: also mono)
+    pnp_pose,
+    pose_from_prediction,
+    predict_motion,
+    rotation_all_translation_near,
+)
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import StereoFeatures, left_features, stereo_features
 from mrslam.vo.stereo_ba import local_bundle_adjust
@@ -72,6 +77,16 @@ def _image_std(img: np.ndarray) -> float:
     if img.ndim == 2 and img.dtype in (np.uint8, np.uint16, np.float32, np.float64) and img.strides[1] == img.itemsize:
         return float(cv2.meanStdDev(img)[1][0, 0])
     return float(img.std())
+
+
+def motion_frames(cfg: VOConfig, index: int, f_last: int, f_prev: int) -> float:
+    """How many of the last step's lengths the motion model predicts to frame ``index``: the frames since the
+    last over the last step's frames (2 when one frame was dropped between), 1 with ``vo.motion_frame_gaps``
+    off or frame indices that do not increase."""
+    gap, last = int(index) - int(f_last), int(f_last) - int(f_prev)
+    if not cfg.motion_frame_gaps or gap <= 0 or last <= 0 or gap == last:
+        return 1.0
+    return gap / last
 
 
 def _rot_deg(R: np.ndarray) -> float:
@@ -128,6 +143,7 @@ class StereoVO(TimedVO):
         self.keyframes: list[Keyframe] = []
         self.T_last: np.ndarray | None = None
         self.T_prev: np.ndarray | None = None
+        self.f_last = self.f_prev = 0  # their frames' indices (the motion model's frame gaps)
         self.segment = 0
         self.lost = False
         self.pose_at_loss = np.eye(4)
@@ -273,7 +289,7 @@ class StereoVO(TimedVO):
             if T2 is not None and n2 >= len(inl):
                 T, inl, tracked = T2, np.arange(n2), self.inliers
             self.lost = False
-            self.T_prev, self.T_last = None, T.copy()
+            self.T_prev, self.T_last, self.f_last = None, T.copy(), int(frame.index)
             self.stats.relocalisations += 1
             self._make_keyframe(frame, sf, T, tracked)
             self._maybe_ba()
@@ -325,7 +341,7 @@ class StereoVO(TimedVO):
         T = self.pose_at_loss if self.lost else np.eye(4)
         self.lost = False
         self.local, self.recent, self.ba_window = [], [], []
-        self.T_prev, self.T_last = None, T.copy()
+        self.T_prev, self.T_last, self.f_last = None, T.copy(), int(frame.index)
         self._make_keyframe(frame, sf, T)
         msg = (f"frame {frame.index}: new map segment {self.segment} (tracking was lost; its frame is "
                "unknown relative to the previous segment)") if starting_new else ""
@@ -347,15 +363,16 @@ class StereoVO(TimedVO):
             T, n_in, mi, self.inliers = kept
         return T, n_in, mi
 
-    def _track(self, lf: StereoFeatures) -> tuple[np.ndarray | None, int, np.ndarray, str]:
-        """The frame's pose on the local map: (T, PnP inliers, the matched map indices, why it failed or "")."""
+    def _track(self, lf: StereoFeatures, index: int) -> tuple[np.ndarray | None, int, np.ndarray, str]:
+        """Frame ``index``'s pose on the local map: (T, PnP inliers, the matched map indices, why it failed or
+        "")."""
         if self.T_prev is None:
             # no motion known yet (the segment's second frame): a projection search around the last pose
             # finds the wrong neighbours when the camera moved far (a car at 1 m and 2.5 deg per frame moves
             # the image 30 px)
             T, n_in, mi = self._track_reference(lf)
         else:
-            T_pred = self.T_last @ (np.linalg.inv(self.T_prev) @ self.T_last)
+            T_pred = predict_motion(self.T_prev, self.T_last, motion_frames(self.cfg, index, self.f_last, self.f_prev))
             mi, fi = self._match_projected(lf, T_pred, 8.0)
             T, n_in = self._pnp(lf, mi, fi, T_pred, guided=True) if len(mi) >= self.min_inliers else (None, 0)
             # too few, or a sudden drop from the last frame's inliers: the motion model's prediction is off (a
@@ -386,7 +403,7 @@ class StereoVO(TimedVO):
         lf = left_features(frame.left, c.n_features, c.fast_threshold)
         if len(lf) < 100 or self.lost or not self.local:
             return self._start(frame, lf)
-        T, n_in, mi, why = self._track(lf)
+        T, n_in, mi, why = self._track(lf, frame.index)
         tracked_pairs = self.inliers
         if why:
             sf, lost = self._stereo(frame, lf)  # (too little depth: lost for that, as every frame checked first)
@@ -413,6 +430,7 @@ class StereoVO(TimedVO):
             if lost is not None:
                 return lost
         self.T_prev, self.T_last = self.T_last, T
+        self.f_prev, self.f_last = self.f_last, int(frame.index)
         self.last_inliers = n_in
         self.ref_tracked0 = ref_tracked0
         if need:
