@@ -85,6 +85,14 @@ def test_export_of_a_directory_that_is_not_a_run_is_one_line(tmp_path):
     assert not (tmp_path / "bag").exists()
 
 
+def test_camera_rate_flags_of_the_runners_replay_are_one_line(kitti_root, tmp_path):
+    """--rate and --drop-policy pace standalone robots (--live); the runner's replay refuses them, not ignores."""
+    for flags in (["--rate", "10"], ["--drop-policy", "latest"]):
+        r = run_cli("run", "--kitti", str(kitti_root), "--sequence", "01", *flags, "--out", str(tmp_path / "r"))
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+        assert f"{flags[0]} is an option of --live" in r.stderr and not (tmp_path / "r").exists()
+
+
 def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root):
     import json
 

@@ -324,3 +324,23 @@ def test_reports_of_a_run_whose_first_segment_has_two_frames():
     assert trajectory_report(seq, frames, T, segs) == {} and mono_report(seq, frames, T, segs) == {}
     rep = trajectory_report(seq, frames, T, [0, 0, 0, 1, 1])  # three frames: a report
     assert rep["ate_rmse_m"] < 1e-9 and abs(rep["path_length_m"] - 2.0) < 1e-9
+
+
+def test_frames_left_out_by_the_driver_are_a_gap_the_motion_model_spans(kitti_root, tmp_path):
+    """run_vo's ``skip`` (a robot dropping frames to keep up with its camera): real KITTI 01 with frames 10-14 left
+    out, 5 m of road in one step. The motion model and the plausibility bound span the five frames
+    (vo.motion_frame_gaps): tracked on, every frame's rotation within 0.3 deg; one frame's bound calls it an
+    implausible jump and relocalises."""
+    seq = KittiSequence.open(kitti_root, "01")
+    got = {}
+    for gaps in (True, False):
+        cfg = Config()
+        cfg.vo.motion_frame_gaps = gaps
+        rep = run_vo(seq, tmp_path / str(gaps), cfg, frames=range(30), skip=lambda i: 10 <= i < 15)
+        got[gaps] = rep
+    on, off = got[True], got[False]
+    assert on["dropped"] == 5 and on["tracked"] == 25 and on["frames"] == 30, on
+    ids = np.load(tmp_path / "True" / "frames.npz")["frames"]
+    assert not np.isin(ids, np.arange(10, 15)).any() and len(ids) == 25
+    assert on["relocalisations"] == 0 and on["tracking_losses"] == 0 and on["per_frame_rotation_error_deg_max"] < 0.3
+    assert off["relocalisations"] == 1 and "implausible jump" in off["events"][0], off["events"]

@@ -24,6 +24,10 @@ def add(sub, common) -> None:
     g = ro.add_mutually_exclusive_group()
     g.add_argument("--rate", type=float, metavar="HZ", help="frames per second (default: the camera's rate)")
     g.add_argument("--fast", action="store_true", help="as fast as the VO can")
+    ro.add_argument("--drop-policy", choices=("none", "latest"), default="none",
+                    help="at the camera's rate, when VO falls behind: none (every frame processed, late; the "
+                    "default) or latest (a frame a newer one replaced is left out: the lag stays under a frame or "
+                    "two, report.json counts the dropped)")
     ro.add_argument("--linger", type=float, default=30.0, metavar="S",
                     help="keep serving this many seconds after the last add-query (default 30)")
     ro.add_argument("--align-every", type=float, default=1.0, metavar="S",
@@ -63,6 +67,7 @@ def robot(args: argparse.Namespace) -> int:
                         fleet=args.fleet, secret=args.secret, listen=args.listen, out=args.out,
                         connect=[x for x in (args.connect or "").split(",") if x], frames=frame_range(args.frames),
                         vocabulary=args.vocabulary, rate_hz=0.0 if args.fast else args.rate, linger_s=args.linger,
+                        drop_policy=args.drop_policy,
                         align_every_s=args.align_every, startup_timeout_s=args.startup_timeout,
                         mono=True if args.mono else None, tls=args.tls or "", keys=args.keys or "",
                         replicas=args.replicas,

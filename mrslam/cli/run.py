@@ -47,6 +47,8 @@ def add(sub, common) -> None:
     rn.add_argument("--replicas", type=int, default=1, metavar="R", help="with --live: words on R live members")
     rn.add_argument("--rate", type=float, metavar="HZ",
                     help="with --live: frames per second of each robot (default: as fast as the VO can)")
+    rn.add_argument("--drop-policy", choices=("none", "latest"), default="none",
+                    help="with --live --rate: what a robot behind its camera does (mrslam robot --drop-policy)")
     rn.add_argument("--linger", type=float, default=15.0, metavar="S",
                     help="with --live: each robot serves this long after its last add-query (default 15)")
     add_view_args(rn)
@@ -106,6 +108,11 @@ def run(args: argparse.Namespace) -> int:
         cfg.net.delay_ms = args.delay
     if args.live:
         return _live(args, opts, cfg)
+    for flag, used in (("--rate", args.rate is not None), ("--drop-policy", args.drop_policy != "none")):
+        if used:  # (the runner's replay processes every frame, as fast as it can or --realtime)
+            from mrslam.errors import FleetError
+
+            raise FleetError(f"{flag} is an option of --live (standalone robots), not of the runner's replay")
     require("open3d", "mrslam run (the run's map.ply)")  # before the run, not after it
     report = run_fleet(opts, cfg)
     print_run(report, Path(args.out))
@@ -177,6 +184,7 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
     sets = [*args.set, f"net.drop_rate={cfg.net.drop_rate}", f"net.delay_ms={cfg.net.delay_ms}"]
     rep = run_local_fleet(LocalFleet(opts.root, opts.sequence, parts, str(voc), str(out), replicas=args.replicas,
                                      rate_hz=args.rate if args.rate is not None else 0.0, sets=sets,
+                                     drop_policy=args.drop_policy,
                                      mono_robots=opts.mono_robots, config=args.config or "",
                                      linger_s=args.linger, view=opts.view, record=viz_available(),
                                      robot_data=robot_data))

@@ -40,6 +40,7 @@ class LocalFleet:
     out: str
     fleet: str = "local"
     rate_hz: float | None = 0.0  # 0: --fast; None: the camera's rate
+    drop_policy: str = "none"  # at a rate: mrslam robot --drop-policy
     linger_s: float = 15.0
     replicas: int = 1
     sets: list[str] = field(default_factory=list)  # KEY=VALUE configuration for every robot
@@ -66,6 +67,8 @@ def _command(f: LocalFleet, r: int, ports: list[int], secret: Path, up: list[int
            "--out", str(Path(f.out) / f"robot_{r}"), "--replicas", str(f.replicas), "--alignment", f.alignment,
            "--startup-timeout", "10" if f.late else "60", *[x for kv in f.sets for x in ("--set", kv)]]
     cmd += ["--fast"] if f.rate_hz == 0 else ([] if f.rate_hz is None else ["--rate", str(f.rate_hz)])
+    if f.drop_policy != "none":
+        cmd += ["--drop-policy", f.drop_policy]
     if r in f.mono_robots:
         cmd.append("--mono")
     if f.config:

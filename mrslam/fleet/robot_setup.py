@@ -24,6 +24,7 @@ class RobotOptions:
     frames: tuple[int, int] | None = None
     vocabulary: str = ""
     rate_hz: float | None = None  # frames per second; None = the dataset's camera rate; 0 = as fast as it can
+    drop_policy: str = "none"  # at a rate: "none" (every frame, late ones late) or "latest" (mrslam.fleet.pace)
     linger_s: float = 30.0
     align_every_s: float = 1.0
     startup_timeout_s: float = 60.0

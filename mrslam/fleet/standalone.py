@@ -285,7 +285,8 @@ class StandaloneRobot:
             rate = 1.0 / float(np.median(dts)) if len(dts) and np.median(dts) > 0 else 0.0
         wall0 = time.monotonic()
         bar = ProgressBar(f"robot {self.robot}: VO", len(self.frames), "frames")
-        self.pace = CameraPace(rate, wall0, frames=len(self.frames)) if rate > 0 else None
+        self.pace = (CameraPace(rate, wall0, frames=len(self.frames), policy=self.opts.drop_policy) if rate > 0
+                     else None)
 
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)
@@ -314,9 +315,17 @@ class StandaloneRobot:
             if wait > 0:
                 self.stop.wait(wait)
 
+        def skip(i: int) -> bool:  # (drop policy latest: a frame a newer one replaced is left out)
+            if self.pace is None:
+                return False
+            gone, msg = self.pace.drop(i, time.monotonic())
+            if msg:
+                self.log(f"robot {self.robot}: {msg}")
+            return gone
+
         try:
             return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
-                          on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono)
+                          on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono, skip=skip)
         finally:
             bar.close()
 
@@ -421,7 +430,8 @@ class StandaloneRobot:
         a, b = int(self.frames[0]), int(self.frames[-1]) + 1
         meta = run_meta("robot", self.seq_out, self.n, {self.robot: (a, b)}, "dii", ".", robot=self.robot,
                         fleet=self.opts.fleet, drop_frames=[list(x) for x in self.opts.drop_frames])
-        frames_given = len(self.frames) + sum(len(d) for r, d in odom.items() if r != self.robot)
+        dropped = self.pace.dropped if self.pace is not None else 0  # (never given to the VO)
+        frames_given = len(self.frames) - dropped + sum(len(d) for r, d in odom.items() if r != self.robot)
         o = robot_outputs(self.robot, own, odom, mono, al, heard, queries, self.seq_out, meta,
                           self.report(al.result), frames_given, final)
         self.merged_ate = o.report["ate_merged_keyframes"]

@@ -439,7 +439,8 @@ class MonoVO(TimedVO):
         pids, fi = pids[inl], fi[inl]
         self.last_inliers = len(inl)
         step = np.linalg.inv(self.T_last) @ T
-        if _rot_deg(step[:3, :3]) > 20.0:
+        span = max(1, int(frame.index) - self.f_last) if self.cfg.motion_frame_gaps else 1  # (frames dropped)
+        if _rot_deg(step[:3, :3]) > 20.0 * span:
             return self._lose(frame, f"frame {frame.index}: implausible rotation ({_rot_deg(step[:3, :3]):.1f} deg);"
                                      " tracking lost")
         self.T_prev, self.T_last = self.T_last, T

@@ -208,14 +208,16 @@ def finished_map(out: str | Path) -> tuple[dict, list[Keyframe]] | None:
 def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=None,
            on_keyframe: Callable[[Keyframe], None] | None = None,
            on_frame: Callable[[int, int, str | None], None] | None = None,
-           should_stop: Callable[[], bool] | None = None, fresh: bool = True, mono: bool | None = None) -> dict:
+           should_stop: Callable[[], bool] | None = None, fresh: bool = True, mono: bool | None = None,
+           skip: Callable[[int], bool] | None = None) -> dict:
     """VO over ``frames`` (frame ids; default every frame of ``seq``) into ``out``; returns vo.json's dict.
 
     ``voc``: a vocabulary: each keyframe gets its words and BoW vector (``extra``: words, bow_words,
     bow_weights, t_bow). ``on_keyframe(kf)`` after the keyframe is on disk; ``on_frame(i, frame, message)``
-    after each frame; ``should_stop()`` ends the run early (vo.json then says done: false). A frame that
-    cannot be read or processed is reported in ``events`` and skipped. ``fresh``: refuse a folder that
-    already holds a map (else an unfinished map is redone from its start)."""
+    after each frame; ``should_stop()`` ends the run early (vo.json then says done: false); ``skip(i)``: leave
+    the i-th frame out, unread (a robot dropping frames to keep up with its camera: vo.json's ``dropped``). A
+    frame that cannot be read or processed is reported in ``events`` and skipped. ``fresh``: refuse a folder
+    that already holds a map (else an unfinished map is redone from its start)."""
     out = Path(out)
     store = _open_store(out, fresh)
     new: list[Keyframe] = []
@@ -233,10 +235,14 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
 
     t0 = time.perf_counter()
     stopped = False
+    dropped = 0
     for i, f in enumerate(ids):
         if should_stop is not None and should_stop():
             stopped = True
             break
+        if skip is not None and skip(i):
+            dropped += 1
+            continue
         r, msg = tr.step(vo, seq, int(f))
         if msg:
             events.append(msg)
@@ -255,9 +261,9 @@ def run_vo(seq, out: str | Path, cfg: Config, frames=None, robot: int = 0, voc=N
     _write_trajectories(out, tr.frames, tr.poses, tr.segs, tr.times, vo.keyframes)
     st = vo.stats
     errors = (mono_report if mono else trajectory_report)(seq, tr.frames, tr.poses, tr.segs)
-    report = {"done": not stopped, "mono": mono, "frames": len(ids), "tracked": len(tr.frames),
+    report = {"done": not stopped, "mono": mono, "frames": len(ids), "dropped": dropped, "tracked": len(tr.frames),
               "keyframes": len(store), "segments": st.segments + 1 if len(store) else 0, "tracking_losses": st.lost,
               "relocalisations": st.relocalisations,
-              "events": events, "vo_s": vo_s, "fps": len(ids) / vo_s if vo_s > 0 else 0.0, **errors}
+              "events": events, "vo_s": vo_s, "fps": (len(ids) - dropped) / vo_s if vo_s > 0 else 0.0, **errors}
     write_json_atomic(out / "vo.json", report)
     return report

@@ -389,7 +389,10 @@ class StereoVO(TimedVO):
         if T is None or n_in < self.min_inliers:
             return T, n_in, mi, f"{n_in} PnP inliers (< {self.min_inliers})"
         step = np.linalg.inv(self.T_last) @ T
-        if np.linalg.norm(step[:3, 3]) > self.max_step_m or _rot_deg(step[:3, :3]) > self.max_step_deg:
+        # a plausible step per camera frame: over a gap (frames dropped or left out), that many frames' worth
+        span = max(1, int(index) - self.f_last) if self.cfg.motion_frame_gaps else 1
+        if (np.linalg.norm(step[:3, 3]) > self.max_step_m * span
+                or _rot_deg(step[:3, :3]) > self.max_step_deg * span):
             return T, n_in, mi, (f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
                                  f"{_rot_deg(step[:3, :3]):.1f} deg)")
         return T, n_in, mi, ""

@@ -1,4 +1,7 @@
-"""A robot at its camera's rate: the wait when ahead, the lag when behind (no frame dropped), one warning."""
+"""A robot at its camera's rate: the wait when ahead, the lag when behind (no frame dropped), one warning; the
+`latest` drop policy: the frames a newer one replaced left out, the lag bounded."""
+
+import pytest
 
 from mrslam.fleet.pace import CameraPace
 from mrslam.progress import ProgressBar
@@ -62,3 +65,47 @@ def test_progress_line_shows_the_note():
     bar.note = "7 frames behind"
     bar.update(40)
     assert "40/100 frames" in s.getvalue() and "7 frames behind" in s.getvalue()
+
+
+def _simulate(policy: str, frames: int, cost_s: float):
+    """A part of ``frames`` at 10 Hz, VO taking ``cost_s`` per frame it processes, on a simulated clock (the
+    standalone robot's loop: drop check before a frame, after_frame and its wait after it)."""
+    p = CameraPace(10.0, t0=0.0, frames=frames, policy=policy)
+    now, done, msgs = 0.0, [], []
+    for i in range(frames):
+        skip, msg = p.drop(i, now)
+        msgs.append(msg)
+        if skip:
+            continue
+        now += cost_s
+        done.append(i)
+        wait, msg = p.after_frame(i + 1, now)
+        msgs.append(msg)
+        now += wait
+    return p, done, [m for m in msgs if m], now
+
+
+def test_the_latest_policy_drops_the_frames_a_newer_one_replaced():
+    # VO at 8 frames/s against 10 Hz (0.125 s a frame): with every frame processed the lag grows to 20 frames over
+    # 100; dropping, VO processes each newest frame, about 8 of every 10, and never more than two frames behind
+    p_none, done_none, said_none, t_none = _simulate("none", 100, 0.125)
+    assert done_none == list(range(100)) and p_none.behind_max >= 20 and p_none.dropped == 0
+    p, done, said, t = _simulate("latest", 100, 0.125)
+    assert 75 <= len(done) <= 85 and p.dropped == 100 - len(done) and done[-1] == 99  # never the last frame
+    assert max(b - a for a, b in zip(done, done[1:])) == 2  # one frame at most left out between two
+    assert p.behind_max <= 2 and t < t_none - 2.0  # (at 0.125 s a frame: two taken while one is processed)
+    assert len(said) == 1 and "drop policy latest" in said[0] and "frames/s against 10.0" in said[0]
+    d = p.to_dict()
+    assert d["drop_policy"] == "latest" and d["frames_dropped"] == p.dropped and not d["kept_up"]
+    assert abs(d["vo_fps"] - len(done) / p.now) < 1e-9 and p.note() in ("", f"1 frames behind, {p.dropped} dropped",
+                                                                         f"{p.dropped} dropped")
+
+
+def test_the_latest_policy_drops_nothing_when_vo_keeps_up():
+    p, done, said, _t = _simulate("latest", 50, 0.06)
+    assert done == list(range(50)) and p.dropped == 0 and not said and p.to_dict()["kept_up"]
+
+
+def test_an_unknown_drop_policy_is_refused():
+    with pytest.raises(ValueError, match="drop policy 'oldest'"):
+        CameraPace(10.0, t0=0.0, policy="oldest")
