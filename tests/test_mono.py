@@ -89,7 +89,7 @@ def test_verify_on_a_left_only_sequence_is_one_line():
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no right camera" in r.stderr
 
 
-def _mono_run(frames, relocalise=True):
+def _mono_run(frames, relocalise=True, gaps=True):
     from mrslam.config import Config
     from mrslam.io import KittiSequence
     from mrslam.vo.mono import MonoVO
@@ -100,6 +100,7 @@ def _mono_run(frames, relocalise=True):
     cfg = Config().vo
     if not relocalise:
         cfg.relocalise_keyframes = 0
+    cfg.motion_frame_gaps = gaps
     vo = MonoVO(c.K, c.width, c.height, cfg)
     res = [vo.process(seq.read(int(i))) for i in frames]
     vo.finish()
@@ -107,13 +108,25 @@ def _mono_run(frames, relocalise=True):
     return vo, res, fr, seg, mono_report(seq, list(fr), list(P), list(seg))
 
 
+def test_frames_skipped_in_a_real_turn_are_spanned_by_the_motion_model():
+    """Real KITTI 00 560-619, a turn of up to 3.8 deg per frame, with frames 580-585 skipped: the motion model
+    predicts over the seven frames' interval and the rotation bound spans them (vo.motion_frame_gaps): frame 586
+    is tracked, no loss, no relocalisation, one segment."""
+    frames = [f for f in range(560, 620) if not 580 <= f < 586]
+    vo, res, fr, seg, rep = _mono_run(frames)
+    by_frame = {r.frame: r for r in res}
+    assert by_frame[586].status in ("ok", "keyframe") and not any(r.relocalised for r in res)
+    assert vo.stats.lost == 0 and vo.stats.segments == 0 and set(seg.tolist()) == {0}
+    assert len(fr) == len(frames) and rep["ate_sim3_m"] < 0.3, rep
+
+
 def test_frames_skipped_in_a_real_turn_relocalise():
-    """Real KITTI 00 560-619, a turn of up to 3.8 deg per frame, with frames 580-585 skipped: frame 586 is
+    """The same input with a one-frame motion model and bound (vo.motion_frame_gaps off): frame 586 is
     lost (the step looks like a 23 deg turn); frame 587 is found again on the segment's own keyframes, so
     the whole run is one segment in one unit, as accurate as without the gap (Sim(3) ATE 0.14 m; 0.18 m
     over all 60 frames). Without relocalisation the same input ends in three segments."""
     frames = [f for f in range(560, 620) if not 580 <= f < 586]
-    vo, res, fr, seg, rep = _mono_run(frames)
+    vo, res, fr, seg, rep = _mono_run(frames, gaps=False)
     by_frame = {r.frame: r for r in res}
     assert by_frame[586].status == "lost" and by_frame[587].relocalised
     assert "relocalised" in by_frame[587].message
@@ -122,7 +135,7 @@ def test_frames_skipped_in_a_real_turn_relocalise():
     assert rep["ate_sim3_m"] < 0.3, rep
     kfs = vo.keyframes
     assert [k.index for k in kfs] == list(range(len(kfs))) and all(k.segment == 0 for k in kfs)
-    vo0, *_ = _mono_run(frames, relocalise=False)
+    vo0, *_ = _mono_run(frames, relocalise=False, gaps=False)
     assert vo0.stats.segments >= 1 and vo0.stats.relocalisations == 0
 
 
