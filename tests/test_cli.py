@@ -86,11 +86,21 @@ def test_export_of_a_directory_that_is_not_a_run_is_one_line(tmp_path):
 
 
 def test_camera_rate_flags_of_the_runners_replay_are_one_line(kitti_root, tmp_path):
-    """--rate and --drop-policy pace standalone robots (--live); the runner's replay refuses them, not ignores."""
+    """--rate and --drop-policy pace standalone robots (--live); the runner's replay refuses them, not ignores;
+    a drop policy without a camera's rate is refused too."""
     for flags in (["--rate", "10"], ["--drop-policy", "latest"]):
         r = run_cli("run", "--kitti", str(kitti_root), "--sequence", "01", *flags, "--out", str(tmp_path / "r"))
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
         assert f"{flags[0]} is an option of --live" in r.stderr and not (tmp_path / "r").exists()
+    # a drop policy is for robots at a camera's rate: not with --live alone (as fast as they can), nor --fast
+    r = run_cli("run", "--kitti", str(kitti_root), "--sequence", "01", "--live", "--drop-policy", "latest",
+                "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "needs --rate" in r.stderr, r.stderr
+    r = run_cli("robot", "--id", "0", "--robots", "1", "--kitti", str(kitti_root), "--sequence", "01", "--vocabulary",
+                "v.npz", "--fleet", "f", "--secret", "s", "--listen", "127.0.0.1:1", "--fast", "--drop-policy",
+                "latest", "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not --fast" in r.stderr, r.stderr
+    assert not (tmp_path / "r").exists()
 
 
 def test_verify_command_against_ground_truth_and_a_published_estimate(kitti_root):

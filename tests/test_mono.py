@@ -123,8 +123,8 @@ def test_frames_skipped_in_a_real_turn_are_spanned_by_the_motion_model():
 def test_frames_skipped_in_a_real_turn_relocalise():
     """The same input with a one-frame motion model and bound (vo.motion_frame_gaps off): frame 586 is
     lost (the step looks like a 23 deg turn); frame 587 is found again on the segment's own keyframes, so
-    the whole run is one segment in one unit, as accurate as without the gap (Sim(3) ATE 0.14 m; 0.18 m
-    over all 60 frames). Without relocalisation the same input ends in three segments."""
+    the whole run is one segment in one unit (Sim(3) ATE 0.10 m when last run). Without relocalisation the
+    same input ends in three segments."""
     frames = [f for f in range(560, 620) if not 580 <= f < 586]
     vo, res, fr, seg, rep = _mono_run(frames, gaps=False)
     by_frame = {r.frame: r for r in res}

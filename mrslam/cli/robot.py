@@ -26,8 +26,8 @@ def add(sub, common) -> None:
     g.add_argument("--fast", action="store_true", help="as fast as the VO can")
     ro.add_argument("--drop-policy", choices=("none", "latest"), default="none",
                     help="at the camera's rate, when VO falls behind: none (every frame processed, late; the "
-                    "default) or latest (a frame a newer one replaced is left out: the lag stays under a frame or "
-                    "two, report.json counts the dropped)")
+                    "default) or latest (a frame a newer one replaced is left out: the lag stays within the frames "
+                    "the camera takes while VO processes one; report.json counts the dropped)")
     ro.add_argument("--linger", type=float, default=30.0, metavar="S",
                     help="keep serving this many seconds after the last add-query (default 30)")
     ro.add_argument("--align-every", type=float, default=1.0, metavar="S",
@@ -58,6 +58,10 @@ def robot(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.fleet.standalone import RobotOptions, StandaloneRobot
 
+    if args.fast and args.drop_policy != "none":
+        from mrslam.errors import FleetError
+
+        raise FleetError(f"--drop-policy {args.drop_policy} is for a robot at its camera's rate, not --fast")
     cfg = load_config(args.config, args.set)
     recording = _recording(args, cfg)
     if recording is None and (not args.kitti or args.sequence is None):

@@ -29,6 +29,7 @@ class CameraPace:
         self.rate, self.t0, self.warn_s, self.policy = float(rate_hz), float(t0), float(warn_s), policy
         self.frames = None if frames is None else int(frames)
         self.dropped = 0
+        self.processed = 0
         self.done = 0
         self.now = self.t0
         self.behind = 0  # frames behind after the last frame
@@ -52,14 +53,16 @@ class CameraPace:
         msg = None
         if not self.warned:
             self.warned = True
-            msg = (f"VO cannot keep up with the camera: {self.fps():.1f} frames/s against {self.rate:.1f}; "
+            msg = (f"VO cannot keep up with the camera: {self.fps(now):.1f} frames/s against {self.rate:.1f}; "
                    "dropping the frames a newer one replaced (drop policy latest)")
         return True, msg
 
     def after_frame(self, done: int, now: float) -> tuple[float, str | None]:
-        """``done`` frames processed at time ``now``: (seconds to wait before the next, a message the first
-        time the lag reaches warn_s, else None)."""
+        """A frame processed at time ``now``, ``done`` frames of the part reached (processed or dropped):
+        (seconds to wait before the next, a message the first time the lag reaches warn_s, else None). One
+        message in all: the lag's or the first drop's, whichever comes first."""
         self.done, self.now = int(done), float(now)
+        self.processed += 1
         due = self.t0 + self.done / self.rate  # the next frame's time
         if now < due:
             self.behind = 0
@@ -77,10 +80,11 @@ class CameraPace:
                       "(drop policy latest)"))
         return 0.0, msg
 
-    def fps(self) -> float:
-        """Frames processed per second so far (the dropped ones not counted)."""
-        dt = self.now - self.t0
-        return (self.done - self.dropped) / dt if dt > 0 else 0.0
+    def fps(self, now: float | None = None) -> float:
+        """Frames processed per second so far (the dropped ones not counted), at ``now`` (default: the last
+        frame's end)."""
+        dt = (self.now if now is None else float(now)) - self.t0
+        return self.processed / dt if dt > 0 else 0.0
 
     def note(self) -> str:
         """For the progress line: '' when on time, else 'N frames behind'."""

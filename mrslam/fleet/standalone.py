@@ -9,8 +9,9 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    ``startup_timeout_s``);
 2. runs VO on its frames at the camera's rate (``rate_hz``; 0 = as fast as it can), add-querying each
    keyframe as it is made (a worker thread: the VO does not wait for the network); behind the camera it
-   drops no frame, shows its lag in its progress line, says once when it is a second behind, and reports
-   the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
+   drops no frame (drop policy ``none``, the default; ``latest`` leaves out the frames a newer one replaced),
+   shows its lag in its progress line, says once when it is a second behind (or drops its first frame), and
+   reports the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
 3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
    outputs atomically (an intermediate rewrite at most :data:`WRITE_DUTY` of its time: :func:`write_due`):
    incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a

@@ -94,7 +94,7 @@ def test_the_latest_policy_drops_the_frames_a_newer_one_replaced():
     assert 75 <= len(done) <= 85 and p.dropped == 100 - len(done) and done[-1] == 99  # never the last frame
     assert max(b - a for a, b in zip(done, done[1:])) == 2  # one frame at most left out between two
     assert p.behind_max <= 2 and t < t_none - 2.0  # (at 0.125 s a frame: two taken while one is processed)
-    assert len(said) == 1 and "drop policy latest" in said[0] and "frames/s against 10.0" in said[0]
+    assert len(said) == 1 and "drop policy latest" in said[0] and "8.0 frames/s against 10.0" in said[0]
     d = p.to_dict()
     assert d["drop_policy"] == "latest" and d["frames_dropped"] == p.dropped and not d["kept_up"]
     assert abs(d["vo_fps"] - len(done) / p.now) < 1e-9 and p.note() in ("", f"1 frames behind, {p.dropped} dropped",
