@@ -268,8 +268,9 @@ def test_stereo_tracking_from_the_prediction_on_real_frames(kitti_root):
 def test_a_sudden_drop_of_inliers_is_tracked_on_the_reference_keyframe(kitti_root):
     """Real KITTI 01 with frames 9-10 missing, the motion model one step long (vo.motion_frame_gaps off: the
     camera turned 7 deg more than it predicts, as at a turn's start): the projection search around the
-    prediction keeps a few dozen matches, enough for the minimum but wrong by degrees; under a quarter of the last frame's inliers, the frame is tracked on the reference keyframe
-    by descriptor instead, on hundreds of inliers, its heading right to a fraction of a degree."""
+    prediction keeps a few dozen matches, enough for the minimum but wrong by degrees; under a quarter of the
+    last frame's inliers, the frame is tracked on the reference keyframe by descriptor instead, on hundreds of
+    inliers, its heading right to a fraction of a degree."""
     from mrslam.config import Config
     from mrslam.io import KittiSequence
     from mrslam.metrics import rotation_angle_deg
