@@ -271,15 +271,16 @@ class RateLimit:
     second after a burst of ``burst``; the rest are refused at once (a flood from one member cannot take a
     robot's queryables from the others, whose buckets are their own). ``rate`` 0: no limit."""
 
-    def __init__(self, rate: float, burst: float):
-        self.rate, self.burst = float(rate), max(1.0, float(burst))
+    def __init__(self, rate: float, burst: float, clock=time.monotonic):
+        """``clock``: seconds, monotonic (a test's own clock)."""
+        self.rate, self.burst, self.clock = float(rate), max(1.0, float(burst)), clock
         self._b: dict[tuple[int, int], list[float]] = {}
         self._lock = threading.Lock()
 
     def admit(self, sender: int, mtype: int) -> bool:
         if self.rate <= 0:
             return True
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             b = self._b.setdefault((int(sender), int(mtype)), [self.burst, now])
             b[0] = min(self.burst, b[0] + (now - b[1]) * self.rate)

@@ -225,8 +225,6 @@ def test_a_flood_of_queries_is_refused_beyond_the_rate_and_the_others_are_still_
     """Robot 1 floods robot 0's partial-query queryable: after its burst (net.query_burst, 200) it is served at
     most net.query_rate_per_s (50) a second, the rest refused at once with an ERROR and counted; robot 2, whose
     bucket is its own, is served as before."""
-    import time
-
     from mrslam.net.transport import RateLimit
 
     f = Fleet(monkeypatch)
@@ -241,17 +239,21 @@ def test_a_flood_of_queries_is_refused_beyond_the_rate_and_the_others_are_still_
         (r,) = f.bus.get(f"mrslam/{FLEET}/robot/0/pq", pq(sender, seq))
         return f.nodes[sender].ep._decode(r.ok.payload.to_bytes(), r.ok.key_expr)
 
-    t0 = time.monotonic()
+    # the flood 1 ms apart on the limiter's clock (a loaded machine's real asks can each take longer than the
+    # refill's 20 ms, which would serve every one of them and test nothing)
+    clock = iter(np.arange(0.0, 10.0, 0.001))
+    f.nodes[0].ep.limits[False].clock = lambda: float(next(clock))
     kinds = [ask(1, 100 + i).type for i in range(400)]
-    dt = time.monotonic() - t0
     served, refused = kinds.count(MsgType.PARTIAL_RESPONSE), kinds.count(MsgType.ERROR)
-    assert served + refused == 400 and 200 <= served <= 200 + 50 * dt + 1, (served, dt)
+    # 200 from the burst, then 0.05 tokens per ask: one more every 20 asks
+    assert served + refused == 400 and 200 <= served <= 200 + 50 * 0.4 + 1, served
     assert f.rejected(0) == {"flood: over the query rate": refused}
     assert kinds[-1] == MsgType.ERROR and ask(2, 7).type == MsgType.PARTIAL_RESPONSE
     # the buckets: per sender and per message type, refilled at the rate
-    lim = RateLimit(2.0, 3)
+    now = [0.0]
+    lim = RateLimit(2.0, 3, clock=lambda: now[0])
     assert [lim.admit(1, 5) for _ in range(4)] == [True, True, True, False]
     assert lim.admit(2, 5) and lim.admit(1, 6)
-    time.sleep(0.6)  # 1.2 tokens (up to 1.0 s of oversleep still gives one)
+    now[0] += 0.6  # 1.2 tokens
     assert lim.admit(1, 5) and not lim.admit(1, 5)
     assert all(RateLimit(0.0, 1).admit(1, 5) for _ in range(100))  # rate 0: no limit
