@@ -65,7 +65,9 @@ class VOConfig:
     track_drop_ratio: float = field(default=0.25, metadata=_range(0.0, 1.0))
     # the motion model's prediction over the frames since the last tracked one (two frames' motion after one
     # frame left out: a robot that drops frames to keep up with its camera, a stream with gaps), by frame
-    # index, and a step's plausibility bound over as many frames; false = always one step, one frame's bound
+    # index, and a step's plausibility bound over as many frames (monocular: the first frame after the
+    # initialisation at its step over the frames between its two views); false = always one step, one frame's
+    # bound
     motion_frame_gaps: bool = True
 
 

@@ -100,6 +100,9 @@ def test_camera_rate_flags_of_the_runners_replay_are_one_line(kitti_root, tmp_pa
                 "v.npz", "--fleet", "f", "--secret", "s", "--listen", "127.0.0.1:1", "--fast", "--drop-policy",
                 "latest", "--out", str(tmp_path / "r"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not --fast" in r.stderr, r.stderr
+    r = run_cli("run", "--kitti", str(kitti_root), "--sequence", "01", "--live", "--rate", "0", "--drop-policy",
+                "latest", "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "needs --rate HZ > 0" in r.stderr, r.stderr
     assert not (tmp_path / "r").exists()
 
 

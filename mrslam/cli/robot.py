@@ -58,10 +58,11 @@ def robot(args: argparse.Namespace) -> int:
     from mrslam.config import load_config
     from mrslam.fleet.standalone import RobotOptions, StandaloneRobot
 
-    if args.fast and args.drop_policy != "none":
+    if args.drop_policy != "none" and (args.fast or (args.rate is not None and args.rate <= 0)):
         from mrslam.errors import FleetError
 
-        raise FleetError(f"--drop-policy {args.drop_policy} is for a robot at its camera's rate, not --fast")
+        raise FleetError(f"--drop-policy {args.drop_policy} is for a robot at its camera's rate, not --fast "
+                         "or --rate 0")
     cfg = load_config(args.config, args.set)
     recording = _recording(args, cfg)
     if recording is None and (not args.kitti or args.sequence is None):

@@ -162,8 +162,8 @@ def _live(args: argparse.Namespace, opts, cfg) -> int:
         raise FleetError(f"--live runs the DII (standalone robots); --scheme {opts.scheme} needs the runner")
     if opts.record:
         raise FleetError("--record is the runner's: with --live each robot records RUNDIR/robot_<r>/run.rrd")
-    if args.drop_policy != "none" and args.rate is None:  # (without --rate the robots run as fast as they can)
-        raise FleetError(f"--drop-policy {args.drop_policy} needs --rate HZ (robots at a camera's rate)")
+    if args.drop_policy != "none" and (args.rate is None or args.rate <= 0):  # (else: as fast as they can)
+        raise FleetError(f"--drop-policy {args.drop_policy} needs --rate HZ > 0 (robots at a camera's rate)")
     robot_data: list[list[str]] = []
     if opts.recordings:  # each robot's mrslam robot dataset flags: its recording, in its own frame numbers
         from mrslam.fleet.launcher import open_run_sequence
