@@ -55,6 +55,15 @@ def save(name: str, data: dict) -> Path:
     return path
 
 
+def children_cpu_s() -> float:
+    """User + system CPU seconds of this process's finished children so far (``mrslam run`` and every process it
+    started): the difference around a run is the run's CPU."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def mrslam_run(argv: list[str], out: Path, code: Path = ROOT, what: str = "mrslam run") -> tuple[dict, float]:
     """``python -m mrslam run ARGV --out OUT`` from checkout ``code`` (its own package on PYTHONPATH), OUT emptied
     first: (its report.json, the command's wall time in seconds); SystemExit with its stderr's tail if it fails."""

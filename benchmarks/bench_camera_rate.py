@@ -13,20 +13,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import tempfile
 from pathlib import Path
 
-from _common import mrslam_run, save
+from _common import children_cpu_s, mrslam_run, save
 
 
 def one(args, policy: str, out: Path) -> dict:
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    c0 = children_cpu_s()
     argv = ["--kitti", args.kitti, "--sequence", args.sequence, "--robots", str(args.robots), "--whole", "--live",
             "--rate", str(args.rate), "--linger", "5", "--drop-policy", policy, "--vocabulary", args.vocabulary]
     rep, wall = mrslam_run(argv, out, what=f"drop policy {policy}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    cpu = children_cpu_s() - c0
     robots = []
     for r in range(args.robots):
         rr = json.loads((out / f"robot_{r}" / "report.json").read_text())

@@ -16,22 +16,20 @@ place_recognition, backend) runs that code too, alternating, on the same render:
 from __future__ import annotations
 
 import argparse
-import resource
 import sys
 import tempfile
 from pathlib import Path
 
-from _common import ROOT, mrslam_run, save
+from _common import ROOT, children_cpu_s, mrslam_run, save
 
 
 def one_run(code: Path, a, out: Path) -> dict:
     """One ``mrslam run`` with ``code`` on the import path: its CPU, wall time and report figures."""
     argv = ["--kitti", str(Path(a.kitti).resolve()), "--sequence", a.sequence, "--vocabulary",
             str(Path(a.vocabulary).resolve()), "--robots", str(a.robots), "--whole"]
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    c0 = children_cpu_s()
     rep, wall = mrslam_run(argv, out, code)
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    cpu = children_cpu_s() - c0
     c, acc = rep["closures"], rep.get("accuracy") or {}
     row = {"cpu_s": round(cpu, 2), "cpu_per_frame_ms": round(1e3 * cpu / rep["frames"], 2),
            "process_wall_s": round(wall, 1), "fleet_fps": round(rep["fleet_fps"], 2),

@@ -56,7 +56,16 @@ from mrslam.vo.mono_init import (
 from mrslam.vo.pose import pose_from_prediction, predict_motion
 from mrslam.vo.projection import match_by_projection
 from mrslam.vo.stereo import keypoint_arrays
-from mrslam.vo.tracker import FrameResult, KeyframeHook, TimedVO, VOStats, _image_std, motion_frames, pnp_pose
+from mrslam.vo.tracker import (
+    FrameResult,
+    KeyframeHook,
+    TimedVO,
+    VOStats,
+    _image_std,
+    motion_frames,
+    pnp_pose,
+    step_frames,
+)
 from place_recognition.verification import MONO_DEPTH_SIGMA_REL, match_descriptors
 
 __all__ = ["CHI2_1", "CHI2_2", "MonoVO", "_score_f", "_score_h", "refine_relative_pose", "triangulate", "two_view"]
@@ -439,7 +448,7 @@ class MonoVO(TimedVO):
         pids, fi = pids[inl], fi[inl]
         self.last_inliers = len(inl)
         step = np.linalg.inv(self.T_last) @ T
-        span = max(1, int(frame.index) - self.f_last) if self.cfg.motion_frame_gaps else 1  # (frames dropped)
+        span = step_frames(self.cfg, frame.index, self.f_last)  # (frames dropped or left out)
         if _rot_deg(step[:3, :3]) > 20.0 * span:
             return self._lose(frame, f"frame {frame.index}: implausible rotation ({_rot_deg(step[:3, :3]):.1f} deg);"
                                      " tracking lost")

@@ -89,6 +89,12 @@ def motion_frames(cfg: VOConfig, index: int, f_last: int, f_prev: int) -> float:
     return gap / last
 
 
+def step_frames(cfg: VOConfig, index: int, f_last: int) -> int:
+    """How many frames' worth of motion a step from frame ``f_last`` to ``index`` may hold (the plausibility
+    bound's multiplier): the frames between (frames dropped or left out), 1 with ``vo.motion_frame_gaps`` off."""
+    return max(1, int(index) - int(f_last)) if cfg.motion_frame_gaps else 1
+
+
 def _rot_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
 
@@ -390,7 +396,7 @@ class StereoVO(TimedVO):
             return T, n_in, mi, f"{n_in} PnP inliers (< {self.min_inliers})"
         step = np.linalg.inv(self.T_last) @ T
         # a plausible step per camera frame: over a gap (frames dropped or left out), that many frames' worth
-        span = max(1, int(index) - self.f_last) if self.cfg.motion_frame_gaps else 1
+        span = step_frames(self.cfg, index, self.f_last)
         if (np.linalg.norm(step[:3, 3]) > self.max_step_m * span
                 or _rot_deg(step[:3, :3]) > self.max_step_deg * span):
             return T, n_in, mi, (f"implausible jump ({np.linalg.norm(step[:3, 3]):.1f} m, "
