@@ -22,12 +22,16 @@ default) as the candidate's robot receives it; ``--full``: every feature. The li
 into a tuning half and a test half (``real_revisit_split.txt``, its rule stated there); the figures
 against evo are printed per half and overall.
 
+``--all-pairs``: also every other pair of the 50 frames (neither listed nor the unrelated sample's rule: any distance
+and angle, 1171 pairs), which no setting was tuned on: how many are accepted, how many of those within 5 cm /
+1.5 deg and how many wrong (over 0.3 m or 3 deg) against evo, and every accepted pose beyond 5 cm / 1.5 deg.
+
 ``--local-map K``: issue 36's candidate local map, before and after in one run: the candidate frame's K
 sparse neighbours on either side (about 2.7 s apart), each placed by our own stereo verification of the
 candidate against it (never the ground truth; a neighbour that does not verify is left out); every pair (and
 every unrelated one) is verified without (``before``) and with it (``after``) and both tables printed.
 
-    .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--local-map K]
+    .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--local-map K] [--all-pairs]
         [--set SECTION.KEY=VALUE ...] [--tag T]
 """
 
@@ -246,6 +250,35 @@ def unrelated_pairs(poses: dict[int, np.ndarray], n: int = 60, seed: int = 0) ->
     return out
 
 
+def other_pairs(poses: dict[int, np.ndarray], listed) -> list[tuple]:
+    """Every frame pair (i < j) not in ``listed``, as rows (i, j, distance m, rotation deg, optical-axis deg)."""
+    skip = {(a, b) for a, b, *_ in listed}
+    ids = sorted(poses)
+    out = []
+    for x, i in enumerate(ids):
+        for j in ids[x + 1:]:
+            if (i, j) in skip:
+                continue
+            G = np.linalg.inv(poses[i]) @ poses[j]
+            ax = float(np.degrees(np.arccos(np.clip(poses[i][:3, 2] @ poses[j][:3, 2], -1, 1))))
+            out.append((i, j, float(np.linalg.norm(G[:3, 3])), rotation_angle_deg(G[:3, :3]), ax))
+    return out
+
+
+def report_other(seq, feats, pairs, params, refs, sent, full, pay, maps) -> dict:
+    """``--all-pairs``: the other pairs' table against evo and the accepted poses beyond 5 cm / 1.5 deg, printed."""
+    rows = evaluate(seq, feats, other_pairs(refs["evo"], pairs), params, refs, sent, full, pay.second_round, maps)
+    t = table(rows, "evo")
+    print(line("other", t) + " (every other pair of the frames: " + f"{len(rows)})")
+    off = [r for r in rows if r["accepted"] and (r["evo"]["err_m"] >= OK_M or r["evo"]["err_deg"] >= OK_DEG)]
+    for r in sorted(off, key=lambda r: -r["evo"]["err_m"]):
+        print(f"  other {r['pair'][0]}/{r['pair'][1]} {r['distance_m']:.2f} m {r['axis_deg']:.0f} deg: "
+              f"{r['inliers']}/{r['matches']} inliers, error {100 * r['evo']['err_m']:.1f} cm / "
+              f"{r['evo']['err_deg']:.2f} deg, sigma {100 * r['sigma_m']:.1f} cm")
+    keep = ("pair", "distance_m", "axis_deg", "matches", "inliers", "sigma_m", "sigma_deg", "evo", "checks")
+    return {"table": t, "beyond_5cm": [{k: r[k] for k in keep} for r in off]}
+
+
 def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) -> dict:
     """One variant's evaluation of the listed and the unrelated pairs, printed; its tables and rows.
     (Over 60 lines: the runs and the printout, in sequence.)"""
@@ -318,6 +351,8 @@ def main() -> None:
     ap.add_argument("--full", action="store_true",
                     help="the query side with every feature (default: as the configured full query sends it)")
     ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
+    ap.add_argument("--all-pairs", action="store_true",
+                    help="also every other pair of the frames (untuned: accepted, within, wrong against evo)")
     ap.add_argument("--local-map", type=int, default=0, metavar="K",
                     help="also verify with the candidate's local map of K sparse neighbours a side (before/after)")
     args = ap.parse_args()
@@ -352,6 +387,8 @@ def main() -> None:
         if vname:
             print(f"===== {vname}")
         out[vname or "only"] = report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps)
+        if args.all_pairs:
+            out[vname or "only"]["other_pairs"] = report_other(seq, feats, pairs, params, refs, sent, full, pay, maps)
     print(f"features {t_feat:.1f} s for {len(feats)} frames")
     only = out.get("only")
     save("real_revisits" + (f"_{args.tag}" if args.tag else ""),

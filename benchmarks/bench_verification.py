@@ -7,7 +7,9 @@ interleaved in one run, on these KITTI pairs and on the real EuRoC V1_01 revisit
 the verification with the candidate's local map (issue 36, deliver 2: its two preceding KITTI frames, its
 adjacent EuRoC sparse frames, each placed by our own stereo verification) against it without, interleaved;
 and (issue 36, deliver 3) the relative precision gate (the configured ``max_sigma_t_rel``, 0.05 when it is off)
-against ``max_sigma_t_rel`` 0, interleaved.
+against ``max_sigma_t_rel`` 0, interleaved; and (issue 36) the disparity gate (``disparity_gate``) against the
+keypoint gate alone and the cell cap (``cell_inliers``) against every inlier counted, together, interleaved, on
+the same pairs.
 """
 
 from __future__ import annotations
@@ -145,6 +147,17 @@ def main() -> None:
         print(f"issue 36 relative gate, {k}: {c['verifications']} verifications, {c['on_ms_total']:.0f} ms with "
               f"max_sigma_t_rel {rel.max_sigma_t_rel} against {c['off_ms_total']:.0f} ms with 0 (ratio "
               f"{c['ratio_of_totals']:.2f}; of the medians {c['median_ratio']:.2f}; target <= 1.5)")
+    # issue 36: the inlier gate with the disparity and the cell cap (the default) against the keypoints alone and
+    # every inlier counted
+    dg_on = dataclasses.replace(params, disparity_gate=True, cell_inliers=params.cell_inliers or 30)
+    dg_off = {"disparity_gate": False, "cell_inliers": 0}
+    dgate = {"kitti": checks_ratio([(F[i], F[j], seq.calib.K) for i, j in ((0, 5), (0, 10))], dg_on, repeat=20,
+                                   off_changes=dg_off),
+             "euroc_revisits": checks_ratio(euroc_jobs(data), dg_on, off_changes=dg_off)}
+    for k, c in dgate.items():
+        print(f"issue 36 disparity gate and cell cap {dg_on.cell_inliers}, {k}: {c['verifications']} verifications, "
+              f"{c['on_ms_total']:.0f} ms with them against {c['off_ms_total']:.0f} ms without (ratio "
+              f"{c['ratio_of_totals']:.2f}; of the medians {c['median_ratio']:.2f}; target <= 1.5)")
     # the candidate (5, 10) with its two preceding frames as its local map, the query 0
     kitti_lm = [(F[c], F[0], seq.calib.K, placed(F[c], [F[c - 2], F[c - 1]], seq.calib.K, params)) for c in (5, 10)]
     lmt = {"kitti": local_map_ratio(kitti_lm, params, repeat=20),
@@ -154,7 +167,7 @@ def main() -> None:
               f"candidate's local map against {c['off_ms_total']:.0f} ms without (ratio {c['ratio_of_totals']:.2f}; "
               f"of the medians {c['median_ratio']:.2f}; target <= 1.5)")
     save("verification", {"pairs": rows, "stereo_features_ms": feat_t["median_s"] * 1e3, "checks_time": checks,
-                          "relative_gate_time": gate, "local_map_time": lmt})
+                          "relative_gate_time": gate, "local_map_time": lmt, "disparity_gate_time": dgate})
 
 
 if __name__ == "__main__":

@@ -140,6 +140,15 @@ class VerificationConfig:
     # (the gate above applies without it; from the real tuning half: its mean unexplained error, rounded up)
     floor_t_m: float = field(default=0.01, metadata=_range(0.0, 1e6))
     floor_deg: float = field(default=0.2, metadata=_range(0.0, 180.0))
+    # both frames stereo: in a pose's information at most this many inliers per cell of an 8 x 6 grid over the
+    # candidate's keypoints count as independent (one in a cell of n more counts cell_inliers / n: the errors of
+    # one dense patch's inliers are partly shared); 0: every inlier counts. 30 from the real tuning pairs
+    # (benchmarks/results/README.md, issue 36)
+    cell_inliers: int = field(default=30, metadata=_range(0, 10**9))
+    # both frames stereo: a match is an inlier of a pose only when the point moved into the other frame also has
+    # the disparity that frame measured (within its and the moved depth's errors), not only the keypoints (whose
+    # gate never compares the two depths; benchmarks/results/README.md, issue 36)
+    disparity_gate: bool = True
     # the candidate's local map (issue 36, deliver 2): the points of the candidate keyframe's this many preceding
     # keyframes of its segment in its robot's own map, placed by its VO poses, matched by projection after the
     # first pose and refined on (0: off; nothing more on the wire); the alias test rejects when of the local

@@ -86,6 +86,7 @@ def verification_params(cfg) -> VerificationParams:
                               second_min_deg=v.second_min_deg, split_chi2=v.split_chi2,
                               min_visibility=v.min_visibility, min_coverage=v.min_coverage,
                               floor_t_m=v.floor_t_m, floor_deg=v.floor_deg,
+                              cell_inliers=v.cell_inliers, disparity_gate=v.disparity_gate,
                               local_map_min_share=v.local_map_min_share)
 
 

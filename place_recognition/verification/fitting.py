@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from place_recognition.verification.records import CHI2_2_95, SCALE_FACTOR, FrameFeatures, VerificationParams
+from place_recognition.verification.records import CHI2_1_95, CHI2_2_95, SCALE_FACTOR, FrameFeatures, VerificationParams
 
 
 def umeyama_batch(A: np.ndarray, B: np.ndarray, with_scale: bool, w: np.ndarray | None = None,
@@ -62,11 +62,13 @@ def _transfer_sigma2(P_in: np.ndarray, D: np.ndarray, rel_sigma: np.ndarray, K: 
     return (du**2 + dv**2) * rel_sigma[None] ** 2
 
 
-def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
+def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None, fb_a=None, fb_b=None):
     """Boolean (H, M): b's points reprojected into a and a's into b both within a chi-square bound.
 
     ``va``/``vb``: keypoint variances (px^2, from the octave); ``rel_a``/``rel_b``: relative depth
-    std of the points, whose effect on the transferred projection widens the bound.
+    std of the points, whose effect on the transferred projection widens the bound. ``fb_a``/``fb_b`` (both
+    frames stereo, with ``rel_a``/``rel_b``): the transferred point's disparity must agree with the frame's own
+    as well (:func:`_disparity_agrees`).
     """
     Rt = np.transpose(R, (0, 2, 1))
     # (batched matrix products: the same as einsum "hij,mj->hmi", several times faster)
@@ -78,12 +80,37 @@ def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None):
     ea = ((ua - ka[None]) ** 2).sum(-1)
     eb = ((ub - kb[None]) ** 2).sum(-1)
     bound_a = va[None] + (0 if rel_b is None else _transfer_sigma2(Pb_in_a, Db, rel_b, K))
+    Da = None
     if rel_a is None:
         bound_b = vb[None]
     else:
         Da = np.matmul(Pa[None], R) / s[:, None, None]
         bound_b = vb[None] + _transfer_sigma2(Pa_in_b, Da, rel_a, K)
-    return fa & fb & (ea < CHI2_2_95 * bound_a) & (eb < CHI2_2_95 * bound_b)
+    ok = fa & fb & (ea < CHI2_2_95 * bound_a) & (eb < CHI2_2_95 * bound_b)
+    if fb_a and fb_b and rel_a is not None and rel_b is not None:
+        if Da is None:
+            Da = np.matmul(Pa[None], R) / s[:, None, None]
+        ok &= _disparity_agrees(Pb_in_a, Db, Pa[:, 2], rel_a, rel_b, Pb[:, 2], fb_a)
+        ok &= _disparity_agrees(Pa_in_b, Da, Pb[:, 2], rel_b, rel_a, Pa[:, 2], fb_b)
+    return ok
+
+
+def _disparity_agrees(P_in: np.ndarray, D: np.ndarray, z_own: np.ndarray, rel_own: np.ndarray,
+                      rel_other: np.ndarray, z_other: np.ndarray, fb: float) -> np.ndarray:
+    """(H, M): the other frame's points moved into this one (``P_in`` = ``D`` + t) have the disparity this
+    frame measured (fb / ``z_own``) within a 1-dof chi-square bound (95 %). Its variance: this frame's
+    disparity variance plus the other depth's error moved in (a depth error along the other camera's ray changes
+    the depth here by D_z / z_other of it). The keypoints' gate alone never compares depths: a match whose two
+    stereo depths disagree under the pose counts as its inlier when the keypoints fit (along a ray, a depth
+    error barely moves the reprojection when the cameras are close). Measured on real EuRoC pairs (issue 36,
+    benchmarks/results/README.md): fewer accepted poses off by more than 5 cm, one wrong pose (39 cm) fewer."""
+    z_in = P_in[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d_pred = fb / z_in
+        d_own = fb / z_own[None]
+        s_own = rel_own[None] * d_own  # sigma_d = sigma_z fb / z^2 = rel fb / z
+        s_in = d_pred / z_in * np.abs(D[..., 2]) * rel_other[None]
+        return (d_pred - d_own) ** 2 < CHI2_1_95 * (s_own**2 + s_in**2)
 
 
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:
@@ -125,9 +152,13 @@ class Correspondences:
     vb: np.ndarray
     rel_a: np.ndarray | None
     rel_b: np.ndarray | None
+    # both frames stereo, their constants fx * baseline: the inlier gate checks the disparity too (None: not)
+    fb_a: float | None = None
+    fb_b: float | None = None
 
     @classmethod
-    def of(cls, a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> Correspondences:
+    def of(cls, a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray, disparity: bool = False) -> Correspondences:
+        """``disparity``: gate on the disparity too when both frames are stereo with depth stds."""
         Pa = a.points[pairs[:, 0]].astype(np.float64)
         Pb = b.points[pairs[:, 1]].astype(np.float64)
         ka = a.keypoints[pairs[:, 0]].astype(np.float64)
@@ -145,7 +176,9 @@ class Correspondences:
             rel_a = a.depth_sigma[pairs[:, 0]].astype(np.float64) / a.points[pairs[:, 0], 2].astype(np.float64)
         if b.depth_sigma is not None:
             rel_b = b.depth_sigma[pairs[:, 1]].astype(np.float64) / b.points[pairs[:, 1], 2].astype(np.float64)
-        return cls(pairs, Pa, Pb, ka, kb, sa, sb, sa**2, sb**2, rel_a, rel_b)
+        stereo = disparity and bool(a.fb) and bool(b.fb) and rel_a is not None and rel_b is not None
+        return cls(pairs, Pa, Pb, ka, kb, sa, sb, sa**2, sb**2, rel_a, rel_b, a.fb if stereo else None,
+                   b.fb if stereo else None)
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -154,11 +187,12 @@ class Correspondences:
         """The correspondences where ``mask`` (boolean or indices)."""
         return Correspondences(*(None if x is None else x[mask] for x in (
             self.pairs, self.Pa, self.Pb, self.ka, self.kb, self.sa, self.sb, self.va, self.vb, self.rel_a,
-            self.rel_b)))
+            self.rel_b)), self.fb_a, self.fb_b)
 
     def inliers(self, R: np.ndarray, t: np.ndarray, s: np.ndarray, K: np.ndarray) -> np.ndarray:
         """(H, M) inlier masks of the hypotheses (R, t, s) batched: :func:`_inliers`."""
-        return _inliers(R, t, s, self.Pa, self.Pb, self.ka, self.kb, self.va, self.vb, K, self.rel_a, self.rel_b)
+        return _inliers(R, t, s, self.Pa, self.Pb, self.ka, self.kb, self.va, self.vb, K, self.rel_a, self.rel_b,
+                        self.fb_a, self.fb_b)
 
 
 @dataclass

@@ -215,11 +215,16 @@ def _one_camera(a: FrameFeatures, b: FrameFeatures, K: np.ndarray) -> tuple[Fram
     return a, b, Ka
 
 
+def _gated(p: VerificationParams) -> bool:
+    """Whether the inlier gate checks the disparity (both frames stereo decides per pair)."""
+    return p.disparity_gate and p.fix_scale
+
+
 def _estimate(a: FrameFeatures, b: FrameFeatures, K: np.ndarray, p: VerificationParams, pairs: np.ndarray,
               da_ok: np.ndarray, t0: float, near_first: bool) -> VerificationResult:
     """:func:`verify` from its descriptor matches ``pairs`` on (``t0``: when the verification began)."""
     try:
-        return _estimate_or_raise(a, b, K, p, Correspondences.of(a, b, pairs), da_ok, t0, near_first)
+        return _estimate_or_raise(a, b, K, p, Correspondences.of(a, b, pairs, _gated(p)), da_ok, t0, near_first)
     except _Rejected as r:
         return VerificationResult(False, r.reason, time_s=time.perf_counter() - t0, **r.kw)
 
@@ -230,7 +235,7 @@ def _guided(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFeatures, b:
     least as many matches as ``c`` has and at least 3 inliers, else (c, mask) unchanged."""
     tree_a = cKDTree(a.keypoints[da_ok].astype(np.float64)) if len(da_ok) else None
     g = guided_pairs(fit.T, a, b, K, p.guided_radius_px, p.guided_max_hamming, p.ratio, tree_a)
-    cand = Correspondences.of(a, b, g) if len(g) >= len(c) else c
+    cand = Correspondences.of(a, b, g, _gated(p)) if len(g) >= len(c) else c
     m = cand.inliers(fit.R, fit.t, fit.s, K)[0]
     return (cand, m) if m.sum() >= 3 else (c, mask)
 
@@ -252,7 +257,7 @@ def _guided_local_map(fit: Fit, c: Correspondences, mask: np.ndarray, a: FrameFe
         return c, mask
     g = g + np.array([n_own, 0])
     keep = mask | ~np.isin(c.pairs[:, 1], g[:, 1])
-    cand = Correspondences.of(a, b, np.concatenate([c.pairs[keep], g]))
+    cand = Correspondences.of(a, b, np.concatenate([c.pairs[keep], g]), _gated(p))
     m = cand.inliers(fit.R, fit.t, fit.s, K)[0]
     return cand, m
 

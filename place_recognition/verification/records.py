@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+CHI2_1_95 = 3.841  # chi-square, 1 dof, 95 %
 CHI2_2_95 = 5.991  # chi-square, 2 dof, 95 % (ORB-SLAM's gate); 99 % (9.21) let aliased poses through
 GUIDED_K = 8  # candidates per projected point in guided matching
 SCALE_FACTOR = 1.2
@@ -184,6 +185,15 @@ class VerificationParams:
     # (benchmarks/results/README.md, issue 36's second pass)
     floor_t_m: float = 0.01
     floor_deg: float = 0.2
+    # metric SE(3): in the pose's information, at most this many inliers per cell of an 8 x 6 grid over the candidate's
+    # keypoints count as independent observations (one in a cell of n > cell_inliers counts cell_inliers / n; 0:
+    # every inlier). Errors shared by many inliers of one small patch (a checkerboard's corners, one textured
+    # plane) do not average down as 1 / N: a pose fixed by one dense patch is less certain than its inlier count
+    # says. 30 from the real tuning pairs (benchmarks/results/README.md, issue 36)
+    cell_inliers: int = 30
+    # both frames stereo (SE(3)): a correspondence is an inlier of a pose only when the point moved into the other
+    # frame has that frame's measured disparity too (fitting._disparity_agrees), not only its keypoint
+    disparity_gate: bool = True
     # the candidate's local map (FrameFeatures.local_map; issue 36, deliver 2): after the first pose its points
     # are matched by projection and the pose refined on them too; the alias test rejects when, of the local
     # map's points the pose puts in the query's image, the share matched is under local_map_min_share x the

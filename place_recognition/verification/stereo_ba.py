@@ -189,11 +189,25 @@ def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
     return np.maximum(da, 1e-3), np.maximum(db, 1e-3)
 
 
+def cell_weights(k_in: np.ndarray, k_all: np.ndarray, cap: int, cells: tuple[int, int] = (8, 6)) -> np.ndarray:
+    """Each inlier's weight as an independent observation: 1, or ``cap`` / n for an inlier in a grid cell holding
+    n > ``cap`` of them (the grid: ``cells`` over the box of the frame's keypoints ``k_all``, as
+    :func:`place_recognition.verification.checks.coverage`'s)."""
+    if cap <= 0 or len(k_in) == 0:
+        return np.ones(len(k_in))
+    lo, hi = k_all.min(0), k_all.max(0)
+    g = np.clip(((k_in - lo) / np.maximum(hi - lo, 1e-9) * np.array(cells)).astype(int), 0, np.array(cells) - 1)
+    cell = g[:, 0] * cells[1] + g[:, 1]
+    n = np.bincount(cell, minlength=cells[0] * cells[1])[cell]
+    return np.minimum(1.0, cap / n)
+
+
 def _stereo_finish(T: np.ndarray, c: Correspondences, a: FrameFeatures, b: FrameFeatures, K: np.ndarray,
                    p: VerificationParams):
     """Both frames stereo: the two-view BA on (at most ``p.ba_max_points`` of) the inliers ``c``, each
     disparity weighed by its own std, and the information of the adjusted pose over every inlier (its Schur
-    complement). Returns (T, information)."""
+    complement; at most ``p.cell_inliers`` of a grid cell counted as independent, :func:`cell_weights`).
+    Returns (T, information)."""
     Pa, Pb, ka, kb, sa, sb = c.Pa, c.Pb, c.ka, c.kb, c.sa, c.sb
     da, db = _disparity_sigmas(a, b, c.pairs)
     sel = np.arange(len(Pa))
@@ -202,4 +216,7 @@ def _stereo_finish(T: np.ndarray, c: Correspondences, a: FrameFeatures, b: Frame
     T = stereo_two_view_ba(T, Pa[sel], ka[sel], sa[sel], a.fb, Pb[sel], kb[sel], sb[sel], b.fb, K,
                            iterations=p.ba_iterations, da=None if da is None else da[sel],
                            db=None if db is None else db[sel])
-    return T, stereo_pose_information(T, Pa, ka, sa, a.fb, Pb, kb, sb, b.fb, K, da=da, db=db)
+    # the information counts at most p.cell_inliers inliers of a grid cell (their stds widened by 1 / sqrt(weight))
+    f = 1.0 / np.sqrt(cell_weights(ka, a.keypoints[np.isfinite(a.points).all(1)].astype(np.float64), p.cell_inliers))
+    return T, stereo_pose_information(T, Pa, ka, sa * f, a.fb, Pb, kb, sb * f, b.fb, K,
+                                      da=None if da is None else da * f, db=None if db is None else db * f)

@@ -12,7 +12,7 @@ K = np.array([[458.0, 0, 367.0], [0, 457.0, 248.0], [0, 0, 1.0]])  # EuRoC cam0-
 FB = 458.0 * 0.11  # 11 cm stereo baseline
 # the checks off: the old verification
 OFF = VerificationParams(second_ratio=0.0, split_chi2=float("inf"), min_visibility=0.0, min_coverage=0.0,
-                         floor_t_m=0.0, floor_deg=0.0)
+                         floor_t_m=0.0, floor_deg=0.0, cell_inliers=0)
 
 
 def _proj(P):
@@ -230,7 +230,8 @@ def test_real_euroc_unrelated_5_17_is_rejected_by_the_coverage():
     # frames 5 and 17 of V1_01 sparse are over 3 m or 90 deg apart by ground truth (an unrelated pair of
     # bench_real_revisits): at a 0.15 m gate, every feature, 28 of 148 matches fit one pose, all in a few cells
     # of frame 5's image; without the coverage check it is accepted, with the default (0.135) rejected (the
-    # second hypothesis off in both: run alone on these two frames it rejects the pair as well)
+    # second hypothesis off in both: run alone on these two frames it rejects the pair as well; so does the
+    # disparity gate, off here too: with it only 13 matches fit the pose, too few)
     from mrslam.config import Config
     from mrslam.io import EurocSequence
     from mrslam.keyframes import frame_features
@@ -239,8 +240,142 @@ def test_real_euroc_unrelated_5_17_is_rejected_by_the_coverage():
     seq = EurocSequence.open(need_data("euroc", "V1_01_sparse"))
     cfg = Config()
     a, b = frame_features(seq, 5, cfg), frame_features(seq, 17, cfg)
-    gate = dict(max_sigma_t_m=0.15, max_sigma_r_deg=3.0, second_ratio=0.0)
+    gate = dict(max_sigma_t_m=0.15, max_sigma_r_deg=3.0, second_ratio=0.0, disparity_gate=False)
     old = verify(a, b, seq.calib.K, VerificationParams(**gate, min_coverage=0.0))
     assert old.accepted and old.checks["coverage_cells"] < 0.135, old.reason
     r = verify(a, b, seq.calib.K, VerificationParams(**gate))
     assert not r.accepted and r.reason.startswith("inliers cover"), r.reason
+    assert not verify(a, b, seq.calib.K, VerificationParams()).accepted
+
+
+def test_cell_inliers_count_a_dense_patch_as_fewer_observations():
+    # 300 inliers, 150 packed in one corner cell of the candidate's image: with at most 30 a cell counted the
+    # information is below the uncapped one (the pose unchanged); spread evenly (at most ~15 a cell) it is not
+    rng = np.random.default_rng(2)
+    T = _pose(5.0, [0.2, 0.0, -0.3])
+    for packed in (True, False):
+        Pb = _points(rng, 300, z=(3.0, 6.0))
+        if packed:  # half of the points in one small patch of the image
+            Pb[:150] = np.c_[rng.uniform(-0.5, -0.45, 150), rng.uniform(-0.35, -0.3, 150), np.ones(150)] * \
+                rng.uniform(3.0, 6.0, 150)[:, None]
+        a, b = _matched(rng, Pb @ T[:3, :3].T + T[:3, 3], Pb)
+        r0 = verify(a, b, K, OFF)
+        r1 = verify(a, b, K, dataclasses.replace(OFF, cell_inliers=30))
+        assert r0.accepted and r1.accepted and r0.inliers > 250
+        np.testing.assert_allclose(r1.T_ab, r0.T_ab)
+        ratio = np.trace(np.linalg.inv(r1.information)) / np.trace(np.linalg.inv(r0.information))
+        if packed:
+            assert ratio > 1.2, ratio
+        else:
+            assert abs(ratio - 1.0) < 1e-9, ratio
+
+
+def test_cell_weights():
+    from place_recognition.verification.stereo_ba import cell_weights
+
+    k_all = np.array([[0.0, 0.0], [800.0, 600.0]])
+    k_in = np.r_[np.full((40, 2), 10.0), [[400.0, 300.0]]]  # 40 in one cell, one alone
+    w = cell_weights(k_in, k_all, 10)
+    np.testing.assert_allclose(w[:40], 0.25)
+    assert w[40] == 1.0
+    np.testing.assert_array_equal(cell_weights(k_in, k_all, 0), 1.0)
+
+
+def test_real_euroc_8_10_off_by_23_cm_on_a_checkerboard_is_rejected_with_the_cell_cap():
+    # real EuRoC V1_01 sparse frames 8 and 10 (1.1 m and 35 deg apart, not a listed pair; every feature): 255
+    # inliers, nearly all on the small checkerboard, give a pose 23 cm / 3.6 deg off at a predicted 5 cm when
+    # every inlier counts as independent; with at most 30 a grid cell counted its predicted error passes the
+    # 5 cm gate no more
+    seq, (a, b), (Pa, Pb) = _euroc_sparse(8, 10)
+    G = np.linalg.inv(Pa) @ Pb
+    p = VerificationParams()
+    assert p.cell_inliers == 30
+    old = verify(a, b, seq.calib.K, dataclasses.replace(p, cell_inliers=0))
+    assert old.accepted and old.inliers > 200 and pose_difference(old.T_ab, G)[0] > 0.15, old.reason
+    new = verify(a, b, seq.calib.K, p)
+    assert not new.accepted or pose_difference(new.T_ab, G)[0] < 0.05, new.reason
+
+
+def test_disparity_gate_rejects_a_match_whose_depth_disagrees():
+    # the keypoints agree under the true pose (the cameras 7 cm apart), but a third of frame a's depths are 30 %
+    # off: the keypoint gate (its tolerance widened by the depth errors moved in) keeps most of them, the
+    # disparity gate does not
+    from place_recognition.verification.fitting import Correspondences
+
+    rng = np.random.default_rng(5)
+    T = _pose(1.0, [0.05, 0.0, -0.05])
+    Pb = _points(rng, 300, z=(3.0, 6.0))
+    a, b = _matched(rng, Pb @ T[:3, :3].T + T[:3, 3], Pb)
+    bad = np.arange(0, 300, 3)
+    a.points[bad] *= 1.3  # along a's rays: the keypoints unchanged
+    pairs = np.stack([np.arange(300), np.arange(300)], 1)
+    R, t, s = T[:3, :3][None], T[:3, 3][None], np.ones(1)
+    old = Correspondences.of(a, b, pairs).inliers(R, t, s, K)[0]
+    new = Correspondences.of(a, b, pairs, disparity=True).inliers(R, t, s, K)[0]
+    good = np.setdiff1d(np.arange(300), bad)
+    assert old[bad].mean() > 0.5  # the keypoint gate cannot see most of them
+    assert new[bad].mean() < 0.1
+    assert new[good].mean() > 0.85 and new[good].mean() >= old[good].mean() - 0.1
+
+
+def test_disparity_gate_needs_both_frames_stereo():
+    from place_recognition.verification.fitting import Correspondences
+
+    rng = np.random.default_rng(6)
+    T = _pose(3.0, [0.15, 0.0, -0.2])
+    Pb = _points(rng, 50)
+    a, b = _matched(rng, Pb @ T[:3, :3].T + T[:3, 3], Pb)
+    pairs = np.stack([np.arange(50), np.arange(50)], 1)
+    assert Correspondences.of(a, b, pairs, disparity=True).fb_a == FB
+    assert Correspondences.of(dataclasses.replace(a, fb=None), b, pairs, disparity=True).fb_a is None
+    assert Correspondences.of(a, b, pairs).fb_a is None
+
+
+def _euroc_sparse(*ids):
+    from mrslam.config import Config
+    from mrslam.io import EurocSequence
+    from mrslam.io.euroc import interpolate
+    from mrslam.io.trajectory import read_tum
+    from mrslam.keyframes import frame_features
+    from tests.conftest import need_data
+
+    seq = EurocSequence.open(need_data("euroc", "V1_01_sparse"))
+    evo = read_tum(need_data("euroc", "V1_01_micro", "groundtruth_tum.txt"))
+    P, ok = interpolate(evo, seq.times[np.array(ids)], max_gap=0.1)
+    assert ok.all()
+    poses = [p @ seq.T_body_cam for p in P]
+    cfg = Config()
+    return seq, [frame_features(seq, i, cfg) for i in ids], poses
+
+
+def test_real_euroc_3_48_wrong_by_39_cm_without_the_disparity_gate():
+    # real EuRoC V1_01 sparse frames 3 and 48 (2.3 m and 33 deg apart: not a listed revisit pair; frame 48 motion
+    # blurred; every feature): with the keypoint gate alone a pose 39 cm / 4.2 deg off is accepted on 58 of 162
+    # matches at a predicted 4.9 cm; with the disparity gate it is not accepted off
+    seq, (a, b), (Pa, Pb) = _euroc_sparse(3, 48)
+    G = np.linalg.inv(Pa) @ Pb
+    p = VerificationParams()
+    assert p.disparity_gate
+    old = verify(a, b, seq.calib.K, dataclasses.replace(p, disparity_gate=False))
+    assert old.accepted and pose_difference(old.T_ab, G)[0] > 0.3, old.reason
+    new = verify(a, b, seq.calib.K, p)
+    assert not new.accepted or pose_difference(new.T_ab, G)[0] < 0.05, new.reason
+
+
+def test_real_euroc_tuning_pair_24_31_accepted_right_at_most_seeds_with_the_disparity_gate():
+    # the tuning half's 24/31 (every feature, 35 deg apart, most matches on a small checkerboard): with the keypoint
+    # gate alone 4 of 6 RANSAC seeds end rejected (RANSAC's best consensus a pose 3 m / 70 deg off that
+    # explains as many matches as the right one, its guided matches then collapse); with the disparity gate 5
+    # of 6 end accepted, within 7 cm
+    seq, (a, b), (Pa, Pb) = _euroc_sparse(24, 31)
+    G = np.linalg.inv(Pa) @ Pb
+
+    def right(p):
+        out = 0
+        for s in range(6):
+            r = verify(a, b, seq.calib.K, dataclasses.replace(p, seed=s))
+            out += r.accepted and pose_difference(r.T_ab, G)[0] < 0.07
+        return out
+
+    assert right(VerificationParams(disparity_gate=False)) <= 3
+    assert right(VerificationParams()) >= 5
