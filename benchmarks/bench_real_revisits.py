@@ -22,9 +22,11 @@ default) as the candidate's robot receives it; ``--full``: every feature. The li
 into a tuning half and a test half (``real_revisit_split.txt``, its rule stated there); the figures
 against evo are printed per half and overall.
 
-``--all-pairs``: also every other pair of the 50 frames (neither listed nor the unrelated sample's rule: any distance
-and angle, 1171 pairs), which no setting was tuned on: how many are accepted, how many of those within 5 cm /
-1.5 deg and how many wrong (over 0.3 m or 3 deg) against evo, and every accepted pose beyond 5 cm / 1.5 deg.
+``--all-pairs``: also every other pair of the 50 frames (not listed; any distance and angle, 1171 pairs, the sampled
+unrelated ones among them): how many are accepted, how many of those within 5 cm / 1.5 deg and how many wrong
+(over 0.3 m or 3 deg) against evo, and every accepted pose beyond 5 cm / 1.5 deg; overall and per half, split once
+by a fixed rule: i + j even (where issue 36's ``verification.cell_inliers`` was chosen, with the listed tuning
+half) and i + j odd (never tuned on).
 
 ``--local-map K``: issue 36's candidate local map, before and after in one run: the candidate frame's K
 sparse neighbours on either side (about 2.7 s apart), each placed by our own stereo verification of the
@@ -266,17 +268,22 @@ def other_pairs(poses: dict[int, np.ndarray], listed) -> list[tuple]:
 
 
 def report_other(seq, feats, pairs, params, refs, sent, full, pay, maps) -> dict:
-    """``--all-pairs``: the other pairs' table against evo and the accepted poses beyond 5 cm / 1.5 deg, printed."""
+    """``--all-pairs``: the other pairs' table against evo (overall and per half: i + j even, odd) and the accepted
+    poses beyond 5 cm / 1.5 deg, printed."""
     rows = evaluate(seq, feats, other_pairs(refs["evo"], pairs), params, refs, sent, full, pay.second_round, maps)
     t = table(rows, "evo")
     print(line("other", t) + " (every other pair of the frames: " + f"{len(rows)})")
+    halves = {}
+    for name, parity in (("tune", 0), ("test", 1)):  # the fixed split of the other pairs: i + j even / odd
+        halves[name] = table([r for r in rows if sum(r["pair"]) % 2 == parity], "evo")
+        print(line(f"other {name}", halves[name]) + f" (i + j {'even' if parity == 0 else 'odd'})")
     off = [r for r in rows if r["accepted"] and (r["evo"]["err_m"] >= OK_M or r["evo"]["err_deg"] >= OK_DEG)]
     for r in sorted(off, key=lambda r: -r["evo"]["err_m"]):
         print(f"  other {r['pair'][0]}/{r['pair'][1]} {r['distance_m']:.2f} m {r['axis_deg']:.0f} deg: "
               f"{r['inliers']}/{r['matches']} inliers, error {100 * r['evo']['err_m']:.1f} cm / "
               f"{r['evo']['err_deg']:.2f} deg, sigma {100 * r['sigma_m']:.1f} cm")
     keep = ("pair", "distance_m", "axis_deg", "matches", "inliers", "sigma_m", "sigma_deg", "evo", "checks")
-    return {"table": t, "beyond_5cm": [{k: r[k] for k in keep} for r in off]}
+    return {"table": t, "halves": halves, "beyond_5cm": [{k: r[k] for k in keep} for r in off]}
 
 
 def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) -> dict:
@@ -352,7 +359,7 @@ def main() -> None:
                     help="the query side with every feature (default: as the configured full query sends it)")
     ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
     ap.add_argument("--all-pairs", action="store_true",
-                    help="also every other pair of the frames (untuned: accepted, within, wrong against evo)")
+                    help="also every other pair of the frames (accepted, within, wrong against evo; halves by i + j)")
     ap.add_argument("--local-map", type=int, default=0, metavar="K",
                     help="also verify with the candidate's local map of K sparse neighbours a side (before/after)")
     args = ap.parse_args()
