@@ -238,6 +238,11 @@ def line(name: str, t: dict) -> str:
     return s
 
 
+def axis_deg(Ta: np.ndarray, Tb: np.ndarray) -> float:
+    """The angle (deg) between two camera poses' optical axes."""
+    return float(np.degrees(np.arccos(np.clip(Ta[:3, 2] @ Tb[:3, 2], -1, 1))))
+
+
 def unrelated_pairs(poses: dict[int, np.ndarray], n: int = 60, seed: int = 0) -> list[tuple]:
     """Frame pairs far apart by ground truth (> 3 m or optical axes > 90 deg): different places."""
     ids = sorted(poses)
@@ -246,7 +251,7 @@ def unrelated_pairs(poses: dict[int, np.ndarray], n: int = 60, seed: int = 0) ->
     while len(out) < n:
         a, b = sorted(rng.choice(ids, 2, replace=False))
         d = float(np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]))
-        ax = float(np.degrees(np.arccos(np.clip(poses[a][:3, 2] @ poses[b][:3, 2], -1, 1))))
+        ax = axis_deg(poses[a], poses[b])
         if d > 3.0 or ax > 90.0:
             out.append((int(a), int(b), d, 0.0, ax))
     return out
@@ -262,7 +267,7 @@ def other_pairs(poses: dict[int, np.ndarray], listed) -> list[tuple]:
             if (i, j) in skip:
                 continue
             G = np.linalg.inv(poses[i]) @ poses[j]
-            ax = float(np.degrees(np.arccos(np.clip(poses[i][:3, 2] @ poses[j][:3, 2], -1, 1))))
+            ax = axis_deg(poses[i], poses[j])
             out.append((i, j, float(np.linalg.norm(G[:3, 3])), rotation_angle_deg(G[:3, :3]), ax))
     return out
 

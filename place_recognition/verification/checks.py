@@ -16,7 +16,7 @@ import math
 import cv2
 import numpy as np
 
-from place_recognition.verification.fitting import Correspondences, _ransac, _refit
+from place_recognition.verification.fitting import Correspondences, _ransac, _refit, grid_cells
 from place_recognition.verification.records import FrameFeatures, VerificationParams
 from place_recognition.verification.sim3 import _information, sim3_refine
 from place_recognition.verification.stereo_ba import _disparity_sigmas, stereo_pose_information, stereo_two_view_ba
@@ -166,15 +166,8 @@ def coverage(k_in: np.ndarray, k_all: np.ndarray, cells: tuple[int, int] = (8, 6
     ``k_in``; the area of the inliers' convex hull over the area of all keypoints' hull)."""
     if len(k_in) < 3 or len(k_all) < 3:
         return 0.0, 0.0
-    lo, hi = k_all.min(0), k_all.max(0)
-    span = np.maximum(hi - lo, 1e-9)
-
-    def occupied(k):  # the flat indices of the cells holding any of k
-        g = np.clip(((k - lo) / span * np.array(cells)).astype(int), 0, np.array(cells) - 1)
-        return np.unique(g[:, 0] * cells[1] + g[:, 1])
-
-    held = occupied(k_all)
-    cell = len(np.intersect1d(occupied(k_in), held, assume_unique=True)) / max(1, len(held))
+    held = np.unique(grid_cells(k_all, k_all, cells))
+    cell = len(np.intersect1d(np.unique(grid_cells(k_in, k_all, cells)), held, assume_unique=True)) / max(1, len(held))
     h_in = cv2.contourArea(cv2.convexHull(k_in.astype(np.float32)))
     h_all = cv2.contourArea(cv2.convexHull(k_all.astype(np.float32)))
     return cell, float(h_in / h_all) if h_all > 0 else 0.0

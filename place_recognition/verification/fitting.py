@@ -80,27 +80,24 @@ def _inliers(R, t, s, Pa, Pb, ka, kb, va, vb, K, rel_a=None, rel_b=None, fb_a=No
     ea = ((ua - ka[None]) ** 2).sum(-1)
     eb = ((ub - kb[None]) ** 2).sum(-1)
     bound_a = va[None] + (0 if rel_b is None else _transfer_sigma2(Pb_in_a, Db, rel_b, K))
-    Da = None
     if rel_a is None:
         bound_b = vb[None]
     else:
         Da = np.matmul(Pa[None], R) / s[:, None, None]
         bound_b = vb[None] + _transfer_sigma2(Pa_in_b, Da, rel_a, K)
     ok = fa & fb & (ea < CHI2_2_95 * bound_a) & (eb < CHI2_2_95 * bound_b)
-    if fb_a and fb_b and rel_a is not None and rel_b is not None:
-        if Da is None:
-            Da = np.matmul(Pa[None], R) / s[:, None, None]
-        ok &= _disparity_agrees(Pb_in_a, Db, Pa[:, 2], rel_a, rel_b, Pb[:, 2], fb_a)
-        ok &= _disparity_agrees(Pa_in_b, Da, Pb[:, 2], rel_b, rel_a, Pa[:, 2], fb_b)
+    if fb_a and fb_b:  # (Correspondences.of sets them only with both depth stds: Da was computed above)
+        ok &= _disparity_agrees(Pb_in_a, Db, Pa[:, 2], rel_a, rel_b, fb_a)
+        ok &= _disparity_agrees(Pa_in_b, Da, Pb[:, 2], rel_b, rel_a, fb_b)
     return ok
 
 
 def _disparity_agrees(P_in: np.ndarray, D: np.ndarray, z_own: np.ndarray, rel_own: np.ndarray,
-                      rel_other: np.ndarray, z_other: np.ndarray, fb: float) -> np.ndarray:
+                      rel_other: np.ndarray, fb: float) -> np.ndarray:
     """(H, M): the other frame's points moved into this one (``P_in`` = ``D`` + t) have the disparity this
     frame measured (fb / ``z_own``) within a 1-dof chi-square bound (95 %). Its variance: this frame's
     disparity variance plus the other depth's error moved in (a depth error along the other camera's ray changes
-    the depth here by D_z / z_other of it). The keypoints' gate alone never compares depths: a match whose two
+    the depth here by D_z times its relative error). The keypoints' gate alone never compares depths: a match whose two
     stereo depths disagree under the pose counts as its inlier when the keypoints fit (along a ray, a depth
     error barely moves the reprojection when the cameras are close). Measured on real EuRoC pairs (issue 36,
     benchmarks/results/README.md): fewer accepted poses off by more than 5 cm, one wrong pose (39 cm) fewer."""
@@ -111,6 +108,14 @@ def _disparity_agrees(P_in: np.ndarray, D: np.ndarray, z_own: np.ndarray, rel_ow
         s_own = rel_own[None] * d_own  # sigma_d = sigma_z fb / z^2 = rel fb / z
         s_in = d_pred / z_in * np.abs(D[..., 2]) * rel_other[None]
         return (d_pred - d_own) ** 2 < CHI2_1_95 * (s_own**2 + s_in**2)
+
+
+def grid_cells(k: np.ndarray, k_all: np.ndarray, cells: tuple[int, int] = (8, 6)) -> np.ndarray:
+    """The flat index of the grid cell holding each keypoint of ``k``: ``cells`` (columns, rows) over the box of the
+    frame's keypoints ``k_all`` (the grid of the coverage check and of the cell cap)."""
+    lo, hi = k_all.min(0), k_all.max(0)
+    g = np.clip(((k - lo) / np.maximum(hi - lo, 1e-9) * np.array(cells)).astype(int), 0, np.array(cells) - 1)
+    return g[:, 0] * cells[1] + g[:, 1]
 
 
 def _depth_weights(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray) -> np.ndarray:

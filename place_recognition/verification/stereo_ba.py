@@ -8,7 +8,7 @@ import math
 import cv2
 import numpy as np
 
-from place_recognition.verification.fitting import Correspondences
+from place_recognition.verification.fitting import Correspondences, grid_cells
 from place_recognition.verification.records import FrameFeatures, VerificationParams
 
 
@@ -189,17 +189,14 @@ def _disparity_sigmas(a: FrameFeatures, b: FrameFeatures, pairs: np.ndarray):
     return np.maximum(da, 1e-3), np.maximum(db, 1e-3)
 
 
-def cell_weights(k_in: np.ndarray, k_all: np.ndarray, cap: int, cells: tuple[int, int] = (8, 6)) -> np.ndarray:
+def cell_weights(k_in: np.ndarray, k_all: np.ndarray, cap: int) -> np.ndarray:
     """Each inlier's weight as an independent observation: 1, or ``cap`` / n for an inlier in a grid cell holding
-    n > ``cap`` of them (the grid: ``cells`` over the box of the frame's keypoints ``k_all``, as
-    :func:`place_recognition.verification.checks.coverage`'s)."""
+    n > ``cap`` of them (the coverage check's 8 x 6 grid over the frame's keypoints ``k_all``,
+    :func:`~place_recognition.verification.fitting.grid_cells`)."""
     if cap <= 0 or len(k_in) == 0:
         return np.ones(len(k_in))
-    lo, hi = k_all.min(0), k_all.max(0)
-    g = np.clip(((k_in - lo) / np.maximum(hi - lo, 1e-9) * np.array(cells)).astype(int), 0, np.array(cells) - 1)
-    cell = g[:, 0] * cells[1] + g[:, 1]
-    n = np.bincount(cell, minlength=cells[0] * cells[1])[cell]
-    return np.minimum(1.0, cap / n)
+    cell = grid_cells(k_in, k_all)
+    return np.minimum(1.0, cap / np.bincount(cell)[cell])
 
 
 def _stereo_finish(T: np.ndarray, c: Correspondences, a: FrameFeatures, b: FrameFeatures, K: np.ndarray,
