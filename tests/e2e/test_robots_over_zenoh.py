@@ -39,7 +39,8 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     served = {r: c["served"].get("verification_query", 0.0) for r, c in cpu["robots"].items()}
     assert max(served.values()) > 0.1, served  # (robot 0's keyframes are robot 1's candidates and back)
     assert abs(cpu["total_s"] - cpu["runner_s"] - sum(c["process_s"] for c in cpu["robots"].values())) < 0.01
-    assert cpu["per_frame_ms"] == round(1e3 * cpu["total_s"] / rep["frames"], 2)
+    # (both rounded: per_frame_ms to 0.01 ms, total_s to 1 ms, which moves the quotient by up to 0.5 / frames ms)
+    assert abs(cpu["per_frame_ms"] - 1e3 * cpu["total_s"] / rep["frames"]) <= 0.005 + 0.5 / rep["frames"] + 1e-9
     # an inter-robot closure between robots 0 and 1 was verified through the index and accepted
     with open(out / "closures.csv") as fh:
         rows = list(csv.DictReader(fh))
