@@ -28,13 +28,18 @@ unrelated ones among them): how many are accepted, how many of those within 5 cm
 by a fixed rule: i + j even (where issue 36's ``verification.cell_inliers`` was chosen, with the listed tuning
 half) and i + j odd (never tuned on).
 
+``--gates G1,G2,...``: instead, the listed pairs (per half), the unrelated ones and with ``--all-pairs`` the other
+pairs (per half) verified again under each translation bound ``verification.max_sigma_t_m`` = G (m), each a whole
+verification (its near-point second search and confirmation included), one compact line per bound and set:
+the operating curve of the gate, what any bound on the predicted sigma can reach with this estimator.
+
 ``--local-map K``: issue 36's candidate local map, before and after in one run: the candidate frame's K
 sparse neighbours on either side (about 2.7 s apart), each placed by our own stereo verification of the
 candidate against it (never the ground truth; a neighbour that does not verify is left out); every pair (and
 every unrelated one) is verified without (``before``) and with it (``after``) and both tables printed.
 
     .venv/bin/python benchmarks/bench_real_revisits.py [--full] [--verbose] [--local-map K] [--all-pairs]
-        [--set SECTION.KEY=VALUE ...] [--tag T]
+        [--gates G1,G2,...] [--set SECTION.KEY=VALUE ...] [--tag T]
 """
 
 from __future__ import annotations
@@ -291,6 +296,30 @@ def report_other(seq, feats, pairs, params, refs, sent, full, pay, maps) -> dict
     return {"table": t, "halves": halves, "beyond_5cm": [{k: r[k] for k in keep} for r in off]}
 
 
+def sweep(seq, feats, pairs, refs, sent, full, pay, split, args, gates: list[float]) -> dict:
+    """``--gates``: every set verified under each translation bound; accepted / within / wrong per set, printed."""
+    sets = {"tune": [p for p in pairs if split[(p[0], p[1])] == "tune"],
+            "test": [p for p in pairs if split[(p[0], p[1])] == "test"], "unrelated": unrelated_pairs(refs["body"])}
+    if args.all_pairs:
+        other = other_pairs(refs["evo"], pairs)
+        sets["other even"] = [p for p in other if (p[0] + p[1]) % 2 == 0]
+        sets["other odd"] = [p for p in other if (p[0] + p[1]) % 2 == 1]
+    out = {}
+    print(f"the gate's operating curve ({'every feature' if args.full else pay}), against evo: "
+          "accepted / pairs, within 5 cm / 1.5 deg (share of accepted), wrong")
+    for g in gates:
+        params = verification_params(load_config(None, [*args.set, f"verification.max_sigma_t_m={g}"]))
+        out[str(g)], cells = {}, []
+        for name, ps in sets.items():
+            t = table(evaluate(seq, feats, ps, params, refs, sent, full, pay.second_round), "evo")
+            out[str(g)][name] = t
+            cells.append(f"{name} {t['accepted']}/{t['pairs']} ({100 * t['accepted_fraction']:.0f} %), "
+                         f"{t['within_5cm_1.5deg']} ({100 * t['within_fraction_of_accepted']:.0f} %), "
+                         f"{t['wrong']}")
+        print(f"  sigma_t <= {100 * g:4.1f} cm | " + " | ".join(cells))
+    return out
+
+
 def report(seq, feats, pairs, params, refs, sent, full, pay, split, args, maps) -> dict:
     """One variant's evaluation of the listed and the unrelated pairs, printed; its tables and rows.
     (Over 60 lines: the runs and the printout, in sequence.)"""
@@ -365,6 +394,8 @@ def main() -> None:
     ap.add_argument("--tag", default="", help="appended to the output's name (benchmarks/out/real_revisits_TAG.json)")
     ap.add_argument("--all-pairs", action="store_true",
                     help="also every other pair of the frames (accepted, within, wrong against evo; halves by i + j)")
+    ap.add_argument("--gates", default="", metavar="G1,G2,...",
+                    help="the gate's operating curve: every set verified under each translation bound (m)")
     ap.add_argument("--local-map", type=int, default=0, metavar="K",
                     help="also verify with the candidate's local map of K sparse neighbours a side (before/after)")
     args = ap.parse_args()
@@ -388,6 +419,13 @@ def main() -> None:
     missing = [(a, b) for a, b, *_ in pairs if (a, b) not in split]
     if missing:
         raise SystemExit(f"{SPLIT}: pairs of revisit_pairs.txt in neither half: {missing}")
+    if args.gates:
+        gates = [float(g) for g in args.gates.split(",")]
+        curve = sweep(seq, feats, pairs, refs, sent, full, pay, split, args, gates)
+        save("real_revisits_gates" + (f"_{args.tag}" if args.tag else ""),
+             {"config_overrides": args.set, "query_payload": "every feature" if args.full else str(pay),
+              "gates_m": gates, "curve": curve})
+        return
     variants = {"": None}
     if args.local_map:
         maps, used = local_maps(seq, feats, params, args.local_map)
