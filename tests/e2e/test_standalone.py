@@ -190,6 +190,8 @@ def _check_live_recordings(out, received):
     with warnings.catch_warnings():  # the stand-in was stopped by SIGINT: its file has no footer (rerun warns)
         warnings.simplefilter("ignore")
         both = viz.summary(received)
+    queried = 0  # accepted closures of the robots' own queries: which robot queries a shared place first (and
+    # so which one finds the closure) depends on the two processes' timing, not on the recording
     for r in (0, 1):
         own = viz.summary(out / f"robot_{r}" / "run.rrd")
         n = len(MapStore(out / f"robot_{r}" / f"robot_{r}" / "map"))
@@ -200,9 +202,11 @@ def _check_live_recordings(out, received):
                     and int(c["candidate_robot"]) != r]
         strips = viz.last_row(out / f"robot_{r}" / "run.rrd", f"/world/closures/robot_{r}/accepted",
                               "LineStrips3D:strips")
-        assert mine and len(strips) == len(mine), (r, len(mine))
+        assert len(strips) == len(mine), (r, len(strips), len(mine))
+        queried += len(mine)
         for p in (f"/world/robot_{r}/trajectory", f"/world/robot_{r}/camera", f"/stats/robot_{r}/bytes/total"):
             assert both.get(p) == own[p], p  # the viewer received exactly what the robot recorded
+    assert queried > 0
 
 
 def test_mrslam_run_live_is_standalone_robots_on_one_machine(world, tmp_path):
