@@ -152,6 +152,58 @@ def test_match_by_projection_equals_the_per_point_search():
     assert sorted(zip(mi.tolist(), fi.tolist())) == want
 
 
+def test_projection_searches_a_point_at_the_octave_its_predicted_depth_gives():
+    """vo.predict_octave: a point seen at octave o at depth z_ref is searched at o + log(z_ref / z) / log(1.2)
+    (rounded, within the pyramid) where the prediction puts it at depth z, with that octave's radius."""
+    from mrslam.vo.projection import match_by_projection
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 120], [0, 0, 1]])
+    w, h = 640, 240
+    desc = np.random.default_rng(1).integers(0, 256, (1, 32)).astype(np.uint8)
+    # seen at octave 0 from 10 m; now 10 / 1.2^2 m away: it appears 1.44x larger, detected at octave 2
+    z = 10.0 / 1.2**2
+    P = np.array([[0.0, 0.0, z]])
+    kp = np.array([[320.0 + 9.0, 120.0]], np.float32)  # 9 px off: within 8 px x 1.2^o for o >= 1, not o = 0
+    for octave, z_ref, found in ((2, None, False), (2, np.array([10.0]), True), (0, np.array([10.0]), False),
+                                 (1, np.array([z]), False), (1, np.array([10.0 / 1.2]), True)):
+        mi, fi = match_by_projection(P, desc, np.array([0], np.int8), np.eye(4), K, w, h, kp,
+                                     np.array([octave], np.int8), desc, 8.0, 70, 0.3, z_ref=z_ref)
+        assert (len(mi) == 1) == found, (octave, z_ref)
+    # every point of a random scene: the same pairs as the per-point search at the predicted octaves
+    rng = np.random.default_rng(5)
+    kp = np.c_[rng.uniform(0, w, 1500), rng.uniform(0, h, 1500)].astype(np.float32)
+    octv = rng.integers(0, 8, 1500).astype(np.int8)
+    desc = rng.integers(0, 256, (1500, 32)).astype(np.uint8)
+    n = 1000
+    src = rng.integers(0, 1500, n)
+    uvz = np.c_[kp[src] + rng.normal(0, 6, (n, 2)), rng.uniform(1, 30, n)]
+    P = np.c_[(uvz[:, 0] - 320) * uvz[:, 2] / 500, (uvz[:, 1] - 120) * uvz[:, 2] / 500, uvz[:, 2]]
+    D = desc[src] ^ (rng.random((n, 32)) < 0.02).astype(np.uint8)
+    O = rng.integers(0, 8, n).astype(np.int8)
+    z_ref = uvz[:, 2] * rng.uniform(0.5, 2.0, n)
+    mi, fi = match_by_projection(P, D, O, np.eye(4), K, w, h, kp, octv, desc, 8.0, 70, 0.3, z_ref=z_ref)
+    bits, fbits = np.unpackbits(D, axis=1), np.unpackbits(desc, axis=1)
+    best = {}
+    for i in range(n):
+        if not (0 <= uvz[i, 0] < w and 0 <= uvz[i, 1] < h):
+            continue
+        o = min(7, max(0, int(np.rint(O[i] + np.log(z_ref[i] / uvz[i, 2]) / np.log(1.2)))))
+        near = np.hypot(kp[:, 0] - uvz[i, 0], kp[:, 1] - uvz[i, 1]) <= 8.0 * 1.2**o
+        c = np.flatnonzero(near & (np.abs(octv.astype(int) - o) <= 1))
+        if not len(c):
+            continue
+        ham = (bits[i] != fbits[c]).sum(axis=1)
+        if ham.min() <= 70:
+            j = int(c[np.argmin(ham)])
+            if j not in best or ham.min() < best[j][1]:
+                best[j] = (i, int(ham.min()))
+    got = dict(zip(fi.tolist(), mi.tolist()))
+    assert len(best) > 150
+    # (ties between equal Hamming distances aside, which the two searches may break apart)
+    agree = sum(got.get(j) == i for j, (i, _) in best.items())
+    assert agree >= 0.97 * len(best) and len(got) == len(best)
+
+
 def test_stereo_vo_adds_depth_only_where_needed_and_keyframes_match_the_eager_features(kitti_root, monkeypatch):
     """Tracking uses the left image's features; the right image is matched only for a keyframe (or a loss):
     each keyframe's points are those stereo_features computes for its frame from scratch, and frames that

@@ -1,6 +1,7 @@
 """Map points matched to a frame's features by projection: each point projected with a predicted pose, the
 features within a radius (scaled by the point's pyramid octave, octaves at most one apart) its candidates, the
-best descriptor within a Hamming bound; one map point per feature (the stereo and monocular trackers')."""
+best descriptor within a Hamming bound; one map point per feature (the stereo and monocular trackers'). The
+point's octave is the one it was seen at, or the one its predicted depth gives (``z_ref``)."""
 
 from __future__ import annotations
 
@@ -48,10 +49,15 @@ def _pairs_within(u: np.ndarray, v: np.ndarray, ov: np.ndarray, kp: np.ndarray, 
 
 def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.ndarray, K: np.ndarray,
                         width: int, height: int, kp: np.ndarray, octv: np.ndarray, desc: np.ndarray, radius: float,
-                        max_hamming: int, min_depth: float) -> tuple[np.ndarray, np.ndarray]:
+                        max_hamming: int, min_depth: float, z_ref: np.ndarray | None = None,
+                        n_octaves: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Map points P (odometry frame; descriptors D, octaves O) projected with the predicted pose T_pred and
     matched to the frame's features (kp, octv, desc) within radius x octave scale, octaves at most one apart,
-    the best descriptor within ``max_hamming``; one map point per feature. Returns (map index, feature index)."""
+    the best descriptor within ``max_hamming``; one map point per feature. Returns (map index, feature index).
+
+    ``z_ref``: each point's depth where it was seen at octave O; the point is then searched at the octave its
+    predicted depth z gives, O + log(z_ref / z) / log(SCALE_FACTOR) rounded into [0, n_octaves - 1] (ORB-SLAM's
+    predicted scale level: nearer, larger, a coarser octave)."""
     none = np.zeros(0, np.int64), np.zeros(0, np.int64)
     Tcw = np.linalg.inv(T_pred)
     Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
@@ -64,8 +70,11 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
         return none
     kp64 = np.asarray(kp, np.float64)
     tree = cKDTree(kp64)  # (its leaves' order breaks ties below)
-    ii, fi = _pairs_within(u[vis], v[vis], O[vis].astype(np.int64), kp64, octv.astype(np.int64), radius, width,
-                           height)
+    ov = O[vis].astype(np.int64)
+    if z_ref is not None:
+        shift = np.log(z_ref[vis] / Pc[vis, 2]) / np.log(SCALE_FACTOR)
+        ov = np.clip(np.rint(ov + shift), 0, n_octaves - 1).astype(np.int64)
+    ii, fi = _pairs_within(u[vis], v[vis], ov, kp64, octv.astype(np.int64), radius, width, height)
     mi = vis[ii]
     if len(mi) == 0:
         return none

@@ -227,7 +227,8 @@ class StereoVO(TimedVO):
                                    np.concatenate([m.desc for m in self.local]),
                                    np.concatenate([m.octaves for m in self.local]), T_pred, self.K,
                                    self.calib.width, self.calib.height, sf.keypoints, sf.octaves, sf.descriptors,
-                                   radius, max_hamming=70, min_depth=0.3)
+                                   radius, max_hamming=70, min_depth=0.3,
+                                   z_ref=np.concatenate([m.Z for m in self.local]) if self.cfg.predict_octave else None)
 
     def _match_global(self, sf: StereoFeatures):
         """Fallback: descriptor matching against the newest keyframe without a prediction."""
