@@ -70,8 +70,8 @@ class VOConfig:
     # bound
     motion_frame_gaps: bool = True
     # stereo: projection matching searches a map point at the pyramid octave its predicted depth gives (its
-    # octave where its keyframe saw it, plus log(depth there / predicted depth) / log(1.2), rounded; ORB-SLAM's
-    # predicted scale level), within the radius of that octave, not at the octave it was seen at: a point the
+    # octave where its keyframe saw it, plus log(depth there / predicted depth) / log(1.2), rounded; after
+    # ORB-SLAM's predicted scale level), within the radius of that octave, not at the octave it was seen at: a point the
     # camera has moved towards appears larger (a car 2-3 m on, at a turn, or after frames dropped)
     predict_octave: bool = True
 

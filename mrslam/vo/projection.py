@@ -56,8 +56,8 @@ def match_by_projection(P: np.ndarray, D: np.ndarray, O: np.ndarray, T_pred: np.
     the best descriptor within ``max_hamming``; one map point per feature. Returns (map index, feature index).
 
     ``z_ref``: each point's depth where it was seen at octave O; the point is then searched at the octave its
-    predicted depth z gives, O + log(z_ref / z) / log(SCALE_FACTOR) rounded into [0, n_octaves - 1] (ORB-SLAM's
-    predicted scale level: nearer, larger, a coarser octave)."""
+    predicted depth z gives, O + log(z_ref / z) / log(SCALE_FACTOR) rounded into [0, n_octaves - 1] (after
+    ORB-SLAM's predicted scale level: nearer, larger, a coarser octave)."""
     none = np.zeros(0, np.int64), np.zeros(0, np.int64)
     Tcw = np.linalg.inv(T_pred)
     Pc = P @ Tcw[:3, :3].T + Tcw[:3, 3]
