@@ -10,6 +10,9 @@ import numpy as np
 from place_recognition.verification import SCALE_FACTOR
 
 _RESPONSE = operator.attrgetter("response")
+# candidates detected per feature kept (the grid's bucketing picks among them), and how OpenCV ranks them
+OVERSAMPLE = 3
+SCORE_TYPE = cv2.ORB_HARRIS_SCORE
 
 
 def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = (8, 4),
@@ -20,8 +23,8 @@ def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = 
     share each, leftovers to the strongest anywhere), so that texture-rich
     areas do not take every feature.
     """
-    orb = cv2.ORB_create(nfeatures=n_features * 3, scaleFactor=SCALE_FACTOR, nlevels=8, edgeThreshold=19,
-                         fastThreshold=fast_threshold, patchSize=31)
+    orb = cv2.ORB_create(nfeatures=int(n_features * OVERSAMPLE), scaleFactor=SCALE_FACTOR, nlevels=8,
+                         edgeThreshold=19, scoreType=SCORE_TYPE, fastThreshold=fast_threshold, patchSize=31)
     kps = orb.detect(img, None)
     if not kps:
         orb_low = cv2.ORB_create(nfeatures=n_features, fastThreshold=max(1, fast_threshold // 3))

@@ -21,6 +21,7 @@ from mrslam.vo.features import detect_orb
 from place_recognition.verification import DISPARITY_SIGMA_PX, SCALE_FACTOR  # (the depth noise model)
 
 _OCTAVE = operator.attrgetter("octave")
+RIGHT_FEATURES = 1.5  # the right image's features per left feature (its candidates for the stereo matches)
 
 
 @dataclass
@@ -188,7 +189,7 @@ def stereo_features(left: np.ndarray, right: np.ndarray, calib: StereoCalib, n_f
     if features is None:
         features = left_features(left, n_features, fast_threshold)
     pl, ol, dl = features.keypoints, features.octaves, features.descriptors
-    kr, dr = detect_orb(right, int(n_features * 1.5), fast_threshold=fast_threshold)
+    kr, dr = detect_orb(right, int(n_features * RIGHT_FEATURES), fast_threshold=fast_threshold)
     pr, orr = keypoint_arrays(kr)
     if not max_disp:
         max_disp = calib.fx * calib.baseline / 0.3  # nearest point 0.3 m... capped by the image
