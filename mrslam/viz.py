@@ -32,6 +32,7 @@ since each robot's first frame, the replay's order).
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -156,8 +157,10 @@ class FleetView:
 
         rr = self.rr
         h, w = image.shape[:2]
-        s = min(1.0, IMAGE_WIDTH / w)
-        small = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+        # a whole factor (KITTI's 1241 px: a quarter, 310 px): OpenCV's area resize has a fast path for it, a
+        # few times quicker than to an arbitrary size
+        s = 1.0 / max(1, math.ceil(w / IMAGE_WIDTH))
+        small = image if s == 1.0 else cv2.resize(image, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         path = f"world/robot_{r}/camera/image"
         if r not in self.cameras:
             self.cameras.add(r)

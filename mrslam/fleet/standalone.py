@@ -83,6 +83,22 @@ def write_due(now: float, last_end: float | None, last_s: float, duty: float = W
     return last_end is None or now - last_end >= last_s * (1.0 - duty) / duty
 
 
+class _LastImage:
+    """The sequence as the VO reads it, keeping the last frame's left image: the live view's keyframe image
+    without decoding its file a second time on the VO's thread."""
+
+    def __init__(self, seq):
+        self._seq, self.frame, self.left = seq, None, None
+
+    def read(self, f: int):
+        fr = self._seq.read(f)
+        self.frame, self.left = int(f), fr.left
+        return fr
+
+    def __getattr__(self, name):
+        return getattr(self._seq, name)
+
+
 class StandaloneRobot:
     """One robot of a fleet without a runner (see the module docstring)."""
 
@@ -289,6 +305,8 @@ class StandaloneRobot:
         self.pace = (CameraPace(rate, wall0, frames=len(self.frames), policy=self.opts.drop_policy) if rate > 0
                      else None)
 
+        seq = _LastImage(self.seq)
+
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)
             self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
@@ -296,10 +314,13 @@ class StandaloneRobot:
             if self.view is not None:
                 import cv2
 
-                try:
-                    img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
-                except (AttributeError, DatasetError):  # a recording without image files (EuRoC, a bag)
-                    img = self.seq.read(int(kf.frame)).left
+                if seq.frame == int(kf.frame):  # (a stereo keyframe is the frame just read)
+                    img = seq.left
+                else:  # a monocular keyframe leaves the BA window later
+                    try:
+                        img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
+                    except (AttributeError, DatasetError):  # a recording without image files (EuRoC, a bag)
+                        img = self.seq.read(int(kf.frame)).left
                 self._show("keyframe", self.robot, kf.index, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K,
                            data_s=kf.t - t0)
 
@@ -325,7 +346,7 @@ class StandaloneRobot:
             return gone
 
         try:
-            return run_vo(self.seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
+            return run_vo(seq, self.out / f"robot_{self.robot}", self.cfg, self.frames, self.robot, self.voc,
                           on_keyframe, on_frame, self.stop.is_set, fresh=False, mono=self.opts.mono, skip=skip)
         finally:
             bar.close()

@@ -2,6 +2,7 @@
 
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -46,6 +47,12 @@ def test_a_recording_holds_robots_closures_and_the_alignment_moves_them(tmp_path
     rows = viz.summary(out)
     assert rows["/world/robot_0/trajectory"] == rows["/world/robot_1/trajectory"] == 4
     assert rows["/world/robot_1/camera/image"] == 5  # 4 keyframe images and the static pinhole
+    # the thumbnail: a whole factor of the 1241 px image (a quarter), its pinhole scaled alike
+    assert viz.last_row(out, "/world/robot_1/camera/image", "Pinhole:resolution") == [[310.0, 94.0]]
+    blob = viz.last_row(out, "/world/robot_1/camera/image", "EncodedImage:blob")[0]
+    thumb = cv2.imdecode(np.frombuffer(bytes(blob), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert thumb.shape == (94, 310)
+    assert abs(float(thumb.mean()) - float(img.mean())) < 3  # the image's content, not a blank
     assert rows["/stats/bytes/total"] == 1 and rows["/stats/bytes/verification_query"] == 1
     assert sum(1 for p in rows if p.startswith("/world/robot_0/landmarks/kf_")) == 4
     pts = viz.last_row(out, "/world/robot_0/landmarks/kf_1", "Points3D:positions")
