@@ -57,7 +57,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mrslam.assembly import RobotAssembly
-from mrslam.errors import DatasetError
 from mrslam.fleet.membership import Membership
 from mrslam.fleet.node import GraphCollector, RobotNode
 from mrslam.fleet.pace import CameraPace
@@ -81,22 +80,6 @@ def write_due(now: float, last_end: float | None, last_s: float, duty: float = W
     time since the last one ended (``last_end``) is at least (1 - duty) / duty times what it took (``last_s``),
     so that the rewrites take at most ``duty`` of the robot's time."""
     return last_end is None or now - last_end >= last_s * (1.0 - duty) / duty
-
-
-class _LastImage:
-    """The sequence as the VO reads it, keeping the last frame's left image: the live view's keyframe image
-    without decoding its file a second time on the VO's thread."""
-
-    def __init__(self, seq):
-        self._seq, self.frame, self.left = seq, None, None
-
-    def read(self, f: int):
-        fr = self._seq.read(f)
-        self.frame, self.left = int(f), fr.left
-        return fr
-
-    def __getattr__(self, name):
-        return getattr(self._seq, name)
 
 
 class StandaloneRobot:
@@ -305,24 +288,17 @@ class StandaloneRobot:
         self.pace = (CameraPace(rate, wall0, frames=len(self.frames), policy=self.opts.drop_policy) if rate > 0
                      else None)
 
-        seq = _LastImage(self.seq)
+        from mrslam.fleet.viewfeed import LastLeft
+
+        seq = LastLeft(self.seq)
 
         def on_keyframe(kf: Keyframe) -> None:
             self.node.add_keyframe(kf, kf.t - t0)
             self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
             self.jobs.put(kf.index)
             if self.view is not None:
-                import cv2
-
-                if seq.frame == int(kf.frame):  # (a stereo keyframe is the frame just read)
-                    img = seq.left
-                else:  # a monocular keyframe leaves the BA window later
-                    try:
-                        img = cv2.imread(str(self.seq.image_paths(int(kf.frame))[0]), cv2.IMREAD_GRAYSCALE)
-                    except (AttributeError, DatasetError):  # a recording without image files (EuRoC, a bag)
-                        img = self.seq.read(int(kf.frame)).left
-                self._show("keyframe", self.robot, kf.index, kf.T_odom_cam, kf.points_cam, img, self.seq.calib.K,
-                           data_s=kf.t - t0)
+                self._show("keyframe", self.robot, kf.index, kf.T_odom_cam, kf.points_cam, seq.left_of(kf.frame),
+                           self.seq.calib.K, data_s=kf.t - t0)
 
         def on_frame(i: int, _f: int, msg: str | None) -> None:
             wait, late = 0.0, None

@@ -15,6 +15,39 @@ from mrslam.errors import MrslamError
 from mrslam.vo.keyframe import Keyframe, keyframe_path
 
 
+def left_image(seq, frame: int):
+    """A frame's left image for the view: decoded from its file when the sequence has image files (the pose and
+    points come from the keyframe), else read from the recording (EuRoC, a bag)."""
+    import cv2
+
+    try:
+        left, _right = seq.image_paths(int(frame))
+        return cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
+    except (AttributeError, MrslamError):  # a recording without image files
+        return seq.read(int(frame)).left
+
+
+class LastLeft:
+    """The sequence as a robot's VO reads it, keeping the last frame's left image: the view's image of a keyframe
+    made at that frame (a stereo keyframe) without decoding its file a second time on the VO's thread."""
+
+    def __init__(self, seq):
+        self._seq, self.frame, self.left = seq, None, None
+
+    def read(self, f: int):
+        fr = self._seq.read(f)
+        self.frame, self.left = int(f), fr.left
+        return fr
+
+    def left_of(self, frame: int):
+        """Frame ``frame``'s left image: the one kept when it is the last frame read, else :func:`left_image`
+        (a monocular keyframe leaves its BA window later)."""
+        return self.left if self.frame == int(frame) else left_image(self._seq, frame)
+
+    def __getattr__(self, name):
+        return getattr(self._seq, name)
+
+
 class RunViewFeed:
     def __init__(self, view, seq, map_root: Path):
         self.view, self.seq, self.map_root = view, seq, Path(map_root)
@@ -40,19 +73,13 @@ class RunViewFeed:
             self.view.warning(ev.get("msg", ""))
 
     def _keyframe(self, r: int, k: int, dt: float) -> None:
-        import cv2
-
         self.dt[(r, k)] = dt
         path = keyframe_path(self.map_root / f"robot_{r}" / "map", k)
         try:  # (the pose and the points only: the descriptors are most of the file)
             meta, kf = Keyframe.read_fields(path, ("T_odom_cam", "points_cam"))
         except (OSError, MrslamError):  # the view must never stop a run (a keyframe not readable)
             return
-        try:
-            left, _right = self.seq.image_paths(int(meta["frame"]))
-            img = cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)
-        except (AttributeError, MrslamError):  # a recording without image files (EuRoC, a bag): read it
-            img = self.seq.read(int(meta["frame"])).left
+        img = left_image(self.seq, int(meta["frame"]))
         self._clock(dt)
         self.view.keyframe(r, k, kf["T_odom_cam"], kf["points_cam"], img, self.seq.calib.K)
 
