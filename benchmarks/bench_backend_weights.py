@@ -3,12 +3,12 @@
 A fleet run directory (``mrslam run ... --out RUN``) holds every robot's keyframe map (RUN/robots/robot_<r>/map)
 and every add-query's verifications (RUN/queries.jsonl). This re-runs the batch alignment
 (:func:`mrslam.alignment.align_graph`) on them with each setting of ``--grid`` (backend config keys) and
-prints, per setting: closures accepted, accepted closures wrong by ground truth, the merged keyframe ATE (the
-keyframes of the world component's segments, one SE(3) alignment; report.json's ``ate_keyframes_aligned_m``
-for the run's own setting) and each robot's (its world keyframes, aligned on their own). The first row is the
-run's own configuration, so every other row compares with it in the same process. Before the back end, each
-robot's odometry: its relative error over 1, 10 and 30 keyframes per axis of the first keyframe's camera (x
-right, y down, z forward; RMS, cm) and per rotation axis (deg).
+prints, per setting: closures accepted, accepted closures wrong by ground truth (over 0.3 m or 3 deg), the
+merged keyframe ATE (the keyframes of the world component's segments, one SE(3) alignment; report.json's
+``ate_keyframes_aligned_m`` for the run's own setting) and each robot's (its world keyframes, aligned on their
+own). The first row is the run's own configuration, so every other row compares with it in the same process.
+Before the back end, each robot's odometry: its relative error over 1, 10 and 30 keyframes per axis of the first
+keyframe's camera (x right, y down, z forward; RMS, cm) and per rotation axis (deg), across VO segment breaks.
 
     python benchmarks/bench_backend_weights.py --run RUN [--run RUN2 ...]
         [--grid "odometry_sigma_t=0.01,0.02,0.05" --grid "odometry_sigma_r_deg=0.1,0.5"] [--name NAME]
