@@ -80,6 +80,21 @@ def _lift(r: int) -> np.ndarray:
     return T
 
 
+def thumbnail(image: np.ndarray) -> tuple[bytes, float]:
+    """A keyframe image as the view shows it: JPEG bytes of the image shrunk by a whole factor to at most
+    ``IMAGE_WIDTH`` px wide (KITTI's 1241 px: a quarter, 310 px; OpenCV's area resize has a fast path for a
+    whole factor, a few times quicker than to an arbitrary size), and that scale. Needs OpenCV only (a robot
+    makes it from the image its VO read; the view's process logs the bytes)."""
+    import cv2
+
+    s = 1.0 / max(1, math.ceil(image.shape[1] / IMAGE_WIDTH))
+    small = image if s == 1.0 else cv2.resize(image, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    ok, jpg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    if not ok:
+        raise ViewError(f"cannot encode a {image.shape} image as JPEG")
+    return jpg.tobytes(), s
+
+
 class FleetView:
     """One recording of a fleet. ``rrd``: files to write; ``viewer``: None, "spawn" (start rerun's viewer
     here, or reuse one on ``DEFAULT_PORT``) or a gRPC URL (``rerun+http://HOST:PORT/proxy``)."""
@@ -128,19 +143,23 @@ class FleetView:
 
     # ----------------------------------------------------------------- what a robot makes
     def keyframe(self, r: int, k: int, T_odom_cam: np.ndarray, points_cam: np.ndarray | None = None,
-                 image: np.ndarray | None = None, K: np.ndarray | None = None) -> None:
-        """Robot r's keyframe k: its pose in r's odometry frame, its landmarks (camera frame), its image."""
+                 image: np.ndarray | None = None, K: np.ndarray | None = None,
+                 jpeg: tuple[bytes, float] | None = None) -> None:
+        """Robot r's keyframe k: its pose in r's odometry frame, its landmarks (camera frame), its image (or
+        ``jpeg``: the image's :func:`thumbnail` made elsewhere, (bytes, scale))."""
         with self.lock:
-            self._keyframe(r, k, T_odom_cam, points_cam, image, K)
+            self._keyframe(r, k, T_odom_cam, points_cam, image, K, jpeg)
 
-    def _keyframe(self, r, k, T_odom_cam, points_cam, image, K) -> None:
+    def _keyframe(self, r, k, T_odom_cam, points_cam, image, K, jpeg=None) -> None:
         rr = self.rr
         T = np.asarray(T_odom_cam, np.float64)
         self.pos[r][k] = T[:3, 3].copy()
         base = f"world/robot_{r}"
         self._trajectory(r)
         self.rec.log(f"{base}/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        if image is not None and K is not None:
+        if jpeg is not None and K is not None:
+            self._jpeg(r, bytes(jpeg[0]), float(jpeg[1]), K)
+        elif image is not None and K is not None:
             self._image(r, image, K)
         if points_cam is not None:
             p = np.asarray(points_cam, np.float64)
@@ -153,24 +172,28 @@ class FleetView:
                                                                       radii=0.05))
 
     def _image(self, r: int, image: np.ndarray, K: np.ndarray) -> None:
-        import cv2
+        try:
+            jpg, s = thumbnail(image)
+        except ViewError:  # (an image OpenCV cannot encode: the view goes on without it)
+            return
+        self._jpeg(r, jpg, s, K)
 
+    def _jpeg(self, r: int, jpg: bytes, s: float, K: np.ndarray) -> None:
+        """Robot r's keyframe image as :func:`thumbnail` made it: JPEG bytes, ``s`` its scale of the image."""
         rr = self.rr
-        h, w = image.shape[:2]
-        # a whole factor (KITTI's 1241 px: a quarter, 310 px): OpenCV's area resize has a fast path for it, a
-        # few times quicker than to an arbitrary size
-        s = 1.0 / max(1, math.ceil(w / IMAGE_WIDTH))
-        small = image if s == 1.0 else cv2.resize(image, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         path = f"world/robot_{r}/camera/image"
         if r not in self.cameras:
+            import cv2
+
+            small = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_GRAYSCALE)  # (its size, once)
+            if small is None:
+                return
             self.cameras.add(r)
             self.rec.log(path, rr.Pinhole(focal_length=[K[0, 0] * s, K[1, 1] * s],
                                           principal_point=[K[0, 2] * s, K[1, 2] * s],
                                           width=small.shape[1], height=small.shape[0], image_plane_distance=1.0),
                          static=True)
-        ok, jpg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 75])
-        if ok:
-            self.rec.log(path, rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+        self.rec.log(path, rr.EncodedImage(contents=jpg, media_type="image/jpeg"))
 
     def _trajectory(self, r: int) -> None:
         ks = sorted(self.pos[r])

@@ -337,6 +337,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
             spec = make_spec(opts, cfg_path, voc, parts, map_root, scheme, cfg.net.fleet, seq)
             if i == 0:
                 feed = _open_feed(spec.fleet, len(parts), seq, out, opts)
+                spec.view_thumbnails = feed is not None
             if not _run_scheme(opts, spec, out, i, runs, feed, t_all, log):
                 break
         from mrslam.eval.outputs import write_run
@@ -344,7 +345,7 @@ def run_fleet(opts: RunOptions, cfg: Config, log=_print_flush) -> dict:
         return write_run(out, seq, cfg, opts, parts, runs, time.perf_counter() - t_all, feed)
     finally:
         if feed is not None:
-            feed.view.close()
+            feed.close()
 
 
 def _open_feed(name: str, n: int, seq, out: Path, opts: RunOptions):

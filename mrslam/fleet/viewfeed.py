@@ -1,7 +1,8 @@
 """What ``mrslam run`` shows in its live view (:mod:`mrslam.viz`): the runner's events, as they come.
 
 The runner hears each robot's status events (:mod:`mrslam.fleet.process`): a keyframe is on disk when its
-``kf`` event comes, so the feed reads it back (pose, landmarks) with its left image from the dataset; an
+``kf`` event comes, so the feed reads it back (pose, landmarks) with its image: the thumbnail the robot wrote
+from the image its VO read (:func:`write_thumbnail`), else decoded from the dataset here; an
 ``add`` event is an add-query's result (bytes, verified closures). At the end the run's report gives the
 back end's poses and verdicts (:meth:`RunViewFeed.final`).
 """
@@ -27,6 +28,35 @@ def left_image(seq, frame: int):
         return seq.read(int(frame)).left
 
 
+def thumbnail_path(robot_dir: str | Path, k: int) -> Path:
+    """Where a robot of ``mrslam run`` leaves keyframe ``k``'s view image (:func:`mrslam.viz.thumbnail`) for the
+    runner's feed, which logs it and removes it (``FleetSpec.view_thumbnails``)."""
+    return Path(robot_dir) / "view" / f"kf_{int(k):06d}.jpg"
+
+
+def write_thumbnail(robot_dir: str | Path, k: int, image) -> float | None:
+    """Keyframe ``k``'s view image written for the runner (:func:`thumbnail_path`; complete under its name: written
+    beside it, then renamed; not synced to disk, a hand-off that lives milliseconds); its scale, or None when it
+    could not be written (the runner then decodes the image itself: the view never stops a robot)."""
+    import os
+
+    from mrslam.viz import ViewError, thumbnail
+
+    path = thumbnail_path(robot_dir, k)
+    part = path.with_name(path.name + ".part")
+    try:
+        jpg, s = thumbnail(image)
+        try:
+            part.write_bytes(jpg)
+        except FileNotFoundError:  # (the robot's first: its folder)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            part.write_bytes(jpg)
+        os.replace(part, path)
+    except (OSError, ViewError):
+        return None
+    return s
+
+
 class LastLeft:
     """The sequence as a robot's VO reads it, keeping the last frame's left image: the view's image of a keyframe
     made at that frame (a stereo keyframe) without decoding its file a second time on the VO's thread."""
@@ -39,10 +69,15 @@ class LastLeft:
         self.frame, self.left = int(f), fr.left
         return fr
 
+    def kept(self, frame: int):
+        """Frame ``frame``'s left image when it is the last frame read, else None."""
+        return self.left if self.frame == int(frame) else None
+
     def left_of(self, frame: int):
         """Frame ``frame``'s left image: the one kept when it is the last frame read, else :func:`left_image`
         (a monocular keyframe leaves its BA window later)."""
-        return self.left if self.frame == int(frame) else left_image(self._seq, frame)
+        img = self.kept(frame)
+        return img if img is not None else left_image(self._seq, frame)
 
     def __getattr__(self, name):
         return getattr(self._seq, name)
@@ -64,7 +99,7 @@ class RunViewFeed:
     def on_event(self, r: int, ev: dict) -> None:
         kind = ev.get("ev")
         if kind == "kf":
-            self._keyframe(r, int(ev["kf"]), float(ev["dt"]))
+            self._keyframe(r, int(ev["kf"]), float(ev["dt"]), ev.get("view"))
         elif kind == "add":
             self._clock(self.dt.get((r, int(ev["kf"]))))
             self.view.add_query(r, ev)
@@ -72,16 +107,37 @@ class RunViewFeed:
             self._clock()
             self.view.warning(ev.get("msg", ""))
 
-    def _keyframe(self, r: int, k: int, dt: float) -> None:
+    def _keyframe(self, r: int, k: int, dt: float, view_scale: float | None = None) -> None:
+        """Robot r's keyframe k, read back from its map; its image the thumbnail the robot wrote (``view_scale``:
+        its scale, the event's "view"), else decoded here from the dataset."""
         self.dt[(r, k)] = dt
         path = keyframe_path(self.map_root / f"robot_{r}" / "map", k)
         try:  # (the pose and the points only: the descriptors are most of the file)
             meta, kf = Keyframe.read_fields(path, ("T_odom_cam", "points_cam"))
         except (OSError, MrslamError):  # the view must never stop a run (a keyframe not readable)
             return
-        img = left_image(self.seq, int(meta["frame"]))
+        jpeg = None
+        if view_scale is not None:
+            thumb = thumbnail_path(self.map_root / f"robot_{r}", k)
+            try:
+                jpeg = (thumb.read_bytes(), float(view_scale))
+                thumb.unlink()
+            except OSError:
+                pass
+        img = left_image(self.seq, int(meta["frame"])) if jpeg is None else None
         self._clock(dt)
-        self.view.keyframe(r, k, kf["T_odom_cam"], kf["points_cam"], img, self.seq.calib.K)
+        self.view.keyframe(r, k, kf["T_odom_cam"], kf["points_cam"], img, self.seq.calib.K, jpeg=jpeg)
+
+    def close(self) -> list[Path]:
+        """End the recording (its files get their final names; returned) and remove the robots' thumbnail
+        folders (a hand-off only: whatever a robot wrote that never reached the view)."""
+        import shutil
+
+        try:
+            return self.view.close()
+        finally:
+            for d in self.map_root.glob("robot_*/view"):
+                shutil.rmtree(d, ignore_errors=True)
 
     def final(self, rr, scheme: str) -> None:
         """The run's report (:class:`mrslam.eval.report.RunReport`): each aligned robot moved to the back

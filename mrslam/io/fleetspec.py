@@ -38,6 +38,9 @@ class FleetSpec:
     drop_frames: list[list[int]] = field(default_factory=list)  # (robot, a, b): frames [a, b) not seen (-1: all)
     auth_file: str = ""  # the zenoh user/password file ("" : no authentication)
     keys_dir: str = ""  # the members' signing keys ("": unsigned)
+    # the runner records a live view: each robot writes its keyframes' view images (mrslam.viz.thumbnail, from
+    # the image its VO read) as map_root/robot_<r>/view/kf_<k>.jpg for the runner to log without decoding them
+    view_thumbnails: bool = False
 
     def to_json(self) -> dict:
         """fleet.json's content (the keys in this order)."""

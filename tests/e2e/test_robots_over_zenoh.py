@@ -154,6 +154,9 @@ def _check_recording(out, rep, maps, accepted):
             pytest.fail("CI installs the viz extra (rerun): run.rrd must be written")
         pytest.skip("rerun (the viz extra) is not installed: no run.rrd to check")
     assert not (out / "run.rrd.part").exists()
+    # the robots wrote their keyframes' view images for the runner (no second decode there), all taken and removed
+    assert json.loads((out / "fleet.json").read_text())["view_thumbnails"] is True
+    assert not list((out / "robots").glob("robot_*/view"))
     rows = viz.summary(out / "run.rrd")
     aligned = set(rep["accuracy"]["robots_aligned"])
     for r in range(3):
