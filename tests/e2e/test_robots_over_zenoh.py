@@ -21,7 +21,12 @@ def test_three_robot_processes_find_verify_and_align(world, tmp_path):
     opts = RunOptions(root=str(world / "data"), sequence="00", out=str(out), robots=3, robot_frames=PARTS,
                       vocabulary=str(world / "voc.npz"), quiet=True,
                       compare=["centralized", "query_all", "query_all_gv1"])
-    rep = run_fleet(opts, Config(), log=lambda *a: None)
+    cfg = Config()
+    # clean links, and timeouts no busy machine reaches: on 2 loaded cores a partial response once came after the
+    # default 0.5 s, the query was sent again and the partial queries hedged from then on (two copies: the
+    # adaptive timeouts' design), so the wire's bytes were no longer the replay's that this test compares
+    cfg.net.query_timeout_s, cfg.net.verify_timeout_s = 10.0, 20.0
+    rep = run_fleet(opts, cfg, log=lambda *a: None)
     assert not fleet_processes(out / "fleet.json"), "robot processes left behind"
     # every keyframe was add-queried over the network, and partial queries went to the other robots
     assert rep["queries"] == rep["keyframes"] > 20
