@@ -186,18 +186,18 @@ class RobotProcess:
         from mrslam.vo.run import run_vo
 
         realtime = self.spec.realtime
-        seq = self.seq
-        if self.spec.view_thumbnails:  # the runner records a view: its images from the frames the VO read
+        last = None  # the runner records a view: the VO reads through this, its keyframes' images kept for it
+        if self.spec.view_thumbnails:
             from mrslam.fleet.viewfeed import LastLeft, write_thumbnail
 
-            seq = LastLeft(self.seq)
+            last = LastLeft(self.seq)
 
         def on_keyframe(kf: Keyframe) -> None:
             dt = kf.t - self.t0
             self.node.add_keyframe(kf, dt)
             self.ep.publish(robot_key(self.robot, "odom"), MsgType.ODOMETRY, **self.node.odometry_fields([kf.index]))
             ev = dict(ev="kf", kf=kf.index, frame=kf.frame, dt=dt)
-            img = seq.kept(kf.frame) if seq is not self.seq else None  # (a monocular keyframe: the runner's)
+            img = last.kept(kf.frame) if last is not None else None  # (None for a monocular keyframe: the runner's)
             if img is not None and (s := write_thumbnail(self.dir, kf.index, img)) is not None:
                 ev["view"] = s
             self.status(**ev)
@@ -211,8 +211,8 @@ class RobotProcess:
                 self.status(ev="progress", dt=float(self.seq.times_all[f]) - self.t0, frames=i + 1)
 
         c0 = time.thread_time()
-        rep = run_vo(seq, self.dir, self.cfg, self.frames, self.robot, self.voc, on_keyframe, on_frame,
-                     self.quit_evt.is_set, fresh=False,
+        rep = run_vo(self.seq if last is None else last, self.dir, self.cfg, self.frames, self.robot, self.voc,
+                     on_keyframe, on_frame, self.quit_evt.is_set, fresh=False,
                      mono=True if self.robot in self.spec.mono_robots else self.spec.mono)
         self.cpu["vo_s"] = time.thread_time() - c0  # (with the keyframes' hooks: BoW, the map, the index)
         self.status(ev="vo_done", frames=rep["frames"], tracked=rep["tracked"], keyframes=rep["keyframes"],

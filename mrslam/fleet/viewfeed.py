@@ -46,11 +46,8 @@ def write_thumbnail(robot_dir: str | Path, k: int, image) -> float | None:
     part = path.with_name(path.name + ".part")
     try:
         jpg, s = thumbnail(image)
-        try:
-            part.write_bytes(jpg)
-        except FileNotFoundError:  # (the robot's first: its folder)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            part.write_bytes(jpg)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        part.write_bytes(jpg)
         os.replace(part, path)
     except (OSError, ViewError):
         return None
