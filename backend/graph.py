@@ -165,6 +165,22 @@ class PoseGraph:
 
     def _consistency_matrix(self, cl: list[Closure]) -> np.ndarray:
         """Pairwise PCM test for closures between the same two chains, vectorised over all pairs."""
+        x = self._pcm_terms(cl)
+        every = np.arange(len(cl))
+        ok = self._cycle_ok(x, every, every)
+        np.fill_diagonal(ok, False)
+        return ok & ok.T
+
+    def _consistent_with_first(self, cl: list[Closure]) -> np.ndarray:
+        """Whether ``cl[0]`` passes the PCM test with each of ``cl[1:]`` (row 0 of :meth:`_consistency_matrix`
+        without the rest of the matrix: O(n), not O(n^2), for a closure checked against the accepted ones)."""
+        x = self._pcm_terms(cl)
+        every, first = np.arange(len(cl)), np.zeros(1, np.int64)
+        return (self._cycle_ok(x, first, every)[0] & self._cycle_ok(x, every, first)[:, 0])[1:]
+
+    def _pcm_terms(self, cl: list[Closure]) -> tuple:
+        """Per closure (oriented from the first one's chain a): P = Z inv(OB), Q = OB inv(Z) inv(OA), OA, the
+        path lengths at both ends and the closure's sigmas."""
         ca = self.chain_of(cl[0].robot_a, cl[0].kf_a)
         m = len(cl)
         Z, OA, OB = np.empty((m, 4, 4)), np.empty((m, 4, 4)), np.empty((m, 4, 4))
@@ -176,22 +192,23 @@ class PoseGraph:
             pa[i], pb[i] = self._path(c.robot_a, c.kf_a), self._path(c.robot_b, c.kf_b)
             st[i], sr[i] = self._sig(c)
         inv = np.linalg.inv
+        return Z @ inv(OB), OB @ inv(Z) @ inv(OA), OA, pa, pb, st, sr
+
+    def _cycle_ok(self, x: tuple, k: np.ndarray, l: np.ndarray) -> np.ndarray:  # noqa: E741 - the k, l of E_kl
+        """(len(k), len(l)): the cycle k -> l through both chains within its chi-square bound (not symmetric)."""
+        P, Q, OA, pa, pb, st, sr = x
         # E_kl = Z_k inv(OB_k) OB_l inv(Z_l) inv(OA_l) OA_k  (a cycle k -> l through both chains)
-        P = Z @ inv(OB)  # (m,4,4)
-        Q = OB @ inv(Z) @ inv(OA)  # (m,4,4)
-        E = np.einsum("kij,ljm->klim", P, Q) @ OA[:, None]  # (m,m,4,4)
+        E = np.einsum("kij,ljm->klim", P[k], Q[l]) @ OA[k][:, None]  # (K,L,4,4)
         A = E[..., :3, :3]
         det = np.linalg.det(A)
         sc = np.cbrt(np.where(det > 0, det, 1.0))
         cos = np.clip((np.trace(A, axis1=-2, axis2=-1) / sc - 1) / 2, -1, 1)
         ang2 = np.arccos(cos) ** 2
         t2 = (E[..., :3, 3] ** 2).sum(-1)
-        d = np.abs(pa[:, None] - pa[None]) + np.abs(pb[:, None] - pb[None])
-        s_t2 = st[:, None] ** 2 + st[None] ** 2 + (self.drift_t * d) ** 2
-        s_r2 = sr[:, None] ** 2 + sr[None] ** 2 + (self.drift_r * d) ** 2
-        ok = (t2 / s_t2 + ang2 / s_r2 < CHI2_99[6]) & (det > 0)
-        np.fill_diagonal(ok, False)
-        return ok & ok.T
+        d = np.abs(pa[k][:, None] - pa[l][None]) + np.abs(pb[k][:, None] - pb[l][None])
+        s_t2 = st[k][:, None] ** 2 + st[l][None] ** 2 + (self.drift_t * d) ** 2
+        s_r2 = sr[k][:, None] ** 2 + sr[l][None] ** 2 + (self.drift_r * d) ** 2
+        return (t2 / s_t2 + ang2 / s_r2 < CHI2_99[6]) & (det > 0)
 
     def pcm(self) -> dict[int, str]:
         """Reject inter-chain closures outside the largest consistent set per chain pair; returns id -> reason.

@@ -93,7 +93,7 @@ class IncrementalPoseGraph:
             return "pending"
         if a in self.W and b in self.W and self.accepted[pair]:
             acc = self.accepted[pair]
-            if 2 * int(self.g._consistency_matrix([c, *acc])[0, 1:].sum()) < len(acc):
+            if 2 * int(self.g._consistent_with_first([c, *acc]).sum()) < len(acc):
                 self.rejected[c.id] = "pcm: inconsistent"
                 return "rejected: pcm: inconsistent"
             acc.append(c)

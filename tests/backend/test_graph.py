@@ -308,6 +308,24 @@ def test_incremental_matches_batch():
     assert np.abs(Wi - batch.T_world_odom[(1, 0)]).max() < 1e-3
 
 
+def test_a_closure_checked_against_the_accepted_ones_is_row_zero_of_the_pcm_matrix():
+    """The online back end tests a new closure against a pair's accepted ones (_consistent_with_first, O(n)):
+    the same verdicts as the first row of the full pairwise matrix, both orientations, outliers among them."""
+    g, good, bad, _W = _noisy_pair()
+    rng = np.random.default_rng(3)
+    flipped = [Closure(c.robot_b, c.kf_b, c.robot_a, c.kf_a, np.linalg.inv(c.T_ab)) for c in good[::3]]
+    wrong = [Closure(0, int(i), 1, int(i) + 1, pose(rng.normal(size=3) * 0.2, rng.normal(size=3) * 3))
+             for i in rng.integers(20, 39, 6)]
+    pool = good + flipped + wrong + [bad]
+    seen = set()
+    for _trial in range(30):
+        cl = [pool[i] for i in rng.permutation(len(pool))[:int(rng.integers(2, len(pool) + 1))]]
+        row = g._consistent_with_first(cl)
+        assert row.dtype == bool and np.array_equal(row, g._consistency_matrix(cl)[0, 1:])
+        seen.update(row.tolist())
+    assert seen == {True, False}  # both verdicts were exercised
+
+
 def test_real_kitti00_ten_robots_with_outliers(kitti_root):
     from backend.align import ate_rmse
     from mrslam.io import read_kitti
