@@ -12,7 +12,8 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    drops no frame (drop policy ``none``, the default; ``latest`` leaves out the frames a newer one replaced),
    shows its lag in its progress line, says once when it is a second behind (or drops its first frame), and
    reports the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
-3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds and rewrites its
+3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds (a second or more
+   behind its camera, at most :data:`ALIGN_DUTY_BEHIND` of its time) and rewrites its
    outputs atomically (an intermediate rewrite at most :data:`WRITE_DUTY` of its time: :func:`write_due`):
    incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
    stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC); every
@@ -73,6 +74,10 @@ if TYPE_CHECKING:
 #: is always written): a long map's outputs grow, and rewriting them every second took 18 % of a live robot's
 #: busy samples (py-spy) on the demo's render
 WRITE_DUTY = 0.1
+#: while its VO is at least a second behind its camera, a robot's intermediate alignments (with their rewrites)
+#: take at most this share of its time: the VO first (every frame is still processed and the final alignment
+#: always runs; on 4 robots per 2 cores at 10 Hz the alignments and rewrites took ~20 % of each robot's wall time)
+ALIGN_DUTY_BEHIND = 0.05
 
 
 def write_due(now: float, last_end: float | None, last_s: float, duty: float = WRITE_DUTY) -> bool:
@@ -122,6 +127,9 @@ class StandaloneRobot:
         self.alignments: list[dict] = []
         # the intermediate rewrites of the outputs: how many, their time, how many were skipped (write_due)
         self.writes = {"count": 0, "s": 0.0, "skipped": 0, "last_end": None, "last_s": 0.0}
+        # the intermediate alignments left out while the VO was behind its camera (ALIGN_DUTY_BEHIND), and the
+        # last alignment's end and duration (with its rewrite)
+        self.ticks = {"deferred": 0, "last_end": None, "last_s": 0.0}
         self.aligned_closures: set[tuple] = set()  # closures some alignment already used
         self.queries: list[dict] = []
         self.merged_ate: dict | None = None
@@ -460,6 +468,7 @@ class StandaloneRobot:
                              "found_by_this_robot": len(self.node.closures)},
                 "alignments": al, "alignment_latency_s_median": float(np.median(lat)) if lat else None,
                 "output_writes": {k: self.writes[k] for k in ("count", "s", "skipped")},  # (before this one)
+                "alignments_deferred": self.ticks["deferred"],
                 "world_scale": res.world_scale, "backend": res.summary(), "wall_s": self._now(),
                 "camera_pace": self.pace.to_dict() if self.pace is not None else None}
 
@@ -506,10 +515,23 @@ class StandaloneRobot:
         while not self.stop.wait(self.opts.align_every_s):
             self._announce()
             self._settle()
+            if not self._alignment_due():
+                self.ticks["deferred"] += 1
+                continue
+            t = self._now()
             try:
                 self.align_and_write(sync=self._now() - self.last_sync >= self.opts.sync_every_s)
             except Exception as e:  # noqa: BLE001 - a failed intermediate alignment must not end the robot
                 self.log(f"robot {self.robot}: alignment failed: {type(e).__name__}: {e}")
+            self.ticks["last_end"] = self._now()
+            self.ticks["last_s"] = self.ticks["last_end"] - t
+
+    def _alignment_due(self) -> bool:
+        """An intermediate alignment at this tick: always while the VO keeps up with its camera (or has none);
+        at least a second behind it, once the alignments take at most ALIGN_DUTY_BEHIND of the time."""
+        behind_s = self.pace.behind / self.pace.rate if self.pace is not None else 0.0
+        return behind_s < 1.0 or write_due(self._now(), self.ticks["last_end"], self.ticks["last_s"],
+                                           duty=ALIGN_DUTY_BEHIND)
 
     def close(self) -> None:
         self.ep.close()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 import types
 
-from mrslam.fleet.standalone import WRITE_DUTY, StandaloneRobot, write_due
+from mrslam.fleet.standalone import ALIGN_DUTY_BEHIND, WRITE_DUTY, StandaloneRobot, write_due
 
 
 def test_a_rewrite_is_due_once_nine_times_its_duration_has_passed():
@@ -56,3 +56,19 @@ def test_cheap_rewrites_are_written_at_every_tick():
         clock["t"] = float(tick)
         StandaloneRobot.align_and_write(bot)
     assert bot.writes["count"] == 10 and bot.writes["skipped"] == 0
+
+
+def _ticking(behind_frames: int | None, now: float, last_end: float | None, last_s: float):
+    pace = None if behind_frames is None else types.SimpleNamespace(behind=behind_frames, rate=10.0)
+    return types.SimpleNamespace(pace=pace, ticks={"deferred": 0, "last_end": last_end, "last_s": last_s},
+                                 _now=lambda: now)
+
+
+def test_a_robot_behind_its_camera_aligns_at_most_a_twentieth_of_its_time():
+    due = StandaloneRobot._alignment_due
+    assert ALIGN_DUTY_BEHIND == 0.05
+    # keeping up (under a second behind), or no camera rate at all: every tick aligns, however long the last took
+    assert due(_ticking(9, 10.1, 10.0, 2.0)) and due(_ticking(None, 10.1, 10.0, 2.0))
+    # 2 s behind, the last alignment took 0.5 s and ended at 10 s: the next one 19 x 0.5 s after it
+    assert not due(_ticking(20, 19.4, 10.0, 0.5)) and due(_ticking(20, 19.5, 10.0, 0.5))
+    assert due(_ticking(20, 0.0, None, 0.0))  # the first one always
