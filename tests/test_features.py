@@ -47,3 +47,16 @@ def test_bucket_matches_the_reference(seed, n_points, n, grid):
     got = bucket(pts, resp, 640, 200, n, grid)
     assert got.tolist() == _reference(pts.tolist(), resp.tolist(), 640, 200, n, grid)
     assert len(got) == min(n, n_points)
+
+
+def test_detect_orb_keeps_one_feature_or_none_when_asked_for_so_few():
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur((rng.random((120, 160)) * 255).astype(np.uint8), (3, 3), 0)
+    from mrslam.vo.features import detect_orb
+
+    one, d1 = detect_orb(img, 1)
+    assert isinstance(one, list) and len(one) == 1 and d1.shape == (1, 32)
+    none, d0 = detect_orb(img, 0)
+    assert none == [] and d0.shape[0] == 0

@@ -60,7 +60,7 @@ def detect_orb(img: np.ndarray, n_features: int = 2000, grid: tuple[int, int] = 
         h, w = img.shape[:2]
         pts = cv2.KeyPoint_convert(kps).astype(np.float64)  # the float32 coordinates, as k.pt holds them
         resp = np.fromiter(map(_RESPONSE, kps), np.float64, len(kps))  # (a C getter: a third faster than a loop)
-        kps = operator.itemgetter(*bucket(pts, resp, w, h, n_features, grid).tolist())(kps)
+        kps = [kps[i] for i in bucket(pts, resp, w, h, n_features, grid).tolist()]
     kps, desc = orb.compute(img, kps)
     if desc is None:
         return [], np.zeros((0, 32), np.uint8)
