@@ -13,7 +13,7 @@ verification, its odometry and closures on the wire) driven by its own VO instea
    shows its lag in its progress line, says once when it is a second behind (or drops its first frame), and
    reports the lag (:class:`mrslam.fleet.pace.CameraPace`) in report.json and robot/<r>/info as ``camera_pace``;
 3. aligns the fleet from the odometry and closures it heard every ``align_every_s`` seconds (a second or more
-   behind its camera, at most :data:`ALIGN_DUTY_BEHIND` of its time) and rewrites its
+   behind its camera, less often: :data:`ALIGN_DUTY_BEHIND`) and rewrites its
    outputs atomically (an intermediate rewrite at most :data:`WRITE_DUTY` of its time: :func:`write_due`):
    incrementally (iSAM2 fed what is new, :class:`mrslam.alignment.OnlineAligner`) in a
    stereo fleet, else (a monocular member, or ``online`` off) with the batch back end (PCM + GNC); every
@@ -74,9 +74,10 @@ if TYPE_CHECKING:
 #: is always written): a long map's outputs grow, and rewriting them every second took 18 % of a live robot's
 #: busy samples (py-spy) on the demo's render
 WRITE_DUTY = 0.1
-#: while its VO is at least a second behind its camera, a robot's intermediate alignments (with their rewrites)
-#: take at most this share of its time: the VO first (every frame is still processed and the final alignment
-#: always runs; on 4 robots per 2 cores at 10 Hz the alignments and rewrites took ~20 % of each robot's wall time)
+#: while its VO is at least a second behind its camera, a robot's next intermediate alignment waits until its
+#: last one (sync, alignment, rewrite, view) would be this share of the time since it began: the VO first (no
+#: frame is dropped for it and the final alignment always runs; on 4 robots per 2 cores at 10 Hz the alignments
+#: and rewrites took ~20 % of each robot's wall time)
 ALIGN_DUTY_BEHIND = 0.05
 
 
@@ -528,7 +529,8 @@ class StandaloneRobot:
 
     def _alignment_due(self) -> bool:
         """An intermediate alignment at this tick: always while the VO keeps up with its camera (or has none);
-        at least a second behind it, once the alignments take at most ALIGN_DUTY_BEHIND of the time."""
+        at least a second behind it, once (1 - ALIGN_DUTY_BEHIND) / ALIGN_DUTY_BEHIND times the last one's
+        duration has passed since it ended (the first always)."""
         behind_s = self.pace.behind / self.pace.rate if self.pace is not None else 0.0
         return behind_s < 1.0 or write_due(self._now(), self.ticks["last_end"], self.ticks["last_s"],
                                            duty=ALIGN_DUTY_BEHIND)
