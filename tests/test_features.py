@@ -1,10 +1,12 @@
-"""The ORB detector's grid bucketing (mrslam.vo.features.bucket) against a plain reference."""
+"""The ORB detector's grid bucketing (mrslam.vo.features.bucket) against a plain reference, and detect_orb
+asked for very few features."""
 
+import cv2
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrslam.vo.features import bucket
+from mrslam.vo.features import bucket, detect_orb
 
 
 def _reference(pts, resp, width, height, n, grid):
@@ -50,12 +52,8 @@ def test_bucket_matches_the_reference(seed, n_points, n, grid):
 
 
 def test_detect_orb_keeps_one_feature_or_none_when_asked_for_so_few():
-    import cv2
-
     rng = np.random.default_rng(0)
     img = cv2.GaussianBlur((rng.random((120, 160)) * 255).astype(np.uint8), (3, 3), 0)
-    from mrslam.vo.features import detect_orb
-
     one, d1 = detect_orb(img, 1)
     assert isinstance(one, list) and len(one) == 1 and d1.shape == (1, 32)
     none, d0 = detect_orb(img, 0)
